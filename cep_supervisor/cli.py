@@ -1,0 +1,164 @@
+"""The `cep-supervisor` command line: check a model, replay a recording, run the demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter, defaultdict
+from importlib import resources
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from .model import ModelError, builtin_models, load_model
+from .replay import print_error, replay
+
+
+def _load(name: str):
+    try:
+        return load_model(name)
+    except ModelError as exc:
+        for diag in exc.diagnostics:
+            print(diag, file=sys.stderr)
+        raise SystemExit(1) from None
+    except (FileNotFoundError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def cmd_check(args) -> int:
+    model = _load(args.model)
+    console = Console()
+    summary = model.summary()
+    console.print(f"[bold]{model.name}[/bold] ({model.source}) compiles: " +
+                  ", ".join(f"{v} {k}" for k, v in summary.items()))
+    for warning in model.warnings:
+        console.print(f"[yellow]warning:[/yellow] {warning}")
+    if args.verbose:
+        for sol in model.solutions:
+            console.print(f"  {sol.name}: " + ", ".join(c.name for c in sol.conditions))
+    return 0
+
+
+def cmd_models(args) -> int:
+    for name in builtin_models():
+        print(name)
+    return 0
+
+
+def _line_count(path: Path) -> int | None:
+    try:
+        with open(path, "rb") as fh:
+            return sum(1 for line in fh if line.strip())
+    except OSError:
+        return None
+
+
+def cmd_replay(args) -> int:
+    model = _load(args.model)
+    source = Path(args.input)
+    if not source.exists():
+        print(f"error: no such file {source}", file=sys.stderr)
+        return 2
+    if source.suffix.lower() not in (".jsonl", ".ndjson", ".json"):
+        print(f"error: {source}: replay reads JSON Lines (.jsonl) recordings", file=sys.stderr)
+        return 2
+    out = open(args.out, "w", encoding="utf-8") if args.out else None
+    events = open(args.events, "w", encoding="utf-8") if args.events else None
+    show = sys.stderr.isatty() and not args.quiet
+    total = _line_count(source) if show else None
+    try:
+        with Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.completed}/"
+                      "{task.total} samples"), TimeElapsedColumn(), transient=True,
+                      disable=not show, console=Console(stderr=True)) as bar:
+            task = bar.add_task("replay", total=total)
+            stats = replay(model, source, out, events_out=events, realtime=args.realtime,
+                           on_error=None if args.quiet else print_error,
+                           progress=lambda n: bar.update(task, completed=n) if n % 256 == 0
+                           else None)
+    finally:
+        for fh in (out, events):
+            if fh is not None:
+                fh.close()
+    rate = stats.samples / stats.seconds if stats.seconds > 0 else float("inf")
+    print(f"{stats.samples} samples, {stats.feedback} feedback, {stats.rejected} rejected, "
+          f"{stats.gaps} seq gaps; {rate:,.0f} samples/s", file=sys.stderr)
+    return 0 if stats.rejected == 0 else 3
+
+
+def example_streams() -> list[Path]:
+    folder = resources.files("cep_supervisor").joinpath("models", "examples")
+    return sorted(Path(str(p)) for p in folder.iterdir() if p.name.endswith(".jsonl"))
+
+
+def cmd_demo(args) -> int:
+    """Replay the bundled example episodes through the HRI model and show what was judged."""
+    import io
+
+    model = _load(args.model)
+    console = Console()
+    table = Table(title=f"{model.name}: what the supervisor judged on the bundled episodes")
+    for col in ("episode", "samples", "situations seen", "conditions fired", "return", "verdict"):
+        table.add_column(col)
+    for path in example_streams():
+        buf = io.StringIO()
+        replay(model, path, buf)
+        situations, fired, total, verdict = [], Counter(), 0.0, "-"
+        seen_episodes = defaultdict(int)
+        for line in buf.getvalue().splitlines():
+            fb = json.loads(line)
+            seen_episodes[fb["episode"]] += 1
+            for sit in fb["active"]["situations"]:
+                if sit not in situations:
+                    situations.append(sit)
+            for f in fb["fired"]:
+                fired[f["condition"]] += 1
+            total += fb["reward"]
+            if fb["terminate"] and verdict == "-":
+                verdict = f"{fb['terminate']} at step {fb['step']}"
+        table.add_row(path.stem, str(sum(seen_episodes.values())), "\n".join(situations),
+                      "\n".join(f"{k} x{v}" for k, v in fired.most_common()), f"{total:+.0f}",
+                      verdict)
+    console.print(table)
+    console.print("Replay one yourself: cep-supervisor replay --model hri_disassembly "
+                  f"{example_streams()[0]} --out feedback.jsonl")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cep-supervisor", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("check", help="compile a model and print its errors or a summary")
+    p.add_argument("model", help="a model file, or the name of a built-in model")
+    p.add_argument("-v", "--verbose", action="store_true", help="list the conditions too")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("models", help="list the built-in models")
+    p.set_defaults(func=cmd_models)
+
+    p = sub.add_parser("replay", help="run a recorded stream through the engine")
+    p.add_argument("--model", required=True, help="a model file or a built-in model name")
+    p.add_argument("input", help="recorded state samples (JSON Lines)")
+    p.add_argument("--out", help="write one JSON line per feedback here")
+    p.add_argument("--events", help="write the interval and observation events here (JSONL)")
+    p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("demo", help="the main job: judge the bundled example episodes")
+    p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,602 @@
+"""The supervisor engine: the three levels of SPEC 3, vectorised over a batch of environments.
+
+`Supervisor.step` takes one sample per environment of the batch and returns one `Feedback`.
+All per-environment state (observation lifecycles, intervals, counters, histories) lives in
+numpy arrays with a leading environment dimension; a tick is a fixed sequence of array
+operations whatever the number of environments. Order within a tick (SPEC 4.2): episode
+boundaries, observations, situations, steps, diagnosis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+
+from . import ir
+from .feedback import Feedback
+from .kernels import Compiler, EvaluationError
+from .model import Model, load_model
+
+NAN = np.nan
+_count = np.count_nonzero
+_TERM_SUCCESS, _TERM_FAILURE = 1, 2
+
+
+class _State:
+    """Per-environment arrays, grown on demand; a tick works on the rows of its batch."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.arrays: dict[str, np.ndarray] = {}
+        self.fill: dict[str, object] = {}
+        self.buffers: dict[object, np.ndarray] = {}  # written in place by row (histories)
+
+    def add(self, name: str, fill, dtype, shape: tuple = ()) -> None:
+        self.arrays[name] = np.full((self.capacity,) + shape, fill, dtype=dtype)
+        self.fill[name] = fill
+
+    def buffer(self, key, shape: tuple, fill=NAN) -> np.ndarray:
+        buf = self.buffers.get(key)
+        if buf is None or buf.shape[1:] != shape:
+            buf = self.buffers[key] = np.full((self.capacity,) + shape, fill)
+        return buf
+
+    def grow(self, capacity: int) -> None:
+        if capacity <= self.capacity:
+            return
+        for group in (self.arrays, self.buffers):
+            for key, arr in group.items():
+                bigger = np.full((capacity,) + arr.shape[1:], self.fill.get(key, NAN),
+                                 dtype=arr.dtype)
+                bigger[: self.capacity] = arr
+                group[key] = bigger
+        self.capacity = capacity
+
+    def gather(self, rows) -> dict[str, np.ndarray]:
+        if rows is None:
+            return dict(self.arrays)
+        return {k: v[rows] for k, v in self.arrays.items()}
+
+    def scatter(self, rows, local: dict[str, np.ndarray]) -> None:
+        if rows is None:
+            self.arrays.update(local)
+        else:
+            for k, v in local.items():
+                self.arrays[k][rows] = v
+
+
+class _IntervalKeys(NamedTuple):
+    active: str
+    start: str
+    end: str
+    start_t: str
+    end_t: str
+
+
+@lru_cache(maxsize=None)
+def _interval_keys(kind: str, name: str) -> _IntervalKeys:
+    """The state keys of an interval of step or situation `name`."""
+    return _IntervalKeys(*(f"{kind}:{name}:{k}" for k in _IntervalKeys._fields))
+
+
+def _where_rows(mask: np.ndarray, value, arr: np.ndarray) -> np.ndarray:
+    if arr.ndim > 1:
+        mask = mask.reshape(mask.shape + (1,) * (arr.ndim - 1))
+    return np.where(mask, value, arr)
+
+
+class _ObsPlan(NamedTuple):
+    name: str
+    present: object  # kernel: mask where present this tick; None: present in every sample
+    limit: int  # ticks it may stay pending
+    exists: str  # state keys
+    pend: str
+    just_new: str
+
+
+class _ElementPlan(NamedTuple):
+    kind: str
+    name: str
+    keys: _IntervalKeys
+    start_t: object  # kernels (None where the part is absent)
+    general_t: object
+    general_f: object
+    end_t: object
+    end_f: object
+    gates: tuple | None  # steps: active keys of the situations that gate it
+
+
+class _OutputPlan(NamedTuple):
+    """One way a condition can fire: its reward (when satisfied) or its penalty (violated)."""
+
+    condition: str
+    value: float
+    rank: int  # consolidation order of `value`
+    kernel: object
+    once: str | None  # state key of the "already given" flag for mode "once"
+    terminate: int
+
+
+class _CorrectionPlan(NamedTuple):
+    key: str  # state key of the consecutive-tick count
+    when: object
+    for_ticks: int
+
+
+class _SolutionPlan(NamedTuple):
+    name: str
+    situation: str  # active key of its situation
+    step: str  # active key of its step
+    both: str  # state key: were both active on the previous tick
+    outputs: list
+    corrections: list
+
+
+class _Tick:
+    """What kernels see during one tick: the batch's fields, time, intervals and caches."""
+
+    __slots__ = ("n", "rows", "fields", "clean", "shapes", "step", "t", "ep_tick", "cache", "unknown_mask",
+                 "local", "prev", "state", "_observer_cache", "observers", "fresh_idx",
+                 "trajectories")
+
+    def field(self, name: str) -> np.ndarray:
+        value = self.clean.get(name)
+        if value is not None:
+            return value
+        value = self.fields.get(name)
+        if value is None:
+            shape = self.shapes.get(name)
+            # a field missing from the samples is missing data (a scalar if never seen)
+            value = np.full((self.n,) + (shape or ()), NAN)
+        else:
+            inf = np.isinf(value)
+            if inf.any():
+                value = np.where(inf, NAN, value)
+        self.clean[name] = value
+        return value
+
+    def point(self, kind: str, element: str, which: str, seconds: bool, prev: bool):
+        src = self.prev if prev else self.local
+        keys = _interval_keys(kind, element)
+        if which == "start":
+            return src[keys.start_t if seconds else keys.start]
+        active = src[keys.active]
+        if seconds:
+            return np.where(active, self.t, src[keys.end_t])
+        return np.where(active, self.step + 1.0, src[keys.end])
+
+    def lag(self, key, k: int, x):
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 0:
+            x = np.full(self.n, x)
+        buf = self.state.buffer(("lag", key), (k,) + x.shape[1:])
+        pos = self.ep_tick % k
+        rows = self.rows
+        old = buf[rows, pos]
+        if x.ndim > 1:
+            old = np.where((self.ep_tick >= k).reshape((-1,) + (1,) * (x.ndim - 1)), old, NAN)
+        else:
+            old = np.where(self.ep_tick >= k, old, NAN)
+        buf[rows, pos] = x
+        return old
+
+    def first(self, key, x):
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 0:
+            x = np.full(self.n, x)
+        buf = self.state.buffer(("first", key), x.shape[1:])
+        if self.fresh_idx is None:
+            self.fresh_idx = np.flatnonzero(self.ep_tick == 0)
+        if len(self.fresh_idx):
+            buf[self.rows[self.fresh_idx]] = x[self.fresh_idx]
+        return buf[self.rows]
+
+    def observer_values(self, obs: str) -> Mapping[str, np.ndarray]:
+        values = self._observer_cache.get(obs)
+        if values is None:
+            values = self._observer_cache[obs] = self.observers[obs](self.fields, self.n)
+        return values
+
+    def trajectory(self, obs: str, arc, fuzzy):
+        return self.trajectories(self, obs, arc, fuzzy)
+
+
+class Supervisor:
+    """Evaluates a model on a batch of environments, one sample per environment per call.
+
+    >>> sup = Supervisor(load_model("hri_disassembly"), n_envs=64)
+    >>> fb = sup.step(fields, step=steps, episode=episodes)   # doctest: +SKIP
+    >>> fb.reward, fb.hint, fb.fired(0), fb.events()          # doctest: +SKIP
+    """
+
+    def __init__(self, model: Model | str, n_envs: int = 1):
+        if not isinstance(model, Model):
+            model = load_model(model)
+        self.model = model
+        self.n_actions = len(model.action_names)
+        self.action_low = np.asarray(model.action_low)
+        self.action_high = np.asarray(model.action_high)
+        self._shapes: dict[str, tuple] = dict(model.fields or {})
+        self._state = _State(max(1, int(n_envs)))
+        self._compile()
+        self._init_state()
+        self._full_rows = np.arange(self._state.capacity)
+        self._ones = np.ones(self._state.capacity, dtype=bool)
+
+    @property
+    def n_envs(self) -> int:
+        return self._state.capacity
+
+    # ------------------------------------------------------------------------------- compile
+    def _compile(self) -> None:
+        """Kernels for every constraint, and the state keys of every element, computed once."""
+        m = self.model
+        props = {(o.name, p): node for o in m.observations.values()
+                 for p, node in o.properties.items()}
+        roots: list[ir.Node] = [o.present for o in m.observations.values() if o.present]
+        for el in (*m.situations.values(), *m.steps.values()):
+            roots += [n for n in (el.start, el.general, el.end) if n is not None]
+        for sol in m.solutions:
+            roots += [c.constraint for c in sol.conditions] + [c.when for c in sol.corrections]
+        self._kc = kc = Compiler(roots, props)
+
+        def T(node):
+            return None if node is None else kc.truth(node, "T")
+
+        def F(node):
+            return None if node is None else kc.truth(node, "F")
+
+        self._obs = [_ObsPlan(o.name, T(o.present), o.pending, *(f"obs:{o.name}:{k}" for k in
+                                                                  ("exists", "pend", "just_new")))
+                     for o in m.observations.values()]
+        self._observers = {o.name: o.observer for o in m.observations.values() if o.observer}
+        self._elements = {
+            kind: [_ElementPlan(kind, el.name, _interval_keys(kind, el.name), T(el.start),
+                                T(el.general), F(el.general), T(el.end), F(el.end),
+                                # a step is interpreted while a situation of its solutions is
+                                # active (SPEC 4.2, gating); situations are never gated
+                                tuple(_interval_keys("situation", sit).active for sit in
+                                      sorted({s.situation for s in m.solutions
+                                              if s.step == el.name})) if kind == "step" else None)
+                   for el in table.values()]
+            for kind, table in (("situation", m.situations), ("step", m.steps))
+        }
+        self._active_keys = [(el.kind, el.name, el.keys.active)
+                             for kind in ("situation", "step") for el in self._elements[kind]]
+        # consolidation: every value that can fire, ranked by |v|, a negative above its positive
+        values = sorted({v for s in m.solutions for c in s.conditions
+                         for v in (c.reward, c.penalty) if v is not None},
+                        key=lambda v: (abs(v), v < 0))
+        rank = {v: i + 1 for i, v in enumerate(values)}
+        self._value_of_rank = np.array([0.0] + values)
+        term_code = {"success": _TERM_SUCCESS, "failure": _TERM_FAILURE, None: 0}
+        self._solutions = []
+        for si, sol in enumerate(m.solutions):
+            outputs = []
+            for ci, c in enumerate(sol.conditions):
+                for value, kernel, tag in ((c.reward, T(c.constraint), "rdone"),
+                                           (c.penalty, F(c.constraint), "pdone")):
+                    if value is not None:
+                        once = f"sol:{si}:{ci}:{tag}" if c.mode == "once" else None
+                        outputs.append(_OutputPlan(c.name, value, rank[value], kernel, once,
+                                                   term_code[c.terminate]))
+            corrs = [_CorrectionPlan(f"sol:{si}:corr:{ki}", T(k.when), k.for_ticks)
+                     for ki, k in enumerate(sol.corrections)]
+            self._solutions.append(_SolutionPlan(
+                sol.name, _interval_keys("situation", sol.situation).active,
+                _interval_keys("step", sol.step).active, f"sol:{si}:both", outputs, corrs))
+        # corrections in priority order: the solution listed first wins, then the first listed
+        self._corr_order = [(plan.key, [(comp, h, k.magnitude.get(comp)) for comp, h in
+                                        k.hint.items()])
+                            for sol, sp in zip(m.solutions, self._solutions, strict=True)
+                            for k, plan in zip(sol.corrections, sp.corrections, strict=True)]
+        # histories (lag, first) must see every tick, whatever is evaluated lazily later
+        self._stateful = [kc.num(node) for node in kc.stateful]
+        self._n_slots = len(kc.slots)
+
+    def _init_state(self) -> None:
+        st = self._state
+        st.add("seen", False, bool)
+        st.add("episode", -1, np.int64)
+        st.add("ep_tick", 0, np.int64)
+        st.add("last_step", 0.0, np.float64)
+        st.add("last_t", 0.0, np.float64)
+        for o in self._obs:
+            st.add(o.exists, False, bool)
+            st.add(o.pend, 0, np.int64)
+            st.add(o.just_new, False, bool)
+        for elements in self._elements.values():
+            for el in elements:
+                st.add(el.keys.active, False, bool)
+                for key in el.keys[1:]:
+                    st.add(key, NAN, np.float64)
+        for sol in self._solutions:
+            st.add(sol.both, False, bool)
+            for out in sol.outputs:
+                if out.once:
+                    st.add(out.once, False, bool)
+            for corr in sol.corrections:
+                st.add(corr.key, 0, np.int64)
+
+    # ------------------------------------------------------------------------------- inputs
+    def _fields(self, fields: Mapping, n: int) -> dict[str, np.ndarray]:
+        out = {}
+        for name, value in fields.items():
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.ndim == 0 or arr.shape[0] != n:
+                raise EvaluationError(f"field {name!r}: expected a leading batch dimension of "
+                                      f"{n}, got shape {arr.shape}")
+            shape = self._shapes.get(name)
+            if shape is None:
+                self._shapes[name] = arr.shape[1:]
+            elif arr.shape[1:] != shape:
+                raise EvaluationError(f"field {name!r}: expected shape {shape} per sample, got "
+                                      f"{arr.shape[1:]}")
+            out[name] = arr
+        return out
+
+    def check_fields(self, fields: Mapping) -> None:
+        """Raise EvaluationError if one sample's fields do not fit the field shapes (declared by
+        the model, or fixed by the first sample that carried the field)."""
+        for name, value in fields.items():
+            shape = self._shapes.get(name)
+            got = np.shape(value)
+            if value is None or (got == () and np.isnan(value)):
+                continue  # missing data fits any shape
+            if shape is None:
+                self._shapes[name] = got
+            elif got != shape:
+                raise EvaluationError(f"field {name!r}: expected shape {list(shape)}, got "
+                                      f"{list(got)}")
+
+    def field_shape(self, name: str) -> tuple | None:
+        return self._shapes.get(name)
+
+    def reset(self, env=None) -> None:
+        """Forget the given environments (all by default): their next sample starts afresh."""
+        seen = self._state.arrays["seen"]
+        if env is None:
+            seen[:] = False
+        else:
+            seen[np.asarray(env)] = False
+
+    # ------------------------------------------------------------------------------- the tick
+    def step(self, fields: Mapping, step, episode=None, t=None, reset=None, env=None) -> Feedback:
+        """Evaluate one sample for each environment of the batch.
+
+        fields: name -> array with a leading batch dimension N (NaN = missing data).
+        step, episode, t, reset: arrays of length N (t defaults to step * dt; episode to 0).
+        env: the environment index of each row (default 0..N-1); indices must be distinct.
+        """
+        step = np.asarray(step, dtype=np.float64).reshape(-1)
+        n = len(step)
+        st = self._state
+        full = False
+        if env is None:
+            if n > st.capacity:
+                self._grow(n)
+            full = n == st.capacity
+            env = self._full_rows[:n]
+        else:
+            env = np.asarray(env, dtype=np.int64).reshape(-1)
+            if len(env) != n:
+                raise ValueError(f"env has {len(env)} entries for a batch of {n}")
+            if n and (env.min() < 0):
+                raise ValueError("environment indices must be >= 0")
+            if n and env.max() >= st.capacity:
+                self._grow(int(env.max()) + 1)
+            if len(np.unique(env)) != n:
+                raise ValueError("an environment appears twice in one batch; send its samples "
+                                 "in separate calls")
+        rows = None if full else env
+        episode = (np.zeros(n, dtype=np.int64) if episode is None
+                   else np.asarray(episode, dtype=np.int64).reshape(-1))
+        dt = self.model.dt
+        if t is None:
+            t = step * dt
+        else:
+            t = np.asarray(t, dtype=np.float64).reshape(-1)
+            missing = np.isnan(t)
+            if missing.any():
+                t = np.where(missing, step * dt, t)
+        reset = (np.zeros(n, dtype=bool) if reset is None
+                 else np.asarray(reset, dtype=bool).reshape(-1))
+        if not (len(episode) == len(t) == len(reset) == n):
+            raise ValueError("step, episode, t and reset must have the same length")
+
+        field_arrays = self._fields(fields, n)
+        L = st.gather(rows)
+        events: list = []
+
+        # -- episode boundaries: close everything of the old episode, start fresh
+        fresh = reset | (episode != L["episode"]) | ~L["seen"]
+        if _count(fresh):
+            self._close_episodes(L, fresh, events)
+        L["episode"] = episode
+        L["seen"] = np.ones(n, dtype=bool)
+
+        ctx = _Tick()
+        ctx.n = n
+        ctx.rows = env
+        ctx.fields = field_arrays
+        ctx.clean = {}
+        ctx.shapes = self._shapes
+        ctx.step = step
+        ctx.t = t
+        ctx.ep_tick = L["ep_tick"]
+        ctx.cache = [None] * self._n_slots
+        ctx.unknown_mask = {}
+        ctx.local = L
+        ctx.state = st
+        ctx._observer_cache = {}
+        ctx.observers = self._observers
+        ctx.fresh_idx = None
+        ctx.trajectories = self._trajectory
+        ev_info = (episode, step, t)
+
+        for kernel in self._stateful:
+            kernel(ctx)
+        self._observations(ctx, L, events, ev_info)
+        ctx.prev = dict(L)  # intervals as of the end of the previous tick, for level II
+        self._intervals(ctx, L, "situation", events, ev_info)
+        self._intervals(ctx, L, "step", events, ev_info)
+        fb = self._diagnose(ctx, L, env, episode, step)
+        fb._events = events
+
+        L["ep_tick"] = L["ep_tick"] + 1
+        L["last_step"] = step
+        L["last_t"] = t
+        st.scatter(rows, L)
+        return fb
+
+    def _grow(self, capacity: int) -> None:
+        capacity = max(capacity, 2 * self._state.capacity)
+        self._state.grow(capacity)
+        self._full_rows = np.arange(capacity)
+        self._ones = np.ones(capacity, dtype=bool)
+
+    def _close_episodes(self, L: dict, fresh: np.ndarray, events: list) -> None:
+        """Episode boundary: `end` for every open interval and observation, then a clean slate."""
+        old = (L["episode"], L["last_step"] + 1.0, L["last_t"])
+        was_seen = fresh & L["seen"]
+        for kind in ("step", "situation"):
+            for el in self._elements[kind]:
+                events.append(("end", kind, el.name, was_seen & L[el.keys.active], *old))
+        for o in self._obs:
+            events.append(("end", "observation", o.name, was_seen & L[o.exists], *old))
+        fill = self._state.fill
+        for key in L:
+            if key not in ("episode", "seen"):
+                L[key] = _where_rows(fresh, fill[key], L[key])
+
+    def _observations(self, ctx: _Tick, L: dict, events: list, ev_info) -> None:
+        """Level I: presence, the pending limit and the lifecycle events of each observation."""
+        n = ctx.n
+        for o in self._obs:
+            exists = L[o.exists]
+            if o.present is None:  # present in every sample
+                events.append(("new", "observation", o.name, ~exists, *ev_info))
+                events.append(("update", "observation", o.name, exists, *ev_info))
+                L[o.exists] = self._ones[:n] if n == self._state.capacity else np.ones(n, bool)
+                L[o.just_new] = ~exists
+                continue
+            p = o.present(ctx)
+            pend = L[o.pend]
+            just_new = L[o.just_new]
+            new = p & ~exists
+            miss = exists & ~p
+            was_pending = pend > 0
+            cancel = miss & just_new
+            ended = miss & ~just_new & (pend >= o.limit)
+            going_pending = miss & ~just_new & ~was_pending & ~ended
+            events.append(("new", "observation", o.name, new, *ev_info))
+            events.append(("update", "observation", o.name, p & exists & ~was_pending, *ev_info))
+            events.append(("continue", "observation", o.name, p & was_pending, *ev_info))
+            events.append(("pending", "observation", o.name, going_pending, *ev_info))
+            events.append(("cancel", "observation", o.name, cancel, *ev_info))
+            events.append(("end", "observation", o.name, ended, *ev_info))
+            L[o.pend] = (pend + 1) * (miss & ~cancel & ~ended)
+            L[o.exists] = (exists & ~cancel & ~ended) | new
+            L[o.just_new] = new
+            if _count(p) != n:
+                ctx.unknown_mask[o.name] = np.where(p, 0.0, NAN)
+
+    def _intervals(self, ctx: _Tick, L: dict, kind: str, events: list, ev_info) -> None:
+        """Level II: start and end the intervals of every step or situation."""
+        n = ctx.n
+        step, t = ctx.step, ctx.t
+        for el in self._elements[kind]:
+            keys = el.keys
+            active = L[keys.active]
+            gate = None
+            if el.gates is not None:
+                gate = L[el.gates[0]] if el.gates else np.zeros(n, dtype=bool)
+                for key in el.gates[1:]:
+                    gate = gate | L[key]
+            n_active = _count(active)
+            act = deact = None
+            if n_active < n:
+                act = ~active if gate is None else ~active & gate
+                for part in (el.start_t, el.general_t, el.end_f):
+                    if part is not None and _count(act):  # nothing can start: skip the rest
+                        act = act & part(ctx)
+            if n_active:
+                stop = None if gate is None else ~gate
+                for part in (el.general_f, el.end_t):
+                    if part is not None:
+                        value = part(ctx)
+                        stop = value if stop is None else stop | value
+                if stop is not None:
+                    deact = active & stop
+            if act is not None and _count(act):
+                L[keys.start] = np.where(act, step, L[keys.start])
+                L[keys.start_t] = np.where(act, t, L[keys.start_t])
+                events.append(("start", kind, el.name, act, *ev_info))
+                active = active | act
+            if deact is not None and _count(deact):
+                L[keys.end] = np.where(deact, step, L[keys.end])
+                L[keys.end_t] = np.where(deact, t, L[keys.end_t])
+                events.append(("end", kind, el.name, deact, *ev_info))
+                active = active & ~deact
+            L[keys.active] = active
+
+    def _diagnose(self, ctx: _Tick, L: dict, env, episode, step) -> Feedback:
+        """Level III: conditions, consolidation and corrections for every active solution."""
+        n = ctx.n
+        acc = np.zeros(n, dtype=np.int64)
+        failure = success = None
+        fired = []
+        hinted = {}
+        for sol in self._solutions:
+            both = L[sol.situation] & L[sol.step]
+            prev = L[sol.both]
+            L[sol.both] = both
+            evaluated = both | prev  # active, or closing on this tick
+            if not _count(evaluated):
+                continue
+            opened = both & ~prev
+            for out in sol.outputs:
+                mask = evaluated & out.kernel(ctx)
+                if out.once:
+                    done = L[out.once] & ~opened
+                    mask = mask & ~done
+                    L[out.once] = done | mask
+                if not _count(mask):
+                    continue
+                fired.append((sol.name, out.condition, out.value, mask))
+                acc = np.maximum(acc, mask * out.rank)
+                if out.terminate == _TERM_FAILURE:
+                    failure = mask if failure is None else failure | mask
+                elif out.terminate == _TERM_SUCCESS:
+                    success = mask if success is None else success | mask
+            for corr in sol.corrections:
+                count = (L[corr.key] + 1) * (both & corr.when(ctx))
+                L[corr.key] = count
+                hinted[corr.key] = count >= corr.for_ticks
+        terminate = np.zeros(n, dtype=np.int8)
+        if success is not None:
+            terminate[success] = _TERM_SUCCESS
+        if failure is not None:
+            terminate[failure] = _TERM_FAILURE
+        hint = np.zeros((n, self.n_actions), dtype=np.int8)
+        correction = np.zeros((n, self.n_actions), dtype=np.float64)
+        corrected = np.zeros((n, self.n_actions), dtype=bool)
+        for key, components in reversed(self._corr_order):  # so that the first listed wins
+            mask = hinted.get(key)
+            if mask is None or not _count(mask):
+                continue
+            for comp, h, mag in components:
+                hint[mask, comp] = h
+                correction[mask, comp] = 0.0 if mag is None else h * mag
+                corrected[mask, comp] = mag is not None
+        active = [(kind, name, L[key]) for kind, name, key in self._active_keys]
+        return Feedback(env=env, episode=episode, step=step, reward=self._value_of_rank[acc],
+                        has_reward=acc > 0, terminate=terminate, hint=hint, correction=correction,
+                        corrected=corrected, fired=fired, active=active, events=[])
+
+    def _trajectory(self, ctx, obs, arc, fuzzy):
+        raise EvaluationError("trajectory constraints (Arc/Fuzzy) are not supported by this "
+                              "engine build")

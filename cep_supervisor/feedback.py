@@ -1,0 +1,102 @@
+"""What one tick of the engine answers: feedback arrays for the batch, and the events.
+
+The arrays are what an RL loop consumes (reward, has_reward, terminate, hint, correction); the
+per-environment details (which conditions fired, which intervals are active, the lifecycle
+events) are kept as masks and turned into Python lists only when asked for, so the hot path does
+not pay for what nobody reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TERMINATE_NAMES = (None, "success", "failure")
+
+
+@dataclass(frozen=True)
+class Event:
+    """An interval or observation lifecycle event (SPEC 5, `cep/<env>/events`)."""
+
+    env: int  # batch row
+    kind: str  # start, end, new, update, pending, continue, cancel
+    element: str  # observation, step, situation
+    name: str
+    episode: int
+    step: int
+    t: float
+
+    def to_message(self) -> dict:
+        return {"v": 1, "kind": self.kind, "element": self.element, "name": self.name,
+                "episode": self.episode, "step": self.step, "t": self.t}
+
+
+class Feedback:
+    """Feedback for a batch of N samples; row i answers the i-th sample of the batch."""
+
+    def __init__(self, *, env, episode, step, reward, has_reward, terminate, hint, correction,
+                 corrected, fired, active, events):
+        self.env = env
+        self.episode = episode
+        self.step = step
+        self.reward = reward  # (N,) float: the consolidated evaluative feedback
+        self.has_reward = has_reward  # (N,) bool: False where nothing fired
+        self.terminate = terminate  # (N,) int8: 0 none, 1 success, 2 failure
+        self.hint = hint  # (N, A) int8 in {-1, 0, +1}, for the agent's next action
+        self.correction = correction  # (N, A) float: hint * magnitude, 0 elsewhere
+        self.corrected = corrected  # (N, A) bool: components the correction replaces
+        self._fired = fired  # [(solution, condition, value, mask)]
+        self._active = active  # [("situation"|"step", name, mask)]
+        self._events = events  # [(kind, element, name, mask, episode, step, t)]
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    def terminate_name(self, i: int) -> str | None:
+        return TERMINATE_NAMES[int(self.terminate[i])]
+
+    def fired(self, i: int) -> list[dict]:
+        """The conditions that fired for row i, in model order."""
+        return [{"solution": sol, "condition": cond, "value": value}
+                for sol, cond, value, mask in self._fired if mask[i]]
+
+    def active(self, i: int) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {"situations": [], "steps": []}
+        for kind, name, mask in self._active:
+            if mask[i]:
+                out["situations" if kind == "situation" else "steps"].append(name)
+        return out
+
+    def events(self) -> list[Event]:
+        """All events of this tick, grouped by row, in the order the levels produced them."""
+        out = []
+        for kind, element, name, mask, episode, step, t in self._events:
+            for i in np.flatnonzero(mask):
+                out.append(Event(int(i), kind, element, name, int(episode[i]), int(step[i]),
+                                 float(t[i])))
+        out.sort(key=lambda e: e.env)  # stable: keeps the level order within a row
+        return out
+
+    def apply(self, action: np.ndarray, low, high) -> np.ndarray:
+        """The action to execute: each corrected component replaced, clipped to the bounds."""
+        action = np.asarray(action, dtype=np.float64)
+        executed = np.where(self.corrected, self.correction, action)
+        return np.clip(executed, low, high)
+
+    def message(self, i: int, seq=None, env=None) -> dict:
+        """Row i as the `cep/<env>/feedback` map of SPEC 5 (also the replay JSONL line)."""
+        return {
+            "v": 1,
+            "env": self.env[i] if env is None else env,
+            "episode": int(self.episode[i]),
+            "step": int(self.step[i]),
+            "seq": seq,
+            "reward": float(self.reward[i]),
+            "has_reward": bool(self.has_reward[i]),
+            "terminate": self.terminate_name(i),
+            "hint": [int(h) for h in self.hint[i]],
+            "correction": [float(c) for c in self.correction[i]],
+            "fired": self.fired(i),
+            "active": self.active(i),
+        }

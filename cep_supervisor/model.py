@@ -1,0 +1,526 @@
+"""Load a TOML model file (SPEC 4) and compile it into a checked, typed `Model`.
+
+Every problem is collected as a `Diagnostic` with the file, line, column and key path; loading
+raises one `ModelError` that carries them all, so `cep-supervisor check` can list every mistake
+of a model at once. Nothing from the file is ever evaluated as Python.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from . import ir
+from . import syntax as S
+from .sourcemap import KeyPath, SourceMap, format_path
+
+MODES = ("every", "once")
+TERMINATES = ("success", "failure")
+
+
+@dataclass
+class Diagnostic:
+    file: str
+    line: int | None
+    column: int | None
+    path: str
+    message: str
+
+    def __str__(self) -> str:
+        where = self.file
+        if self.line is not None:
+            where += f":{self.line}:{self.column}"
+        at = f" (at {self.path})" if self.path else ""
+        return f"{where}: error: {self.message}{at}"
+
+
+class ModelError(Exception):
+    """A model does not compile; `diagnostics` lists every problem found."""
+
+    def __init__(self, diagnostics: list[Diagnostic]):
+        self.diagnostics = diagnostics
+        super().__init__("\n".join(str(d) for d in diagnostics))
+
+
+@dataclass
+class Observation:
+    name: str
+    properties: dict[str, ir.Node]
+    present: ir.Node | None = None
+    pending: int = 0
+    fuzzy_field: str | None = None  # FUZZY:: observations: the field whose trajectory is kept
+    observer: object | None = None  # a registered Python observer, called with the fields
+
+
+@dataclass
+class Element:
+    """A step or a situation: an interval defined by start/general/end constraints."""
+
+    kind: str  # "step" | "situation"
+    name: str
+    start: ir.Node | None
+    general: ir.Node | None
+    end: ir.Node | None
+
+
+@dataclass
+class Condition:
+    name: str
+    constraint: ir.Node
+    reward: float | None
+    penalty: float | None
+    mode: str = "every"
+    terminate: str | None = None
+
+
+@dataclass
+class Correction:
+    name: str
+    when: ir.Node
+    for_ticks: int
+    hint: dict[int, int]  # action component index -> -1 / +1
+    magnitude: dict[int, float]
+
+
+@dataclass
+class Solution:
+    situation: str
+    step: str
+    conditions: list[Condition]
+    corrections: list[Correction]
+
+    @property
+    def name(self) -> str:
+        return f"{self.situation}/{self.step}"
+
+
+@dataclass
+class Model:
+    """A compiled model: what the engine evaluates."""
+
+    name: str
+    dt: float
+    action_names: list[str]
+    action_low: list[float]
+    action_high: list[float]
+    fields: dict[str, tuple] | None
+    observations: dict[str, Observation]
+    steps: dict[str, Element]
+    situations: dict[str, Element]
+    solutions: list[Solution]
+    source: str = "<string>"
+    sha256: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, int]:
+        return {
+            "observations": len(self.observations),
+            "steps": len(self.steps),
+            "situations": len(self.situations),
+            "solutions": len(self.solutions),
+            "conditions": sum(len(s.conditions) for s in self.solutions),
+            "corrections": sum(len(s.corrections) for s in self.solutions),
+        }
+
+
+def builtin_models() -> list[str]:
+    folder = resources.files("cep_supervisor").joinpath("models")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_model_path(name_or_path: str | Path) -> Path:
+    """A path as given, or the file of a built-in model by its name."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    folder = resources.files("cep_supervisor").joinpath("models")
+    candidate = folder.joinpath(f"{name_or_path}.toml")
+    if candidate.is_file():
+        return Path(str(candidate))
+    known = ", ".join(builtin_models())
+    raise FileNotFoundError(f"no model file {str(name_or_path)!r} and no built-in model of that "
+                            f"name (built-in: {known})")
+
+
+def load_model(name_or_path: str | Path) -> Model:
+    """Load and compile a model file, or a built-in model by name (e.g. "hri_disassembly")."""
+    path = resolve_model_path(name_or_path)
+    return compile_model(path.read_text(encoding="utf-8"), source=str(path))
+
+
+def compile_model(text: str, source: str = "<string>") -> Model:
+    """Compile model text; raises ModelError listing every problem."""
+    return _Compiler(text, source).run()
+
+
+# ------------------------------------------------------------------------------------ compiler
+class _Compiler:
+    def __init__(self, text: str, source: str):
+        self.text = text
+        self.source = source
+        self.map = SourceMap(text)
+        self.diags: list[Diagnostic] = []
+        self.builder = ir.Builder()
+
+    # error reporting -------------------------------------------------------------------------
+    def error(self, path: KeyPath, message: str, inner: tuple[int, int] | None = None) -> None:
+        pos = self.map.locate(path)
+        line = col = None
+        if pos is not None:
+            line, col = pos
+            if inner is not None:
+                iline, icol = inner
+                if iline <= 1:
+                    col = col + 1 + (icol - 1)  # +1 for the opening quote
+                else:
+                    line, col = line + iline - 1, icol
+        self.diags.append(Diagnostic(self.source, line, col, format_path(path), message))
+
+    def expect(self, table: dict, key: str, types, path: KeyPath, required=False, default=None):
+        """The value of `key`, checked to be one of `types` (or reported and `default`)."""
+        if key not in table:
+            if required:
+                self.error(path, f"missing required key {key!r}")
+            return default
+        value = table[key]
+        if isinstance(value, bool) and bool not in types:
+            ok = False
+        else:
+            ok = isinstance(value, types)
+        if not ok:
+            names = " or ".join(t.__name__ for t in types)
+            self.error(path + (key,), f"{key!r} must be a {names}, got {type(value).__name__}")
+            return default
+        return value
+
+    def unknown_keys(self, table: dict, allowed: tuple, path: KeyPath) -> None:
+        for key in table:
+            if key not in allowed:
+                hint = ir._suggest(key, allowed)
+                self.error(path + (key,), f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
+
+    def parse(self, text, path: KeyPath, start: str) -> S.Node | None:
+        if not isinstance(text, str):
+            self.error(path, f"expected a string, got {type(text).__name__}")
+            return None
+        try:
+            return S.parse(text, start)
+        except S.SyntaxProblem as exc:
+            self.error(path, f"syntax error: {exc.message}", (exc.line, exc.column))
+            return None
+
+    def check(self, text, path: KeyPath, scope: ir.Scope, want: str) -> ir.Node | None:
+        tree = self.parse(text, path, "constraint" if want == ir.BOOL else "expression")
+        if tree is None:
+            return None
+        checker = ir.Checker(self.builder, self.dt)
+        try:
+            if want == ir.BOOL:
+                return checker.boolean(tree, scope)
+            node = checker.number(tree, scope)
+            if node.shape not in (None, ()):
+                self.error(path, f"a property is a scalar; this expression has shape {node.shape}",
+                           (tree.line, tree.column))
+                return None
+            return node
+        except ir.TypeProblem as exc:
+            self.error(path, exc.message, (exc.line, exc.column))
+            return None
+
+    # the passes ------------------------------------------------------------------------------
+    def run(self) -> Model:
+        try:
+            doc = tomllib.loads(self.text)
+        except tomllib.TOMLDecodeError as exc:
+            line = getattr(exc, "lineno", None)
+            col = getattr(exc, "colno", None)
+            msg = getattr(exc, "msg", str(exc))
+            raise ModelError([Diagnostic(self.source, line, col, "", f"TOML: {msg}")]) from None
+        self.unknown_keys(doc, ("model", "action", "fields", "observations", "steps", "situations",
+                                "solutions"), ())
+        model_t = self.expect(doc, "model", (dict,), (), required=True, default={})
+        self.unknown_keys(model_t, ("name", "dt", "description"), ("model",))
+        name = self.expect(model_t, "name", (str,), ("model",), required=True, default="?")
+        dt = self.expect(model_t, "dt", (int, float), ("model",), default=0.01)
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
+            self.error(("model", "dt"), f"dt must be a positive number of seconds, got {dt!r}")
+            dt = 0.01
+        self.dt = float(dt)
+        actions = self._action(doc)
+        fields = self._fields(doc)
+        observations = self._observations(doc, fields)
+        self.obs_props = {o.name: dict.fromkeys(o.properties, ()) for o in observations.values()}
+        self.obs_kinds = {o.name: ("fuzzy" if o.fuzzy_field else "observation")
+                          for o in observations.values()}
+        self.step_names = self._names(doc, "steps")
+        self.situation_names = self._names(doc, "situations")
+        steps = self._elements(doc, "steps", "step")
+        situations = self._elements(doc, "situations", "situation")
+        solutions = self._solutions(doc, actions[0])
+        if self.diags:
+            raise ModelError(self.diags)
+        model = Model(
+            name=name, dt=self.dt, action_names=actions[0], action_low=actions[1],
+            action_high=actions[2], fields=fields, observations=observations, steps=steps,
+            situations=situations, solutions=solutions, source=self.source,
+            sha256=hashlib.sha256(self.text.encode()).hexdigest(),
+        )
+        used_steps = {s.step for s in solutions}
+        for step in steps:
+            if step not in used_steps:
+                model.warnings.append(f"step {step!r} is in no solution, so it is never interpreted")
+        return model
+
+    def _action(self, doc):
+        table = self.expect(doc, "action", (dict,), (), required=True, default={})
+        path = ("action",)
+        self.unknown_keys(table, ("names", "low", "high"), path)
+        names = self.expect(table, "names", (list,), path, required=True, default=[])
+        if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+            self.error(path + ("names",), "action names must be distinct strings")
+            names = []
+        bounds = []
+        for key, fill in (("low", -math.inf), ("high", math.inf)):
+            values = self.expect(table, key, (list,), path, default=[fill] * len(names))
+            ok = all(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+            if not ok or len(values) != len(names):
+                self.error(path + (key,), f"{key!r} must be {len(names)} numbers, one per action")
+                values = [fill] * len(names)
+            bounds.append([float(v) for v in values])
+        if any(lo > hi for lo, hi in zip(*bounds, strict=True)):
+            self.error(path + ("low",), "each low bound must be <= its high bound")
+        return names, bounds[0], bounds[1]
+
+    def _fields(self, doc):
+        """Optional `[fields]` table: field name -> shape (list of ints, [] for a scalar)."""
+        if "fields" not in doc:
+            return None
+        table = self.expect(doc, "fields", (dict,), (), default={})
+        out = {}
+        for key, shape in table.items():
+            if not isinstance(shape, list) or not all(
+                    isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape):
+                self.error(("fields", key), "a field's shape is a list of positive integers "
+                           "([] for a scalar)")
+                continue
+            out[key] = tuple(shape)
+        return out
+
+    def _names(self, doc, section: str) -> set[str]:
+        table = doc.get(section, {})
+        return set(table) if isinstance(table, dict) else set()
+
+    def _observations(self, doc, fields) -> dict[str, Observation]:
+        table = self.expect(doc, "observations", (dict,), (), default={})
+        out = {}
+        for name, spec in table.items():
+            path = ("observations", name)
+            if not isinstance(spec, dict):
+                self.error(path, "an observation is a table")
+                continue
+            self.unknown_keys(spec, ("present", "pending", "properties", "fuzzy", "observer"), path)
+            scope = ir.Scope("property", fields=fields)
+            pending = self.expect(spec, "pending", (int,), path, default=0)
+            if isinstance(pending, int) and pending < 0:
+                self.error(path + ("pending",), "pending must be >= 0 ticks")
+                pending = 0
+            present = None
+            if "present" in spec:
+                present = self.check(spec["present"], path + ("present",), scope, ir.BOOL)
+            fuzzy = self.expect(spec, "fuzzy", (str,), path)
+            if fuzzy is not None and fields is not None and fuzzy not in fields:
+                self.error(path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}")
+            observer = None
+            if "observer" in spec:
+                observer = self._observer(spec["observer"], path + ("observer",))
+            props = {}
+            ptable = self.expect(spec, "properties", (dict,), path, default={})
+            for pname, expr in ptable.items():
+                node = self.check(expr, path + ("properties", pname), scope, ir.NUM)
+                if node is not None:
+                    props[pname] = node
+            if observer is not None:
+                for pname in getattr(observer, "properties", ()):
+                    props.setdefault(pname, self.builder.node(("observer", name, pname), ir.NUM, ()))
+            out[name] = Observation(name, props, present, pending, fuzzy, observer)
+        return out
+
+    def _observer(self, ref, path: KeyPath):
+        """`module:function`: a domain observer; `function.properties` names what it returns."""
+        if not isinstance(ref, str) or ref.count(":") != 1:
+            self.error(path, "an observer is named 'module:function'")
+            return None
+        module, func = ref.split(":")
+        try:
+            obj = getattr(importlib.import_module(module), func)
+        except (ImportError, AttributeError) as exc:
+            self.error(path, f"cannot load observer {ref!r}: {exc}")
+            return None
+        if not callable(obj) or not getattr(obj, "properties", None):
+            self.error(path, f"observer {ref!r} must be callable with a `properties` tuple naming "
+                       "the properties it returns")
+            return None
+        return obj
+
+    def _instances(self, spec: dict, path: KeyPath, base: dict | None = None) -> dict:
+        out = dict(base or {})
+        table = self.expect(spec, "instances", (dict,), path, default={})
+        for inst, ref in table.items():
+            ipath = path + ("instances", inst)
+            if not isinstance(ref, str):
+                self.error(ipath, "an instance refers to a string such as 'Robot' or "
+                           "'STEPS::Extract'")
+                continue
+            prefix, _, target = ref.rpartition("::")
+            if prefix == "STEPS":
+                kinds, known = "step", self.step_names
+            elif prefix == "SITUATIONS":
+                kinds, known = "situation", self.situation_names
+            elif prefix in ("FUZZY", ""):
+                kinds = "fuzzy" if prefix else "observation"
+                known = {n for n, k in self.obs_kinds.items() if k == kinds}
+            else:
+                self.error(ipath, f"unknown instance kind {prefix + '::'!r}; expected an "
+                           "observation name, STEPS::, SITUATIONS:: or FUZZY::")
+                continue
+            if target not in known:
+                what = {"step": "step", "situation": "situation", "fuzzy": "FUZZY observation",
+                        "observation": "observation"}[kinds]
+                self.error(ipath, f"unknown {what} {target!r}{ir._suggest(target, known)}")
+                continue
+            out[inst] = (kinds, target)
+        return out
+
+    def _scope(self, instances: dict, prev: bool) -> ir.Scope:
+        return ir.Scope("constraint", instances=instances, prev_intervals=prev,
+                        observations=self.obs_props)
+
+    def _elements(self, doc, section: str, kind: str) -> dict[str, Element]:
+        table = self.expect(doc, section, (dict,), (), default={})
+        out = {}
+        for name, spec in table.items():
+            path = (section, name)
+            if not isinstance(spec, dict):
+                self.error(path, f"a {kind} is a table")
+                continue
+            self.unknown_keys(spec, ("instances", "start", "general", "end", "description"), path)
+            scope = self._scope(self._instances(spec, path), prev=True)
+            parts = {}
+            for key in ("start", "general", "end"):
+                parts[key] = (self.check(spec[key], path + (key,), scope, ir.BOOL)
+                              if key in spec else None)
+            out[name] = Element(kind, name, parts["start"], parts["general"], parts["end"])
+        return out
+
+    def _solutions(self, doc, action_names: list[str]) -> list[Solution]:
+        table = self.expect(doc, "solutions", (list,), (), default=[])
+        out, seen = [], set()
+        for i, spec in enumerate(table):
+            path = ("solutions", i)
+            if not isinstance(spec, dict):
+                self.error(path, "a solution is a table ([[solutions]])")
+                continue
+            self.unknown_keys(spec, ("situation", "step", "instances", "conditions", "corrections",
+                                     "description"), path)
+            sit = self.expect(spec, "situation", (str,), path, required=True)
+            step = self.expect(spec, "step", (str,), path, required=True)
+            if sit is not None and sit not in self.situation_names:
+                self.error(path + ("situation",), f"unknown situation {sit!r}"
+                           f"{ir._suggest(sit, self.situation_names)}")
+            if step is not None and step not in self.step_names:
+                self.error(path + ("step",), f"step {step!r} is used in a solution but not defined"
+                           f"{ir._suggest(step, self.step_names)}")
+            if (sit, step) in seen:
+                self.error(path, f"solution {sit}/{step} is defined twice")
+            seen.add((sit, step))
+            instances = self._instances(spec, path)
+            conds = self.expect(spec, "conditions", (list,), path, default=[])
+            corrs = self.expect(spec, "corrections", (list,), path, default=[])
+            conditions = [self._condition(c, path + ("conditions", j), instances)
+                          for j, c in enumerate(conds)]
+            corrections = [self._correction(c, path + ("corrections", j), instances, action_names)
+                           for j, c in enumerate(corrs)]
+            conditions = [c for c in conditions if c is not None]
+            corrections = [c for c in corrections if c is not None]
+            out.append(Solution(sit or "?", step or "?", conditions, corrections))
+        return out
+
+    def _number(self, spec, key, path):
+        value = self.expect(spec, key, (int, float), path)
+        if value is not None and not math.isfinite(value):
+            self.error(path + (key,), f"{key} must be a finite number")
+            return None
+        return None if value is None else float(value)
+
+    def _condition(self, spec, path: KeyPath, base: dict) -> Condition | None:
+        if not isinstance(spec, dict):
+            self.error(path, "a condition is a table ([[solutions.conditions]])")
+            return None
+        self.unknown_keys(spec, ("name", "constraint", "reward", "penalty", "mode", "terminate",
+                                 "instances", "description"), path)
+        name = self.expect(spec, "name", (str,), path, default=f"condition {path[-1] + 1}")
+        scope = self._scope(self._instances(spec, path, base), prev=False)
+        node = None
+        if "constraint" not in spec:
+            self.error(path, "missing required key 'constraint'")
+        else:
+            node = self.check(spec["constraint"], path + ("constraint",), scope, ir.BOOL)
+        reward = self._number(spec, "reward", path)
+        penalty = self._number(spec, "penalty", path)
+        if reward is None and penalty is None and "reward" not in spec and "penalty" not in spec:
+            self.error(path, "a condition needs a reward, a penalty or both")
+        mode = self.expect(spec, "mode", (str,), path, default="every")
+        if mode not in MODES:
+            self.error(path + ("mode",), f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        terminate = self.expect(spec, "terminate", (str,), path)
+        if terminate is not None and terminate not in TERMINATES:
+            self.error(path + ("terminate",), f"terminate must be 'success' or 'failure', got "
+                       f"{terminate!r}")
+        if node is None:
+            return None
+        return Condition(name, node, reward, penalty, mode, terminate)
+
+    def _correction(self, spec, path: KeyPath, base: dict, action_names) -> Correction | None:
+        if not isinstance(spec, dict):
+            self.error(path, "a correction is a table ([[solutions.corrections]])")
+            return None
+        self.unknown_keys(spec, ("name", "when", "for", "hint", "magnitude", "instances",
+                                 "description"), path)
+        name = self.expect(spec, "name", (str,), path, default=f"correction {path[-1] + 1}")
+        scope = self._scope(self._instances(spec, path, base), prev=False)
+        when = None
+        if "when" not in spec:
+            self.error(path, "missing required key 'when'")
+        else:
+            when = self.check(spec["when"], path + ("when",), scope, ir.BOOL)
+        for_ticks = self.expect(spec, "for", (int,), path, default=1)
+        if isinstance(for_ticks, int) and for_ticks < 1:
+            self.error(path + ("for",), "for must be >= 1 tick")
+        hint, magnitude = {}, {}
+        for key, target in (("hint", hint), ("magnitude", magnitude)):
+            table = self.expect(spec, key, (dict,), path, required=key == "hint", default={})
+            for comp, value in table.items():
+                cpath = path + (key, comp)
+                if comp not in action_names:
+                    self.error(cpath, f"unknown action component {comp!r}"
+                               f"{ir._suggest(comp, action_names)}; actions: "
+                               f"{', '.join(action_names)}")
+                    continue
+                if key == "hint" and value not in (-1, 0, 1) or isinstance(value, bool):
+                    self.error(cpath, f"a hint is -1, 0 or +1, got {value!r}")
+                    continue
+                if key == "magnitude" and not (isinstance(value, int | float) and value >= 0
+                                               and math.isfinite(value)):
+                    self.error(cpath, f"a magnitude is a finite number >= 0, got {value!r}")
+                    continue
+                target[action_names.index(comp)] = value
+        if when is None:
+            return None
+        return Correction(name, when, for_ticks if isinstance(for_ticks, int) else 1,
+                          {k: int(v) for k, v in hint.items() if v != 0},
+                          {k: float(v) for k, v in magnitude.items()})

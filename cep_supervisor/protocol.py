@@ -1,0 +1,195 @@
+"""The wire protocol of SPEC 5: decoding and checking state messages, encoding feedback.
+
+Shared by the replay path and the daemon, so that both accept and reject exactly the same input
+(the JSONL replay is the conformance interface for what the daemon sends). Every rejection is a
+`ProtocolError` with a stable `code` and a `detail` that names the offending field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+
+# rejection codes (SPEC 5: "rejected with a clear code")
+NOT_MSGPACK = "not_msgpack"
+NOT_JSON = "not_json"
+NOT_A_MAP = "not_a_map"
+BAD_VERSION = "bad_version"
+MISSING_FIELD = "missing_field"
+BAD_TYPE = "bad_type"
+BAD_SHAPE = "bad_shape"
+NON_FINITE = "non_finite"
+TOO_LARGE = "too_large"
+UNKNOWN_ENV = "unknown_env"
+SEQ_REPEAT = "seq_repeat"
+SEQ_GAP = "seq_gap"  # reported, the sample is still accepted
+EVALUATION = "evaluation_error"
+
+DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "|u1": np.uint8}
+
+
+@dataclass
+class Limits:
+    """Bounds on what one message may hold."""
+
+    max_message_bytes: int = 16 * 1024 * 1024
+    max_array_elements: int = 1 << 20
+    max_fields: int = 256
+    max_batch: int = 1 << 16
+
+
+class ProtocolError(Exception):
+    def __init__(self, code: str, detail: str, seq=None, env=None):
+        super().__init__(f"{code}: {detail}")
+        self.code = code
+        self.detail = detail
+        self.seq = seq
+        self.env = env
+
+    def message(self) -> dict:
+        """The `cep/<env>/errors` payload."""
+        return {"v": VERSION, "env": self.env, "seq": self.seq, "code": self.code,
+                "detail": self.detail}
+
+
+@dataclass
+class StateSample:
+    """One decoded, checked `cep/<env>/state` message."""
+
+    env: object  # int or str, as the sender named it
+    episode: int
+    step: int
+    seq: int
+    t: float | None
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+    action: np.ndarray | None = None
+    reset: bool = False
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _whole(msg: dict, key: str, seq, env) -> int:
+    if key not in msg or msg[key] is None:
+        raise ProtocolError(MISSING_FIELD, f"missing field {key!r}", seq, env)
+    value = msg[key]
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ProtocolError(NON_FINITE, f"field {key!r} is not finite", seq, env)
+        if value != int(value):
+            raise ProtocolError(BAD_TYPE, f"field {key!r} must be a whole number, got {value}",
+                                seq, env)
+        return int(value)
+    if not _is_int(value):
+        raise ProtocolError(BAD_TYPE, f"field {key!r} must be an integer, got "
+                            f"{type(value).__name__}", seq, env)
+    return value
+
+
+def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.ndarray:
+    """A field value as float64: a number, nested lists (nil/None = missing), or the
+    `{"dtype", "shape", "data"}` form."""
+    if isinstance(value, dict):
+        try:
+            dtype = DTYPES[value["dtype"]]
+            shape = tuple(int(d) for d in value["shape"])
+            data = value["data"]
+        except (KeyError, TypeError, ValueError):
+            raise ProtocolError(BAD_TYPE, f"field {name!r}: an array map needs dtype (one of "
+                                f"{', '.join(DTYPES)}), shape and data", seq, env) from None
+        if not isinstance(data, bytes | bytearray) or any(d < 0 for d in shape):
+            raise ProtocolError(BAD_TYPE, f"field {name!r}: data must be bytes", seq, env)
+        count = math.prod(shape)
+        if count > limits.max_array_elements:
+            raise ProtocolError(TOO_LARGE, f"field {name!r}: {count} elements exceed the limit "
+                                f"of {limits.max_array_elements}", seq, env)
+        if len(data) != count * np.dtype(dtype).itemsize:
+            raise ProtocolError(BAD_SHAPE, f"field {name!r}: {len(data)} bytes do not hold shape "
+                                f"{list(shape)} of {value['dtype']}", seq, env)
+        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+    if value is None:
+        return np.array(np.nan)
+    if isinstance(value, bool) or not isinstance(value, int | float | list):
+        raise ProtocolError(BAD_TYPE, f"field {name!r} must be a number or an array, got "
+                            f"{type(value).__name__}", seq, env)
+    if isinstance(value, list) and len(value) > limits.max_array_elements:
+        raise ProtocolError(TOO_LARGE, f"field {name!r} is too large", seq, env)
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise ProtocolError(BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers",
+                            seq, env) from None
+    if arr.size > limits.max_array_elements:
+        raise ProtocolError(TOO_LARGE, f"field {name!r}: {arr.size} elements exceed the limit",
+                            seq, env)
+    return arr
+
+
+def parse_state(msg, limits: Limits | None = None, env=None) -> StateSample:
+    """Check a decoded `cep/<env>/state` map; `env` is the key's env where it came by key."""
+    limits = limits or Limits()
+    if not isinstance(msg, dict):
+        raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}", None, env)
+    seq = msg.get("seq") if _is_int(msg.get("seq")) else None
+    if env is None:
+        env = msg.get("env")
+    if env is None or not isinstance(env, int | str) or isinstance(env, bool):
+        raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
+    if msg.get("v") != VERSION:
+        raise ProtocolError(BAD_VERSION, f"unsupported protocol version {msg.get('v')!r} "
+                            f"(this supervisor speaks v={VERSION})", seq, env)
+    seq = _whole(msg, "seq", None, env)
+    episode = _whole(msg, "episode", seq, env)
+    step = _whole(msg, "step", seq, env)
+    t = msg.get("t")
+    if t is not None:
+        if isinstance(t, bool) or not isinstance(t, int | float):
+            raise ProtocolError(BAD_TYPE, "field 't' must be a number of seconds", seq, env)
+        if not math.isfinite(t):
+            raise ProtocolError(NON_FINITE, "field 't' is not finite", seq, env)
+        t = float(t)
+    reset = msg.get("reset", False)
+    if reset is None:
+        reset = False
+    if not isinstance(reset, bool):
+        raise ProtocolError(BAD_TYPE, "field 'reset' must be a boolean", seq, env)
+    raw = msg.get("fields")
+    if not isinstance(raw, dict):
+        raise ProtocolError(MISSING_FIELD if raw is None else BAD_TYPE,
+                            "field 'fields' must be a map of name -> number or array", seq, env)
+    if len(raw) > limits.max_fields:
+        raise ProtocolError(TOO_LARGE, f"{len(raw)} fields exceed the limit of "
+                            f"{limits.max_fields}", seq, env)
+    fields = {}
+    for name, value in raw.items():
+        if not isinstance(name, str):
+            raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}", seq, env)
+        fields[name] = decode_array(value, f"fields.{name}", limits, seq, env)
+    action = msg.get("action")
+    if action is not None:
+        action = decode_array(action, "action", limits, seq, env)
+        if action.ndim != 1:
+            raise ProtocolError(BAD_SHAPE, "field 'action' must be a flat array", seq, env)
+    return StateSample(env, episode, step, seq, t, fields, action, reset)
+
+
+def unpack(payload: bytes, limits: Limits | None = None):
+    """msgpack bytes -> object, or ProtocolError (not msgpack / too large)."""
+    limits = limits or Limits()
+    if len(payload) > limits.max_message_bytes:
+        raise ProtocolError(TOO_LARGE, f"message of {len(payload)} bytes exceeds the limit of "
+                            f"{limits.max_message_bytes}")
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ProtocolError(NOT_MSGPACK, f"payload is not msgpack: {exc}") from None
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)

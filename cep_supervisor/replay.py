@@ -1,0 +1,120 @@
+"""Replay a recorded stream of state samples through the engine (SPEC 6).
+
+JSON Lines input: one `cep/<env>/state` map per line, arrays as lists, null for missing data.
+A malformed line is reported with its line number and skipped; the rest is still processed.
+Output: one JSON line per feedback, the keys of the feedback message (the conformance
+interface: the daemon sends the same feedback for the same samples).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import protocol as P
+from .engine import Supervisor
+from .model import Model
+from .session import Result, Session
+
+#: how many input lines are evaluated together (micro-batched across environments)
+CHUNK = 512
+
+
+@dataclass
+class ReplayStats:
+    lines: int = 0
+    samples: int = 0
+    feedback: int = 0
+    rejected: int = 0
+    gaps: int = 0
+    seconds: float = 0.0
+    terminations: dict = field(default_factory=dict)
+
+
+def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
+    """(line number, sample or ProtocolError) for every non-blank line."""
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                msg = json.loads(line)
+            except json.JSONDecodeError as exc:
+                yield lineno, P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column "
+                                              f"{exc.colno}")
+                continue
+            try:
+                yield lineno, P.parse_state(msg)
+            except P.ProtocolError as exc:
+                yield lineno, exc
+
+
+def replay(model: Model, source: Path, out=None, *, events_out=None, realtime: bool = False,
+           on_error=None, progress=None) -> ReplayStats:
+    """Run `source` through a fresh engine; write feedback lines to the file object `out`."""
+    session = Session(Supervisor(model, n_envs=1))
+    stats = ReplayStats()
+    started = time.perf_counter()
+    first_t = None
+
+    def flush(chunk: list[tuple[int, P.StateSample]]) -> None:
+        results = session.process([s for _, s in chunk])
+        for (lineno, _), result in zip(chunk, results, strict=True):
+            _emit(lineno, result)
+
+    def _emit(lineno: int, result: Result) -> None:
+        for warning in result.warnings:
+            stats.gaps += 1
+            if on_error:
+                on_error(lineno, warning)
+        if result.error is not None:
+            stats.rejected += 1
+            if on_error:
+                on_error(lineno, result.error)
+            return
+        stats.feedback += 1
+        fb = result.feedback
+        if fb["terminate"]:
+            stats.terminations[fb["terminate"]] = stats.terminations.get(fb["terminate"], 0) + 1
+        if out is not None:
+            out.write(json.dumps(fb, separators=(",", ":")) + "\n")
+        if events_out is not None:
+            for ev in result.events:
+                events_out.write(json.dumps(ev, separators=(",", ":")) + "\n")
+
+    chunk: list[tuple[int, P.StateSample]] = []
+    for lineno, item in read_jsonl(source):
+        stats.lines += 1
+        if progress:
+            progress(stats.lines)
+        if isinstance(item, P.ProtocolError):
+            stats.rejected += 1
+            if on_error:
+                on_error(lineno, item)
+            continue
+        stats.samples += 1
+        if realtime:
+            t = item.t if item.t is not None else item.step * model.dt
+            first_t = t if first_t is None else first_t
+            delay = (t - first_t) - (time.perf_counter() - started)
+            flush(chunk)
+            chunk = []
+            if delay > 0:
+                time.sleep(delay)
+        chunk.append((lineno, item))
+        if len(chunk) >= CHUNK:
+            flush(chunk)
+            chunk = []
+    flush(chunk)
+    stats.seconds = time.perf_counter() - started
+    return stats
+
+
+def print_error(lineno: int, err: P.ProtocolError, stream=sys.stderr) -> None:
+    where = f"line {lineno}" + (f" (seq {err.seq})" if err.seq is not None else "")
+    kind = "warning" if err.code == P.SEQ_GAP else "error"
+    stream.write(f"{where}: {kind}: {err.code}: {err.detail}\n")

@@ -1,0 +1,120 @@
+"""From a stream of state messages to feedback messages: the part the daemon and replay share.
+
+A `Session` owns one `Supervisor`, maps the senders' environment ids to engine rows, checks
+`seq` order per environment, and evaluates samples in micro-batches (each environment at most
+once per batch, so per-environment order is kept while independent environments share one
+vectorised tick). Bad samples become errors for that sample alone.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import protocol as P
+from .engine import Supervisor
+from .kernels import EvaluationError
+
+
+@dataclass
+class Result:
+    """What one input produced: a feedback (with its events) or an error."""
+
+    sample: P.StateSample | None
+    feedback: dict | None = None
+    events: list = field(default_factory=list)
+    error: P.ProtocolError | None = None
+    warnings: list = field(default_factory=list)  # e.g. a seq gap; the sample is still accepted
+
+
+class Session:
+    def __init__(self, supervisor: Supervisor):
+        self.sup = supervisor
+        self.slots: dict[object, int] = {}
+        self.last_seq: dict[object, int] = {}
+        self.counters: Counter = Counter()
+
+    def slot(self, env) -> int:
+        slot = self.slots.get(env)
+        if slot is None:
+            slot = self.slots[env] = len(self.slots)
+        return slot
+
+    def _admit(self, sample: P.StateSample) -> Result:
+        """Seq and shape checks for one sample; an error Result, or an accepted one."""
+        result = Result(sample)
+        last = self.last_seq.get(sample.env)
+        if last is not None and sample.seq <= last:
+            result.error = P.ProtocolError(P.SEQ_REPEAT, f"seq {sample.seq} repeats or precedes "
+                                           f"the last accepted seq {last}", sample.seq, sample.env)
+            return result
+        try:
+            self.sup.check_fields(sample.fields)
+        except EvaluationError as exc:
+            result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
+            return result
+        if last is not None and sample.seq > last + 1:
+            result.warnings.append(P.ProtocolError(
+                P.SEQ_GAP, f"seq jumped from {last} to {sample.seq}: {sample.seq - last - 1} "
+                "sample(s) missing", sample.seq, sample.env))
+            self.counters["gaps"] += 1
+        self.last_seq[sample.env] = sample.seq
+        return result
+
+    def process(self, samples: list[P.StateSample]) -> list[Result]:
+        """Evaluate samples in their order; one Result per sample, in the same order."""
+        results = [self._admit(s) for s in samples]
+        self.counters["samples_in"] += len(samples)
+        batch: list[Result] = []
+        envs: set = set()
+        for r in results:
+            if r.error is not None:
+                self.counters[f"rejected:{r.error.code}"] += 1
+                continue
+            if r.sample.env in envs:
+                self._evaluate(batch)
+                batch, envs = [], set()
+            batch.append(r)
+            envs.add(r.sample.env)
+        if batch:
+            self._evaluate(batch)
+        return results
+
+    def _evaluate(self, batch: list[Result]) -> None:
+        n = len(batch)
+        samples = [r.sample for r in batch]
+        names = {name for s in samples for name in s.fields}
+        fields = {}
+        for name in names:
+            shape = self.sup.field_shape(name) or ()
+            arr = np.full((n,) + shape, np.nan)
+            for i, s in enumerate(samples):
+                value = s.fields.get(name)
+                if value is not None:
+                    arr[i] = value
+            fields[name] = arr
+        slots = np.array([self.slot(s.env) for s in samples], dtype=np.int64)
+        t = np.array([np.nan if s.t is None else s.t for s in samples])
+        try:
+            fb = self.sup.step(
+                fields,
+                step=np.array([s.step for s in samples], dtype=np.float64),
+                episode=np.array([s.episode for s in samples], dtype=np.int64),
+                t=t,
+                reset=np.array([s.reset for s in samples], dtype=bool),
+                env=slots,
+            )
+        except (EvaluationError, ValueError) as exc:
+            for r in batch:
+                r.error = P.ProtocolError(P.EVALUATION, str(exc), r.sample.seq, r.sample.env)
+                self.counters[f"rejected:{P.EVALUATION}"] += 1
+            return
+        for i, r in enumerate(batch):
+            r.feedback = fb.message(i, seq=r.sample.seq, env=r.sample.env)
+        for ev in fb.events():
+            msg = ev.to_message()
+            msg["env"] = batch[ev.env].sample.env
+            batch[ev.env].events.append(msg)
+        self.counters["feedback_out"] += n
