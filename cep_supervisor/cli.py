@@ -33,8 +33,10 @@ def cmd_check(args) -> int:
     model = _load(args.model)
     console = Console()
     summary = model.summary()
-    console.print(f"[bold]{model.name}[/bold] ({model.source}) compiles: " +
-                  ", ".join(f"{v} {k}" for k, v in summary.items()))
+    console.print(
+        f"[bold]{model.name}[/bold] ({model.source}) compiles: "
+        + ", ".join(f"{v} {k}" for k, v in summary.items())
+    )
     for warning in model.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
     if args.verbose:
@@ -71,21 +73,35 @@ def cmd_replay(args) -> int:
     show = sys.stderr.isatty() and not args.quiet
     total = _line_count(source) if show else None
     try:
-        with Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.completed}/"
-                      "{task.total} samples"), TimeElapsedColumn(), transient=True,
-                      disable=not show, console=Console(stderr=True)) as bar:
+        with Progress(
+            TextColumn("replay"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} samples"),
+            TimeElapsedColumn(),
+            transient=True,
+            disable=not show,
+            console=Console(stderr=True),
+        ) as bar:
             task = bar.add_task("replay", total=total)
-            stats = replay(model, source, out, events_out=events, realtime=args.realtime,
-                           on_error=None if args.quiet else print_error,
-                           progress=lambda n: bar.update(task, completed=n) if n % 256 == 0
-                           else None)
+            stats = replay(
+                model,
+                source,
+                out,
+                events_out=events,
+                realtime=args.realtime,
+                on_error=None if args.quiet else print_error,
+                progress=lambda n: bar.update(task, completed=n) if n % 256 == 0 else None,
+            )
     finally:
         for fh in (out, events):
             if fh is not None:
                 fh.close()
     rate = stats.samples / stats.seconds if stats.seconds > 0 else float("inf")
-    print(f"{stats.samples} samples, {stats.feedback} feedback, {stats.rejected} rejected, "
-          f"{stats.gaps} seq gaps; {rate:,.0f} samples/s", file=sys.stderr)
+    print(
+        f"{stats.samples} samples, {stats.feedback} feedback, {stats.rejected} rejected, "
+        f"{stats.gaps} seq gaps; {rate:,.0f} samples/s",
+        file=sys.stderr,
+    )
     return 0 if stats.rejected == 0 else 3
 
 
@@ -119,12 +135,19 @@ def cmd_demo(args) -> int:
             total += fb["reward"]
             if fb["terminate"] and verdict == "-":
                 verdict = f"{fb['terminate']} at step {fb['step']}"
-        table.add_row(path.stem, str(sum(seen_episodes.values())), "\n".join(situations),
-                      "\n".join(f"{k} x{v}" for k, v in fired.most_common()), f"{total:+.0f}",
-                      verdict)
+        table.add_row(
+            path.stem,
+            str(sum(seen_episodes.values())),
+            "\n".join(situations),
+            "\n".join(f"{k} x{v}" for k, v in fired.most_common()),
+            f"{total:+.0f}",
+            verdict,
+        )
     console.print(table)
-    console.print("Replay one yourself: cep-supervisor replay --model hri_disassembly "
-                  f"{example_streams()[0]} --out feedback.jsonl")
+    console.print(
+        "Replay one yourself: cep-supervisor replay --model hri_disassembly "
+        f"{example_streams()[0]} --out feedback.jsonl"
+    )
     return 0
 
 

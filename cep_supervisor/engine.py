@@ -10,7 +10,7 @@ boundaries, observations, situations, steps, diagnosis.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from functools import lru_cache
+from functools import cache
 from typing import NamedTuple
 
 import numpy as np
@@ -49,8 +49,9 @@ class _State:
             return
         for group in (self.arrays, self.buffers):
             for key, arr in group.items():
-                bigger = np.full((capacity,) + arr.shape[1:], self.fill.get(key, NAN),
-                                 dtype=arr.dtype)
+                bigger = np.full(
+                    (capacity,) + arr.shape[1:], self.fill.get(key, NAN), dtype=arr.dtype
+                )
                 bigger[: self.capacity] = arr
                 group[key] = bigger
         self.capacity = capacity
@@ -76,7 +77,7 @@ class _IntervalKeys(NamedTuple):
     end_t: str
 
 
-@lru_cache(maxsize=None)
+@cache
 def _interval_keys(kind: str, name: str) -> _IntervalKeys:
     """The state keys of an interval of step or situation `name`."""
     return _IntervalKeys(*(f"{kind}:{name}:{k}" for k in _IntervalKeys._fields))
@@ -138,9 +139,25 @@ class _SolutionPlan(NamedTuple):
 class _Tick:
     """What kernels see during one tick: the batch's fields, time, intervals and caches."""
 
-    __slots__ = ("n", "rows", "fields", "clean", "shapes", "step", "t", "ep_tick", "cache", "unknown_mask",
-                 "local", "prev", "state", "_observer_cache", "observers", "fresh_idx",
-                 "trajectories")
+    __slots__ = (
+        "n",
+        "rows",
+        "fields",
+        "clean",
+        "shapes",
+        "step",
+        "t",
+        "ep_tick",
+        "cache",
+        "unknown_mask",
+        "local",
+        "prev",
+        "state",
+        "_observer_cache",
+        "observers",
+        "fresh_idx",
+        "trajectories",
+    )
 
     def field(self, name: str) -> np.ndarray:
         value = self.clean.get(name)
@@ -234,8 +251,9 @@ class Supervisor:
     def _compile(self) -> None:
         """Kernels for every constraint, and the state keys of every element, computed once."""
         m = self.model
-        props = {(o.name, p): node for o in m.observations.values()
-                 for p, node in o.properties.items()}
+        props = {
+            (o.name, p): node for o in m.observations.values() for p, node in o.properties.items()
+        }
         roots: list[ir.Node] = [o.present for o in m.observations.values() if o.present]
         for el in (*m.situations.values(), *m.steps.values()):
             roots += [n for n in (el.start, el.general, el.end) if n is not None]
@@ -249,27 +267,56 @@ class Supervisor:
         def F(node):
             return None if node is None else kc.truth(node, "F")
 
-        self._obs = [_ObsPlan(o.name, T(o.present), o.pending, *(f"obs:{o.name}:{k}" for k in
-                                                                  ("exists", "pend", "just_new")))
-                     for o in m.observations.values()]
+        self._obs = [
+            _ObsPlan(
+                o.name,
+                T(o.present),
+                o.pending,
+                *(f"obs:{o.name}:{k}" for k in ("exists", "pend", "just_new")),
+            )
+            for o in m.observations.values()
+        ]
         self._observers = {o.name: o.observer for o in m.observations.values() if o.observer}
         self._elements = {
-            kind: [_ElementPlan(kind, el.name, _interval_keys(kind, el.name), T(el.start),
-                                T(el.general), F(el.general), T(el.end), F(el.end),
-                                # a step is interpreted while a situation of its solutions is
-                                # active (SPEC 4.2, gating); situations are never gated
-                                tuple(_interval_keys("situation", sit).active for sit in
-                                      sorted({s.situation for s in m.solutions
-                                              if s.step == el.name})) if kind == "step" else None)
-                   for el in table.values()]
+            kind: [
+                _ElementPlan(
+                    kind,
+                    el.name,
+                    _interval_keys(kind, el.name),
+                    T(el.start),
+                    T(el.general),
+                    F(el.general),
+                    T(el.end),
+                    F(el.end),
+                    # a step is interpreted while a situation of its solutions is
+                    # active (SPEC 4.2, gating); situations are never gated
+                    tuple(
+                        _interval_keys("situation", sit).active
+                        for sit in sorted({s.situation for s in m.solutions if s.step == el.name})
+                    )
+                    if kind == "step"
+                    else None,
+                )
+                for el in table.values()
+            ]
             for kind, table in (("situation", m.situations), ("step", m.steps))
         }
-        self._active_keys = [(el.kind, el.name, el.keys.active)
-                             for kind in ("situation", "step") for el in self._elements[kind]]
+        self._active_keys = [
+            (el.kind, el.name, el.keys.active)
+            for kind in ("situation", "step")
+            for el in self._elements[kind]
+        ]
         # consolidation: every value that can fire, ranked by |v|, a negative above its positive
-        values = sorted({v for s in m.solutions for c in s.conditions
-                         for v in (c.reward, c.penalty) if v is not None},
-                        key=lambda v: (abs(v), v < 0))
+        values = sorted(
+            {
+                v
+                for s in m.solutions
+                for c in s.conditions
+                for v in (c.reward, c.penalty)
+                if v is not None
+            },
+            key=lambda v: (abs(v), v < 0),
+        )
         rank = {v: i + 1 for i, v in enumerate(values)}
         self._value_of_rank = np.array([0.0] + values)
         term_code = {"success": _TERM_SUCCESS, "failure": _TERM_FAILURE, None: 0}
@@ -277,22 +324,37 @@ class Supervisor:
         for si, sol in enumerate(m.solutions):
             outputs = []
             for ci, c in enumerate(sol.conditions):
-                for value, kernel, tag in ((c.reward, T(c.constraint), "rdone"),
-                                           (c.penalty, F(c.constraint), "pdone")):
+                for value, kernel, tag in (
+                    (c.reward, T(c.constraint), "rdone"),
+                    (c.penalty, F(c.constraint), "pdone"),
+                ):
                     if value is not None:
                         once = f"sol:{si}:{ci}:{tag}" if c.mode == "once" else None
-                        outputs.append(_OutputPlan(c.name, value, rank[value], kernel, once,
-                                                   term_code[c.terminate]))
-            corrs = [_CorrectionPlan(f"sol:{si}:corr:{ki}", T(k.when), k.for_ticks)
-                     for ki, k in enumerate(sol.corrections)]
-            self._solutions.append(_SolutionPlan(
-                sol.name, _interval_keys("situation", sol.situation).active,
-                _interval_keys("step", sol.step).active, f"sol:{si}:both", outputs, corrs))
+                        outputs.append(
+                            _OutputPlan(
+                                c.name, value, rank[value], kernel, once, term_code[c.terminate]
+                            )
+                        )
+            corrs = [
+                _CorrectionPlan(f"sol:{si}:corr:{ki}", T(k.when), k.for_ticks)
+                for ki, k in enumerate(sol.corrections)
+            ]
+            self._solutions.append(
+                _SolutionPlan(
+                    sol.name,
+                    _interval_keys("situation", sol.situation).active,
+                    _interval_keys("step", sol.step).active,
+                    f"sol:{si}:both",
+                    outputs,
+                    corrs,
+                )
+            )
         # corrections in priority order: the solution listed first wins, then the first listed
-        self._corr_order = [(plan.key, [(comp, h, k.magnitude.get(comp)) for comp, h in
-                                        k.hint.items()])
-                            for sol, sp in zip(m.solutions, self._solutions, strict=True)
-                            for k, plan in zip(sol.corrections, sp.corrections, strict=True)]
+        self._corr_order = [
+            (plan.key, [(comp, h, k.magnitude.get(comp)) for comp, h in k.hint.items()])
+            for sol, sp in zip(m.solutions, self._solutions, strict=True)
+            for k, plan in zip(sol.corrections, sp.corrections, strict=True)
+        ]
         # histories (lag, first) must see every tick, whatever is evaluated lazily later
         self._stateful = [kc.num(node) for node in kc.stateful]
         self._n_slots = len(kc.slots)
@@ -327,14 +389,17 @@ class Supervisor:
         for name, value in fields.items():
             arr = np.asarray(value, dtype=np.float64)
             if arr.ndim == 0 or arr.shape[0] != n:
-                raise EvaluationError(f"field {name!r}: expected a leading batch dimension of "
-                                      f"{n}, got shape {arr.shape}")
+                raise EvaluationError(
+                    f"field {name!r}: expected a leading batch dimension of "
+                    f"{n}, got shape {arr.shape}"
+                )
             shape = self._shapes.get(name)
             if shape is None:
                 self._shapes[name] = arr.shape[1:]
             elif arr.shape[1:] != shape:
-                raise EvaluationError(f"field {name!r}: expected shape {shape} per sample, got "
-                                      f"{arr.shape[1:]}")
+                raise EvaluationError(
+                    f"field {name!r}: expected shape {shape} per sample, got {arr.shape[1:]}"
+                )
             out[name] = arr
         return out
 
@@ -349,8 +414,9 @@ class Supervisor:
             if shape is None:
                 self._shapes[name] = got
             elif got != shape:
-                raise EvaluationError(f"field {name!r}: expected shape {list(shape)}, got "
-                                      f"{list(got)}")
+                raise EvaluationError(
+                    f"field {name!r}: expected shape {list(shape)}, got {list(got)}"
+                )
 
     def field_shape(self, name: str) -> tuple | None:
         return self._shapes.get(name)
@@ -389,11 +455,15 @@ class Supervisor:
             if n and env.max() >= st.capacity:
                 self._grow(int(env.max()) + 1)
             if len(np.unique(env)) != n:
-                raise ValueError("an environment appears twice in one batch; send its samples "
-                                 "in separate calls")
+                raise ValueError(
+                    "an environment appears twice in one batch; send its samples in separate calls"
+                )
         rows = None if full else env
-        episode = (np.zeros(n, dtype=np.int64) if episode is None
-                   else np.asarray(episode, dtype=np.int64).reshape(-1))
+        episode = (
+            np.zeros(n, dtype=np.int64)
+            if episode is None
+            else np.asarray(episode, dtype=np.int64).reshape(-1)
+        )
         dt = self.model.dt
         if t is None:
             t = step * dt
@@ -402,8 +472,9 @@ class Supervisor:
             missing = np.isnan(t)
             if missing.any():
                 t = np.where(missing, step * dt, t)
-        reset = (np.zeros(n, dtype=bool) if reset is None
-                 else np.asarray(reset, dtype=bool).reshape(-1))
+        reset = (
+            np.zeros(n, dtype=bool) if reset is None else np.asarray(reset, dtype=bool).reshape(-1)
+        )
         if not (len(episode) == len(t) == len(reset) == n):
             raise ValueError("step, episode, t and reset must have the same length")
 
@@ -593,10 +664,22 @@ class Supervisor:
                 correction[mask, comp] = 0.0 if mag is None else h * mag
                 corrected[mask, comp] = mag is not None
         active = [(kind, name, L[key]) for kind, name, key in self._active_keys]
-        return Feedback(env=env, episode=episode, step=step, reward=self._value_of_rank[acc],
-                        has_reward=acc > 0, terminate=terminate, hint=hint, correction=correction,
-                        corrected=corrected, fired=fired, active=active, events=[])
+        return Feedback(
+            env=env,
+            episode=episode,
+            step=step,
+            reward=self._value_of_rank[acc],
+            has_reward=acc > 0,
+            terminate=terminate,
+            hint=hint,
+            correction=correction,
+            corrected=corrected,
+            fired=fired,
+            active=active,
+            events=[],
+        )
 
     def _trajectory(self, ctx, obs, arc, fuzzy):
-        raise EvaluationError("trajectory constraints (Arc/Fuzzy) are not supported by this "
-                              "engine build")
+        raise EvaluationError(
+            "trajectory constraints (Arc/Fuzzy) are not supported by this engine build"
+        )

@@ -28,15 +28,36 @@ class Event:
     t: float
 
     def to_message(self) -> dict:
-        return {"v": 1, "kind": self.kind, "element": self.element, "name": self.name,
-                "episode": self.episode, "step": self.step, "t": self.t}
+        return {
+            "v": 1,
+            "kind": self.kind,
+            "element": self.element,
+            "name": self.name,
+            "episode": self.episode,
+            "step": self.step,
+            "t": self.t,
+        }
 
 
 class Feedback:
     """Feedback for a batch of N samples; row i answers the i-th sample of the batch."""
 
-    def __init__(self, *, env, episode, step, reward, has_reward, terminate, hint, correction,
-                 corrected, fired, active, events):
+    def __init__(
+        self,
+        *,
+        env,
+        episode,
+        step,
+        reward,
+        has_reward,
+        terminate,
+        hint,
+        correction,
+        corrected,
+        fired,
+        active,
+        events,
+    ):
         self.env = env
         self.episode = episode
         self.step = step
@@ -58,8 +79,11 @@ class Feedback:
 
     def fired(self, i: int) -> list[dict]:
         """The conditions that fired for row i, in model order."""
-        return [{"solution": sol, "condition": cond, "value": value}
-                for sol, cond, value, mask in self._fired if mask[i]]
+        return [
+            {"solution": sol, "condition": cond, "value": value}
+            for sol, cond, value, mask in self._fired
+            if mask[i]
+        ]
 
     def active(self, i: int) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {"situations": [], "steps": []}
@@ -73,8 +97,9 @@ class Feedback:
         out = []
         for kind, element, name, mask, episode, step, t in self._events:
             for i in np.flatnonzero(mask):
-                out.append(Event(int(i), kind, element, name, int(episode[i]), int(step[i]),
-                                 float(t[i])))
+                out.append(
+                    Event(int(i), kind, element, name, int(episode[i]), int(step[i]), float(t[i]))
+                )
         out.sort(key=lambda e: e.env)  # stable: keeps the level order within a row
         return out
 

@@ -17,8 +17,20 @@ NUM, BOOL = "num", "bool"
 
 #: Functions of property expressions and constraints (SPEC 4).
 ELEMENTWISE = {"abs": 1, "sqrt": 1}
-FUNCTIONS = ("abs", "sqrt", "norm", "min", "max", "clip", "isfinite", "lag", "first", "nearest",
-             "min_distance", "Duration")
+FUNCTIONS = (
+    "abs",
+    "sqrt",
+    "norm",
+    "min",
+    "max",
+    "clip",
+    "isfinite",
+    "lag",
+    "first",
+    "nearest",
+    "min_distance",
+    "Duration",
+)
 RESERVED_NAMES = ("dt", "step", "t")
 
 
@@ -94,8 +106,9 @@ def _broadcast(a: tuple | None, b: tuple | None, node: S.Node) -> tuple | None:
     if a is None or b is None:
         return None
     out = []
-    for x, y in zip(reversed((1,) * (len(b) - len(a)) + a), reversed((1,) * (len(a) - len(b)) + b),
-                    strict=True):
+    for x, y in zip(
+        reversed((1,) * (len(b) - len(a)) + a), reversed((1,) * (len(a) - len(b)) + b), strict=True
+    ):
         if x != y and 1 not in (x, y):
             raise TypeProblem(f"shapes {a} and {b} do not broadcast", node.line, node.column)
         out.append(max(x, y))
@@ -111,11 +124,14 @@ def _index_shape(shape: tuple | None, index: tuple, node: S.Node) -> tuple | Non
     for dim, idx in zip(shape, index, strict=False):
         if isinstance(idx, int):
             if not -dim <= idx < dim:
-                raise TypeProblem(f"index {idx} is out of range for a dimension of size {dim}",
-                                  node.line, node.column)
+                raise TypeProblem(
+                    f"index {idx} is out of range for a dimension of size {dim}",
+                    node.line,
+                    node.column,
+                )
         else:
             out.append(len(range(*idx.indices(dim))))
-    return tuple(out) + tuple(shape[len(index):])
+    return tuple(out) + tuple(shape[len(index) :])
 
 
 class Checker:
@@ -129,8 +145,12 @@ class Checker:
     def boolean(self, tree: S.Node, scope: Scope) -> Node:
         out = self._expr(tree, scope, seconds=False)
         if out.type != BOOL:
-            raise TypeProblem("expected a constraint (a comparison, an Allen relation or a "
-                              "trajectory), got a value", tree.line, tree.column)
+            raise TypeProblem(
+                "expected a constraint (a comparison, an Allen relation or a "
+                "trajectory), got a value",
+                tree.line,
+                tree.column,
+            )
         return out
 
     def number(self, tree: S.Node, scope: Scope) -> Node:
@@ -147,8 +167,11 @@ class Checker:
             right = self._expr(t.right, scope, seconds)
             for side, sub in ((left, t.left), (right, t.right)):
                 if side.type != BOOL:
-                    raise TypeProblem(f"{t.op.upper()} needs constraints on both sides, got a value",
-                                      sub.line, sub.column)
+                    raise TypeProblem(
+                        f"{t.op.upper()} needs constraints on both sides, got a value",
+                        sub.line,
+                        sub.column,
+                    )
             return b.node((t.op,), BOOL, None, (left, right))
         if isinstance(t, S.Not):
             inner = self._expr(t.operand, scope, seconds)
@@ -161,11 +184,15 @@ class Checker:
             right = self._expr(t.right, scope, secs)
             for side, sub in ((left, t.left), (right, t.right)):
                 if side.type != NUM:
-                    raise TypeProblem("a comparison compares values, not constraints",
-                                      sub.line, sub.column)
+                    raise TypeProblem(
+                        "a comparison compares values, not constraints", sub.line, sub.column
+                    )
                 if side.shape not in (None, ()):
-                    raise TypeProblem(f"a comparison needs scalars, got a value of shape "
-                                      f"{side.shape}", sub.line, sub.column)
+                    raise TypeProblem(
+                        f"a comparison needs scalars, got a value of shape {side.shape}",
+                        sub.line,
+                        sub.column,
+                    )
             return b.node(("cmp", t.op), BOOL, None, (left, right))
         if isinstance(t, S.Allen):
             self._require_constraint(t, scope)
@@ -176,19 +203,32 @@ class Checker:
             self._require_constraint(t, scope)
             kind, target = self._instance(t.instance, t, scope)
             if kind != "fuzzy":
-                raise TypeProblem(f"{t.instance!r} is not a FUZZY:: trajectory observation; "
-                                  "Arc and Fuzzy need one", t.line, t.column)
+                raise TypeProblem(
+                    f"{t.instance!r} is not a FUZZY:: trajectory observation; "
+                    "Arc and Fuzzy need one",
+                    t.line,
+                    t.column,
+                )
             if t.fuzzy is not None and len(t.fuzzy) != 26:
-                raise TypeProblem(f"Fuzzy takes exactly 26 bounds, one per direction class; got "
-                                  f"{len(t.fuzzy)}", t.line, t.column)
+                raise TypeProblem(
+                    f"Fuzzy takes exactly 26 bounds, one per direction class; got {len(t.fuzzy)}",
+                    t.line,
+                    t.column,
+                )
             arc = tuple((bd.op, bd.value) for bd in t.arc) if t.arc else None
-            fuzzy = tuple(tuple((bd.op, bd.value) for bd in fb) for fb in t.fuzzy) if t.fuzzy else None
+            fuzzy = (
+                tuple(tuple((bd.op, bd.value) for bd in fb) for fb in t.fuzzy) if t.fuzzy else None
+            )
             return b.node(("trajectory", target, arc, fuzzy), BOOL)
         if isinstance(t, S.Num):
             if t.unit in ("s", "ms"):
                 if not seconds:
-                    raise TypeProblem(f"a number in {t.unit} needs a time (Start, End or "
-                                      "Duration) in the same comparison", t.line, t.column)
+                    raise TypeProblem(
+                        f"a number in {t.unit} needs a time (Start, End or "
+                        "Duration) in the same comparison",
+                        t.line,
+                        t.column,
+                    )
                 return b.const(t.value / 1000.0 if t.unit == "ms" else t.value)
             if t.unit == "steps" and seconds:
                 raise TypeProblem("this comparison mixes steps and seconds", t.line, t.column)
@@ -241,33 +281,54 @@ class Checker:
     @staticmethod
     def _require_constraint(t: S.Node, scope: Scope) -> None:
         if scope.kind != "constraint":
-            raise TypeProblem("interval and trajectory references belong in constraints, not in "
-                              "property expressions", t.line, t.column)
+            raise TypeProblem(
+                "interval and trajectory references belong in constraints, not in "
+                "property expressions",
+                t.line,
+                t.column,
+            )
 
     @staticmethod
     def _comparison_unit(t: S.Compare) -> bool:
-        """True where the comparison is in seconds: one of its numbers carries `s` or `ms`."""
-        units: set[str] = set()
+        """True where the comparison is in seconds: one of its numbers carries `s` or `ms`,
+        next to a time (Start, End or Duration)."""
+        timed: list[S.Num] = []
+        has_time = False
 
         def walk(n):
-            if isinstance(n, S.Num) and n.unit:
-                units.add(n.unit)
+            nonlocal has_time
+            if isinstance(n, S.Num) and n.unit in ("s", "ms"):
+                timed.append(n)
+            if (isinstance(n, S.Call) and n.func == "Duration") or (
+                isinstance(n, S.Attr) and n.attr in ("Start", "End")
+            ):
+                has_time = True
             for value in vars(n).values():
-                if isinstance(value, S.Node):
-                    walk(value)
-                elif isinstance(value, tuple):
-                    for v in value:
-                        if isinstance(v, S.Node):
-                            walk(v)
+                for v in value if isinstance(value, tuple) else (value,):
+                    if isinstance(v, S.Node):
+                        walk(v)
 
         walk(t)
-        return bool(units & {"s", "ms"})
+        if timed and not has_time:
+            n = timed[0]
+            raise TypeProblem(
+                f"a number in {n.unit} needs a time (Start, End or Duration) in "
+                "the same comparison",
+                n.line,
+                n.column,
+            )
+        return bool(timed)
 
     def _instance(self, name: str, t: S.Node, scope: Scope) -> tuple[str, str]:
+        if scope.instances.get(name, ("",))[0] == "invalid":
+            raise TypeProblem("", t.line, t.column)  # already reported where it was declared
         if name not in scope.instances:
-            raise TypeProblem(f"unknown instance {name!r}{_suggest(name, scope.instances)}; "
-                              f"declared: {', '.join(sorted(scope.instances)) or 'none'}",
-                              t.line, t.column)
+            raise TypeProblem(
+                f"unknown instance {name!r}{_suggest(name, scope.instances)}; "
+                f"declared: {', '.join(sorted(scope.instances)) or 'none'}",
+                t.line,
+                t.column,
+            )
         return scope.instances[name]
 
     def _name(self, t: S.Name, scope: Scope) -> Node:
@@ -276,39 +337,61 @@ class Checker:
             return b.const(self.dt)
         if scope.kind == "constraint":
             if t.name in scope.instances:
-                raise TypeProblem(f"{t.name!r} is an instance; name one of its properties "
-                                  f"({t.name}.Property) or use it in Duration/[relation]",
-                                  t.line, t.column)
-            raise TypeProblem(f"unknown name {t.name!r}{_suggest(t.name, scope.instances)}; a "
-                              "constraint refers to instances (inst.Property)", t.line, t.column)
+                raise TypeProblem(
+                    f"{t.name!r} is an instance; name one of its properties "
+                    f"({t.name}.Property) or use it in Duration/[relation]",
+                    t.line,
+                    t.column,
+                )
+            raise TypeProblem(
+                f"unknown name {t.name!r}{_suggest(t.name, scope.instances)}; a "
+                "constraint refers to instances (inst.Property)",
+                t.line,
+                t.column,
+            )
         if t.name == "step":
             return b.node(("step",), NUM, ())
         if t.name == "t":
             return b.node(("time",), NUM, ())
         if scope.fields is not None and t.name not in scope.fields:
-            raise TypeProblem(f"unknown field {t.name!r}{_suggest(t.name, scope.fields)}; the "
-                              f"model declares: {', '.join(sorted(scope.fields))}", t.line, t.column)
+            raise TypeProblem(
+                f"unknown field {t.name!r}{_suggest(t.name, scope.fields)}; the "
+                f"model declares: {', '.join(sorted(scope.fields))}",
+                t.line,
+                t.column,
+            )
         shape = scope.fields.get(t.name) if scope.fields is not None else None
         return b.node(("field", t.name), NUM, shape)
 
     def _attribute(self, t: S.Attr, scope: Scope, seconds: bool) -> Node:
         if scope.kind != "constraint" or not isinstance(t.target, S.Name):
-            raise TypeProblem("'.' selects a property of an instance, only in constraints",
-                              t.line, t.column)
+            raise TypeProblem(
+                "'.' selects a property of an instance, only in constraints", t.line, t.column
+            )
         inst = t.target.name
         kind, target = self._instance(inst, t.target, scope)
         if kind in ("step", "situation"):
             if t.attr not in ("Start", "End"):
-                raise TypeProblem(f"{inst!r} is a {kind} interval: use {inst}.Start, {inst}.End or "
-                                  f"Duration({inst}), not .{t.attr}", t.line, t.column)
+                raise TypeProblem(
+                    f"{inst!r} is a {kind} interval: use {inst}.Start, {inst}.End or "
+                    f"Duration({inst}), not .{t.attr}",
+                    t.line,
+                    t.column,
+                )
             return self._point(kind, target, t.attr.lower(), seconds, scope)
         if kind == "fuzzy":
-            raise TypeProblem(f"{inst!r} is a FUZZY:: trajectory: use {inst}.Arc(...) or "
-                              f"{inst}.Fuzzy(...)", t.line, t.column)
+            raise TypeProblem(
+                f"{inst!r} is a FUZZY:: trajectory: use {inst}.Arc(...) or {inst}.Fuzzy(...)",
+                t.line,
+                t.column,
+            )
         props = scope.observations.get(target, {}) if scope.observations else {}
         if t.attr not in props:
-            raise TypeProblem(f"unknown property {t.attr!r} of observation {target!r}"
-                              f"{_suggest(t.attr, props)}", t.line, t.column)
+            raise TypeProblem(
+                f"unknown property {t.attr!r} of observation {target!r}{_suggest(t.attr, props)}",
+                t.line,
+                t.column,
+            )
         return self.b.node(("prop", target, t.attr), NUM, ())
 
     def _point(self, kind: str, element: str, which: str, seconds: bool, scope: Scope) -> Node:
@@ -318,10 +401,13 @@ class Checker:
     def _interval_points(self, inst: str, t: S.Node, scope: Scope, seconds: bool):
         kind, target = self._instance(inst, t, scope)
         if kind not in ("step", "situation"):
-            raise TypeProblem(f"{inst!r} is not an interval (STEPS:: or SITUATIONS::)",
-                              t.line, t.column)
-        return (self._point(kind, target, "start", seconds, scope),
-                self._point(kind, target, "end", seconds, scope))
+            raise TypeProblem(
+                f"{inst!r} is not an interval (STEPS:: or SITUATIONS::)", t.line, t.column
+            )
+        return (
+            self._point(kind, target, "start", seconds, scope),
+            self._point(kind, target, "end", seconds, scope),
+        )
 
     def _call(self, t: S.Call, scope: Scope, seconds: bool) -> Node:
         b = self.b
@@ -335,22 +421,33 @@ class Checker:
                 start, end = (self._expr(a, scope, seconds) for a in t.args)
                 for node, sub in ((start, t.args[0]), (end, t.args[1])):
                     if node.op != "point":
-                        raise TypeProblem("Duration(P, Q) takes two points (X.Start or X.End)",
-                                          sub.line, sub.column)
+                        raise TypeProblem(
+                            "Duration(P, Q) takes two points (X.Start or X.End)",
+                            sub.line,
+                            sub.column,
+                        )
             else:
-                raise TypeProblem("Duration takes an interval instance, or two points",
-                                  t.line, t.column)
+                raise TypeProblem(
+                    "Duration takes an interval instance, or two points", t.line, t.column
+                )
             return b.node(("arith", "-"), NUM, (), (end, start))
         if name not in FUNCTIONS:
-            raise TypeProblem(f"unknown function {name!r}{_suggest(name, FUNCTIONS)}",
-                              t.line, t.column)
+            raise TypeProblem(
+                f"unknown function {name!r}{_suggest(name, FUNCTIONS)}", t.line, t.column
+            )
         if name in ("lag", "first") and scope.kind != "property":
             raise TypeProblem(f"{name}() belongs in property expressions", t.line, t.column)
         if name == "lag":
-            if len(t.args) != 2 or not isinstance(t.args[1], S.Num) or t.args[1].unit or \
-                    t.args[1].value != int(t.args[1].value) or t.args[1].value < 1:
-                raise TypeProblem("lag(x, k) takes a value and a whole number of ticks k >= 1",
-                                  t.line, t.column)
+            if (
+                len(t.args) != 2
+                or not isinstance(t.args[1], S.Num)
+                or t.args[1].unit
+                or t.args[1].value != int(t.args[1].value)
+                or t.args[1].value < 1
+            ):
+                raise TypeProblem(
+                    "lag(x, k) takes a value and a whole number of ticks k >= 1", t.line, t.column
+                )
             x = self._expr(t.args[0], scope, seconds)
             self._need_num(x, t.args[0])
             return b.node(("lag", int(t.args[1].value)), NUM, x.shape, (x,))
@@ -358,13 +455,23 @@ class Checker:
         for node, sub in zip(args, t.args, strict=True):
             self._need_num(node, sub)
         shapes = [a.shape for a in args]
-        arity = {"abs": (1, 1), "sqrt": (1, 1), "norm": (1, 1), "isfinite": (1, 1),
-                 "first": (1, 1), "clip": (3, 3), "nearest": (2, 2), "min_distance": (2, 2),
-                 "min": (1, 99), "max": (1, 99)}[name]
+        arity = {
+            "abs": (1, 1),
+            "sqrt": (1, 1),
+            "norm": (1, 1),
+            "isfinite": (1, 1),
+            "first": (1, 1),
+            "clip": (3, 3),
+            "nearest": (2, 2),
+            "min_distance": (2, 2),
+            "min": (1, 99),
+            "max": (1, 99),
+        }[name]
         if not arity[0] <= len(args) <= arity[1]:
             want = arity[0] if arity[0] == arity[1] else f"at least {arity[0]}"
-            raise TypeProblem(f"{name}() takes {want} argument(s), got {len(args)}",
-                              t.line, t.column)
+            raise TypeProblem(
+                f"{name}() takes {want} argument(s), got {len(args)}", t.line, t.column
+            )
         if name == "isfinite":
             return b.node(("isfinite",), BOOL, None, tuple(args))
         if name in ("abs", "sqrt", "first"):
@@ -381,10 +488,16 @@ class Checker:
         else:  # nearest, min_distance
             pts, p = shapes
             if pts is not None and len(pts) != 2:
-                raise TypeProblem(f"{name}(points, p) needs points of shape (K, D), got {pts}",
-                                  t.args[0].line, t.args[0].column)
+                raise TypeProblem(
+                    f"{name}(points, p) needs points of shape (K, D), got {pts}",
+                    t.args[0].line,
+                    t.args[0].column,
+                )
             if pts is not None and p is not None and p != pts[1:]:
-                raise TypeProblem(f"{name}(points, p): p has shape {p}, the points' rows {pts[1:]}",
-                                  t.args[1].line, t.args[1].column)
+                raise TypeProblem(
+                    f"{name}(points, p): p has shape {p}, the points' rows {pts[1:]}",
+                    t.args[1].line,
+                    t.args[1].column,
+                )
             shape = (pts[1:] if pts is not None else None) if name == "nearest" else ()
         return b.node(("fn", name), NUM, shape, tuple(args))

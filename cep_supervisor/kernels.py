@@ -18,10 +18,20 @@ from . import ir
 NAN = np.nan
 _count = np.count_nonzero
 
-_CMP_T = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal,
-          "==": np.equal}
-_CMP_F = {"<": np.greater_equal, "<=": np.greater, ">": np.less_equal, ">=": np.less,
-          "!=": np.equal}
+_CMP_T = {
+    "<": np.less,
+    "<=": np.less_equal,
+    ">": np.greater,
+    ">=": np.greater_equal,
+    "==": np.equal,
+}
+_CMP_F = {
+    "<": np.greater_equal,
+    "<=": np.greater,
+    ">": np.less_equal,
+    ">=": np.less,
+    "!=": np.equal,
+}
 
 
 class EvaluationError(Exception):
@@ -149,8 +159,11 @@ class Compiler:
         if fn is None:
             fn = self._build_num(node)
             stateful = node.op == "lag" or node.key == ("fn", "first")  # must run once a tick
-            if stateful or node.op in ("prop", "point", "observer", "field") or \
-                    (self.refs[id(node)] > 1 and node.op != "const"):
+            if (
+                stateful
+                or node.op in ("prop", "point", "observer", "field")
+                or (self.refs[id(node)] > 1 and node.op != "const")
+            ):
                 fn = self._cache(("num", id(node)), fn)
             self._num[id(node)] = fn
         return fn
@@ -176,8 +189,9 @@ class Compiler:
                 if not isinstance(value, np.ndarray):
                     value = np.full(ctx.n, value, dtype=np.float64)
                 elif value.shape != (ctx.n,):
-                    raise EvaluationError(f"property {obs}.{prop} evaluated to shape "
-                                          f"{value.shape[1:]}, not a scalar")
+                    raise EvaluationError(
+                        f"property {obs}.{prop} evaluated to shape {value.shape[1:]}, not a scalar"
+                    )
                 mask = ctx.unknown_mask.get(obs)
                 return value if mask is None else value + mask
 
@@ -211,23 +225,24 @@ class Compiler:
             items = [self.num(c) for c in node.children]
 
             def vector(ctx):
-                cols = [np.broadcast_to(np.asarray(f(ctx), dtype=np.float64), (ctx.n,))
-                        for f in items]
+                cols = [
+                    np.broadcast_to(np.asarray(f(ctx), dtype=np.float64), (ctx.n,)) for f in items
+                ]
                 return np.stack(cols, axis=1)
 
             return vector
         if op == "index":
             (a,) = (self.num(c) for c in node.children)
-            index = (slice(None),) + tuple(
-                slice(*i) if isinstance(i, tuple) else i for i in key[1])
+            index = (slice(None),) + tuple(slice(*i) if isinstance(i, tuple) else i for i in key[1])
 
             def subscript(ctx):
                 x = a(ctx)
                 try:
                     return x[index]
                 except (IndexError, TypeError) as exc:
-                    raise EvaluationError(f"cannot index a value of shape "
-                                          f"{np.shape(x)[1:]} with {key[1]}: {exc}") from None
+                    raise EvaluationError(
+                        f"cannot index a value of shape {np.shape(x)[1:]} with {key[1]}: {exc}"
+                    ) from None
 
             return subscript
         if op == "fn":
@@ -257,8 +272,10 @@ class Compiler:
                 return minmax
             if name in ("nearest", "min_distance"):
                 points, p = args
-                found = self._cache(("nearest",) + tuple(id(c) for c in node.children),
-                                    lambda ctx: _nearest_index(points(ctx), p(ctx)))
+                found = self._cache(
+                    ("nearest",) + tuple(id(c) for c in node.children),
+                    lambda ctx: _nearest_index(points(ctx), p(ctx)),
+                )
                 func = _nearest if name == "nearest" else _min_distance
                 return lambda ctx: func(points(ctx), found(ctx))
             func = _FUNCS[name]
@@ -295,6 +312,7 @@ class Compiler:
             # short-circuit across the whole batch: the right side is skipped where it cannot
             # change the result (cheap at any N, a large saving at small N)
             if conj:
+
                 def conj_kernel(ctx):
                     x = a(ctx)
                     return x & b(ctx) if _count(x) else x

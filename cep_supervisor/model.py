@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -20,6 +21,14 @@ from . import syntax as S
 from .sourcemap import KeyPath, SourceMap, format_path
 
 MODES = ("every", "once")
+_TYPE_NAMES = {
+    int: "number",
+    float: "number",
+    str: "string",
+    dict: "table",
+    list: "list",
+    bool: "boolean",
+}
 TERMINATES = ("success", "failure")
 
 
@@ -143,8 +152,10 @@ def resolve_model_path(name_or_path: str | Path) -> Path:
     if candidate.is_file():
         return Path(str(candidate))
     known = ", ".join(builtin_models())
-    raise FileNotFoundError(f"no model file {str(name_or_path)!r} and no built-in model of that "
-                            f"name (built-in: {known})")
+    raise FileNotFoundError(
+        f"no model file {str(name_or_path)!r} and no built-in model of that "
+        f"name (built-in: {known})"
+    )
 
 
 def load_model(name_or_path: str | Path) -> Model:
@@ -193,8 +204,9 @@ class _Compiler:
         else:
             ok = isinstance(value, types)
         if not ok:
-            names = " or ".join(t.__name__ for t in types)
-            self.error(path + (key,), f"{key!r} must be a {names}, got {type(value).__name__}")
+            names = " or ".join(dict.fromkeys(_TYPE_NAMES.get(t, t.__name__) for t in types))
+            got = _TYPE_NAMES.get(type(value), type(value).__name__)
+            self.error(path + (key,), f"{key!r} must be a {names}, got a {got}")
             return default
         return value
 
@@ -202,7 +214,9 @@ class _Compiler:
         for key in table:
             if key not in allowed:
                 hint = ir._suggest(key, allowed)
-                self.error(path + (key,), f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
+                self.error(
+                    path + (key,), f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}"
+                )
 
     def parse(self, text, path: KeyPath, start: str) -> S.Node | None:
         if not isinstance(text, str):
@@ -224,12 +238,16 @@ class _Compiler:
                 return checker.boolean(tree, scope)
             node = checker.number(tree, scope)
             if node.shape not in (None, ()):
-                self.error(path, f"a property is a scalar; this expression has shape {node.shape}",
-                           (tree.line, tree.column))
+                self.error(
+                    path,
+                    f"a property is a scalar; this expression has shape {node.shape}",
+                    (tree.line, tree.column),
+                )
                 return None
             return node
         except ir.TypeProblem as exc:
-            self.error(path, exc.message, (exc.line, exc.column))
+            if exc.message:  # an empty message: a consequence of an error reported already
+                self.error(path, exc.message, (exc.line, exc.column))
             return None
 
     # the passes ------------------------------------------------------------------------------
@@ -237,12 +255,17 @@ class _Compiler:
         try:
             doc = tomllib.loads(self.text)
         except tomllib.TOMLDecodeError as exc:
-            line = getattr(exc, "lineno", None)
-            col = getattr(exc, "colno", None)
-            msg = getattr(exc, "msg", str(exc))
+            msg = str(exc)
+            where = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+            line, col = (int(where[1]), int(where[2])) if where else (None, None)
+            msg = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg)
+            msg = re.sub(r"\s*\(at end of document\)", " at the end of the file", msg)
             raise ModelError([Diagnostic(self.source, line, col, "", f"TOML: {msg}")]) from None
-        self.unknown_keys(doc, ("model", "action", "fields", "observations", "steps", "situations",
-                                "solutions"), ())
+        self.unknown_keys(
+            doc,
+            ("model", "action", "fields", "observations", "steps", "situations", "solutions"),
+            (),
+        )
         model_t = self.expect(doc, "model", (dict,), (), required=True, default={})
         self.unknown_keys(model_t, ("name", "dt", "description"), ("model",))
         name = self.expect(model_t, "name", (str,), ("model",), required=True, default="?")
@@ -254,9 +277,23 @@ class _Compiler:
         actions = self._action(doc)
         fields = self._fields(doc)
         observations = self._observations(doc, fields)
-        self.obs_props = {o.name: dict.fromkeys(o.properties, ()) for o in observations.values()}
-        self.obs_kinds = {o.name: ("fuzzy" if o.fuzzy_field else "observation")
-                          for o in observations.values()}
+        # every property a model names counts as declared, even one whose expression failed to
+        # compile: its error is reported once, not again at every reference
+        self.obs_props = {
+            name: dict.fromkeys(
+                list(spec.get("properties", {}))
+                if isinstance(spec.get("properties"), dict)
+                else [],
+                (),
+            )
+            for name, spec in doc.get("observations", {}).items()
+            if isinstance(spec, dict)
+        }
+        for o in observations.values():
+            self.obs_props.setdefault(o.name, {}).update(dict.fromkeys(o.properties, ()))
+        self.obs_kinds = {
+            o.name: ("fuzzy" if o.fuzzy_field else "observation") for o in observations.values()
+        }
         self.step_names = self._names(doc, "steps")
         self.situation_names = self._names(doc, "situations")
         steps = self._elements(doc, "steps", "step")
@@ -265,15 +302,25 @@ class _Compiler:
         if self.diags:
             raise ModelError(self.diags)
         model = Model(
-            name=name, dt=self.dt, action_names=actions[0], action_low=actions[1],
-            action_high=actions[2], fields=fields, observations=observations, steps=steps,
-            situations=situations, solutions=solutions, source=self.source,
+            name=name,
+            dt=self.dt,
+            action_names=actions[0],
+            action_low=actions[1],
+            action_high=actions[2],
+            fields=fields,
+            observations=observations,
+            steps=steps,
+            situations=situations,
+            solutions=solutions,
+            source=self.source,
             sha256=hashlib.sha256(self.text.encode()).hexdigest(),
         )
         used_steps = {s.step for s in solutions}
         for step in steps:
             if step not in used_steps:
-                model.warnings.append(f"step {step!r} is in no solution, so it is never interpreted")
+                model.warnings.append(
+                    f"step {step!r} is in no solution, so it is never interpreted"
+                )
         return model
 
     def _action(self, doc):
@@ -304,9 +351,12 @@ class _Compiler:
         out = {}
         for key, shape in table.items():
             if not isinstance(shape, list) or not all(
-                    isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape):
-                self.error(("fields", key), "a field's shape is a list of positive integers "
-                           "([] for a scalar)")
+                isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape
+            ):
+                self.error(
+                    ("fields", key),
+                    "a field's shape is a list of positive integers ([] for a scalar)",
+                )
                 continue
             out[key] = tuple(shape)
         return out
@@ -334,7 +384,9 @@ class _Compiler:
                 present = self.check(spec["present"], path + ("present",), scope, ir.BOOL)
             fuzzy = self.expect(spec, "fuzzy", (str,), path)
             if fuzzy is not None and fields is not None and fuzzy not in fields:
-                self.error(path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}")
+                self.error(
+                    path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}"
+                )
             observer = None
             if "observer" in spec:
                 observer = self._observer(spec["observer"], path + ("observer",))
@@ -346,7 +398,9 @@ class _Compiler:
                     props[pname] = node
             if observer is not None:
                 for pname in getattr(observer, "properties", ()):
-                    props.setdefault(pname, self.builder.node(("observer", name, pname), ir.NUM, ()))
+                    props.setdefault(
+                        pname, self.builder.node(("observer", name, pname), ir.NUM, ())
+                    )
             out[name] = Observation(name, props, present, pending, fuzzy, observer)
         return out
 
@@ -362,8 +416,11 @@ class _Compiler:
             self.error(path, f"cannot load observer {ref!r}: {exc}")
             return None
         if not callable(obj) or not getattr(obj, "properties", None):
-            self.error(path, f"observer {ref!r} must be callable with a `properties` tuple naming "
-                       "the properties it returns")
+            self.error(
+                path,
+                f"observer {ref!r} must be callable with a `properties` tuple naming "
+                "the properties it returns",
+            )
             return None
         return obj
 
@@ -373,8 +430,9 @@ class _Compiler:
         for inst, ref in table.items():
             ipath = path + ("instances", inst)
             if not isinstance(ref, str):
-                self.error(ipath, "an instance refers to a string such as 'Robot' or "
-                           "'STEPS::Extract'")
+                self.error(
+                    ipath, "an instance refers to a string such as 'Robot' or 'STEPS::Extract'"
+                )
                 continue
             prefix, _, target = ref.rpartition("::")
             if prefix == "STEPS":
@@ -385,20 +443,30 @@ class _Compiler:
                 kinds = "fuzzy" if prefix else "observation"
                 known = {n for n, k in self.obs_kinds.items() if k == kinds}
             else:
-                self.error(ipath, f"unknown instance kind {prefix + '::'!r}; expected an "
-                           "observation name, STEPS::, SITUATIONS:: or FUZZY::")
+                self.error(
+                    ipath,
+                    f"unknown instance kind {prefix + '::'!r}; expected an "
+                    "observation name, STEPS::, SITUATIONS:: or FUZZY::",
+                )
+                out[inst] = ("invalid", target)
                 continue
             if target not in known:
-                what = {"step": "step", "situation": "situation", "fuzzy": "FUZZY observation",
-                        "observation": "observation"}[kinds]
+                what = {
+                    "step": "step",
+                    "situation": "situation",
+                    "fuzzy": "FUZZY observation",
+                    "observation": "observation",
+                }[kinds]
                 self.error(ipath, f"unknown {what} {target!r}{ir._suggest(target, known)}")
+                out[inst] = ("invalid", target)
                 continue
             out[inst] = (kinds, target)
         return out
 
     def _scope(self, instances: dict, prev: bool) -> ir.Scope:
-        return ir.Scope("constraint", instances=instances, prev_intervals=prev,
-                        observations=self.obs_props)
+        return ir.Scope(
+            "constraint", instances=instances, prev_intervals=prev, observations=self.obs_props
+        )
 
     def _elements(self, doc, section: str, kind: str) -> dict[str, Element]:
         table = self.expect(doc, section, (dict,), (), default={})
@@ -412,8 +480,9 @@ class _Compiler:
             scope = self._scope(self._instances(spec, path), prev=True)
             parts = {}
             for key in ("start", "general", "end"):
-                parts[key] = (self.check(spec[key], path + (key,), scope, ir.BOOL)
-                              if key in spec else None)
+                parts[key] = (
+                    self.check(spec[key], path + (key,), scope, ir.BOOL) if key in spec else None
+                )
             out[name] = Element(kind, name, parts["start"], parts["general"], parts["end"])
         return out
 
@@ -425,26 +494,37 @@ class _Compiler:
             if not isinstance(spec, dict):
                 self.error(path, "a solution is a table ([[solutions]])")
                 continue
-            self.unknown_keys(spec, ("situation", "step", "instances", "conditions", "corrections",
-                                     "description"), path)
+            self.unknown_keys(
+                spec,
+                ("situation", "step", "instances", "conditions", "corrections", "description"),
+                path,
+            )
             sit = self.expect(spec, "situation", (str,), path, required=True)
             step = self.expect(spec, "step", (str,), path, required=True)
             if sit is not None and sit not in self.situation_names:
-                self.error(path + ("situation",), f"unknown situation {sit!r}"
-                           f"{ir._suggest(sit, self.situation_names)}")
+                self.error(
+                    path + ("situation",),
+                    f"unknown situation {sit!r}{ir._suggest(sit, self.situation_names)}",
+                )
             if step is not None and step not in self.step_names:
-                self.error(path + ("step",), f"step {step!r} is used in a solution but not defined"
-                           f"{ir._suggest(step, self.step_names)}")
+                self.error(
+                    path + ("step",),
+                    f"step {step!r} is used in a solution but not defined"
+                    f"{ir._suggest(step, self.step_names)}",
+                )
             if (sit, step) in seen:
                 self.error(path, f"solution {sit}/{step} is defined twice")
             seen.add((sit, step))
             instances = self._instances(spec, path)
             conds = self.expect(spec, "conditions", (list,), path, default=[])
             corrs = self.expect(spec, "corrections", (list,), path, default=[])
-            conditions = [self._condition(c, path + ("conditions", j), instances)
-                          for j, c in enumerate(conds)]
-            corrections = [self._correction(c, path + ("corrections", j), instances, action_names)
-                           for j, c in enumerate(corrs)]
+            conditions = [
+                self._condition(c, path + ("conditions", j), instances) for j, c in enumerate(conds)
+            ]
+            corrections = [
+                self._correction(c, path + ("corrections", j), instances, action_names)
+                for j, c in enumerate(corrs)
+            ]
             conditions = [c for c in conditions if c is not None]
             corrections = [c for c in corrections if c is not None]
             out.append(Solution(sit or "?", step or "?", conditions, corrections))
@@ -461,8 +541,20 @@ class _Compiler:
         if not isinstance(spec, dict):
             self.error(path, "a condition is a table ([[solutions.conditions]])")
             return None
-        self.unknown_keys(spec, ("name", "constraint", "reward", "penalty", "mode", "terminate",
-                                 "instances", "description"), path)
+        self.unknown_keys(
+            spec,
+            (
+                "name",
+                "constraint",
+                "reward",
+                "penalty",
+                "mode",
+                "terminate",
+                "instances",
+                "description",
+            ),
+            path,
+        )
         name = self.expect(spec, "name", (str,), path, default=f"condition {path[-1] + 1}")
         scope = self._scope(self._instances(spec, path, base), prev=False)
         node = None
@@ -479,8 +571,10 @@ class _Compiler:
             self.error(path + ("mode",), f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         terminate = self.expect(spec, "terminate", (str,), path)
         if terminate is not None and terminate not in TERMINATES:
-            self.error(path + ("terminate",), f"terminate must be 'success' or 'failure', got "
-                       f"{terminate!r}")
+            self.error(
+                path + ("terminate",),
+                f"terminate must be 'success' or 'failure', got {terminate!r}",
+            )
         if node is None:
             return None
         return Condition(name, node, reward, penalty, mode, terminate)
@@ -489,8 +583,9 @@ class _Compiler:
         if not isinstance(spec, dict):
             self.error(path, "a correction is a table ([[solutions.corrections]])")
             return None
-        self.unknown_keys(spec, ("name", "when", "for", "hint", "magnitude", "instances",
-                                 "description"), path)
+        self.unknown_keys(
+            spec, ("name", "when", "for", "hint", "magnitude", "instances", "description"), path
+        )
         name = self.expect(spec, "name", (str,), path, default=f"correction {path[-1] + 1}")
         scope = self._scope(self._instances(spec, path, base), prev=False)
         when = None
@@ -507,20 +602,28 @@ class _Compiler:
             for comp, value in table.items():
                 cpath = path + (key, comp)
                 if comp not in action_names:
-                    self.error(cpath, f"unknown action component {comp!r}"
-                               f"{ir._suggest(comp, action_names)}; actions: "
-                               f"{', '.join(action_names)}")
+                    self.error(
+                        cpath,
+                        f"unknown action component {comp!r}"
+                        f"{ir._suggest(comp, action_names)}; actions: "
+                        f"{', '.join(action_names)}",
+                    )
                     continue
                 if key == "hint" and value not in (-1, 0, 1) or isinstance(value, bool):
                     self.error(cpath, f"a hint is -1, 0 or +1, got {value!r}")
                     continue
-                if key == "magnitude" and not (isinstance(value, int | float) and value >= 0
-                                               and math.isfinite(value)):
+                if key == "magnitude" and not (
+                    isinstance(value, int | float) and value >= 0 and math.isfinite(value)
+                ):
                     self.error(cpath, f"a magnitude is a finite number >= 0, got {value!r}")
                     continue
                 target[action_names.index(comp)] = value
         if when is None:
             return None
-        return Correction(name, when, for_ticks if isinstance(for_ticks, int) else 1,
-                          {k: int(v) for k, v in hint.items() if v != 0},
-                          {k: float(v) for k, v in magnitude.items()})
+        return Correction(
+            name,
+            when,
+            for_ticks if isinstance(for_ticks, int) else 1,
+            {k: int(v) for k, v in hint.items() if v != 0},
+            {k: float(v) for k, v in magnitude.items()},
+        )

@@ -53,8 +53,13 @@ class ProtocolError(Exception):
 
     def message(self) -> dict:
         """The `cep/<env>/errors` payload."""
-        return {"v": VERSION, "env": self.env, "seq": self.seq, "code": self.code,
-                "detail": self.detail}
+        return {
+            "v": VERSION,
+            "env": self.env,
+            "seq": self.seq,
+            "code": self.code,
+            "detail": self.detail,
+        }
 
 
 @dataclass
@@ -83,12 +88,14 @@ def _whole(msg: dict, key: str, seq, env) -> int:
         if not math.isfinite(value):
             raise ProtocolError(NON_FINITE, f"field {key!r} is not finite", seq, env)
         if value != int(value):
-            raise ProtocolError(BAD_TYPE, f"field {key!r} must be a whole number, got {value}",
-                                seq, env)
+            raise ProtocolError(
+                BAD_TYPE, f"field {key!r} must be a whole number, got {value}", seq, env
+            )
         return int(value)
     if not _is_int(value):
-        raise ProtocolError(BAD_TYPE, f"field {key!r} must be an integer, got "
-                            f"{type(value).__name__}", seq, env)
+        raise ProtocolError(
+            BAD_TYPE, f"field {key!r} must be an integer, got {type(value).__name__}", seq, env
+        )
     return value
 
 
@@ -101,33 +108,53 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
             shape = tuple(int(d) for d in value["shape"])
             data = value["data"]
         except (KeyError, TypeError, ValueError):
-            raise ProtocolError(BAD_TYPE, f"field {name!r}: an array map needs dtype (one of "
-                                f"{', '.join(DTYPES)}), shape and data", seq, env) from None
+            raise ProtocolError(
+                BAD_TYPE,
+                f"field {name!r}: an array map needs dtype (one of "
+                f"{', '.join(DTYPES)}), shape and data",
+                seq,
+                env,
+            ) from None
         if not isinstance(data, bytes | bytearray) or any(d < 0 for d in shape):
             raise ProtocolError(BAD_TYPE, f"field {name!r}: data must be bytes", seq, env)
         count = math.prod(shape)
         if count > limits.max_array_elements:
-            raise ProtocolError(TOO_LARGE, f"field {name!r}: {count} elements exceed the limit "
-                                f"of {limits.max_array_elements}", seq, env)
+            raise ProtocolError(
+                TOO_LARGE,
+                f"field {name!r}: {count} elements exceed the limit of {limits.max_array_elements}",
+                seq,
+                env,
+            )
         if len(data) != count * np.dtype(dtype).itemsize:
-            raise ProtocolError(BAD_SHAPE, f"field {name!r}: {len(data)} bytes do not hold shape "
-                                f"{list(shape)} of {value['dtype']}", seq, env)
+            raise ProtocolError(
+                BAD_SHAPE,
+                f"field {name!r}: {len(data)} bytes do not hold shape "
+                f"{list(shape)} of {value['dtype']}",
+                seq,
+                env,
+            )
         return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
     if value is None:
         return np.array(np.nan)
     if isinstance(value, bool) or not isinstance(value, int | float | list):
-        raise ProtocolError(BAD_TYPE, f"field {name!r} must be a number or an array, got "
-                            f"{type(value).__name__}", seq, env)
+        raise ProtocolError(
+            BAD_TYPE,
+            f"field {name!r} must be a number or an array, got {type(value).__name__}",
+            seq,
+            env,
+        )
     if isinstance(value, list) and len(value) > limits.max_array_elements:
         raise ProtocolError(TOO_LARGE, f"field {name!r} is too large", seq, env)
     try:
         arr = np.array(value, dtype=np.float64)
     except (ValueError, TypeError):
-        raise ProtocolError(BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers",
-                            seq, env) from None
+        raise ProtocolError(
+            BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers", seq, env
+        ) from None
     if arr.size > limits.max_array_elements:
-        raise ProtocolError(TOO_LARGE, f"field {name!r}: {arr.size} elements exceed the limit",
-                            seq, env)
+        raise ProtocolError(
+            TOO_LARGE, f"field {name!r}: {arr.size} elements exceed the limit", seq, env
+        )
     return arr
 
 
@@ -142,8 +169,12 @@ def parse_state(msg, limits: Limits | None = None, env=None) -> StateSample:
     if env is None or not isinstance(env, int | str) or isinstance(env, bool):
         raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
     if msg.get("v") != VERSION:
-        raise ProtocolError(BAD_VERSION, f"unsupported protocol version {msg.get('v')!r} "
-                            f"(this supervisor speaks v={VERSION})", seq, env)
+        raise ProtocolError(
+            BAD_VERSION,
+            f"unsupported protocol version {msg.get('v')!r} (this supervisor speaks v={VERSION})",
+            seq,
+            env,
+        )
     seq = _whole(msg, "seq", None, env)
     episode = _whole(msg, "episode", seq, env)
     step = _whole(msg, "step", seq, env)
@@ -161,11 +192,16 @@ def parse_state(msg, limits: Limits | None = None, env=None) -> StateSample:
         raise ProtocolError(BAD_TYPE, "field 'reset' must be a boolean", seq, env)
     raw = msg.get("fields")
     if not isinstance(raw, dict):
-        raise ProtocolError(MISSING_FIELD if raw is None else BAD_TYPE,
-                            "field 'fields' must be a map of name -> number or array", seq, env)
+        raise ProtocolError(
+            MISSING_FIELD if raw is None else BAD_TYPE,
+            "field 'fields' must be a map of name -> number or array",
+            seq,
+            env,
+        )
     if len(raw) > limits.max_fields:
-        raise ProtocolError(TOO_LARGE, f"{len(raw)} fields exceed the limit of "
-                            f"{limits.max_fields}", seq, env)
+        raise ProtocolError(
+            TOO_LARGE, f"{len(raw)} fields exceed the limit of {limits.max_fields}", seq, env
+        )
     fields = {}
     for name, value in raw.items():
         if not isinstance(name, str):
@@ -183,8 +219,10 @@ def unpack(payload: bytes, limits: Limits | None = None):
     """msgpack bytes -> object, or ProtocolError (not msgpack / too large)."""
     limits = limits or Limits()
     if len(payload) > limits.max_message_bytes:
-        raise ProtocolError(TOO_LARGE, f"message of {len(payload)} bytes exceeds the limit of "
-                            f"{limits.max_message_bytes}")
+        raise ProtocolError(
+            TOO_LARGE,
+            f"message of {len(payload)} bytes exceeds the limit of {limits.max_message_bytes}",
+        )
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types

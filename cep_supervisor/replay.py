@@ -44,8 +44,10 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
             try:
                 msg = json.loads(line)
             except json.JSONDecodeError as exc:
-                yield lineno, P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column "
-                                              f"{exc.colno}")
+                yield (
+                    lineno,
+                    P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column {exc.colno}"),
+                )
                 continue
             try:
                 yield lineno, P.parse_state(msg)
@@ -53,8 +55,16 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
                 yield lineno, exc
 
 
-def replay(model: Model, source: Path, out=None, *, events_out=None, realtime: bool = False,
-           on_error=None, progress=None) -> ReplayStats:
+def replay(
+    model: Model,
+    source: Path,
+    out=None,
+    *,
+    events_out=None,
+    realtime: bool = False,
+    on_error=None,
+    progress=None,
+) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`."""
     session = Session(Supervisor(model, n_envs=1))
     stats = ReplayStats()

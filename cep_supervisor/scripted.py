@@ -23,17 +23,27 @@ TARGET_RIGHT_WORKER = np.array([0.55, 0.25])
 MAX_STEPS = 1000
 
 # A standing worker facing the table, COCO-17 order, offsets from the feet centre (x, y, z).
-_SKELETON = np.array([
-    [0.10, 0.00, 1.60],  # nose
-    [0.09, 0.03, 1.63], [0.09, -0.03, 1.63],  # eyes
-    [0.05, 0.07, 1.60], [0.05, -0.07, 1.60],  # ears
-    [0.00, 0.19, 1.42], [0.00, -0.19, 1.42],  # shoulders
-    [0.12, 0.24, 1.18], [0.12, -0.24, 1.18],  # elbows
-    [0.28, 0.18, 1.02], [0.28, -0.18, 1.02],  # wrists
-    [0.00, 0.12, 0.95], [0.00, -0.12, 0.95],  # hips
-    [0.03, 0.12, 0.50], [0.03, -0.12, 0.50],  # knees
-    [0.00, 0.12, 0.06], [0.00, -0.12, 0.06],  # ankles
-])
+_SKELETON = np.array(
+    [
+        [0.10, 0.00, 1.60],  # nose
+        [0.09, 0.03, 1.63],
+        [0.09, -0.03, 1.63],  # eyes
+        [0.05, 0.07, 1.60],
+        [0.05, -0.07, 1.60],  # ears
+        [0.00, 0.19, 1.42],
+        [0.00, -0.19, 1.42],  # shoulders
+        [0.12, 0.24, 1.18],
+        [0.12, -0.24, 1.18],  # elbows
+        [0.28, 0.18, 1.02],
+        [0.28, -0.18, 1.02],  # wrists
+        [0.00, 0.12, 0.95],
+        [0.00, -0.12, 0.95],  # hips
+        [0.03, 0.12, 0.50],
+        [0.03, -0.12, 0.50],  # knees
+        [0.00, 0.12, 0.06],
+        [0.00, -0.12, 0.06],  # ankles
+    ]
+)
 
 WORKER_SPOTS = {"behind": (-0.45, 0.0), "left": (0.40, 0.60), "right": (0.40, -0.60)}
 
@@ -84,8 +94,17 @@ def _place_path(y_sign: float, speed: float) -> list[np.ndarray]:
     return points
 
 
-def hri_episode(scenario: str, *, env=0, episode: int = 0, seq0: int = 0, wait: int = 20,
-                speed: float = 0.005, seed: int | None = None, noise: float = 0.0) -> list[dict]:
+def hri_episode(
+    scenario: str,
+    *,
+    env=0,
+    episode: int = 0,
+    seq0: int = 0,
+    wait: int = 20,
+    speed: float = 0.005,
+    seed: int | None = None,
+    noise: float = 0.0,
+) -> list[dict]:
     """The state messages of one scripted episode."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; one of {', '.join(SCENARIOS)}")
@@ -130,21 +149,28 @@ def hri_episode(scenario: str, *, env=0, episode: int = 0, seq0: int = 0, wait: 
             worker = side
         target = TARGET_LEFT_WORKER if side == "left" else TARGET_RIGHT_WORKER
         disp = tcp[1] - TCP_START[1]
-        messages.append({
-            "v": 1, "env": env, "episode": episode, "step": step, "t": round(step * DT, 6),
-            "seq": seq0 + step, "reset": step == 0,
-            "action": [float(tcp[0] - prev[0]), float(tcp[1] - prev[1])],
-            "fields": {
-                "tcp": [float(v) for v in tcp],
-                "tcp_prev": [float(v) for v in prev],
-                "force": [0.0, 0.0, 0.0],
-                "keypoints": skeleton(worker, rng, noise).tolist(),
-                "target": [float(v) for v in target],
-                "hri_mode": 1.0 if collaborative else 0.0,
-                "progress": float(min(1.0, abs(disp) / 0.1)),
-                "t_ep": step / MAX_STEPS,
-            },
-        })
+        messages.append(
+            {
+                "v": 1,
+                "env": env,
+                "episode": episode,
+                "step": step,
+                "t": round(step * DT, 6),
+                "seq": seq0 + step,
+                "reset": step == 0,
+                "action": [float(tcp[0] - prev[0]), float(tcp[1] - prev[1])],
+                "fields": {
+                    "tcp": [float(v) for v in tcp],
+                    "tcp_prev": [float(v) for v in prev],
+                    "force": [0.0, 0.0, 0.0],
+                    "keypoints": skeleton(worker, rng, noise).tolist(),
+                    "target": [float(v) for v in target],
+                    "hri_mode": 1.0 if collaborative else 0.0,
+                    "progress": float(min(1.0, abs(disp) / 0.1)),
+                    "t_ep": step / MAX_STEPS,
+                },
+            }
+        )
         if phase == "done":
             break
     return messages

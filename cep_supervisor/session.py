@@ -47,8 +47,12 @@ class Session:
         result = Result(sample)
         last = self.last_seq.get(sample.env)
         if last is not None and sample.seq <= last:
-            result.error = P.ProtocolError(P.SEQ_REPEAT, f"seq {sample.seq} repeats or precedes "
-                                           f"the last accepted seq {last}", sample.seq, sample.env)
+            result.error = P.ProtocolError(
+                P.SEQ_REPEAT,
+                f"seq {sample.seq} repeats or precedes the last accepted seq {last}",
+                sample.seq,
+                sample.env,
+            )
             return result
         try:
             self.sup.check_fields(sample.fields)
@@ -56,9 +60,15 @@ class Session:
             result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
             return result
         if last is not None and sample.seq > last + 1:
-            result.warnings.append(P.ProtocolError(
-                P.SEQ_GAP, f"seq jumped from {last} to {sample.seq}: {sample.seq - last - 1} "
-                "sample(s) missing", sample.seq, sample.env))
+            result.warnings.append(
+                P.ProtocolError(
+                    P.SEQ_GAP,
+                    f"seq jumped from {last} to {sample.seq}: {sample.seq - last - 1} "
+                    "sample(s) missing",
+                    sample.seq,
+                    sample.env,
+                )
+            )
             self.counters["gaps"] += 1
         self.last_seq[sample.env] = sample.seq
         return result

@@ -91,7 +91,9 @@ class SourceMap:
                 idx = counters.get(parent, -1) + 1
                 counters[parent] = idx
                 # a new array element forgets the counters of arrays nested under the old one
-                for key in [k for k in counters if k[: len(parent)] == parent and len(k) > len(parent)]:
+                for key in [
+                    k for k in counters if k[: len(parent)] == parent and len(k) > len(parent)
+                ]:
                     del counters[key]
                 table = parent + (idx,)
                 self.positions.setdefault(table, (lineno, indent + 1))

@@ -14,8 +14,19 @@ import lark
 from lark import Lark, Token, Transformer, v_args
 
 RELATIONS = (
-    "before", "after", "meets", "met-by", "overlaps", "overlapped-by", "starts", "started-by",
-    "during", "contains", "finishes", "finished-by", "equals",
+    "before",
+    "after",
+    "meets",
+    "met-by",
+    "overlaps",
+    "overlapped-by",
+    "starts",
+    "started-by",
+    "during",
+    "contains",
+    "finishes",
+    "finished-by",
+    "equals",
 )
 
 _UNICODE_CMP = {"≤": "<=", "≥": ">=", "≠": "!="}
@@ -282,7 +293,9 @@ def _expected(tokens) -> str:
     names = sorted({_TOKEN_NAMES.get(t, t) for t in tokens if not t.startswith("__")})
     if not names:
         return ""
-    return "; expected " + (names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1])
+    return "; expected " + (
+        names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+    )
 
 
 def parse(text: str, start: str = "constraint") -> Node:
@@ -315,7 +328,9 @@ def parse(text: str, start: str = "constraint") -> Node:
         raise SyntaxProblem(f"unexpected {what}{_expected(exc.expected)}", line, col) from None
     except lark.exceptions.UnexpectedEOF as exc:
         line, col = _end_position(text)
-        raise SyntaxProblem(f"unexpected end of the text{_expected(exc.expected)}", line, col) from None
+        raise SyntaxProblem(
+            f"unexpected end of the text{_expected(exc.expected)}", line, col
+        ) from None
     except lark.exceptions.VisitError as exc:  # a transformer failure is a bad literal
         raise SyntaxProblem(f"malformed expression: {exc.orig_exc}", 1, 1) from None
     except lark.exceptions.LarkError as exc:

@@ -1,0 +1,109 @@
+"""Evaluating N environments in one batch gives the feedback of N single-environment runs."""
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cep_supervisor import Supervisor, load_model
+from cep_supervisor.scripted import TARGET_LEFT_WORKER, TCP_START, skeleton
+
+MODEL = load_model("hri_disassembly")
+
+
+def random_streams(seed: int, n: int, ticks: int):
+    """Random but plausible HRI samples: walks of the TCP, the worker moving between spots,
+    tracking lost now and then, mode switches and episode resets."""
+    rng = np.random.default_rng(seed)
+    streams = []
+    for _ in range(n):
+        tcp = TCP_START.copy()
+        side = "behind"
+        mode = float(rng.integers(2))
+        episode, step = 0, 0
+        stream = []
+        for _ in range(ticks):
+            if rng.random() < 0.03:
+                episode, step, tcp = episode + 1, 0, TCP_START.copy()
+            if rng.random() < 0.08:
+                side = str(rng.choice(["behind", "left", "right"]))
+            if rng.random() < 0.02:
+                mode = 1.0 - mode
+            prev = tcp.copy()
+            tcp = tcp + np.array([*rng.normal(0, 0.006, 2), 0.0]) * (rng.random() < 0.8)
+            kp = skeleton(side, rng, 0.02)
+            if rng.random() < 0.1:
+                kp[:] = np.nan  # tracking lost
+            fields = {
+                "tcp": tcp,
+                "tcp_prev": prev,
+                "force": rng.normal(0, 1, 3),
+                "keypoints": kp,
+                "target": TARGET_LEFT_WORKER,
+                "hri_mode": mode,
+                "progress": 0.0,
+                "t_ep": step / 1000,
+            }
+            stream.append((fields, step, episode))
+            step += 1
+        streams.append(stream)
+    return streams
+
+
+def digest(fb, i):
+    msg = fb.message(i)
+    del msg["env"]
+    return msg
+
+
+def events_of(fb, row):
+    return [(e.kind, e.element, e.name, e.episode, e.step) for e in fb.events() if e.env == row]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 6), ticks=st.integers(1, 80))
+def test_batch_equals_single_runs(seed, n, ticks):
+    streams = random_streams(seed, n, ticks)
+    batch = Supervisor(MODEL, n_envs=n)
+    singles = [Supervisor(MODEL, n_envs=1) for _ in range(n)]
+    for k in range(ticks):
+        rows = [s[k] for s in streams]
+        fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
+        fb = batch.step(fields, step=[r[1] for r in rows], episode=[r[2] for r in rows])
+        for i, (f, step, episode) in enumerate(rows):
+            one = singles[i].step(
+                {k2: np.asarray(v)[None] for k2, v in f.items()}, step=[step], episode=[episode]
+            )
+            assert digest(fb, i) == digest(one, 0), (k, i)
+            assert events_of(fb, i) == events_of(one, 0), (k, i)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31),
+    n=st.integers(2, 6),
+    ticks=st.integers(1, 50),
+    order=st.randoms(use_true_random=False),
+)
+def test_subsets_in_any_order_equal_single_runs(seed, n, ticks, order):
+    """Environments arriving in varying subsets (as the daemon sees them) change nothing."""
+    streams = random_streams(seed, n, ticks)
+    shared = Supervisor(MODEL, n_envs=1)  # grows as environments appear
+    singles = [Supervisor(MODEL, n_envs=1) for _ in range(n)]
+    for k in range(ticks):
+        envs = list(range(n))
+        order.shuffle(envs)
+        start = 0
+        while start < n:  # this tick's samples in random-sized groups of distinct environments
+            size = order.randint(1, n - start)
+            part, start = envs[start : start + size], start + size
+            rows = [streams[e][k] for e in part]
+            fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
+            fb = shared.step(
+                fields, step=[r[1] for r in rows], episode=[r[2] for r in rows], env=part
+            )
+            for j, e in enumerate(part):
+                f, step, episode = streams[e][k]
+                one = singles[e].step(
+                    {k2: np.asarray(v)[None] for k2, v in f.items()}, step=[step], episode=[episode]
+                )
+                assert digest(fb, j) == digest(one, 0), (k, e)

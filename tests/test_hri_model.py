@@ -1,0 +1,150 @@
+"""The reference HRI model on scripted episodes: the exact sequence of what fires (SPEC 7)."""
+
+import pytest
+
+from cep_supervisor import Supervisor, load_model
+from cep_supervisor import protocol as P
+from cep_supervisor.scripted import hri_episode
+from cep_supervisor.session import Session
+
+BEHIND = "HumanBehindRobot/Wait:Static:+1"
+
+
+def run(scenario):
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    return session.process([P.parse_state(m) for m in hri_episode(scenario)])
+
+
+def segments(results):
+    """Run-length encoding: (first step, last step, fired, reward, terminate, hint)."""
+    segs = []
+    for r in results:
+        fb = r.feedback
+        key = (
+            tuple(f"{f['solution']}:{f['condition']}:{f['value']:+g}" for f in fb["fired"]),
+            fb["reward"],
+            fb["terminate"],
+            tuple(fb["hint"]),
+        )
+        if segs and segs[-1][2:] == key and segs[-1][1] == fb["step"] - 1:
+            segs[-1] = (segs[-1][0], fb["step"]) + key
+        else:
+            segs.append((fb["step"], fb["step"]) + key)
+    return segs
+
+
+def cooperative(side, mirror):
+    sol = f"Cooperative{side}/Extract"
+    return [
+        (0, 19, (BEHIND,), 1.0, None, (0, 0)),
+        # the worker appears: Wait closes (+1), Extract opens with a still TCP (-2); -2 wins
+        (20, 20, (BEHIND, f"{sol}:TCP direction:-2"), -2.0, None, (0, 0)),
+        (21, 41, (f"{sol}:TCP direction:+1",), 1.0, None, (0, 0)),
+        # the extraction ends past 0.11 while Place (from 0.1) is on: e [overlaps] p
+        (42, 42, (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20"), 20.0, None, (0, 0)),
+        (43, 48, (), 0.0, None, (0, 0)),
+        # on along y for 10 ticks with no progress in x: the Place correction hints -x
+        (49, 50, (), 0.0, None, (-1, 0)),
+        (51, 104, (), 0.0, None, (0, 0)),
+        (
+            105,
+            107,
+            (f"DisassembledCooperative{mirror}/Place:Reached:+20",),
+            20.0,
+            "success",
+            (0, 0),
+        ),
+    ]
+
+
+def collaborative(side):
+    sol = f"Collaborative{side}/Extract"
+    return [
+        (0, 19, (BEHIND,), 1.0, None, (0, 0)),
+        (20, 20, (BEHIND, f"{sol}:TCP direction:-2"), -2.0, None, (0, 0)),
+        (21, 39, (f"{sol}:TCP direction:+1",), 1.0, None, (0, 0)),
+        (
+            40,
+            40,
+            (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20"),
+            20.0,
+            "success",
+            (0, 0),
+        ),
+    ]
+
+
+@pytest.mark.parametrize(
+    "scenario,expected",
+    [
+        ("cooperative-left", cooperative("HumanLeft", "HumanLeft")),
+        ("cooperative-right", cooperative("HumanRight", "HumanRight")),
+        ("collaborative-left", collaborative("HumanLeft")),
+        ("collaborative-right", collaborative("HumanRight")),
+    ],
+)
+def test_scripted_scenarios(scenario, expected):
+    assert segments(run(scenario)) == expected
+
+
+def test_side_switch_during_extraction():
+    left, right = "CooperativeHumanLeft/Extract", "CooperativeHumanRight/Extract"
+    results = run("switch-side")
+    assert segments(results) == [
+        (0, 19, (BEHIND,), 1.0, None, (0, 0)),
+        (20, 20, (BEHIND, f"{left}:TCP direction:-2"), -2.0, None, (0, 0)),
+        (21, 30, (f"{left}:TCP direction:+1",), 1.0, None, (0, 0)),
+        # the worker moves to the right and the robot turns: the left solution closes with a
+        # wrong direction (-2), the right one opens with a right one (+1)
+        (31, 31, (f"{left}:TCP direction:-2", f"{right}:TCP direction:+1"), -2.0, None, (0, 0)),
+        (32, 61, (f"{right}:TCP direction:+1",), 1.0, None, (0, 0)),
+        (
+            62,
+            62,
+            (f"{right}:TCP direction:+1", f"{right}:Correct disassembly:+20"),
+            20.0,
+            None,
+            (0, 0),
+        ),
+        (63, 68, (), 0.0, None, (0, 0)),
+        (69, 70, (), 0.0, None, (-1, 0)),
+        (71, 124, (), 0.0, None, (0, 0)),
+        (
+            125,
+            127,
+            ("DisassembledCooperativeHumanRight/Place:Reached:+20",),
+            20.0,
+            "success",
+            (0, 0),
+        ),
+    ]
+    # the situation switches on one tick while the Extract interval goes on
+    at = {r.feedback["step"]: r.feedback["active"] for r in results}
+    assert at[30] == {"situations": ["CooperativeHumanLeft"], "steps": ["Extract"]}
+    assert at[31] == {"situations": ["CooperativeHumanRight"], "steps": ["Extract"]}
+    switch = [(e["kind"], e["name"]) for e in results[31].events if e["element"] != "observation"]
+    assert switch == [("end", "CooperativeHumanLeft"), ("start", "CooperativeHumanRight")]
+
+
+def test_extraction_towards_the_worker_fails_with_corrections():
+    sol = "CooperativeHumanLeft/Extract"
+    assert segments(run("wrong-way")) == [
+        (0, 19, (BEHIND,), 1.0, None, (0, 0)),
+        (20, 20, (BEHIND, f"{sol}:TCP direction:-2"), -2.0, None, (0, 0)),
+        (21, 28, (f"{sol}:TCP direction:-2",), -2.0, None, (0, 0)),
+        # TrendY >= 0 for 10 evaluated ticks (20..29): hint dy -1, away from the worker
+        (29, 39, (f"{sol}:TCP direction:-2",), -2.0, None, (0, -1)),
+        (
+            40,
+            40,
+            (f"{sol}:TCP direction:-2", f"{sol}:Incorrect disassembly:-50"),
+            -50.0,
+            "failure",
+            (0, -1),
+        ),
+    ]
+
+
+def test_correction_magnitude_is_the_papers():
+    results = run("wrong-way")
+    assert results[-1].feedback["correction"] == [0.0, -0.015]

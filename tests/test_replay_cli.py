@@ -1,0 +1,199 @@
+"""`cep-supervisor replay`, `check` and `demo` as a user runs them (SPEC 6)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cep_supervisor import protocol as P
+from cep_supervisor.cli import example_streams, main
+from cep_supervisor.scripted import hri_episode
+
+
+def write_jsonl(path, messages, extra_lines=()):
+    with open(path, "w") as fh:
+        for i, m in enumerate(messages):
+            fh.write(json.dumps(m) + "\n")
+            for at, line in extra_lines:
+                if at == i:
+                    fh.write(line + "\n")
+    return path
+
+
+def cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "cep_supervisor.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_replay_writes_one_feedback_per_sample(tmp_path):
+    src = write_jsonl(tmp_path / "in.jsonl", hri_episode("collaborative-left"))
+    out = tmp_path / "fb.jsonl"
+    proc = cli("replay", "--model", "hri_disassembly", str(src), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(lines) == 41
+    assert set(lines[0]) == {
+        "v",
+        "env",
+        "episode",
+        "step",
+        "seq",
+        "reward",
+        "has_reward",
+        "terminate",
+        "hint",
+        "correction",
+        "fired",
+        "active",
+    }
+    assert [fb["seq"] for fb in lines] == list(range(41))
+    assert lines[-1]["terminate"] == "success" and lines[-1]["reward"] == 20.0
+    assert "41 samples, 41 feedback, 0 rejected" in proc.stderr
+
+
+def test_replay_reports_malformed_lines_and_goes_on(tmp_path):
+    msgs = hri_episode("collaborative-left")
+    bad = dict(msgs[3], seq=3, step="three")
+    src = write_jsonl(
+        tmp_path / "in.jsonl",
+        msgs,
+        extra_lines=[
+            (1, "{not json"),
+            (2, json.dumps([1, 2])),
+            (2, json.dumps(bad)),
+            (4, json.dumps({**msgs[4], "v": 2})),
+            (5, json.dumps(msgs[5])),
+        ],
+    )  # a repeat of seq 5
+    out = tmp_path / "fb.jsonl"
+    proc = cli("replay", "--model", "hri_disassembly", str(src), "--out", str(out))
+    assert proc.returncode == 3  # some input was rejected
+    err = proc.stderr
+    assert "line 3: error: not_json" in err
+    assert "line 5: error: not_a_map" in err
+    assert "line 6 (seq 3): error: bad_type: field 'step' must be an integer" in err
+    assert "line 9 (seq 4): error: bad_version" in err
+    assert "line 11 (seq 5): error: seq_repeat" in err
+    assert len(out.read_text().splitlines()) == 41  # every good sample answered
+    assert "42 samples, 41 feedback, 5 rejected" in err  # 42 parsed, 1 of them a repeat
+
+
+def test_replay_reports_seq_gaps_but_keeps_the_sample(tmp_path):
+    msgs = hri_episode("collaborative-left")
+    del msgs[10]
+    src = write_jsonl(tmp_path / "in.jsonl", msgs)
+    out = tmp_path / "fb.jsonl"
+    proc = cli("replay", "--model", "hri_disassembly", str(src), "--out", str(out))
+    assert "warning: seq_gap: seq jumped from 9 to 11" in proc.stderr
+    assert len(out.read_text().splitlines()) == 40
+
+
+def test_replay_interleaved_environments_match_separate_runs(tmp_path):
+    a = hri_episode("cooperative-left", env=0)
+    b = hri_episode("collaborative-right", env=1)
+    merged = [m for pair in zip(a, b, strict=False) for m in pair] + a[len(b) :]
+    src = write_jsonl(tmp_path / "both.jsonl", merged)
+    out = tmp_path / "fb.jsonl"
+    assert main(["replay", "-q", "--model", "hri_disassembly", str(src), "--out", str(out)]) == 0
+    got = [json.loads(line) for line in out.read_text().splitlines()]
+    for env, msgs in ((0, a), (1, b)):
+        single = tmp_path / f"single{env}.jsonl"
+        write_jsonl(single, msgs)
+        assert (
+            main(
+                [
+                    "replay",
+                    "-q",
+                    "--model",
+                    "hri_disassembly",
+                    str(single),
+                    "--out",
+                    str(tmp_path / f"fb{env}.jsonl"),
+                ]
+            )
+            == 0
+        )
+        want = [json.loads(line) for line in (tmp_path / f"fb{env}.jsonl").read_text().splitlines()]
+        assert [fb for fb in got if fb["env"] == env] == want
+
+
+def test_replay_events_file(tmp_path):
+    src = write_jsonl(tmp_path / "in.jsonl", hri_episode("collaborative-left"))
+    events = tmp_path / "ev.jsonl"
+    assert (
+        main(["replay", "-q", "--model", "hri_disassembly", str(src), "--events", str(events)]) == 0
+    )
+    evs = [json.loads(line) for line in events.read_text().splitlines()]
+    starts = [(e["name"], e["step"]) for e in evs if e["kind"] == "start"]
+    assert starts == [
+        ("HumanBehindRobot", 0),
+        ("Wait", 0),
+        ("CollaborativeHumanLeft", 20),
+        ("Extract", 20),
+    ]
+
+
+def test_replay_accepts_a_model_path(tmp_path):
+    from cep_supervisor.model import resolve_model_path
+
+    src = write_jsonl(tmp_path / "in.jsonl", hri_episode("wrong-way"))
+    path = str(resolve_model_path("hri_disassembly"))
+    assert main(["replay", "-q", "--model", path, str(src), "--out", str(tmp_path / "o")]) == 0
+
+
+def test_check_prints_a_summary():
+    proc = cli("check", "hri_disassembly")
+    assert proc.returncode == 0
+    assert "7 solutions" in proc.stdout and "23 conditions" in proc.stdout
+
+
+def test_check_prints_errors_with_positions(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[model]\nname = "x"\n[action]\nnames = ["u"]\n[steps.S]\ngeneral = "a.B >"\n')
+    proc = cli("check", str(bad))
+    assert proc.returncode == 1
+    assert f"{bad}:6:17: error: syntax error: unexpected the end of the text" in proc.stderr
+
+
+def test_bundled_examples_and_demo(capsys):
+    assert {p.stem for p in example_streams()} >= {"cooperative-left", "switch-side"}
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    assert "success" in out and "failure" in out
+
+
+def test_protocol_errors_name_the_field():
+    base = hri_episode("collaborative-left")[0]
+    cases = [
+        ({**base, "episode": None}, P.MISSING_FIELD, "episode"),
+        ({**base, "seq": float("nan")}, P.NON_FINITE, "seq"),
+        ({**base, "t": float("inf")}, P.NON_FINITE, "'t'"),
+        ({**base, "fields": {"tcp": "up"}}, P.BAD_TYPE, "fields.tcp"),
+        ({**base, "fields": {"tcp": [[1, 2], [3]]}}, P.BAD_SHAPE, "fields.tcp"),
+        ({**base, "reset": "yes"}, P.BAD_TYPE, "reset"),
+        ({k: v for k, v in base.items() if k != "env"}, P.MISSING_FIELD, "env"),
+    ]
+    for msg, code, word in cases:
+        with pytest.raises(P.ProtocolError) as exc:
+            P.parse_state(msg)
+        assert exc.value.code == code and word in exc.value.detail
+
+
+def test_binary_array_form_decodes():
+    import numpy as np
+
+    arr = np.arange(6, dtype="<f4").reshape(2, 3)
+    value = {"dtype": "<f4", "shape": [2, 3], "data": arr.tobytes()}
+    out = P.decode_array(value, "x", P.Limits())
+    assert out.dtype == np.float64 and out.tolist() == arr.tolist()
+    with pytest.raises(P.ProtocolError, match="bad_shape"):
+        P.decode_array({**value, "shape": [4, 3]}, "x", P.Limits())
+    msg = P.unpack(P.pack({"a": value}))
+    assert msg["a"]["data"] == arr.tobytes()
+    with pytest.raises(P.ProtocolError, match="not_msgpack"):
+        P.unpack(b"\xc1")
