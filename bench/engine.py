@@ -1,0 +1,161 @@
+"""Engine throughput on the HRI model: env-ticks per second for N = 1, 64 and 4096.
+
+Beside it, in the same run and on the same samples:
+- floor: the same reward rules written by hand in vectorised numpy (bench/hri_floor.py), whose
+  rewards, terminations and hints must equal the engine's;
+- rtamt: RTAMT discrete-time online monitors, one per environment, evaluating the HRI property
+  constraints (what a user would otherwise reach for; N = 1 and 64 only).
+
+Targets (issue 2): N = 4096 at least 1,000,000 env-ticks/s and within 3x of the floor; N = 1
+a median tick under 100 us. Timings are medians over ticks, repeated; this machine is noisy.
+
+    python bench/engine.py [--ticks 300] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+sys.path.insert(0, str(Path(__file__).parent))
+from hri_floor import HriFloor  # noqa: E402
+
+from cep_supervisor import Supervisor, load_model  # noqa: E402
+from cep_supervisor.scripted import SCENARIOS, hri_episode  # noqa: E402
+
+FIELDS = ("tcp", "tcp_prev", "force", "keypoints", "target", "hri_mode", "progress", "t_ep")
+
+
+def episodes() -> list[dict[str, np.ndarray]]:
+    """Each scripted scenario as arrays over its ticks (several noisy variants)."""
+    out = []
+    for seed in range(3):
+        for name in SCENARIOS:
+            msgs = hri_episode(name, seed=seed, noise=0.02, wait=15 + 5 * seed)
+            out.append({k: np.array([m["fields"][k] for m in msgs], dtype=float) for k in FIELDS})
+    return out
+
+
+class Workload:
+    """N environments, each cycling through one scripted episode from its own offset."""
+
+    def __init__(self, n: int, eps: list[dict]):
+        rng = np.random.default_rng(n)
+        self.n = n
+        self.eps = eps
+        self.which = rng.integers(len(eps), size=n)
+        self.offset = rng.integers(0, 200, size=n)
+        self.lengths = np.array([len(eps[i]["tcp"]) for i in self.which])
+
+    def tick(self, k: int):
+        pos = self.offset + k
+        step = pos % self.lengths
+        episode = pos // self.lengths
+        fields = {}
+        for name in FIELDS:
+            shape = self.eps[0][name].shape[1:]
+            arr = np.empty((self.n,) + shape)
+            for e in np.unique(self.which):
+                rows = np.flatnonzero(self.which == e)
+                arr[rows] = self.eps[e][name][step[rows]]
+            fields[name] = arr
+        return fields, step.astype(float), episode
+
+
+def rtamt_monitors(n: int):
+    import rtamt
+
+    monitors = []
+    for _ in range(n):
+        spec = rtamt.StlDiscreteTimeSpecification()
+        for var in ("y", "yp", "vel", "d", "hx", "hy", "mode", "disp", "ted", "out"):
+            spec.declare_var(var, "float")
+        # the property constraints of the HRI situations and conditions, as one STL formula
+        spec.spec = ("out = ((vel == 0.0) or (y < yp) or (y > yp)) and (d > 0.15) and "
+                     "((hx < 0.0) or ((mode == 0.0) and (hy > 0.0)) or ((mode == 0.0) and "
+                     "(hy < 0.0)) or ((mode == 1.0) and (hy > 0.0)) or ((mode == 1.0) and "
+                     "(hy < 0.0))) and (disp < 0.1) and (disp > -0.1) and (ted <= 0.02)")
+        spec.parse()
+        monitors.append(spec)
+    return monitors
+
+
+def rtamt_inputs(fields, step):
+    """The scalar signals RTAMT monitors need, per environment (computed outside the timing)."""
+    tcp, prev, kp = fields["tcp"], fields["tcp_prev"], fields["keypoints"]
+    d = np.linalg.norm(kp - tcp[:, None, :], axis=-1)
+    d = np.where(np.isnan(d), np.inf, d)
+    i = d.argmin(1)
+    near = kp[np.arange(len(i)), i]
+    vel = np.linalg.norm(tcp - prev, axis=1) / 0.01
+    ted = np.linalg.norm(fields["target"] - tcp[:, :2], axis=1)
+    cols = (tcp[:, 1], prev[:, 1], vel, d.min(1), near[:, 0], near[:, 1], fields["hri_mode"],
+            tcp[:, 1] - 0.0, ted)
+    names = ("y", "yp", "vel", "d", "hx", "hy", "mode", "disp", "ted")
+    return [[(nm, float(c[j])) for nm, c in zip(names, cols, strict=True)]
+            for j in range(len(step))]
+
+
+def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool) -> dict:
+    model = load_model("hri_disassembly")
+    work = Workload(n, eps)
+    inputs = [work.tick(k) for k in range(ticks)]
+    times = {"engine": [], "floor": []}
+    agree = True
+    for _ in range(repeats):
+        sup, floor = Supervisor(model, n_envs=n), HriFloor(n)
+        for fields, step, episode in inputs:
+            t0 = time.perf_counter()
+            fb = sup.step(fields, step=step, episode=episode)
+            t1 = time.perf_counter()
+            reward, has, term, hint = floor.step(fields, step, episode)
+            t2 = time.perf_counter()
+            times["engine"].append(t1 - t0)
+            times["floor"].append(t2 - t1)
+            agree &= bool(np.array_equal(fb.reward, reward) and np.array_equal(fb.has_reward, has)
+                          and np.array_equal(fb.terminate, term)
+                          and np.array_equal(fb.hint, hint))
+    out = {k: float(np.median(v)) for k, v in times.items()}
+    out["agree"] = agree
+    if with_rtamt:
+        monitors = rtamt_monitors(n)
+        signals = [rtamt_inputs(f, s) for f, s, _ in inputs[: min(ticks, 100)]]
+        rt = []
+        for k, per_env in enumerate(signals):
+            t0 = time.perf_counter()
+            for mon, sig in zip(monitors, per_env, strict=True):
+                mon.update(k, sig)
+            rt.append(time.perf_counter() - t0)
+        out["rtamt"] = float(np.median(rt))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=300)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 4096])
+    args = parser.parse_args()
+    eps = episodes()
+    table = Table(title="HRI model, env-ticks/s (median tick; higher is better)")
+    for col in ("N", "engine", "tick (us)", "floor (numpy)", "engine/floor time",
+                "rtamt", "floor agrees"):
+        table.add_column(col, justify="right")
+    for n in args.sizes:
+        ticks = args.ticks if n < 4096 else max(60, args.ticks // 3)
+        r = measure(n, ticks, args.repeats, eps, with_rtamt=n <= 64)
+        rt = f"{n / r['rtamt']:,.0f}" if "rtamt" in r else "-"
+        table.add_row(str(n), f"{n / r['engine']:,.0f}", f"{r['engine'] * 1e6:,.1f}",
+                      f"{n / r['floor']:,.0f}", f"{r['engine'] / r['floor']:.2f}x", rt,
+                      "yes" if r["agree"] else "NO")
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    main()
