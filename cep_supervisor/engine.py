@@ -18,10 +18,10 @@ import numpy as np
 from . import ir
 from .feedback import Feedback
 from .kernels import Compiler, EvaluationError
+from .kernels import count_nonzero as _count
 from .model import Model, load_model
 
 NAN = np.nan
-_count = np.count_nonzero
 _TERM_SUCCESS, _TERM_FAILURE = 1, 2
 
 
@@ -32,28 +32,18 @@ class _State:
         self.capacity = capacity
         self.arrays: dict[str, np.ndarray] = {}
         self.fill: dict[str, object] = {}
-        self.buffers: dict[object, np.ndarray] = {}  # written in place by row (histories)
 
     def add(self, name: str, fill, dtype, shape: tuple = ()) -> None:
         self.arrays[name] = np.full((self.capacity,) + shape, fill, dtype=dtype)
         self.fill[name] = fill
 
-    def buffer(self, key, shape: tuple, fill=NAN) -> np.ndarray:
-        buf = self.buffers.get(key)
-        if buf is None or buf.shape[1:] != shape:
-            buf = self.buffers[key] = np.full((self.capacity,) + shape, fill)
-        return buf
-
     def grow(self, capacity: int) -> None:
         if capacity <= self.capacity:
             return
-        for group in (self.arrays, self.buffers):
-            for key, arr in group.items():
-                bigger = np.full(
-                    (capacity,) + arr.shape[1:], self.fill.get(key, NAN), dtype=arr.dtype
-                )
-                bigger[: self.capacity] = arr
-                group[key] = bigger
+        for key, arr in self.arrays.items():
+            bigger = np.full((capacity,) + arr.shape[1:], self.fill[key], dtype=arr.dtype)
+            bigger[: self.capacity] = arr
+            self.arrays[key] = bigger
         self.capacity = capacity
 
     def gather(self, rows) -> dict[str, np.ndarray]:
@@ -81,6 +71,11 @@ class _IntervalKeys(NamedTuple):
 def _interval_keys(kind: str, name: str) -> _IntervalKeys:
     """The state keys of an interval of step or situation `name`."""
     return _IntervalKeys(*(f"{kind}:{name}:{k}" for k in _IntervalKeys._fields))
+
+
+def _batch(x, n: int) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return np.full(n, x) if x.ndim == 0 else x
 
 
 def _where_rows(mask: np.ndarray, value, arr: np.ndarray) -> np.ndarray:
@@ -155,7 +150,7 @@ class _Tick:
         "state",
         "_observer_cache",
         "observers",
-        "fresh_idx",
+        "first_tick", "any_first_tick", "rows_are_all",
         "trajectories",
     )
 
@@ -185,31 +180,31 @@ class _Tick:
             return np.where(active, self.t, src[keys.end_t])
         return np.where(active, self.step + 1.0, src[keys.end])
 
-    def lag(self, key, k: int, x):
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 0:
-            x = np.full(self.n, x)
-        buf = self.state.buffer(("lag", key), (k,) + x.shape[1:])
-        pos = self.ep_tick % k
-        rows = self.rows
-        old = buf[rows, pos]
-        if x.ndim > 1:
-            old = np.where((self.ep_tick >= k).reshape((-1,) + (1,) * (x.ndim - 1)), old, NAN)
-        else:
-            old = np.where(self.ep_tick >= k, old, NAN)
-        buf[rows, pos] = x
-        return old
+    def history(self, key: str, shape: tuple) -> np.ndarray:
+        """This batch's rows of a per-environment history array (NaN until written; reset to
+        NaN at every episode boundary), created on first use once its shape is known."""
+        value = self.local.get(key)
+        if value is None or value.shape[1:] != shape:
+            self.state.add(key, NAN, np.float64, shape)
+            arr = self.state.arrays[key]
+            value = self.local[key] = arr if self.rows_are_all else arr[self.rows]
+        return value
 
-    def first(self, key, x):
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 0:
-            x = np.full(self.n, x)
-        buf = self.state.buffer(("first", key), x.shape[1:])
-        if self.fresh_idx is None:
-            self.fresh_idx = np.flatnonzero(self.ep_tick == 0)
-        if len(self.fresh_idx):
-            buf[self.rows[self.fresh_idx]] = x[self.fresh_idx]
-        return buf[self.rows]
+    def lag(self, key: str, k: int, x):
+        """x as it was k ticks ago in this episode (NaN before): a shift register per row."""
+        x = _batch(x, self.n)
+        hist = self.history(key, (k,) + x.shape[1:])
+        self.local[key] = np.concatenate((hist[:, 1:], x[:, None]), axis=1)
+        return hist[:, 0]
+
+    def first(self, key: str, x):
+        """x at the episode's first tick."""
+        x = _batch(x, self.n)
+        kept = self.history(key, x.shape[1:])
+        if self.any_first_tick:
+            mask = self.first_tick.reshape((-1,) + (1,) * (x.ndim - 1))
+            kept = self.local[key] = np.where(mask, x, kept)
+        return kept
 
     def observer_values(self, obs: str) -> Mapping[str, np.ndarray]:
         values = self._observer_cache.get(obs)
@@ -504,7 +499,9 @@ class Supervisor:
         ctx.state = st
         ctx._observer_cache = {}
         ctx.observers = self._observers
-        ctx.fresh_idx = None
+        ctx.first_tick = L["ep_tick"] == 0
+        ctx.any_first_tick = _count(ctx.first_tick)
+        ctx.rows_are_all = rows is None
         ctx.trajectories = self._trajectory
         ev_info = (episode, step, t)
 
@@ -549,13 +546,20 @@ class Supervisor:
         for o in self._obs:
             exists = L[o.exists]
             if o.present is None:  # present in every sample
-                events.append(("new", "observation", o.name, ~exists, *ev_info))
+                new = ~exists
+                events.append(("new", "observation", o.name, new, *ev_info))
                 events.append(("update", "observation", o.name, exists, *ev_info))
                 L[o.exists] = self._ones[:n] if n == self._state.capacity else np.ones(n, bool)
-                L[o.just_new] = ~exists
+                L[o.just_new] = new
                 continue
             p = o.present(ctx)
             pend = L[o.pend]
+            n_present = _count(p)
+            if n_present == n and _count(exists) == n and not _count(pend):
+                # the steady state: tracked before, tracked now
+                events.append(("update", "observation", o.name, p, *ev_info))
+                L[o.just_new] = ~p
+                continue
             just_new = L[o.just_new]
             new = p & ~exists
             miss = exists & ~p
@@ -572,7 +576,7 @@ class Supervisor:
             L[o.pend] = (pend + 1) * (miss & ~cancel & ~ended)
             L[o.exists] = (exists & ~cancel & ~ended) | new
             L[o.just_new] = new
-            if _count(p) != n:
+            if n_present != n:
                 ctx.unknown_mask[o.name] = np.where(p, 0.0, NAN)
 
     def _intervals(self, ctx: _Tick, L: dict, kind: str, events: list, ev_info) -> None:
@@ -622,12 +626,13 @@ class Supervisor:
         fired = []
         hinted = {}
         for sol in self._solutions:
-            both = L[sol.situation] & L[sol.step]
-            prev = L[sol.both]
+            situation, prev = L[sol.situation], L[sol.both]
+            if not _count(situation) and not _count(prev):
+                L[sol.both] = situation  # all False: nothing to evaluate, nothing closing
+                continue
+            both = situation & L[sol.step]
             L[sol.both] = both
             evaluated = both | prev  # active, or closing on this tick
-            if not _count(evaluated):
-                continue
             opened = both & ~prev
             for out in sol.outputs:
                 mask = evaluated & out.kernel(ctx)
@@ -646,7 +651,9 @@ class Supervisor:
             for corr in sol.corrections:
                 count = (L[corr.key] + 1) * (both & corr.when(ctx))
                 L[corr.key] = count
-                hinted[corr.key] = count >= corr.for_ticks
+                mask = count >= corr.for_ticks
+                if _count(mask):
+                    hinted[corr.key] = mask
         terminate = np.zeros(n, dtype=np.int8)
         if success is not None:
             terminate[success] = _TERM_SUCCESS
@@ -657,13 +664,12 @@ class Supervisor:
         corrected = np.zeros((n, self.n_actions), dtype=bool)
         for key, components in reversed(self._corr_order):  # so that the first listed wins
             mask = hinted.get(key)
-            if mask is None or not _count(mask):
+            if mask is None:
                 continue
             for comp, h, mag in components:
                 hint[mask, comp] = h
                 correction[mask, comp] = 0.0 if mag is None else h * mag
                 corrected[mask, comp] = mag is not None
-        active = [(kind, name, L[key]) for kind, name, key in self._active_keys]
         return Feedback(
             env=env,
             episode=episode,
@@ -675,7 +681,7 @@ class Supervisor:
             correction=correction,
             corrected=corrected,
             fired=fired,
-            active=active,
+            active=(self._active_keys, L),
             events=[],
         )
 

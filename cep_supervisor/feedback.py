@@ -68,7 +68,7 @@ class Feedback:
         self.correction = correction  # (N, A) float: hint * magnitude, 0 elsewhere
         self.corrected = corrected  # (N, A) bool: components the correction replaces
         self._fired = fired  # [(solution, condition, value, mask)]
-        self._active = active  # [("situation"|"step", name, mask)]
+        self._active = active  # ([("situation"|"step", name, state key)], the tick's state)
         self._events = events  # [(kind, element, name, mask, episode, step, t)]
 
     def __len__(self) -> int:
@@ -87,8 +87,9 @@ class Feedback:
 
     def active(self, i: int) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {"situations": [], "steps": []}
-        for kind, name, mask in self._active:
-            if mask[i]:
+        keys, state = self._active
+        for kind, name, key in keys:
+            if state[key][i]:
                 out["situations" if kind == "situation" else "steps"].append(name)
         return out
 

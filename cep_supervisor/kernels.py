@@ -15,8 +15,13 @@ import numpy as np
 
 from . import ir
 
+try:  # numpy >= 2
+    from numpy._core.multiarray import count_nonzero
+except ImportError:  # pragma: no cover
+    count_nonzero = np.count_nonzero
+
 NAN = np.nan
-_count = np.count_nonzero
+_count = count_nonzero  # batch-wide "any"/"all" tests; the C function, without dispatch
 
 _CMP_T = {
     "<": np.less,
@@ -158,6 +163,12 @@ class Compiler:
         fn = self._num.get(id(node))
         if fn is None:
             fn = self._build_num(node)
+            if node.op == "fn" and all(c.op == "const" for c in node.children):
+                inner = fn  # e.g. min(1, 2): a scalar; every non-constant value is a batch array
+
+                def fn(ctx, inner=inner):
+                    return np.full(ctx.n, inner(ctx), dtype=np.float64)
+
             stateful = node.op == "lag" or node.key == ("fn", "first")  # must run once a tick
             if (
                 stateful
@@ -184,11 +195,27 @@ class Compiler:
             obs, prop = key[1], key[2]
             expr = self.num(self.props[(obs, prop)])
 
+            source = self.props[(obs, prop)]
+            if source.op == "const":
+                value = source.key[1]
+
+                def const_prop(ctx):
+                    mask = ctx.unknown_mask.get(obs)
+                    full = np.full(ctx.n, value)
+                    return full if mask is None else full + mask
+
+                return const_prop
+            if source.shape == ():  # a scalar per sample, known at compile time
+
+                def scalar_prop(ctx):
+                    mask = ctx.unknown_mask.get(obs)
+                    return expr(ctx) if mask is None else expr(ctx) + mask
+
+                return scalar_prop
+
             def prop_value(ctx):
                 value = expr(ctx)
-                if not isinstance(value, np.ndarray):
-                    value = np.full(ctx.n, value, dtype=np.float64)
-                elif value.shape != (ctx.n,):
+                if value.shape != (ctx.n,):
                     raise EvaluationError(
                         f"property {obs}.{prop} evaluated to shape {value.shape[1:]}, not a scalar"
                     )
@@ -250,7 +277,7 @@ class Compiler:
             args = [self.num(c) for c in node.children]
             if name == "first":
                 self.stateful.append(node)
-                slot = id(node)
+                slot = f"first:{len(self.stateful)}"
                 (x,) = args
                 return lambda ctx: ctx.first(slot, x(ctx))
             if name in ("min", "max"):
@@ -286,7 +313,7 @@ class Compiler:
         if op == "lag":
             self.stateful.append(node)
             (x,) = (self.num(c) for c in node.children)
-            slot, k = id(node), key[1]
+            slot, k = f"lag:{len(self.stateful)}", key[1]
             return lambda ctx: ctx.lag(slot, k, x(ctx))
         raise NotImplementedError(op)
 
@@ -301,6 +328,29 @@ class Compiler:
                 fn = self._cache(("truth",) + key, fn)
             self._truth[key] = fn
         return fn
+
+    def _compare(self, node: ir.Node, which: str):
+        """A comparison's mask; every non-constant value is an array with a batch dimension."""
+        sym = node.key[1]
+        left, right = node.children
+        table = _CMP_T if which == "T" else _CMP_F
+        ufunc = table.get(sym)
+        if ufunc is None:  # == known false, != known true: strictly < or > (NaN: neither)
+
+            def ufunc(x, y):
+                return np.less(x, y) | np.greater(x, y)
+
+        if left.op == "const" and right.op == "const":
+            value = bool(ufunc(left.key[1], right.key[1]))
+            return lambda ctx: np.full(ctx.n, value)
+        if right.op == "const":
+            a, c = self.num(left), right.key[1]
+            return lambda ctx: ufunc(a(ctx), c)
+        if left.op == "const":
+            c, b = left.key[1], self.num(right)
+            return lambda ctx: ufunc(c, b(ctx))
+        a, b = self.num(left), self.num(right)
+        return lambda ctx: ufunc(a(ctx), b(ctx))
 
     def _build_truth(self, node: ir.Node, which: str):
         op = node.op
@@ -325,25 +375,7 @@ class Compiler:
 
             return disj_kernel
         if op == "cmp":
-            sym = node.key[1]
-            a, b = (self.num(c) for c in node.children)
-            table = _CMP_T if which == "T" else _CMP_F
-            if sym in table:
-                ufunc = table[sym]
-
-                def compare(ctx):
-                    out = ufunc(a(ctx), b(ctx))
-                    return out if isinstance(out, np.ndarray) else np.full(ctx.n, out)
-
-                return compare
-
-            # == known false, != known true: strictly less or strictly greater (NaN: neither)
-            def differ(ctx):
-                x, y = a(ctx), b(ctx)
-                out = np.less(x, y) | np.greater(x, y)
-                return out if isinstance(out, np.ndarray) else np.full(ctx.n, out)
-
-            return differ
+            return self._compare(node, which)
         if op == "isfinite":
             (a,) = (self.num(c) for c in node.children)
 

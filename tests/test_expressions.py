@@ -1,0 +1,116 @@
+"""Property expressions: fields, indexing, vectors and the functions of SPEC 4."""
+
+import math
+
+import numpy as np
+import pytest
+
+BODY = """
+[observations.O.properties]
+V = "{expr}"
+
+[steps.Clock]
+
+[situations.Always]
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+instances = {{ o = "O" }}
+
+  [[solutions.conditions]]
+  name = "c"
+  constraint = "o.V > -1e300"
+  reward = 1
+"""
+
+
+def prop(driver, expr, **fields):
+    """Evaluate a property directly with the compiled kernel on a one-row tick."""
+    d = driver(BODY.format(expr=expr))
+    captured = {}
+    node = d.model.observations["O"].properties["V"]
+    kernel = d.sup._kc.num(node)
+    original = d.sup._diagnose
+
+    def spy(ctx, *args):
+        captured["v"] = kernel(ctx)
+        return original(ctx, *args)
+
+    d.sup._diagnose = spy
+    d.sup.step({k: np.array([v], dtype=float) for k, v in fields.items()}, step=[0])
+    return captured["v"][0]
+
+
+PTS = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, np.nan, np.nan], [0.0, 2.0, 0.0]]
+
+
+@pytest.mark.parametrize("expr,fields,expected", [
+    ("tcp[1]", {"tcp": [1.0, 2.0, 3.0]}, 2.0),
+    ("tcp[-1]", {"tcp": [1.0, 2.0, 3.0]}, 3.0),
+    ("norm(tcp[0:2])", {"tcp": [3.0, 4.0, 12.0]}, 5.0),
+    ("norm(tcp)", {"tcp": [3.0, 4.0, 12.0]}, 13.0),
+    ("abs(a) + sqrt(b)", {"a": -2.0, "b": 9.0}, 5.0),
+    ("sqrt(a)", {"a": -1.0}, math.nan),  # not a real number: unknown
+    ("min(a, b, 3)", {"a": 5.0, "b": 4.0}, 3.0),
+    ("max(tcp)", {"tcp": [1.0, 7.0, 3.0]}, 7.0),
+    ("clip(a, 0, 1)", {"a": 5.0}, 1.0),
+    ("a / b", {"a": 1.0, "b": 0.0}, math.nan),  # division by zero: unknown, not inf
+    ("a / dt", {"a": 1.0}, 10.0),  # dt = 0.1 in the test header
+    ("norm([a, b])", {"a": 3.0, "b": 4.0}, 5.0),
+    ("keypoints[1, 0] - keypoints[3, 1]", {"keypoints": PTS}, -1.0),
+    ("nearest(keypoints, p)[1]", {"keypoints": PTS, "p": [0.1, 1.8, 0.0]}, 2.0),
+    ("min_distance(keypoints, p)", {"keypoints": PTS, "p": [1.0, 0.0, 1.0]}, 1.0),
+    ("min_distance(keypoints, p)", {"keypoints": [[np.nan] * 3] * 2, "p": [0, 0, 0]}, math.nan),
+    ("norm(target - tcp[0:2])", {"target": [1.0, 1.0], "tcp": [1.0, 0.0, 9.0]}, 1.0),
+    ("step * 2 + t", {}, 0.0),
+    ("a", {"a": math.inf}, math.nan),  # an infinite field value is missing data
+    ("-(a - 1) * 2", {"a": 3.0}, -4.0),
+    ("min(1, 2) + abs(-3)", {}, 4.0),
+])
+def test_property_values(driver, expr, fields, expected):
+    got = prop(driver, expr, **fields)
+    if math.isnan(expected):
+        assert math.isnan(got)
+    else:
+        assert got == pytest.approx(expected)
+
+
+def test_lag_and_first_over_an_episode(driver):
+    d = driver("""
+[observations.O.properties]
+Trend = "x - lag(x, 2)"
+Moved = "x - first(x)"
+
+[steps.Clock]
+
+[situations.Always]
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+instances = { o = "O" }
+
+  [[solutions.conditions]]
+  name = "trend up"
+  constraint = "o.Trend > 0"
+  reward = 1
+  penalty = -1
+
+  [[solutions.conditions]]
+  name = "moved far"
+  constraint = "o.Moved >= 3"
+  reward = 5
+""")
+    fired = [d.names(d.tick(x=x)) for x in (0.0, 1.0, 2.0, 1.0, 0.0, 3.0)]
+    # lag unknown for 2 ticks; then x - x[-2] = 2, 0 (penalty), -2 (penalty), 2
+    assert fired == [[], [], ["trend up"], ["trend up"], ["trend up"], ["trend up", "moved far"]]
+    assert [fb.reward[0] for fb in d.log] == [0, 0, 1, -1, -1, 5]
+
+
+def test_constant_expressions_broadcast_over_the_batch(driver):
+    d = driver(BODY.format(expr="min(1, 2) + abs(-3)").replace("o.V > -1e300",
+                                                                "o.V == 4 AND min(1, 3) < 2"),
+               n_envs=3)
+    fb = d.sup.step({}, step=[0, 0, 0])
+    assert fb.reward.tolist() == [1, 1, 1]
