@@ -77,10 +77,12 @@ def rtamt_monitors(n: int):
         for var in ("y", "yp", "vel", "d", "hx", "hy", "mode", "disp", "ted", "out"):
             spec.declare_var(var, "float")
         # the property constraints of the HRI situations and conditions, as one STL formula
-        spec.spec = ("out = ((vel == 0.0) or (y < yp) or (y > yp)) and (d > 0.15) and "
-                     "((hx < 0.0) or ((mode == 0.0) and (hy > 0.0)) or ((mode == 0.0) and "
-                     "(hy < 0.0)) or ((mode == 1.0) and (hy > 0.0)) or ((mode == 1.0) and "
-                     "(hy < 0.0))) and (disp < 0.1) and (disp > -0.1) and (ted <= 0.02)")
+        spec.spec = (
+            "out = ((vel == 0.0) or (y < yp) or (y > yp)) and (d > 0.15) and "
+            "((hx < 0.0) or ((mode == 0.0) and (hy > 0.0)) or ((mode == 0.0) and "
+            "(hy < 0.0)) or ((mode == 1.0) and (hy > 0.0)) or ((mode == 1.0) and "
+            "(hy < 0.0))) and (disp < 0.1) and (disp > -0.1) and (ted <= 0.02)"
+        )
         spec.parse()
         monitors.append(spec)
     return monitors
@@ -95,11 +97,21 @@ def rtamt_inputs(fields, step):
     near = kp[np.arange(len(i)), i]
     vel = np.linalg.norm(tcp - prev, axis=1) / 0.01
     ted = np.linalg.norm(fields["target"] - tcp[:, :2], axis=1)
-    cols = (tcp[:, 1], prev[:, 1], vel, d.min(1), near[:, 0], near[:, 1], fields["hri_mode"],
-            tcp[:, 1] - 0.0, ted)
+    cols = (
+        tcp[:, 1],
+        prev[:, 1],
+        vel,
+        d.min(1),
+        near[:, 0],
+        near[:, 1],
+        fields["hri_mode"],
+        tcp[:, 1] - 0.0,
+        ted,
+    )
     names = ("y", "yp", "vel", "d", "hx", "hy", "mode", "disp", "ted")
-    return [[(nm, float(c[j])) for nm, c in zip(names, cols, strict=True)]
-            for j in range(len(step))]
+    return [
+        [(nm, float(c[j])) for nm, c in zip(names, cols, strict=True)] for j in range(len(step))
+    ]
 
 
 def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool) -> dict:
@@ -118,9 +130,12 @@ def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool) -> dict:
             t2 = time.perf_counter()
             times["engine"].append(t1 - t0)
             times["floor"].append(t2 - t1)
-            agree &= bool(np.array_equal(fb.reward, reward) and np.array_equal(fb.has_reward, has)
-                          and np.array_equal(fb.terminate, term)
-                          and np.array_equal(fb.hint, hint))
+            agree &= bool(
+                np.array_equal(fb.reward, reward)
+                and np.array_equal(fb.has_reward, has)
+                and np.array_equal(fb.terminate, term)
+                and np.array_equal(fb.hint, hint)
+            )
     out = {k: float(np.median(v)) for k, v in times.items()}
     out["agree"] = agree
     if with_rtamt:
@@ -144,16 +159,29 @@ def main() -> None:
     args = parser.parse_args()
     eps = episodes()
     table = Table(title="HRI model, env-ticks/s (median tick; higher is better)")
-    for col in ("N", "engine", "tick (us)", "floor (numpy)", "engine/floor time",
-                "rtamt", "floor agrees"):
+    for col in (
+        "N",
+        "engine",
+        "tick (us)",
+        "floor (numpy)",
+        "engine/floor time",
+        "rtamt",
+        "floor agrees",
+    ):
         table.add_column(col, justify="right")
     for n in args.sizes:
         ticks = args.ticks if n < 4096 else max(60, args.ticks // 3)
         r = measure(n, ticks, args.repeats, eps, with_rtamt=n <= 64)
         rt = f"{n / r['rtamt']:,.0f}" if "rtamt" in r else "-"
-        table.add_row(str(n), f"{n / r['engine']:,.0f}", f"{r['engine'] * 1e6:,.1f}",
-                      f"{n / r['floor']:,.0f}", f"{r['engine'] / r['floor']:.2f}x", rt,
-                      "yes" if r["agree"] else "NO")
+        table.add_row(
+            str(n),
+            f"{n / r['engine']:,.0f}",
+            f"{r['engine'] * 1e6:,.1f}",
+            f"{n / r['floor']:,.0f}",
+            f"{r['engine'] / r['floor']:.2f}x",
+            rt,
+            "yes" if r["agree"] else "NO",
+        )
     Console().print(table)
 
 

@@ -59,8 +59,13 @@ class HriFloor:
         if fresh.any():
             self._reset(fresh)
         self.episode = episode
-        tcp, prev, kp, target, mode = (f["tcp"], f["tcp_prev"], f["keypoints"], f["target"],
-                                       f["hri_mode"])
+        tcp, prev, kp, target, mode = (
+            f["tcp"],
+            f["tcp_prev"],
+            f["keypoints"],
+            f["target"],
+            f["hri_mode"],
+        )
         x, y = tcp[:, 0], tcp[:, 1]
         # level I: the properties the rules use
         first = self.ep_tick == 0
@@ -91,8 +96,12 @@ class HriFloor:
         T = np.ones(self.n, dtype=bool)
         s = self.sit
         s["HB"], *_ = _transition(s["HB"], T, hx < 0, hx >= 0, ~T, T)
-        for key, m_t, m_f, left in (("CL", m0_t, m0_f, True), ("CR", m0_t, m0_f, False),
-                                    ("LL", m1_t, m1_f, True), ("LR", m1_t, m1_f, False)):
+        for key, m_t, m_f, left in (
+            ("CL", m0_t, m0_f, True),
+            ("CR", m0_t, m0_f, False),
+            ("LL", m1_t, m1_f, True),
+            ("LR", m1_t, m1_f, False),
+        ):
             side_t, side_f = (hy > 0, hy <= 0) if left else (hy < 0, hy >= 0)
             if key == "CL":
                 end_t, end_f = (disp <= -0.11) | (disp > 0.11), (disp > -0.11) & (disp <= 0.11)
@@ -101,16 +110,19 @@ class HriFloor:
             else:
                 end_t, end_f = ~T, T
             s[key], *_ = _transition(s[key], hx > 0, m_t & side_t, m_f | side_f, end_t, end_f)
-        for key, start, side_t, side_f in (("DL", y <= -0.1, hy > 0, hy <= 0),
-                                           ("DR", y >= 0.1, hy < 0, hy >= 0)):
+        for key, start, side_t, side_f in (
+            ("DL", y <= -0.1, hy > 0, hy <= 0),
+            ("DR", y >= 0.1, hy < 0, hy >= 0),
+        ):
             s[key], *_ = _transition(s[key], start, m0_t & side_t, m0_f | side_f, ~T, T)
         self.wait, *_ = _transition(self.wait, T, hx < 0, hx >= 0, ~T, T, gate=s["HB"])
         gate_e = s["CL"] | s["CR"] | s["LL"] | s["LR"]
         ext_t, ext_f = (disp >= -0.11) & (disp < 0.11), (disp < -0.11) | (disp >= 0.11)
         self.extract, e_on, e_off = _transition(self.extract, T, ext_t, ext_f, ~T, T, gate_e)
         plc_start = (disp <= -0.1) | (disp >= 0.1)
-        self.place, p_on, p_off = _transition(self.place, plc_start, ted > 0.01, ted <= 0.01,
-                                              ~T, T, s["DL"] | s["DR"])
+        self.place, p_on, p_off = _transition(
+            self.place, plc_start, ted > 0.01, ted <= 0.01, ~T, T, s["DL"] | s["DR"]
+        )
         self.e_start = np.where(e_on, step, self.e_start)
         self.e_end = np.where(e_off, step, self.e_end)
         self.p_start = np.where(p_on, step, self.p_start)
@@ -126,8 +138,15 @@ class HriFloor:
         success = np.zeros(self.n, dtype=bool)
         failure = np.zeros(self.n, dtype=bool)
         hint = np.zeros((self.n, 2), dtype=np.int8)
-        steps_of = {"HB": self.wait, "CL": self.extract, "CR": self.extract, "LL": self.extract,
-                    "LR": self.extract, "DL": self.place, "DR": self.place}
+        steps_of = {
+            "HB": self.wait,
+            "CL": self.extract,
+            "CR": self.extract,
+            "LL": self.extract,
+            "LR": self.extract,
+            "DL": self.place,
+            "DR": self.place,
+        }
         hinted = []
 
         def fire(mask, value, term=None):
@@ -174,7 +193,7 @@ class HriFloor:
             else:
                 fire(ev & correct, 20, "success")
             hinted.append((both, trend_y >= 0 if away < 0 else trend_y <= 0, 1, int(away)))
-        for k, (both, when, comp, h) in enumerate(hinted):
+        for k, (both, when, _, _) in enumerate(hinted):
             self.counts[:, k] = (self.counts[:, k] + 1) * (both & when)
         for k in reversed(range(len(hinted))):  # model order; the first listed wins
             both, when, comp, h = hinted[k]

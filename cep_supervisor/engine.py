@@ -150,7 +150,9 @@ class _Tick:
         "state",
         "_observer_cache",
         "observers",
-        "first_tick", "any_first_tick", "rows_are_all",
+        "first_tick",
+        "any_first_tick",
+        "rows_are_all",
         "trajectories",
     )
 

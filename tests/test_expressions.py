@@ -45,29 +45,32 @@ def prop(driver, expr, **fields):
 PTS = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, np.nan, np.nan], [0.0, 2.0, 0.0]]
 
 
-@pytest.mark.parametrize("expr,fields,expected", [
-    ("tcp[1]", {"tcp": [1.0, 2.0, 3.0]}, 2.0),
-    ("tcp[-1]", {"tcp": [1.0, 2.0, 3.0]}, 3.0),
-    ("norm(tcp[0:2])", {"tcp": [3.0, 4.0, 12.0]}, 5.0),
-    ("norm(tcp)", {"tcp": [3.0, 4.0, 12.0]}, 13.0),
-    ("abs(a) + sqrt(b)", {"a": -2.0, "b": 9.0}, 5.0),
-    ("sqrt(a)", {"a": -1.0}, math.nan),  # not a real number: unknown
-    ("min(a, b, 3)", {"a": 5.0, "b": 4.0}, 3.0),
-    ("max(tcp)", {"tcp": [1.0, 7.0, 3.0]}, 7.0),
-    ("clip(a, 0, 1)", {"a": 5.0}, 1.0),
-    ("a / b", {"a": 1.0, "b": 0.0}, math.nan),  # division by zero: unknown, not inf
-    ("a / dt", {"a": 1.0}, 10.0),  # dt = 0.1 in the test header
-    ("norm([a, b])", {"a": 3.0, "b": 4.0}, 5.0),
-    ("keypoints[1, 0] - keypoints[3, 1]", {"keypoints": PTS}, -1.0),
-    ("nearest(keypoints, p)[1]", {"keypoints": PTS, "p": [0.1, 1.8, 0.0]}, 2.0),
-    ("min_distance(keypoints, p)", {"keypoints": PTS, "p": [1.0, 0.0, 1.0]}, 1.0),
-    ("min_distance(keypoints, p)", {"keypoints": [[np.nan] * 3] * 2, "p": [0, 0, 0]}, math.nan),
-    ("norm(target - tcp[0:2])", {"target": [1.0, 1.0], "tcp": [1.0, 0.0, 9.0]}, 1.0),
-    ("step * 2 + t", {}, 0.0),
-    ("a", {"a": math.inf}, math.nan),  # an infinite field value is missing data
-    ("-(a - 1) * 2", {"a": 3.0}, -4.0),
-    ("min(1, 2) + abs(-3)", {}, 4.0),
-])
+@pytest.mark.parametrize(
+    "expr,fields,expected",
+    [
+        ("tcp[1]", {"tcp": [1.0, 2.0, 3.0]}, 2.0),
+        ("tcp[-1]", {"tcp": [1.0, 2.0, 3.0]}, 3.0),
+        ("norm(tcp[0:2])", {"tcp": [3.0, 4.0, 12.0]}, 5.0),
+        ("norm(tcp)", {"tcp": [3.0, 4.0, 12.0]}, 13.0),
+        ("abs(a) + sqrt(b)", {"a": -2.0, "b": 9.0}, 5.0),
+        ("sqrt(a)", {"a": -1.0}, math.nan),  # not a real number: unknown
+        ("min(a, b, 3)", {"a": 5.0, "b": 4.0}, 3.0),
+        ("max(tcp)", {"tcp": [1.0, 7.0, 3.0]}, 7.0),
+        ("clip(a, 0, 1)", {"a": 5.0}, 1.0),
+        ("a / b", {"a": 1.0, "b": 0.0}, math.nan),  # division by zero: unknown, not inf
+        ("a / dt", {"a": 1.0}, 10.0),  # dt = 0.1 in the test header
+        ("norm([a, b])", {"a": 3.0, "b": 4.0}, 5.0),
+        ("keypoints[1, 0] - keypoints[3, 1]", {"keypoints": PTS}, -1.0),
+        ("nearest(keypoints, p)[1]", {"keypoints": PTS, "p": [0.1, 1.8, 0.0]}, 2.0),
+        ("min_distance(keypoints, p)", {"keypoints": PTS, "p": [1.0, 0.0, 1.0]}, 1.0),
+        ("min_distance(keypoints, p)", {"keypoints": [[np.nan] * 3] * 2, "p": [0, 0, 0]}, math.nan),
+        ("norm(target - tcp[0:2])", {"target": [1.0, 1.0], "tcp": [1.0, 0.0, 9.0]}, 1.0),
+        ("step * 2 + t", {}, 0.0),
+        ("a", {"a": math.inf}, math.nan),  # an infinite field value is missing data
+        ("-(a - 1) * 2", {"a": 3.0}, -4.0),
+        ("min(1, 2) + abs(-3)", {}, 4.0),
+    ],
+)
 def test_property_values(driver, expr, fields, expected):
     got = prop(driver, expr, **fields)
     if math.isnan(expected):
@@ -109,8 +112,11 @@ instances = { o = "O" }
 
 
 def test_constant_expressions_broadcast_over_the_batch(driver):
-    d = driver(BODY.format(expr="min(1, 2) + abs(-3)").replace("o.V > -1e300",
-                                                                "o.V == 4 AND min(1, 3) < 2"),
-               n_envs=3)
+    d = driver(
+        BODY.format(expr="min(1, 2) + abs(-3)").replace(
+            "o.V > -1e300", "o.V == 4 AND min(1, 3) < 2"
+        ),
+        n_envs=3,
+    )
     fb = d.sup.step({}, step=[0, 0, 0])
     assert fb.reward.tolist() == [1, 1, 1]
