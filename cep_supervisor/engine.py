@@ -19,6 +19,7 @@ from . import ir
 from .feedback import Feedback
 from .kernels import Compiler, EvaluationError
 from .kernels import count_nonzero as _count
+from . import trajectory as T
 from .model import Model, load_model
 
 NAN = np.nan
@@ -76,6 +77,10 @@ def _interval_keys(kind: str, name: str) -> _IntervalKeys:
 def _batch(x, n: int) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     return np.full(n, x) if x.ndim == 0 else x
+
+
+def _trajectory_key(obs: str, step: str, stat: str) -> str:
+    return f"path:{obs}:{step}:{stat}"
 
 
 def _where_rows(mask: np.ndarray, value, arr: np.ndarray) -> np.ndarray:
@@ -153,7 +158,7 @@ class _Tick:
         "first_tick",
         "any_first_tick",
         "rows_are_all",
-        "trajectories",
+        "trajectories", "epsilon",
     )
 
     def field(self, name: str) -> np.ndarray:
@@ -214,8 +219,13 @@ class _Tick:
             values = self._observer_cache[obs] = self.observers[obs](self.fields, self.n)
         return values
 
-    def trajectory(self, obs: str, arc, fuzzy):
-        return self.trajectories(self, obs, arc, fuzzy)
+    def trajectory(self, node, obs: str, step: str, arc, fuzzy):
+        """Known-true and known-false masks of a trajectory constraint (computed once)."""
+        found = self.trajectories.get(node)
+        if found is None:
+            stats = {k: self.local[_trajectory_key(obs, step, k)] for k in T.STAT_SHAPES}
+            found = self.trajectories[node] = T.evaluate(stats, arc, fuzzy, self.epsilon[obs])
+        return found
 
 
 class Supervisor:
@@ -352,6 +362,10 @@ class Supervisor:
             for sol, sp in zip(m.solutions, self._solutions, strict=True)
             for k, plan in zip(sol.corrections, sp.corrections, strict=True)
         ]
+        # the paths FUZZY:: observations keep, one per (observation, step) that a solution uses
+        self._paths = [(obs, step, m.observations[obs].fuzzy_field)
+                       for obs, step in sorted(kc.trajectories)]
+        self._epsilon = {o.name: o.epsilon for o in m.observations.values()}
         # histories (lag, first) must see every tick, whatever is evaluated lazily later
         self._stateful = [kc.num(node) for node in kc.stateful]
         self._n_slots = len(kc.slots)
@@ -372,6 +386,9 @@ class Supervisor:
                 st.add(el.keys.active, False, bool)
                 for key in el.keys[1:]:
                     st.add(key, NAN, np.float64)
+        for obs, step, _ in self._paths:
+            for stat, shape in T.STAT_SHAPES.items():
+                st.add(_trajectory_key(obs, step, stat), 0.0, np.float64, shape)
         for sol in self._solutions:
             st.add(sol.both, False, bool)
             for out in sol.outputs:
@@ -504,7 +521,8 @@ class Supervisor:
         ctx.first_tick = L["ep_tick"] == 0
         ctx.any_first_tick = _count(ctx.first_tick)
         ctx.rows_are_all = rows is None
-        ctx.trajectories = self._trajectory
+        ctx.trajectories = {}
+        ctx.epsilon = self._epsilon
         ev_info = (episode, step, t)
 
         for kernel in self._stateful:
@@ -513,6 +531,7 @@ class Supervisor:
         ctx.prev = dict(L)  # intervals as of the end of the previous tick, for level II
         self._intervals(ctx, L, "situation", events, ev_info)
         self._intervals(ctx, L, "step", events, ev_info)
+        self._record_paths(ctx, L)
         fb = self._diagnose(ctx, L, env, episode, step)
         fb._events = events
 
@@ -687,7 +706,17 @@ class Supervisor:
             events=[],
         )
 
-    def _trajectory(self, ctx, obs, arc, fuzzy):
-        raise EvaluationError(
-            "trajectory constraints (Arc/Fuzzy) are not supported by this engine build"
-        )
+    def _record_paths(self, ctx: _Tick, L: dict) -> None:
+        """Append this tick's point to the path of every FUZZY observation during its step;
+        a step interval that started this tick starts a new path."""
+        for obs, step, field in self._paths:
+            active_key = _interval_keys("step", step).active
+            active = L[active_key]
+            if not _count(active):
+                continue
+            keys = {k: _trajectory_key(obs, step, k) for k in T.STAT_SHAPES}
+            stats = {k: L[key] for k, key in keys.items()}
+            restart = active & ~ctx.prev[active_key]
+            stats = T.add_points(stats, ctx.field(field), active, restart)
+            for k, key in keys.items():
+                L[key] = stats[k]

@@ -95,6 +95,7 @@ class Scope:
     fields: dict[str, tuple] | None = None  # declared field shapes; None: any name is a field
     prev_intervals: bool = False  # level II: intervals as of the end of the previous tick
     observations: dict | None = None  # name -> {property -> shape}, for constraints
+    trajectory_step: str | None = None  # the step whose path FUZZY:: instances follow
 
 
 def _suggest(name: str, options) -> str:
@@ -202,6 +203,10 @@ class Checker:
         if isinstance(t, S.Trajectory):
             self._require_constraint(t, scope)
             kind, target = self._instance(t.instance, t, scope)
+            if kind == "fuzzy" and scope.trajectory_step is None:
+                raise TypeProblem("trajectory constraints belong in the conditions and "
+                                  "corrections of a solution: they follow the path during its "
+                                  "step", t.line, t.column)
             if kind != "fuzzy":
                 raise TypeProblem(
                     f"{t.instance!r} is not a FUZZY:: trajectory observation; "
@@ -219,7 +224,7 @@ class Checker:
             fuzzy = (
                 tuple(tuple((bd.op, bd.value) for bd in fb) for fb in t.fuzzy) if t.fuzzy else None
             )
-            return b.node(("trajectory", target, arc, fuzzy), BOOL)
+            return b.node(("trajectory", target, scope.trajectory_step, arc, fuzzy), BOOL)
         if isinstance(t, S.Num):
             if t.unit in ("s", "ms"):
                 if not seconds:

@@ -126,7 +126,8 @@ class Compiler:
         self.slots: dict[tuple, int] = {}
         self._num: dict[int, object] = {}
         self._truth: dict[tuple[int, str], object] = {}
-        self.stateful: list[ir.Node] = []  # lag/first nodes: buffers the engine allocates
+        self.stateful: list[ir.Node] = []  # lag/first nodes: they must see every tick
+        self.trajectories: set[tuple[str, str]] = set()  # (FUZZY observation, step) paths kept
 
     def _count(self, roots) -> None:
         seen = set()
@@ -401,6 +402,8 @@ class Compiler:
 
             return allen
         if op == "trajectory":
-            _, obs, arc, fuzzy = node.key
-            return lambda ctx: ctx.trajectory(obs, arc, fuzzy)[0 if which == "T" else 1]
+            _, obs, step, arc, fuzzy = node.key
+            self.trajectories.add((obs, step))
+            side = 0 if which == "T" else 1
+            return lambda ctx: ctx.trajectory(node, obs, step, arc, fuzzy)[side]
         raise NotImplementedError(op)

@@ -21,6 +21,7 @@ from . import syntax as S
 from .sourcemap import KeyPath, SourceMap, format_path
 
 MODES = ("every", "once")
+DEFAULT_EPSILON = 0.005  # metres
 _TYPE_NAMES = {
     int: "number",
     float: "number",
@@ -64,6 +65,7 @@ class Observation:
     pending: int = 0
     fuzzy_field: str | None = None  # FUZZY:: observations: the field whose trajectory is kept
     observer: object | None = None  # a registered Python observer, called with the fields
+    epsilon: float = 0.005  # FUZZY: a shorter movement leaves trajectory constraints unknown
 
 
 @dataclass
@@ -373,7 +375,9 @@ class _Compiler:
             if not isinstance(spec, dict):
                 self.error(path, "an observation is a table")
                 continue
-            self.unknown_keys(spec, ("present", "pending", "properties", "fuzzy", "observer"), path)
+            self.unknown_keys(
+                spec, ("present", "pending", "properties", "fuzzy", "epsilon", "observer"), path
+            )
             scope = ir.Scope("property", fields=fields)
             pending = self.expect(spec, "pending", (int,), path, default=0)
             if isinstance(pending, int) and pending < 0:
@@ -387,6 +391,15 @@ class _Compiler:
                 self.error(
                     path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}"
                 )
+            elif fuzzy is not None and fields is not None and fields[fuzzy] != (3,):
+                self.error(path + ("fuzzy",), f"a trajectory needs a 3-D field; {fuzzy!r} has "
+                           f"shape {list(fields[fuzzy])}")
+            epsilon = self.expect(spec, "epsilon", (int, float), path, default=DEFAULT_EPSILON)
+            if "epsilon" in spec and fuzzy is None:
+                self.error(path + ("epsilon",), "epsilon belongs to FUZZY observations (fuzzy = ...)")
+            if not (isinstance(epsilon, int | float) and epsilon >= 0 and math.isfinite(epsilon)):
+                self.error(path + ("epsilon",), "epsilon is a distance >= 0 in metres")
+                epsilon = DEFAULT_EPSILON
             observer = None
             if "observer" in spec:
                 observer = self._observer(spec["observer"], path + ("observer",))
@@ -401,7 +414,8 @@ class _Compiler:
                     props.setdefault(
                         pname, self.builder.node(("observer", name, pname), ir.NUM, ())
                     )
-            out[name] = Observation(name, props, present, pending, fuzzy, observer)
+            out[name] = Observation(name, props, present, pending, fuzzy, observer,
+                                    float(epsilon))
         return out
 
     def _observer(self, ref, path: KeyPath):
@@ -463,10 +477,9 @@ class _Compiler:
             out[inst] = (kinds, target)
         return out
 
-    def _scope(self, instances: dict, prev: bool) -> ir.Scope:
-        return ir.Scope(
-            "constraint", instances=instances, prev_intervals=prev, observations=self.obs_props
-        )
+    def _scope(self, instances: dict, prev: bool, step: str | None = None) -> ir.Scope:
+        return ir.Scope("constraint", instances=instances, prev_intervals=prev,
+                        observations=self.obs_props, trajectory_step=step)
 
     def _elements(self, doc, section: str, kind: str) -> dict[str, Element]:
         table = self.expect(doc, section, (dict,), (), default={})
@@ -519,10 +532,11 @@ class _Compiler:
             conds = self.expect(spec, "conditions", (list,), path, default=[])
             corrs = self.expect(spec, "corrections", (list,), path, default=[])
             conditions = [
-                self._condition(c, path + ("conditions", j), instances) for j, c in enumerate(conds)
+                self._condition(c, path + ("conditions", j), instances, step)
+                for j, c in enumerate(conds)
             ]
             corrections = [
-                self._correction(c, path + ("corrections", j), instances, action_names)
+                self._correction(c, path + ("corrections", j), instances, action_names, step)
                 for j, c in enumerate(corrs)
             ]
             conditions = [c for c in conditions if c is not None]
@@ -537,7 +551,7 @@ class _Compiler:
             return None
         return None if value is None else float(value)
 
-    def _condition(self, spec, path: KeyPath, base: dict) -> Condition | None:
+    def _condition(self, spec, path: KeyPath, base: dict, step=None) -> Condition | None:
         if not isinstance(spec, dict):
             self.error(path, "a condition is a table ([[solutions.conditions]])")
             return None
@@ -556,7 +570,7 @@ class _Compiler:
             path,
         )
         name = self.expect(spec, "name", (str,), path, default=f"condition {path[-1] + 1}")
-        scope = self._scope(self._instances(spec, path, base), prev=False)
+        scope = self._scope(self._instances(spec, path, base), prev=False, step=step)
         node = None
         if "constraint" not in spec:
             self.error(path, "missing required key 'constraint'")
@@ -579,7 +593,9 @@ class _Compiler:
             return None
         return Condition(name, node, reward, penalty, mode, terminate)
 
-    def _correction(self, spec, path: KeyPath, base: dict, action_names) -> Correction | None:
+    def _correction(
+        self, spec, path: KeyPath, base: dict, action_names, step=None
+    ) -> Correction | None:
         if not isinstance(spec, dict):
             self.error(path, "a correction is a table ([[solutions.corrections]])")
             return None
@@ -587,7 +603,7 @@ class _Compiler:
             spec, ("name", "when", "for", "hint", "magnitude", "instances", "description"), path
         )
         name = self.expect(spec, "name", (str,), path, default=f"correction {path[-1] + 1}")
-        scope = self._scope(self._instances(spec, path, base), prev=False)
+        scope = self._scope(self._instances(spec, path, base), prev=False, step=step)
         when = None
         if "when" not in spec:
             self.error(path, "missing required key 'when'")

@@ -80,18 +80,24 @@ def _toward(tcp: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
     return tcp + np.array([step[0], step[1], 0.0])
 
 
-def _place_path(y_sign: float, speed: float) -> list[np.ndarray]:
-    """Waypoints after the extraction: on along y, then a quarter circle onto the cube."""
+def _place_path(start: np.ndarray, y_sign: float, speed: float, radius: float = 0.09):
+    """Waypoints after the extraction: a circular arc of `radius` from `start` onto the cube,
+    turning clockwise towards -x after an extraction to -y (counter-clockwise after +y)."""
     target = TARGET_RIGHT_WORKER if y_sign > 0 else TARGET_LEFT_WORKER
-    corner_y = target[1] - y_sign * 0.10
-    centre = np.array([target[0], corner_y])
-    points = [np.array([TCP_START[0], corner_y])]
-    arc_len = 0.5 * math.pi * 0.10
-    n = max(2, int(arc_len / speed))
-    for k in range(1, n + 1):
-        a = 0.5 * math.pi * k / n
-        points.append(centre + 0.10 * np.array([math.cos(a), y_sign * math.sin(a)]))
-    return points
+    s = np.asarray(start[:2], dtype=float)
+    chord = target - s
+    length = float(np.hypot(*chord))
+    d = chord / length
+    side = np.array([d[1], -d[0]]) if y_sign < 0 else np.array([-d[1], d[0]])
+    centre = (s + target) / 2 + math.sqrt(max(radius**2 - (length / 2) ** 2, 0.0)) * side
+    a0 = math.atan2(*(s - centre)[::-1])
+    a1 = math.atan2(*(target - centre)[::-1])
+    sweep = (a1 - a0) % (2 * math.pi)
+    if y_sign < 0:  # clockwise
+        sweep -= 2 * math.pi
+    n = max(2, math.ceil(abs(sweep) * radius / speed))
+    return [centre + radius * np.array([math.cos(a0 + sweep * k / n), math.sin(a0 + sweep * k / n)])
+            for k in range(1, n + 1)]
 
 
 def hri_episode(
@@ -137,7 +143,7 @@ def hri_episode(
                 phase = "done"  # the worker takes the part (or, the wrong way, it is over)
             elif moved >= 0.115:
                 phase = "place"
-                place = _place_path(y_sign, speed)
+                place = _place_path(tcp, y_sign, speed)
         elif phase == "place":
             tcp = _toward(tcp, place[0], speed)
             if np.hypot(*(tcp[:2] - place[0])) < 1e-9:

@@ -35,25 +35,23 @@ def segments(results):
 
 def cooperative(side, mirror):
     sol = f"Cooperative{side}/Extract"
+    place = f"DisassembledCooperative{mirror}/Place"
     return [
         (0, 19, (BEHIND,), 1.0, None, (0, 0)),
         # the worker appears: Wait closes (+1), Extract opens with a still TCP (-2); -2 wins
         (20, 20, (BEHIND, f"{sol}:TCP direction:-2"), -2.0, None, (0, 0)),
         (21, 41, (f"{sol}:TCP direction:+1",), 1.0, None, (0, 0)),
-        # the extraction ends past 0.11 while Place (from 0.1) is on: e [overlaps] p
-        (42, 42, (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20"), 20.0, None, (0, 0)),
-        (43, 48, (), 0.0, None, (0, 0)),
-        # on along y for 10 ticks with no progress in x: the Place correction hints -x
-        (49, 50, (), 0.0, None, (-1, 0)),
-        (51, 104, (), 0.0, None, (0, 0)),
-        (
-            105,
-            107,
-            (f"DisassembledCooperative{mirror}/Place:Reached:+20",),
-            20.0,
-            "success",
-            (0, 0),
-        ),
+        # the extraction ends past 0.11 while Place (from 0.1) is on: e [overlaps] p; the path
+        # of Place is still straight, so the Approach's Arc(< -50 deg) does not hold yet
+        (42, 42, (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20",
+                  f"{place}:Approach:-2"), 20.0, None, (0, 0)),
+        (43, 48, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
+        # 10 ticks without progress towards -x (the arc first bulges out): the hint is -x
+        (49, 58, (f"{place}:Approach:-2",), -2.0, None, (-1, 0)),
+        (59, 79, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
+        # the curve has formed and the path heads for the cube: the Approach holds
+        (80, 82, (f"{place}:Approach:+1",), 1.0, None, (0, 0)),
+        (83, 84, (f"{place}:Approach:+1", f"{place}:Reached:+20"), 20.0, "success", (0, 0)),
     ]
 
 
@@ -89,6 +87,7 @@ def test_scripted_scenarios(scenario, expected):
 
 def test_side_switch_during_extraction():
     left, right = "CooperativeHumanLeft/Extract", "CooperativeHumanRight/Extract"
+    place = "DisassembledCooperativeHumanRight/Place"
     results = run("switch-side")
     assert segments(results) == [
         (0, 19, (BEHIND,), 1.0, None, (0, 0)),
@@ -98,25 +97,13 @@ def test_side_switch_during_extraction():
         # wrong direction (-2), the right one opens with a right one (+1)
         (31, 31, (f"{left}:TCP direction:-2", f"{right}:TCP direction:+1"), -2.0, None, (0, 0)),
         (32, 61, (f"{right}:TCP direction:+1",), 1.0, None, (0, 0)),
-        (
-            62,
-            62,
-            (f"{right}:TCP direction:+1", f"{right}:Correct disassembly:+20"),
-            20.0,
-            None,
-            (0, 0),
-        ),
-        (63, 68, (), 0.0, None, (0, 0)),
-        (69, 70, (), 0.0, None, (-1, 0)),
-        (71, 124, (), 0.0, None, (0, 0)),
-        (
-            125,
-            127,
-            ("DisassembledCooperativeHumanRight/Place:Reached:+20",),
-            20.0,
-            "success",
-            (0, 0),
-        ),
+        (62, 62, (f"{right}:TCP direction:+1", f"{right}:Correct disassembly:+20",
+                  f"{place}:Approach:-2"), 20.0, None, (0, 0)),
+        (63, 68, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
+        (69, 78, (f"{place}:Approach:-2",), -2.0, None, (-1, 0)),
+        (79, 99, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
+        (100, 102, (f"{place}:Approach:+1",), 1.0, None, (0, 0)),
+        (103, 104, (f"{place}:Approach:+1", f"{place}:Reached:+20"), 20.0, "success", (0, 0)),
     ]
     # the situation switches on one tick while the Extract interval goes on
     at = {r.feedback["step"]: r.feedback["active"] for r in results}

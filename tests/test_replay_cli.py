@@ -149,7 +149,7 @@ def test_replay_accepts_a_model_path(tmp_path):
 def test_check_prints_a_summary():
     proc = cli("check", "hri_disassembly")
     assert proc.returncode == 0
-    assert "7 solutions" in proc.stdout and "23 conditions" in proc.stdout
+    assert "7 solutions" in proc.stdout and "25 conditions" in proc.stdout
 
 
 def test_check_prints_errors_with_positions(tmp_path):
