@@ -228,6 +228,6 @@ def test_the_reference_model_compiles_cleanly():
         "steps": 3,
         "situations": 7,
         "solutions": 7,
-        "conditions": 23,
+        "conditions": 25,
         "corrections": 8,
     }
