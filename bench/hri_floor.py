@@ -1,13 +1,17 @@
 """The HRI reward rules written by hand in vectorised numpy: the floor the engine is measured
 against (bench/engine.py), and an independent check of its results.
 
-It implements exactly what `hri_disassembly.toml` says (without the trajectory conditions),
-with none of the engine's generality: no parser, no events, no per-condition bookkeeping.
+It implements exactly what `hri_disassembly.toml` says with none of the engine's generality:
+no parser, no events, no per-condition bookkeeping. The geometry of the Approach conditions
+(plane and circle fit, memberships) is the same numpy code the engine uses,
+`cep_supervisor.trajectory`: the floor measures the cost of everything around it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from cep_supervisor import trajectory as paths
 
 NAN = np.nan
 DT = 0.01
@@ -41,6 +45,17 @@ class HriFloor:
         self.correct_done = {"CL": z.copy(), "CR": z.copy()}
         self.counts = np.zeros((n, 8), dtype=np.int64)
         self.rows = np.arange(n)
+        self.path = paths.empty_stats(n)
+        self.approach = {
+            "DL": ((("<", -50.0), ("<", 0.1), ("<", 0.2)), self._fuzzy(9)),
+            "DR": (((">", 50.0), ("<", 0.1), ("<", 0.2)), self._fuzzy(7)),
+        }
+
+    @staticmethod
+    def _fuzzy(cls: int):
+        return tuple(
+            ((">=", 50.0), ("<=", 100.0)) if k == cls else ((">=", 0.0),) for k in range(26)
+        )
 
     def _reset(self, fresh):
         self.ep_tick[fresh] = 0
@@ -53,6 +68,10 @@ class HriFloor:
         for arr in (self.e_start, self.e_end, self.p_start, self.p_end):
             arr[fresh] = NAN
         self.counts[fresh] = 0
+        self.path = {
+            k: np.where(fresh.reshape((-1,) + (1,) * (v.ndim - 1)), 0.0, v)
+            for k, v in self.path.items()
+        }
 
     def step(self, f: dict, step: np.ndarray, episode: np.ndarray):
         fresh = episode != self.episode
@@ -120,9 +139,12 @@ class HriFloor:
         ext_t, ext_f = (disp >= -0.11) & (disp < 0.11), (disp < -0.11) | (disp >= 0.11)
         self.extract, e_on, e_off = _transition(self.extract, T, ext_t, ext_f, ~T, T, gate_e)
         plc_start = (disp <= -0.1) | (disp >= 0.1)
+        was_placing = self.place
         self.place, p_on, p_off = _transition(
             self.place, plc_start, ted > 0.01, ted <= 0.01, ~T, T, s["DL"] | s["DR"]
         )
+        if self.place.any():
+            self.path = paths.add_points(self.path, tcp, self.place, self.place & ~was_placing)
         self.e_start = np.where(e_on, step, self.e_start)
         self.e_end = np.where(e_off, step, self.e_end)
         self.p_start = np.where(p_on, step, self.p_start)
@@ -167,6 +189,10 @@ class HriFloor:
                 fire(ev & ((vel < 0.0) | (vel > 0.0)), -2)
                 continue
             if key in ("DL", "DR"):
+                if ev.any():
+                    ok, bad = paths.evaluate(paths.features(self.path, 0.005), *self.approach[key])
+                    fire(ev & ok, 1)
+                    fire(ev & bad, -2)
                 fire(ev & (dur_p >= 500), -50, "failure")
                 fire(ev & (ted <= 0.02), 20, "success")
                 trend = trend_y >= 0 if key == "DL" else trend_y <= 0

@@ -16,10 +16,10 @@ from typing import NamedTuple
 import numpy as np
 
 from . import ir
+from . import trajectory as T
 from .feedback import Feedback
 from .kernels import Compiler, EvaluationError
 from .kernels import count_nonzero as _count
-from . import trajectory as T
 from .model import Model, load_model
 
 NAN = np.nan
@@ -79,14 +79,11 @@ def _batch(x, n: int) -> np.ndarray:
     return np.full(n, x) if x.ndim == 0 else x
 
 
+_HISTORIES = ("lag:", "first:", "path:")  # state keys of the per-episode histories
+
+
 def _trajectory_key(obs: str, step: str, stat: str) -> str:
     return f"path:{obs}:{step}:{stat}"
-
-
-def _where_rows(mask: np.ndarray, value, arr: np.ndarray) -> np.ndarray:
-    if arr.ndim > 1:
-        mask = mask.reshape(mask.shape + (1,) * (arr.ndim - 1))
-    return np.where(mask, value, arr)
 
 
 class _ObsPlan(NamedTuple):
@@ -158,7 +155,8 @@ class _Tick:
         "first_tick",
         "any_first_tick",
         "rows_are_all",
-        "trajectories", "epsilon",
+        "trajectories",
+        "epsilon",
     )
 
     def field(self, name: str) -> np.ndarray:
@@ -223,8 +221,11 @@ class _Tick:
         """Known-true and known-false masks of a trajectory constraint (computed once)."""
         found = self.trajectories.get(node)
         if found is None:
-            stats = {k: self.local[_trajectory_key(obs, step, k)] for k in T.STAT_SHAPES}
-            found = self.trajectories[node] = T.evaluate(stats, arc, fuzzy, self.epsilon[obs])
+            path = self.trajectories.get((obs, step))
+            if path is None:  # the fit of a path, shared by every constraint on it
+                stats = {k: self.local[_trajectory_key(obs, step, k)] for k in T.STAT_SHAPES}
+                path = self.trajectories[(obs, step)] = T.features(stats, self.epsilon[obs])
+            found = self.trajectories[node] = T.evaluate(path, arc, fuzzy)
         return found
 
 
@@ -363,8 +364,9 @@ class Supervisor:
             for k, plan in zip(sol.corrections, sp.corrections, strict=True)
         ]
         # the paths FUZZY:: observations keep, one per (observation, step) that a solution uses
-        self._paths = [(obs, step, m.observations[obs].fuzzy_field)
-                       for obs, step in sorted(kc.trajectories)]
+        self._paths = [
+            (obs, step, m.observations[obs].fuzzy_field) for obs, step in sorted(kc.trajectories)
+        ]
         self._epsilon = {o.name: o.epsilon for o in m.observations.values()}
         # histories (lag, first) must see every tick, whatever is evaluated lazily later
         self._stateful = [kc.num(node) for node in kc.stateful]
@@ -557,9 +559,15 @@ class Supervisor:
         for o in self._obs:
             events.append(("end", "observation", o.name, was_seen & L[o.exists], *old))
         fill = self._state.fill
+        rows = np.flatnonzero(fresh)
         for key in L:
-            if key not in ("episode", "seen"):
-                L[key] = _where_rows(fresh, fill[key], L[key])
+            if key in ("episode", "seen"):
+                continue
+            if key.startswith(_HISTORIES):  # engine-owned, never shared: reset in place
+                L[key][rows] = fill[key]
+            else:  # may be shared with a Feedback or the caller: copy, then reset
+                arr = L[key] = L[key].copy()
+                arr[rows] = fill[key]
 
     def _observations(self, ctx: _Tick, L: dict, events: list, ev_info) -> None:
         """Level I: presence, the pending limit and the lifecycle events of each observation."""

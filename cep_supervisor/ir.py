@@ -204,9 +204,13 @@ class Checker:
             self._require_constraint(t, scope)
             kind, target = self._instance(t.instance, t, scope)
             if kind == "fuzzy" and scope.trajectory_step is None:
-                raise TypeProblem("trajectory constraints belong in the conditions and "
-                                  "corrections of a solution: they follow the path during its "
-                                  "step", t.line, t.column)
+                raise TypeProblem(
+                    "trajectory constraints belong in the conditions and "
+                    "corrections of a solution: they follow the path during its "
+                    "step",
+                    t.line,
+                    t.column,
+                )
             if kind != "fuzzy":
                 raise TypeProblem(
                     f"{t.instance!r} is not a FUZZY:: trajectory observation; "

@@ -392,11 +392,15 @@ class _Compiler:
                     path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}"
                 )
             elif fuzzy is not None and fields is not None and fields[fuzzy] != (3,):
-                self.error(path + ("fuzzy",), f"a trajectory needs a 3-D field; {fuzzy!r} has "
-                           f"shape {list(fields[fuzzy])}")
+                self.error(
+                    path + ("fuzzy",),
+                    f"a trajectory needs a 3-D field; {fuzzy!r} has shape {list(fields[fuzzy])}",
+                )
             epsilon = self.expect(spec, "epsilon", (int, float), path, default=DEFAULT_EPSILON)
             if "epsilon" in spec and fuzzy is None:
-                self.error(path + ("epsilon",), "epsilon belongs to FUZZY observations (fuzzy = ...)")
+                self.error(
+                    path + ("epsilon",), "epsilon belongs to FUZZY observations (fuzzy = ...)"
+                )
             if not (isinstance(epsilon, int | float) and epsilon >= 0 and math.isfinite(epsilon)):
                 self.error(path + ("epsilon",), "epsilon is a distance >= 0 in metres")
                 epsilon = DEFAULT_EPSILON
@@ -414,8 +418,7 @@ class _Compiler:
                     props.setdefault(
                         pname, self.builder.node(("observer", name, pname), ir.NUM, ())
                     )
-            out[name] = Observation(name, props, present, pending, fuzzy, observer,
-                                    float(epsilon))
+            out[name] = Observation(name, props, present, pending, fuzzy, observer, float(epsilon))
         return out
 
     def _observer(self, ref, path: KeyPath):
@@ -478,8 +481,13 @@ class _Compiler:
         return out
 
     def _scope(self, instances: dict, prev: bool, step: str | None = None) -> ir.Scope:
-        return ir.Scope("constraint", instances=instances, prev_intervals=prev,
-                        observations=self.obs_props, trajectory_step=step)
+        return ir.Scope(
+            "constraint",
+            instances=instances,
+            prev_intervals=prev,
+            observations=self.obs_props,
+            trajectory_step=step,
+        )
 
     def _elements(self, doc, section: str, kind: str) -> dict[str, Element]:
         table = self.expect(doc, section, (dict,), (), default={})

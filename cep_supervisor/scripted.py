@@ -96,8 +96,10 @@ def _place_path(start: np.ndarray, y_sign: float, speed: float, radius: float = 
     if y_sign < 0:  # clockwise
         sweep -= 2 * math.pi
     n = max(2, math.ceil(abs(sweep) * radius / speed))
-    return [centre + radius * np.array([math.cos(a0 + sweep * k / n), math.sin(a0 + sweep * k / n)])
-            for k in range(1, n + 1)]
+    return [
+        centre + radius * np.array([math.cos(a0 + sweep * k / n), math.sin(a0 + sweep * k / n)])
+        for k in range(1, n + 1)
+    ]
 
 
 def hri_episode(

@@ -117,17 +117,29 @@ def test_scripted_episodes_batched_equal_single_runs(seed, n):
 
     rng = np.random.default_rng(seed)
     names = list(SCENARIOS)
-    episodes = [hri_episode(names[int(rng.integers(len(names)))], seed=int(rng.integers(99)),
-                            noise=0.01, wait=int(rng.integers(5, 30))) for _ in range(n)]
+    episodes = [
+        hri_episode(
+            names[int(rng.integers(len(names)))],
+            seed=int(rng.integers(99)),
+            noise=0.01,
+            wait=int(rng.integers(5, 30)),
+        )
+        for _ in range(n)
+    ]
     ticks = max(len(e) for e in episodes)
     batch = Supervisor(MODEL, n_envs=n)
     singles = [Supervisor(MODEL, n_envs=1) for _ in range(n)]
     for k in range(ticks):
         rows = [e[min(k, len(e) - 1)] for e in episodes]  # finished episodes repeat their end
-        fields = {name: np.stack([np.asarray(r["fields"][name], dtype=float) for r in rows])
-                  for name in rows[0]["fields"]}
+        fields = {
+            name: np.stack([np.asarray(r["fields"][name], dtype=float) for r in rows])
+            for name in rows[0]["fields"]
+        }
         fb = batch.step(fields, step=[k for _ in rows], episode=[0] * n)
         for i, r in enumerate(rows):
-            one = singles[i].step({k2: np.asarray(v, dtype=float)[None]
-                                   for k2, v in r["fields"].items()}, step=[k], episode=[0])
+            one = singles[i].step(
+                {k2: np.asarray(v, dtype=float)[None] for k2, v in r["fields"].items()},
+                step=[k],
+                episode=[0],
+            )
             assert digest(fb, i) == digest(one, 0), (k, i)

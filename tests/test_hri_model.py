@@ -43,8 +43,14 @@ def cooperative(side, mirror):
         (21, 41, (f"{sol}:TCP direction:+1",), 1.0, None, (0, 0)),
         # the extraction ends past 0.11 while Place (from 0.1) is on: e [overlaps] p; the path
         # of Place is still straight, so the Approach's Arc(< -50 deg) does not hold yet
-        (42, 42, (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20",
-                  f"{place}:Approach:-2"), 20.0, None, (0, 0)),
+        (
+            42,
+            42,
+            (f"{sol}:TCP direction:+1", f"{sol}:Correct disassembly:+20", f"{place}:Approach:-2"),
+            20.0,
+            None,
+            (0, 0),
+        ),
         (43, 48, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
         # 10 ticks without progress towards -x (the arc first bulges out): the hint is -x
         (49, 58, (f"{place}:Approach:-2",), -2.0, None, (-1, 0)),
@@ -97,8 +103,18 @@ def test_side_switch_during_extraction():
         # wrong direction (-2), the right one opens with a right one (+1)
         (31, 31, (f"{left}:TCP direction:-2", f"{right}:TCP direction:+1"), -2.0, None, (0, 0)),
         (32, 61, (f"{right}:TCP direction:+1",), 1.0, None, (0, 0)),
-        (62, 62, (f"{right}:TCP direction:+1", f"{right}:Correct disassembly:+20",
-                  f"{place}:Approach:-2"), 20.0, None, (0, 0)),
+        (
+            62,
+            62,
+            (
+                f"{right}:TCP direction:+1",
+                f"{right}:Correct disassembly:+20",
+                f"{place}:Approach:-2",
+            ),
+            20.0,
+            None,
+            (0, 0),
+        ),
         (63, 68, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
         (69, 78, (f"{place}:Approach:-2",), -2.0, None, (-1, 0)),
         (79, 99, (f"{place}:Approach:-2",), -2.0, None, (0, 0)),
