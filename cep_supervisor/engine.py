@@ -368,6 +368,9 @@ class Supervisor:
             (obs, step, m.observations[obs].fuzzy_field) for obs, step in sorted(kc.trajectories)
         ]
         self._epsilon = {o.name: o.epsilon for o in m.observations.values()}
+        # level II sees intervals as of the previous tick: a snapshot of the state before
+        # level II moves it (models that never look need none)
+        self._needs_prev = kc.uses_previous_intervals
         # histories (lag, first) must see every tick, whatever is evaluated lazily later
         self._stateful = [kc.num(node) for node in kc.stateful]
         self._n_slots = len(kc.slots)
@@ -530,7 +533,8 @@ class Supervisor:
         for kernel in self._stateful:
             kernel(ctx)
         self._observations(ctx, L, events, ev_info)
-        ctx.prev = dict(L)  # intervals as of the end of the previous tick, for level II
+        # intervals as of the end of the previous tick, for level II
+        ctx.prev = dict(L) if self._needs_prev else None
         self._intervals(ctx, L, "situation", events, ev_info)
         self._intervals(ctx, L, "step", events, ev_info)
         self._record_paths(ctx, L)
@@ -718,13 +722,13 @@ class Supervisor:
         """Append this tick's point to the path of every FUZZY observation during its step;
         a step interval that started this tick starts a new path."""
         for obs, step, field in self._paths:
-            active_key = _interval_keys("step", step).active
-            active = L[active_key]
+            interval = _interval_keys("step", step)
+            active = L[interval.active]
             if not _count(active):
                 continue
             keys = {k: _trajectory_key(obs, step, k) for k in T.STAT_SHAPES}
             stats = {k: L[key] for k, key in keys.items()}
-            restart = active & ~ctx.prev[active_key]
+            restart = active & (L[interval.start] == ctx.step)  # the interval began this tick
             stats = T.add_points(stats, ctx.field(field), active, restart)
             for k, key in keys.items():
                 L[key] = stats[k]

@@ -128,6 +128,7 @@ class Compiler:
         self._truth: dict[tuple[int, str], object] = {}
         self.stateful: list[ir.Node] = []  # lag/first nodes: they must see every tick
         self.trajectories: set[tuple[str, str]] = set()  # (FUZZY observation, step) paths kept
+        self.uses_previous_intervals = False  # level II refers to STEPS::/SITUATIONS::
 
     def _count(self, roots) -> None:
         seen = set()
@@ -229,6 +230,7 @@ class Compiler:
             return lambda ctx: np.asarray(ctx.observer_values(obs)[prop], dtype=np.float64)
         if op == "point":
             _, kind, element, which, seconds, prev = key
+            self.uses_previous_intervals |= prev
             return lambda ctx: ctx.point(kind, element, which, seconds, prev)
         if op == "neg":
             (a,) = (self.num(c) for c in node.children)

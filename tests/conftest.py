@@ -19,6 +19,68 @@ high = [1.0, 1.0]
 """
 
 
+def condition(name: str, constraint: str, **fields) -> str:
+    """A [[solutions.conditions]] table: reward=1, penalty=-1, mode="once", ..."""
+    extra = "".join(
+        f"  {k} = {v}\n" if isinstance(v, int | float) else f'  {k} = "{v}"\n'
+        for k, v in fields.items()
+    )
+    return f"""
+  [[solutions.conditions]]
+  name = "{name}"
+  constraint = "{constraint}"
+{extra}"""
+
+
+def clock_model(observations: str, *conditions: str, instances: str = '{ o = "O" }') -> str:
+    """A model with one solution that is always active (situation Always, step Clock)."""
+    return f"""
+{observations}
+
+[steps.Clock]
+
+[situations.Always]
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+instances = {instances}
+""" + "".join(conditions)
+
+
+TWO_STEPS = """
+[observations.O.properties]
+A = "a"
+B = "b"
+
+[steps.SA]
+instances = { o = "O" }
+general = "o.A == 1"
+
+[steps.SB]
+instances = { o = "O" }
+general = "o.B == 1"
+
+[steps.Clock]
+
+[situations.Always]
+
+[[solutions]]
+situation = "Always"
+step = "SA"
+
+[[solutions]]
+situation = "Always"
+step = "SB"
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+instances = { x = "STEPS::SA", y = "STEPS::SB" }
+"""
+"""Steps SA and SB active where fields a and b are 1; conditions see them as x and y."""
+
+
 class Driver:
     """Feeds one environment scalar fields tick by tick and keeps every feedback."""
 

@@ -1,39 +1,11 @@
 """The 13 Allen relations on half-open tick intervals, boundary ticks included (SPEC 4.2)."""
 
 import pytest
+from conftest import TWO_STEPS
 
 from cep_supervisor.syntax import RELATIONS
 
-BODY = """
-[observations.O.properties]
-A = "a"
-B = "b"
-
-[steps.SA]
-instances = { o = "O" }
-general = "o.A == 1"
-
-[steps.SB]
-instances = { o = "O" }
-general = "o.B == 1"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "SA"
-
-[[solutions]]
-situation = "Always"
-step = "SB"
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { x = "STEPS::SA", y = "STEPS::SB" }
-""" + "".join(
+BODY = TWO_STEPS + "".join(
     f"""
   [[solutions.conditions]]
   name = "{rel}"

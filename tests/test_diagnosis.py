@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import clock_model, condition
 
 SIT = """
 [observations.O.properties]
@@ -32,13 +33,7 @@ instances = { o = "O", s = "STEPS::S" }
     )
 
 
-def cond(name, constraint, **kw):
-    extra = "".join(f"  {k} = {v!r}\n".replace("'", '"') for k, v in kw.items())
-    return f"""
-  [[solutions.conditions]]
-  name = "{name}"
-  constraint = "{constraint}"
-{extra}"""
+cond = condition
 
 
 def test_every_fires_each_evaluated_tick(driver):
@@ -280,31 +275,11 @@ def test_episode_reset_closes_everything(driver):
 
 
 def test_new_episode_number_resets_histories(driver):
-    body = """
-[observations.O.properties]
-D = "x - first(x)"
-L = "lag(x, 2)"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { o = "O" }
-
-  [[solutions.conditions]]
-  name = "moved"
-  constraint = "o.D > 0"
-  reward = 1
-  penalty = -1
-
-  [[solutions.conditions]]
-  name = "lagged"
-  constraint = "o.L >= 0"
-  reward = 2
-"""
+    body = clock_model(
+        '[observations.O.properties]\nD = "x - first(x)"\nL = "lag(x, 2)"',
+        condition("moved", "o.D > 0", reward=1, penalty=-1),
+        condition("lagged", "o.L >= 0", reward=2),
+    )
     d = driver(body)
     out = [d.names(d.tick(x=x)) for x in (1, 2, 3)]
     assert out == [["moved"], ["moved"], ["moved", "lagged"]]
@@ -314,28 +289,11 @@ instances = { o = "O" }
     assert [f["value"] for f in d.log[-2].fired(0)] == [-1]
 
 
-HUMAN = """
-[observations.H]
-present = "isfinite(x)"
-pending = 2
-[observations.H.properties]
-X = "x"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { h = "H" }
-
-  [[solutions.conditions]]
-  name = "near"
-  constraint = "h.X < 1"
-  reward = 1
-  penalty = -1
-"""
+HUMAN = clock_model(
+    '[observations.H]\npresent = "isfinite(x)"\npending = 2\n[observations.H.properties]\nX = "x"',
+    condition("near", "h.X < 1", reward=1, penalty=-1),
+    instances='{ h = "H" }',
+)
 
 
 def lifecycle(d, xs):

@@ -4,30 +4,16 @@ import math
 
 import numpy as np
 import pytest
+from conftest import clock_model, condition
 
-BODY = """
-[observations.O.properties]
-V = "{expr}"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = {{ o = "O" }}
-
-  [[solutions.conditions]]
-  name = "c"
-  constraint = "o.V > -1e300"
-  reward = 1
-"""
+BODY = clock_model(
+    '[observations.O.properties]\nV = "{expr}"', condition("c", "o.V > -1e300", reward=1)
+)
 
 
 def prop(driver, expr, **fields):
     """Evaluate a property directly with the compiled kernel on a one-row tick."""
-    d = driver(BODY.format(expr=expr))
+    d = driver(BODY.replace("{expr}", expr))
     captured = {}
     node = d.model.observations["O"].properties["V"]
     kernel = d.sup._kc.num(node)
@@ -80,31 +66,13 @@ def test_property_values(driver, expr, fields, expected):
 
 
 def test_lag_and_first_over_an_episode(driver):
-    d = driver("""
-[observations.O.properties]
-Trend = "x - lag(x, 2)"
-Moved = "x - first(x)"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { o = "O" }
-
-  [[solutions.conditions]]
-  name = "trend up"
-  constraint = "o.Trend > 0"
-  reward = 1
-  penalty = -1
-
-  [[solutions.conditions]]
-  name = "moved far"
-  constraint = "o.Moved >= 3"
-  reward = 5
-""")
+    d = driver(
+        clock_model(
+            '[observations.O.properties]\nTrend = "x - lag(x, 2)"\nMoved = "x - first(x)"',
+            condition("trend up", "o.Trend > 0", reward=1, penalty=-1),
+            condition("moved far", "o.Moved >= 3", reward=5),
+        )
+    )
     fired = [d.names(d.tick(x=x)) for x in (0.0, 1.0, 2.0, 1.0, 0.0, 3.0)]
     # lag unknown for 2 ticks; then x - x[-2] = 2, 0 (penalty), -2 (penalty), 2
     assert fired == [[], [], ["trend up"], ["trend up"], ["trend up"], ["trend up", "moved far"]]
@@ -113,7 +81,7 @@ instances = { o = "O" }
 
 def test_constant_expressions_broadcast_over_the_batch(driver):
     d = driver(
-        BODY.format(expr="min(1, 2) + abs(-3)").replace(
+        BODY.replace("{expr}", "min(1, 2) + abs(-3)").replace(
             "o.V > -1e300", "o.V == 4 AND min(1, 3) < 2"
         ),
         n_envs=3,

@@ -4,21 +4,9 @@ import itertools
 import math
 
 import pytest
+from conftest import clock_model
 
-BODY = """
-[observations.O.properties]
-P = "p"
-Q = "q"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { o = "O" }
-"""
+BODY = clock_model('[observations.O.properties]\nP = "p"\nQ = "q"')
 
 VALUES = {"T": 1.0, "F": 0.0, "U": None}  # field value -> o.P > 0.5 is true / false / unknown
 

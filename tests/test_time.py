@@ -1,48 +1,14 @@
 """Punctual and quantitative temporal constraints, in steps and in seconds (SPEC 4.2, Time)."""
 
-BODY = """
-[observations.O.properties]
-A = "a"
-B = "b"
-
-[steps.SA]
-instances = { o = "O" }
-general = "o.A == 1"
-
-[steps.SB]
-instances = { o = "O" }
-general = "o.B == 1"
-
-[steps.Clock]
-
-[situations.Always]
-
-[[solutions]]
-situation = "Always"
-step = "SA"
-
-[[solutions]]
-situation = "Always"
-step = "SB"
-
-[[solutions]]
-situation = "Always"
-step = "Clock"
-instances = { x = "STEPS::SA", y = "STEPS::SB" }
-"""
+from conftest import TWO_STEPS, condition
 
 
 def cond(name, constraint):
-    return f"""
-  [[solutions.conditions]]
-  name = "{name}"
-  constraint = "{constraint}"
-  reward = 1
-"""
+    return condition(name, constraint, reward=1)
 
 
 def test_punctual_end_meets_start(driver):
-    d = driver(BODY + cond("handover", "x.End == y.Start") + cond("gap", "x.End < y.Start"))
+    d = driver(TWO_STEPS + cond("handover", "x.End == y.Start") + cond("gap", "x.End < y.Start"))
     pattern = [(1, 0), (1, 0), (0, 1), (0, 1)]  # SA = [0, 2), SB = [2, ...)
     fired = [driver.names(d.tick(a=a, b=b)) for a, b in pattern]
     # tick 0-1: SB has no interval yet (unknown); tick 2: SA.End = 2 = SB.Start
@@ -50,14 +16,18 @@ def test_punctual_end_meets_start(driver):
 
 
 def test_duration_in_steps(driver):
-    d = driver(BODY + cond("short", "Duration(x) < 3") + cond("long", "Duration(x) >= 3 steps"))
+    d = driver(
+        TWO_STEPS + cond("short", "Duration(x) < 3") + cond("long", "Duration(x) >= 3 steps")
+    )
     fired = [driver.names(d.tick(a=1.0, b=0.0)) for _ in range(5)]
     # Duration of an ongoing interval = now + 1 - Start: 1, 2, 3, 4, 5
     assert fired == [["short"], ["short"], ["long"], ["long"], ["long"]]
 
 
 def test_duration_in_seconds_uses_timestamps(driver):
-    d = driver(BODY + cond("under", "Duration(x) < 0.25 s") + cond("over", "Duration(x) >= 250 ms"))
+    d = driver(
+        TWO_STEPS + cond("under", "Duration(x) < 0.25 s") + cond("over", "Duration(x) >= 250 ms")
+    )
     # irregular timestamps: 0, 0.1, 0.3, 0.35 -> lasted 0, 0.1, 0.3, 0.35 s
     fired = [driver.names(d.tick(t=t, a=1.0, b=0.0)) for t in (0.0, 0.1, 0.3, 0.35)]
     assert fired == [["under"], ["under"], ["over"], ["over"]]
@@ -65,7 +35,9 @@ def test_duration_in_seconds_uses_timestamps(driver):
 
 def test_seconds_default_to_step_times_dt(driver):
     # dt = 0.1 in the test header; a 1-tick-old interval has lasted 0 s
-    d = driver(BODY + cond("zero", "Duration(x) == 0 s") + cond("point2", "Duration(x) == 200 ms"))
+    d = driver(
+        TWO_STEPS + cond("zero", "Duration(x) == 0 s") + cond("point2", "Duration(x) == 200 ms")
+    )
     fired = [driver.names(d.tick(a=1.0, b=0.0)) for _ in range(3)]
     assert fired[0] == ["zero"]
     # 2 * 0.1 in floating point is 0.2 exactly here; 0.2 s after the start
@@ -73,13 +45,13 @@ def test_seconds_default_to_step_times_dt(driver):
 
 
 def test_duration_between_two_points(driver):
-    d = driver(BODY + cond("apart", "Duration(x.Start, y.Start) == 2"))
+    d = driver(TWO_STEPS + cond("apart", "Duration(x.Start, y.Start) == 2"))
     pattern = [(1, 0), (1, 0), (0, 1), (0, 1)]
     fired = [driver.names(d.tick(a=a, b=b)) for a, b in pattern]
     assert fired == [[], [], ["apart"], ["apart"]]
 
 
 def test_finished_interval_keeps_its_end(driver):
-    d = driver(BODY + cond("was3", "Duration(x) == 3"))
+    d = driver(TWO_STEPS + cond("was3", "Duration(x) == 3"))
     fired = [driver.names(d.tick(a=a, b=0.0)) for a in (1, 1, 1, 0, 0)]
     assert fired == [[], [], ["was3"], ["was3"], ["was3"]]
