@@ -249,7 +249,6 @@ class Supervisor:
         self._compile()
         self._init_state()
         self._full_rows = np.arange(self._state.capacity)
-        self._ones = np.ones(self._state.capacity, dtype=bool)
 
     @property
     def n_envs(self) -> int:
@@ -551,7 +550,6 @@ class Supervisor:
         capacity = max(capacity, 2 * self._state.capacity)
         self._state.grow(capacity)
         self._full_rows = np.arange(capacity)
-        self._ones = np.ones(capacity, dtype=bool)
 
     def _close_episodes(self, L: dict, fresh: np.ndarray, events: list) -> None:
         """Episode boundary: `end` for every open interval and observation, then a clean slate."""
@@ -582,7 +580,7 @@ class Supervisor:
                 new = ~exists
                 events.append(("new", "observation", o.name, new, *ev_info))
                 events.append(("update", "observation", o.name, exists, *ev_info))
-                L[o.exists] = self._ones[:n] if n == self._state.capacity else np.ones(n, bool)
+                L[o.exists] = np.ones(n, dtype=bool)
                 L[o.just_new] = new
                 continue
             p = o.present(ctx)
@@ -661,7 +659,9 @@ class Supervisor:
         for sol in self._solutions:
             situation, prev = L[sol.situation], L[sol.both]
             if not _count(situation) and not _count(prev):
-                L[sol.both] = situation  # all False: nothing to evaluate, nothing closing
+                # all False: nothing to evaluate, nothing closing (a new array: state arrays
+                # are never shared between keys, since a batch of some rows writes in place)
+                L[sol.both] = np.zeros(n, dtype=bool)
                 continue
             both = situation & L[sol.step]
             L[sol.both] = both

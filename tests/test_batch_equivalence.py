@@ -143,3 +143,67 @@ def test_scripted_episodes_batched_equal_single_runs(seed, n):
                 episode=[0],
             )
             assert digest(fb, i) == digest(one, 0), (k, i)
+
+
+def test_full_batches_and_partial_batches_mixed():
+    """Ticks of all environments and ticks of some of them, alternating, change nothing."""
+    from cep_supervisor.scripted import hri_episode
+
+    names = ["cooperative-left", "collaborative-right", "switch-side", "wrong-way"]
+    streams = [
+        [(m["fields"], m["step"], m["episode"]) for m in hri_episode(name, wait=5 + 7 * i)]
+        for i, name in enumerate(names)
+    ]
+    mixed = Supervisor(MODEL, n_envs=4)
+    singles = [Supervisor(MODEL, n_envs=1) for _ in range(4)]
+    for k in range(120):
+        envs = [0, 1, 2, 3] if k % 3 == 0 else [(k + 1) % 4, (k + 3) % 4]
+        rows = [streams[e][min(k, len(streams[e]) - 1)] for e in envs]
+        fields = {
+            name: np.stack([np.asarray(r[0][name], dtype=float) for r in rows])
+            for name in rows[0][0]
+        }
+        kwargs = {} if len(envs) == 4 else {"env": envs}
+        fb = mixed.step(fields, step=[k] * len(envs), episode=[0] * len(envs), **kwargs)
+        for j, (e, r) in enumerate(zip(envs, rows, strict=True)):
+            one = singles[e].step(
+                {k2: np.asarray(v, dtype=float)[None] for k2, v in r[0].items()},
+                step=[k],
+                episode=[0],
+            )
+            assert digest(fb, j) == digest(one, 0), (k, e)
+
+
+def test_partial_batch_after_a_full_one_keeps_each_interval():
+    """A situation that starts before its step (regression: state arrays once shared)."""
+    from conftest import HEADER
+
+    from cep_supervisor import compile_model
+
+    model = compile_model(
+        HEADER
+        + """
+[observations.O.properties]
+P = "p"
+G = "g"
+
+[steps.S]
+instances = { o = "O" }
+general = "o.P >= 0"
+
+[situations.Go]
+instances = { o = "O" }
+general = "o.G == 1"
+
+[[solutions]]
+situation = "Go"
+step = "S"
+"""
+    )
+    sup = Supervisor(model, n_envs=2)
+    sup.step({"p": [-1.0, -1.0], "g": [0.0, 0.0]}, step=[0, 0])  # both rows, nothing active
+    fb = sup.step({"p": [-1.0], "g": [1.0]}, step=[1], env=[0])  # Go starts, S cannot
+    assert fb.active(0) == {"situations": ["Go"], "steps": []}
+    fb = sup.step({"p": [-1.0], "g": [1.0]}, step=[2], env=[0])
+    assert fb.active(0) == {"situations": ["Go"], "steps": []}
+    assert [e.kind for e in fb.events() if e.element == "situation"] == []  # no second start
