@@ -15,6 +15,7 @@ from rich.table import Table
 
 from .model import ModelError, builtin_models, load_model
 from .replay import print_error, replay
+from .transport import ZenohOptions
 
 
 def _load(name: str):
@@ -65,13 +66,16 @@ def cmd_replay(args) -> int:
     if not source.exists():
         print(f"error: no such file {source}", file=sys.stderr)
         return 2
-    if source.suffix.lower() not in (".jsonl", ".ndjson", ".json"):
-        print(f"error: {source}: replay reads JSON Lines (.jsonl) recordings", file=sys.stderr)
+    if source.suffix.lower() not in (".jsonl", ".ndjson", ".json", ".mcap"):
+        print(
+            f"error: {source}: replay reads MCAP recordings (.mcap) and JSON Lines (.jsonl)",
+            file=sys.stderr,
+        )
         return 2
     out = open(args.out, "w", encoding="utf-8") if args.out else None
     events = open(args.events, "w", encoding="utf-8") if args.events else None
     show = sys.stderr.isatty() and not args.quiet
-    total = _line_count(source) if show else None
+    total = _line_count(source) if show and source.suffix.lower() != ".mcap" else None
     try:
         with Progress(
             TextColumn("replay"),
@@ -151,6 +155,32 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    """Run the supervisor daemon until SIGINT/SIGTERM."""
+    import logging
+
+    from . import protocol as P
+    from .daemon import Daemon, DaemonOptions
+    from .transport import ZenohOptions
+
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper()),
+        format="%(asctime)s %(levelname)s %(name)s %(message)s",
+    )
+    model = _load(args.model)
+    options = DaemonOptions(
+        prefix=args.prefix,
+        envs=args.envs,
+        groups=args.groups,
+        record=args.record,
+        events=args.events,
+        supervisor_id=args.id,
+        limits=P.Limits(max_message_bytes=args.max_message_bytes),
+    )
+    Daemon(model, ZenohOptions.from_args(args), options).serve_forever()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cep-supervisor", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -165,12 +195,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="run a recorded stream through the engine")
     p.add_argument("--model", required=True, help="a model file or a built-in model name")
-    p.add_argument("input", help="recorded state samples (JSON Lines)")
+    p.add_argument("input", help="a recording: MCAP from the daemon, or JSON Lines of states")
     p.add_argument("--out", help="write one JSON line per feedback here")
     p.add_argument("--events", help="write the interval and observation events here (JSONL)")
     p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("serve", help="run the supervisor daemon over Zenoh")
+    p.add_argument("--model", required=True, help="a model file or a built-in model name")
+    p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
+    p.add_argument(
+        "--envs",
+        default="*",
+        help="the environments served: a key-expression chunk such as '*' or 'a$*' (default *)",
+    )
+    p.add_argument("--groups", default="*", help="the batch groups served (default *)")
+    p.add_argument("--record", help="record everything that passes to this MCAP file")
+    p.add_argument(
+        "--events",
+        choices=["all", "changes", "none"],
+        default="changes",
+        help="events to publish: all, all but 'update' (default), none",
+    )
+    p.add_argument("--id", help="this supervisor's id (default: random)")
+    p.add_argument("--max-message-bytes", type=int, default=16 * 1024 * 1024)
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    ZenohOptions.add_arguments(p)
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="the main job: judge the bundled example episodes")
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)

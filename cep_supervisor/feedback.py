@@ -93,6 +93,25 @@ class Feedback:
                 out["situations" if kind == "situation" else "steps"].append(name)
         return out
 
+    def fired_lists(self) -> list[list[dict]]:
+        """`fired(i)` for every row, built in one pass over what fired."""
+        out: list[list[dict]] = [[] for _ in range(len(self))]
+        for sol, cond, value, mask in self._fired:
+            entry = {"solution": sol, "condition": cond, "value": value}
+            for i in np.flatnonzero(mask):
+                out[i].append(dict(entry))
+        return out
+
+    def active_lists(self) -> list[dict[str, list[str]]]:
+        """`active(i)` for every row, built in one pass over the intervals."""
+        out = [{"situations": [], "steps": []} for _ in range(len(self))]
+        keys, state = self._active
+        for kind, name, key in keys:
+            group = "situations" if kind == "situation" else "steps"
+            for i in np.flatnonzero(state[key]):
+                out[i][group].append(name)
+        return out
+
     def events(self) -> list[Event]:
         """All events of this tick, grouped by row, in the order the levels produced them."""
         out = []

@@ -231,3 +231,141 @@ def unpack(payload: bytes, limits: Limits | None = None):
 
 def pack(obj) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
+
+
+@dataclass
+class BatchSample:
+    """A decoded `cep/batch/<group>/state` message: one row per environment."""
+
+    group: str
+    env: list
+    episode: np.ndarray
+    step: np.ndarray
+    seq: np.ndarray
+    t: np.ndarray  # NaN where the sender gave none
+    reset: np.ndarray
+    fields: dict[str, np.ndarray]
+    errors: dict[int, ProtocolError] = field(default_factory=dict)  # row -> why it is rejected
+
+    def __len__(self) -> int:
+        return len(self.env)
+
+
+def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
+    value = msg.get(key)
+    if value is None:
+        if required:
+            raise ProtocolError(MISSING_FIELD, f"missing field {key!r} (an array of {n})")
+        return np.full(n, np.nan)
+    if isinstance(value, dict):
+        arr = decode_array(value, key, Limits())
+    elif isinstance(value, list):
+        try:
+            arr = np.array(
+                [
+                    np.nan if v is None or isinstance(v, bool) and key != "reset" else v
+                    for v in value
+                ],
+                dtype=np.float64,
+            )
+        except (TypeError, ValueError):
+            raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of numbers") from None
+    else:
+        raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of {n}")
+    if arr.shape != (n,):
+        raise ProtocolError(
+            BAD_SHAPE, f"field {key!r} has shape {list(arr.shape)}, the batch has {n} environments"
+        )
+    return arr
+
+
+def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
+    """Check a decoded batch map. Message-wide problems raise; a bad row is recorded in
+    `errors` and the other rows stand."""
+    limits = limits or Limits()
+    if not isinstance(msg, dict):
+        raise ProtocolError(NOT_A_MAP, f"a batch is a map, got {type(msg).__name__}")
+    if msg.get("v") != VERSION:
+        raise ProtocolError(
+            BAD_VERSION,
+            f"unsupported protocol version {msg.get('v')!r} (this supervisor speaks v={VERSION})",
+        )
+    env = msg.get("env")
+    if not isinstance(env, list) or not env:
+        raise ProtocolError(MISSING_FIELD, "field 'env' must be a non-empty array of ids")
+    n = len(env)
+    if n > limits.max_batch:
+        raise ProtocolError(
+            TOO_LARGE, f"{n} environments exceed the batch limit of {limits.max_batch}"
+        )
+    columns = {
+        k: _column(msg, k, n, required=k in ("episode", "step", "seq"))
+        for k in ("episode", "step", "seq", "t")
+    }
+    reset = msg.get("reset")
+    if reset is None:
+        reset = [False] * n
+    if (
+        not isinstance(reset, list)
+        or len(reset) != n
+        or not all(isinstance(r, bool) or r is None for r in reset)
+    ):
+        raise ProtocolError(BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
+    raw = msg.get("fields")
+    if not isinstance(raw, dict):
+        raise ProtocolError(
+            MISSING_FIELD if raw is None else BAD_TYPE,
+            "field 'fields' must be a map of name -> array",
+        )
+    if len(raw) > limits.max_fields:
+        raise ProtocolError(TOO_LARGE, f"{len(raw)} fields exceed the limit of {limits.max_fields}")
+    fields = {}
+    for name, value in raw.items():
+        if not isinstance(name, str):
+            raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}")
+        arr = decode_array(value, f"fields.{name}", limits)
+        if arr.ndim == 0 or arr.shape[0] != n:
+            raise ProtocolError(
+                BAD_SHAPE,
+                f"field 'fields.{name}' has shape {list(arr.shape)}; "
+                f"its leading dimension must be the batch's {n}",
+            )
+        fields[name] = arr
+    errors: dict[int, ProtocolError] = {}
+    for i, e in enumerate(env):
+        if e is None or isinstance(e, bool) or not isinstance(e, int | str):
+            errors[i] = ProtocolError(BAD_TYPE, f"env[{i}] must be an integer or a string")
+    seq = columns["seq"]
+    for key in ("seq", "episode", "step"):
+        col = columns[key]
+        bad = ~np.isfinite(col)
+        frac = np.isfinite(col) & (col != np.round(col))
+        for i in np.flatnonzero(bad | frac):
+            if int(i) in errors:
+                continue
+            code = NON_FINITE if bad[i] else BAD_TYPE
+            what = "is missing or not finite" if bad[i] else "must be a whole number"
+            s = int(seq[i]) if np.isfinite(seq[i]) else None
+            errors[int(i)] = ProtocolError(code, f"{key}[{i}] {what}", s, env[i])
+    t = columns["t"]
+    for i in np.flatnonzero(np.isinf(t)):
+        errors.setdefault(
+            int(i),
+            ProtocolError(
+                NON_FINITE,
+                f"t[{i}] is not finite",
+                int(seq[i]) if np.isfinite(seq[i]) else None,
+                env[i],
+            ),
+        )
+    return BatchSample(
+        group,
+        list(env),
+        columns["episode"],
+        columns["step"],
+        seq,
+        t,
+        np.array([bool(r) for r in reset]),
+        fields,
+        errors,
+    )

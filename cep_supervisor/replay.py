@@ -1,6 +1,7 @@
 """Replay a recorded stream of state samples through the engine (SPEC 6).
 
-JSON Lines input: one `cep/<env>/state` map per line, arrays as lists, null for missing data.
+Input: an MCAP recording of the daemon (its state channels), or JSON Lines: one
+`cep/<env>/state` map per line, arrays as lists, null for missing data.
 A malformed line is reported with its line number and skipped; the rest is still processed.
 Output: one JSON line per feedback, the keys of the feedback message (the conformance
 interface: the daemon sends the same feedback for the same samples).
@@ -18,6 +19,7 @@ from pathlib import Path
 from . import protocol as P
 from .engine import Supervisor
 from .model import Model
+from .recording import read_messages, topic_kind
 from .session import Result, Session
 
 #: how many input lines are evaluated together (micro-batched across environments)
@@ -55,6 +57,51 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
                 yield lineno, exc
 
 
+def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
+    """(message number, sample, batch or ProtocolError) for every state in a daemon
+    recording; the key's environment must be the payload's, as the daemon checks."""
+    for number, (topic, _t, payload) in enumerate(read_messages(path), start=1):
+        if topic_kind(topic) not in ("state", "evaluate"):  # evaluate queries carry states
+            continue
+        inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
+        try:
+            msg = P.unpack(payload)
+            if inner.startswith("batch/"):
+                yield number, P.parse_batch(msg, inner[len("batch/") :])
+                continue
+            sample = P.parse_state(msg)
+            if str(sample.env) != inner:
+                raise P.ProtocolError(
+                    P.BAD_TYPE,
+                    f"env {sample.env!r} of the payload is not the env {inner!r} of the key",
+                    sample.seq,
+                    inner,
+                )
+            yield number, sample
+        except P.ProtocolError as exc:
+            yield number, exc
+
+
+def batch_rows(message: dict) -> list[dict]:
+    """A batched feedback map as the per-environment feedback maps it stands for."""
+    keys = (
+        "env",
+        "episode",
+        "step",
+        "seq",
+        "reward",
+        "has_reward",
+        "terminate",
+        "hint",
+        "correction",
+        "fired",
+        "active",
+    )
+    return [
+        {"v": message["v"], **{k: message[k][i] for k in keys}} for i in range(len(message["env"]))
+    ]
+
+
 def replay(
     model: Model,
     source: Path,
@@ -81,6 +128,8 @@ def replay(
             stats.gaps += 1
             if on_error:
                 on_error(lineno, warning)
+        if result.error is None and result.feedback is None:
+            return  # a warning alone
         if result.error is not None:
             stats.rejected += 1
             if on_error:
@@ -97,7 +146,8 @@ def replay(
                 events_out.write(json.dumps(ev, separators=(",", ":")) + "\n")
 
     chunk: list[tuple[int, P.StateSample]] = []
-    for lineno, item in read_jsonl(source):
+    items = read_mcap(source) if source.suffix.lower() == ".mcap" else read_jsonl(source)
+    for lineno, item in items:
         stats.lines += 1
         if progress:
             progress(stats.lines)
@@ -105,6 +155,18 @@ def replay(
             stats.rejected += 1
             if on_error:
                 on_error(lineno, item)
+            continue
+        if isinstance(item, P.BatchSample):
+            flush(chunk)
+            chunk = []
+            stats.samples += len(item)
+            message, errors, events = session.process_batch(item)
+            for err in errors:
+                failed = Result(None, error=err) if err.code != P.SEQ_GAP else None
+                _emit(lineno, failed or Result(None, warnings=[err]))
+            for row in batch_rows(message) if message else []:
+                evs = [e for e in events if e["env"] == row["env"]]
+                _emit(lineno, Result(None, feedback=row, events=evs))
             continue
         stats.samples += 1
         if realtime:

@@ -128,3 +128,102 @@ class Session:
             msg["env"] = batch[ev.env].sample.env
             batch[ev.env].events.append(msg)
         self.counters["feedback_out"] += n
+
+    def process_batch(self, batch: P.BatchSample):
+        """Evaluate one batch message in one engine call.
+
+        Returns (feedback map for the accepted rows or None, errors, events): the feedback is the
+        `cep/batch/<group>/feedback` form, each key an array or list over the accepted rows.
+        """
+        errors = list(batch.errors.values())
+        self.counters["samples_in"] += len(batch)
+        keep = []
+        seen_envs = set()
+        for i, env in enumerate(batch.env):
+            if i in batch.errors:
+                continue
+            if env in seen_envs:
+                errors.append(
+                    P.ProtocolError(
+                        P.BAD_SHAPE,
+                        f"env {env!r} appears twice in the batch",
+                        int(batch.seq[i]),
+                        env,
+                    )
+                )
+                continue
+            seq = int(batch.seq[i])
+            last = self.last_seq.get(env)
+            if last is not None and seq <= last:
+                errors.append(
+                    P.ProtocolError(
+                        P.SEQ_REPEAT,
+                        f"seq {seq} repeats or precedes the last accepted seq {last}",
+                        seq,
+                        env,
+                    )
+                )
+                continue
+            if last is not None and seq > last + 1:
+                errors.append(
+                    P.ProtocolError(P.SEQ_GAP, f"seq jumped from {last} to {seq}", seq, env)
+                )
+                self.counters["gaps"] += 1
+            seen_envs.add(env)
+            keep.append(i)
+        try:
+            for name, arr in batch.fields.items():
+                self.sup.check_fields({name: arr[0]})
+        except EvaluationError as exc:
+            errors += [
+                P.ProtocolError(P.BAD_SHAPE, str(exc), int(batch.seq[i]), batch.env[i])
+                for i in keep
+            ]
+            keep = []
+        for err in errors:
+            if err.code != P.SEQ_GAP:
+                self.counters[f"rejected:{err.code}"] += 1
+        if not keep:
+            return None, errors, []
+        rows = np.array(keep)
+        envs = [batch.env[i] for i in keep]
+        try:
+            fb = self.sup.step(
+                {k: v[rows] for k, v in batch.fields.items()},
+                step=batch.step[rows],
+                episode=batch.episode[rows].astype(np.int64),
+                t=batch.t[rows],
+                reset=batch.reset[rows],
+                env=np.array([self.slot(e) for e in envs], dtype=np.int64),
+            )
+        except (EvaluationError, ValueError) as exc:
+            errors += [
+                P.ProtocolError(P.EVALUATION, str(exc), int(batch.seq[i]), batch.env[i])
+                for i in keep
+            ]
+            self.counters[f"rejected:{P.EVALUATION}"] += len(keep)
+            return None, errors, []
+        for i in keep:
+            self.last_seq[batch.env[i]] = int(batch.seq[i])
+        self.counters["feedback_out"] += len(keep)
+        message = {
+            "v": P.VERSION,
+            "group": batch.group,
+            "env": envs,
+            "episode": fb.episode.tolist(),
+            "step": fb.step.astype(np.int64).tolist(),
+            "seq": batch.seq[rows].astype(np.int64).tolist(),
+            "reward": fb.reward.tolist(),
+            "has_reward": fb.has_reward.tolist(),
+            "terminate": [fb.terminate_name(j) for j in range(len(keep))],
+            "hint": fb.hint.tolist(),
+            "correction": fb.correction.tolist(),
+            "fired": fb.fired_lists(),
+            "active": fb.active_lists(),
+        }
+        events = []
+        for ev in fb.events():
+            msg = ev.to_message()
+            msg["env"] = envs[ev.env]
+            events.append(msg)
+        return message, errors, events

@@ -1,0 +1,152 @@
+"""A small client for agent processes: publish states, await feedback, or evaluate lock-step.
+
+    with SupervisorClient(connect=["tcp/127.0.0.1:7447"]) as sup:
+        sup.wait_for_supervisor(timeout=5.0)
+        fb = sup.evaluate(state)                 # one state in, its feedback back
+        sup.publish(state); fb = sup.feedback(env, seq)   # or streaming
+
+A supervisor that does not answer in time raises `SupervisorTimeout`; a rejected state raises
+`SupervisorError` with the daemon's error code. Nothing ever blocks without a timeout.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import zenoh
+
+from . import protocol as P
+from .transport import ZenohOptions, make_config
+
+
+class SupervisorTimeout(TimeoutError):
+    pass
+
+
+class SupervisorError(RuntimeError):
+    def __init__(self, message: dict):
+        super().__init__(f"{message.get('code')}: {message.get('detail')}")
+        self.code = message.get("code")
+        self.detail = message.get("detail")
+        self.seq = message.get("seq")
+
+
+class SupervisorClient:
+    def __init__(
+        self,
+        *,
+        connect: list[str] | None = None,
+        options: ZenohOptions | None = None,
+        prefix: str = "cep",
+        session: zenoh.Session | None = None,
+    ):
+        self.prefix = prefix
+        if session is None:
+            options = options or ZenohOptions(connect=list(connect or []))
+            session = zenoh.open(make_config(options, default_listen=False))
+            self._owns = True
+        else:
+            self._owns = False
+        self.z = session
+        self._inbox: dict[str, queue.Queue] = {}
+        self._subs: dict[str, object] = {}
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> SupervisorClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for sub in self._subs.values():
+            sub.undeclare()
+        self._subs.clear()
+        if self._owns:
+            self.z.close()
+
+    # ------------------------------------------------------------------------------ discovery
+    def supervisors(self, timeout: float = 1.0) -> list[str]:
+        """The ids of the supervisors whose liveliness tokens are visible."""
+        ids = []
+        for reply in self.z.liveliness().get(f"{self.prefix}/@supervisor/*", timeout=timeout):
+            if reply.ok is not None:
+                ids.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return ids
+
+    def wait_for_supervisor(self, timeout: float = 10.0) -> list[str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            found = self.supervisors(timeout=min(1.0, max(0.1, deadline - time.monotonic())))
+            if found:
+                return found
+            time.sleep(0.05)
+        raise SupervisorTimeout(f"no supervisor under {self.prefix}/@supervisor after {timeout} s")
+
+    def status(self, timeout: float = 1.0) -> list[dict]:
+        out = []
+        for reply in self.z.get(f"{self.prefix}/@supervisor/*/status", timeout=timeout):
+            if reply.ok is not None:
+                out.append(P.unpack(reply.ok.payload.to_bytes()))
+        return out
+
+    # ------------------------------------------------------------------------------ lock-step
+    def evaluate(self, state: dict, timeout: float = 1.0) -> dict:
+        """Send one state to `<prefix>/<env>/evaluate` and return its feedback."""
+        key = f"{self.prefix}/{state['env']}/evaluate"
+        replies = self.z.get(key, payload=P.pack(state), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return P.unpack(reply.ok.payload.to_bytes())
+            raise SupervisorError(P.unpack(reply.err.payload.to_bytes()))
+        raise SupervisorTimeout(
+            f"no feedback for env {state['env']} seq {state.get('seq')} "
+            f"within {timeout} s (is a supervisor running?)"
+        )
+
+    # ------------------------------------------------------------------------------ streaming
+    def _watch(self, env) -> queue.Queue:
+        key = str(env)
+        with self._lock:
+            box = self._inbox.get(key)
+            if box is None:
+                box = self._inbox[key] = queue.Queue()
+                for kind in ("feedback", "errors"):
+                    self._subs[f"{key}/{kind}"] = self.z.declare_subscriber(
+                        f"{self.prefix}/{key}/{kind}",
+                        lambda s, kind=kind: box.put((kind, P.unpack(s.payload.to_bytes()))),
+                    )
+        return box
+
+    def watch(self, env) -> None:
+        """Subscribe to an environment's feedback and errors before publishing to it."""
+        self._watch(env)
+
+    def publish(self, state: dict) -> None:
+        self._watch(state["env"])
+        self.z.put(f"{self.prefix}/{state['env']}/state", P.pack(state))
+
+    def publish_batch(self, group: str, batch: dict) -> None:
+        self.z.put(f"{self.prefix}/batch/{group}/state", P.pack(batch))
+
+    def feedback(self, env, seq: int | None = None, timeout: float = 1.0) -> dict:
+        """The next feedback of `env` (the one answering `seq` if given); errors raise."""
+        box = self._watch(env)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise SupervisorTimeout(f"no feedback for env {env} seq {seq} within {timeout} s")
+            try:
+                kind, msg = box.get(timeout=left)
+            except queue.Empty:
+                continue
+            if seq is not None and msg.get("seq") is not None and msg["seq"] < seq:
+                continue  # an answer to an earlier state
+            if kind == "errors":
+                if msg.get("code") == P.SEQ_GAP:
+                    continue
+                raise SupervisorError(msg)
+            return msg

@@ -1,0 +1,314 @@
+"""`cep-supervisor serve`: the supervisor as a Zenoh service (SPEC 5).
+
+Zenoh delivers state samples and queries on its own threads; they are queued in arrival order
+and one worker thread evaluates them (the engine is single-threaded), in micro-batches of
+whatever has arrived: samples of different environments share one vectorised tick, and the
+samples of one environment keep their order. Every accepted sample gets exactly one feedback;
+every rejected input one message on `errors`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+import uuid
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from . import protocol as P
+from .engine import Supervisor
+from .model import Model
+from .recording import Recorder
+from .session import Session
+from .transport import ZenohOptions, make_config
+
+log = logging.getLogger("cep_supervisor.daemon")
+
+EVENT_KINDS = ("start", "end", "new", "update", "pending", "continue", "cancel")
+
+
+@dataclass
+class DaemonOptions:
+    prefix: str = "cep"
+    envs: str = "*"  # the share of environments this daemon serves (a key-expression chunk)
+    groups: str = "*"  # batch groups served
+    record: str | None = None  # MCAP file
+    events: str = "changes"  # all | changes (all but `update`) | none
+    limits: P.Limits | None = None
+    supervisor_id: str | None = None
+
+
+class _Item:
+    __slots__ = ("kind", "key", "payload", "query", "received")
+
+    def __init__(self, kind, key, payload, query=None):
+        self.kind = kind  # "state", "batch", "evaluate"
+        self.key = key
+        self.payload = payload
+        self.query = query
+        self.received = time.perf_counter_ns()
+
+
+class Daemon:
+    def __init__(
+        self,
+        model: Model,
+        zenoh_options: ZenohOptions | None = None,
+        options: DaemonOptions | None = None,
+    ):
+        self.model = model
+        self.opts = options or DaemonOptions()
+        self.limits = self.opts.limits or P.Limits()
+        self.id = self.opts.supervisor_id or uuid.uuid4().hex[:8]
+        self.session = Session(Supervisor(model, n_envs=1))
+        self.counters: Counter = self.session.counters
+        self.latency_ns: deque = deque(maxlen=20000)
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._zconf = make_config(zenoh_options)
+        self._recorder = Recorder(self.opts.record) if self.opts.record else None
+        self._started = time.time()
+        self.z: zenoh.Session | None = None
+        self._worker: threading.Thread | None = None
+        self._decl: list = []
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        p = self.opts.prefix
+        self.z = zenoh.open(self._zconf)
+        self._decl = [
+            self.z.declare_subscriber(f"{p}/{self.opts.envs}/state", self._on_state),
+            self.z.declare_subscriber(f"{p}/batch/{self.opts.groups}/state", self._on_batch),
+            self.z.declare_queryable(f"{p}/{self.opts.envs}/evaluate", self._on_evaluate),
+            self.z.declare_queryable(f"{p}/@supervisor/{self.id}/status", self._on_status),
+            self.z.liveliness().declare_token(f"{p}/@supervisor/{self.id}"),
+        ]
+        self._worker = threading.Thread(target=self._run, name="cep-worker", daemon=True)
+        self._worker.start()
+        log.info(
+            json.dumps(
+                {
+                    "event": "started",
+                    "id": self.id,
+                    "model": self.model.name,
+                    "prefix": p,
+                    "envs": self.opts.envs,
+                }
+            )
+        )
+
+    def stop(self) -> None:
+        """Stop taking input, answer what was queued, flush the recording, close Zenoh."""
+        if self._stop.is_set():
+            return
+        for d in self._decl:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with its session
+                pass
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=10)
+        if self._recorder is not None:
+            self._recorder.close()
+        if self.z is not None:
+            self.z.close()
+        log.info(json.dumps({"event": "stopped", "id": self.id, "counters": dict(self.counters)}))
+
+    def serve_forever(self) -> None:
+        """Run until SIGINT or SIGTERM."""
+        done = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: done.set())
+        self.start()
+        try:
+            while not done.wait(0.5):
+                pass
+        finally:
+            self.stop()
+
+    # ------------------------------------------------------------------------------ zenoh side
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        self._queue.put(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        self._queue.put(_Item("batch", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_evaluate(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self._queue.put(_Item("evaluate", str(query.key_expr), payload, query))
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, P.pack(self.status()))
+        query.drop()
+
+    @staticmethod
+    def _finish(item: _Item) -> None:
+        """A query is answered when it is dropped: drop it now, not when the GC gets to it."""
+        item.query.drop()
+        item.query = None
+
+    def status(self) -> dict:
+        lat = np.array(self.latency_ns, dtype=np.float64) / 1e6
+        rejected = {
+            k.split(":", 1)[1]: v for k, v in self.counters.items() if k.startswith("rejected:")
+        }
+        return {
+            "v": P.VERSION,
+            "id": self.id,
+            "model": self.model.name,
+            "model_sha256": self.model.sha256,
+            "samples_in": self.counters["samples_in"],
+            "feedback_out": self.counters["feedback_out"],
+            "rejected": rejected,
+            "seq_gaps": self.counters["gaps"],
+            "environments": len(self.session.slots),
+            "queue": self._queue.qsize(),
+            "latency_ms": {
+                q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
+                for q in ("p50", "p90", "p99")
+            },
+            "uptime_s": time.time() - self._started,
+        }
+
+    # ------------------------------------------------------------------------------ worker
+    def _run(self) -> None:
+        while True:
+            try:
+                first = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                if self._stop.is_set():
+                    return
+                continue
+            items = [first]
+            while len(items) < 4096:
+                try:
+                    items.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                self._process(items)
+            except Exception:  # noqa: BLE001 - the daemon must outlive any one input
+                log.exception("internal error while processing %d items", len(items))
+                self.counters["internal_errors"] += 1
+
+    def _record(self, key: str, payload: bytes) -> None:
+        if self._recorder is not None:
+            self._recorder.write(key, payload)
+
+    def _env_of(self, key: str) -> str:
+        return key[len(self.opts.prefix) + 1 :].rsplit("/", 1)[0]
+
+    def _process(self, items: list[_Item]) -> None:
+        pending: list[tuple[_Item, P.StateSample]] = []
+        for item in items:
+            self._record(item.key, item.payload)
+            if item.kind == "batch":
+                self._flush(pending)
+                pending = []
+                self._process_batch(item)
+                continue
+            env_key = self._env_of(item.key)
+            try:
+                msg = P.unpack(item.payload, self.limits)
+                sample = P.parse_state(msg, self.limits, env=None)
+                if str(sample.env) != env_key:
+                    raise P.ProtocolError(
+                        P.BAD_TYPE,
+                        f"env {sample.env!r} of the payload is not the env {env_key!r} of the key",
+                        sample.seq,
+                        env_key,
+                    )
+            except P.ProtocolError as err:
+                err.env = env_key if err.env is None else err.env
+                self.counters["samples_in"] += 1
+                self.counters[f"rejected:{err.code}"] += 1
+                self._error(env_key, err, item)
+                continue
+            pending.append((item, sample))
+        self._flush(pending)
+
+    def _flush(self, pending: list[tuple[_Item, P.StateSample]]) -> None:
+        if not pending:
+            return
+        results = self.session.process([s for _, s in pending])
+        p = self.opts.prefix
+        for (item, sample), result in zip(pending, results, strict=True):
+            env_key = str(sample.env)
+            for warning in result.warnings:
+                self._error(env_key, warning, None)
+            if result.error is not None:
+                self._error(env_key, result.error, item)
+                continue
+            payload = P.pack(result.feedback)
+            key = f"{p}/{env_key}/feedback"
+            if item.query is not None:
+                item.query.reply(item.key, payload)
+                self._finish(item)
+            else:
+                self.z.put(key, payload)
+            self._record(key, payload)
+            self._publish_events(env_key, result.events)
+            self.latency_ns.append(time.perf_counter_ns() - item.received)
+
+    def _process_batch(self, item: _Item) -> None:
+        group = item.key[len(self.opts.prefix) + len("/batch/") :].rsplit("/", 1)[0]
+        try:
+            batch = P.parse_batch(P.unpack(item.payload, self.limits), group, self.limits)
+        except P.ProtocolError as err:
+            self.counters["samples_in"] += 1
+            self.counters[f"rejected:{err.code}"] += 1
+            self._error(f"batch/{group}", err, item)
+            return
+        message, errors, events = self.session.process_batch(batch)
+        for err in errors:
+            self._error(f"batch/{group}", err, None)
+        if message is not None:
+            payload = P.pack(message)
+            key = f"{self.opts.prefix}/batch/{group}/feedback"
+            self.z.put(key, payload)
+            self._record(key, payload)
+            self.latency_ns.append(time.perf_counter_ns() - item.received)
+        by_env: dict = {}
+        for ev in events:
+            by_env.setdefault(str(ev["env"]), []).append(ev)
+        for env_key, evs in by_env.items():
+            self._publish_events(env_key, evs)
+
+    def _publish_events(self, env_key: str, events: list[dict]) -> None:
+        if self.opts.events == "none":
+            return
+        key = f"{self.opts.prefix}/{env_key}/events"
+        for ev in events:
+            if self.opts.events == "changes" and ev["kind"] == "update":
+                continue
+            payload = P.pack(ev)
+            self.z.put(key, payload)
+            self._record(key, payload)
+
+    def _error(self, env_key: str, err: P.ProtocolError, item: _Item | None) -> None:
+        payload = P.pack(err.message())
+        key = f"{self.opts.prefix}/{env_key}/errors"
+        if item is not None and item.query is not None:
+            item.query.reply_err(payload)
+            self._finish(item)
+        self.z.put(key, payload)
+        self._record(key, payload)
+        log.debug(
+            json.dumps(
+                {
+                    "event": "rejected",
+                    "env": env_key,
+                    "code": err.code,
+                    "seq": err.seq,
+                    "detail": err.detail,
+                }
+            )
+        )

@@ -1,0 +1,74 @@
+"""MCAP recordings of what passes through the daemon: one channel per key expression, the
+msgpack payloads as they were on the wire, with their log times (SPEC 6)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from . import protocol as P
+
+PROFILE = "cep-supervisor"
+ENCODING = "msgpack"
+
+
+class Recorder:
+    """Writes messages to an MCAP file; safe to call from several threads."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")
+        self._writer = Writer(self._fh, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library="cep-supervisor")
+        self._channels: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        self.count = 0
+
+    def write(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        now = time.time_ns() if log_time_ns is None else log_time_ns
+        with self._lock:
+            if self._closed:
+                return
+            channel = self._channels.get(topic)
+            if channel is None:
+                channel = self._channels[topic] = self._writer.register_channel(
+                    topic=topic, message_encoding=ENCODING, schema_id=0
+                )
+            self._writer.add_message(
+                channel, log_time=now, data=payload, publish_time=now, sequence=self.count
+            )
+            self.count += 1
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._writer.finish()
+            self._fh.close()
+
+
+def read_messages(path: str | Path) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log time in ns, payload) of every message, in log-time order."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            yield channel.topic, message.log_time, message.data
+
+
+def topic_kind(topic: str) -> str:
+    """The last segment of a key expression: state, feedback, events or errors."""
+    return topic.rsplit("/", 1)[-1]
+
+
+def decoded(path: str | Path, kind: str) -> Iterator[tuple[str, object]]:
+    """(topic, decoded payload) of the messages of one kind (e.g. "feedback")."""
+    for topic, _t, payload in read_messages(path):
+        if topic_kind(topic) == kind:
+            yield topic, P.unpack(payload)
