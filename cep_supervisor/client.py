@@ -87,7 +87,13 @@ class SupervisorClient:
 
     def status(self, timeout: float = 1.0) -> list[dict]:
         out = []
-        for reply in self.z.get(f"{self.prefix}/@supervisor/*/status", timeout=timeout):
+        replies = self.z.get(
+            f"{self.prefix}/@supervisor/*/status",
+            timeout=timeout,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in replies:
             if reply.ok is not None:
                 out.append(P.unpack(reply.ok.payload.to_bytes()))
         return out
@@ -126,10 +132,14 @@ class SupervisorClient:
 
     def publish(self, state: dict) -> None:
         self._watch(state["env"])
-        self.z.put(f"{self.prefix}/{state['env']}/state", P.pack(state))
+        self.put(f"{self.prefix}/{state['env']}/state", P.pack(state))
 
     def publish_batch(self, group: str, batch: dict) -> None:
-        self.z.put(f"{self.prefix}/batch/{group}/state", P.pack(batch))
+        self.put(f"{self.prefix}/batch/{group}/state", P.pack(batch))
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish raw bytes, blocking rather than dropping when Zenoh's queues are full."""
+        self.z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def feedback(self, env, seq: int | None = None, timeout: float = 1.0) -> dict:
         """The next feedback of `env` (the one answering `seq` if given); errors raise."""

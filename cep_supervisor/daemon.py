@@ -199,6 +199,10 @@ class Daemon:
                 log.exception("internal error while processing %d items", len(items))
                 self.counters["internal_errors"] += 1
 
+    def _put(self, key: str, payload: bytes) -> None:
+        # block rather than drop when Zenoh's queues are full: every answer must arrive
+        self.z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
     def _record(self, key: str, payload: bytes) -> None:
         if self._recorder is not None:
             self._recorder.write(key, payload)
@@ -253,7 +257,7 @@ class Daemon:
                 item.query.reply(item.key, payload)
                 self._finish(item)
             else:
-                self.z.put(key, payload)
+                self._put(key, payload)
             self._record(key, payload)
             self._publish_events(env_key, result.events)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
@@ -273,7 +277,7 @@ class Daemon:
         if message is not None:
             payload = P.pack(message)
             key = f"{self.opts.prefix}/batch/{group}/feedback"
-            self.z.put(key, payload)
+            self._put(key, payload)
             self._record(key, payload)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
         by_env: dict = {}
@@ -290,7 +294,7 @@ class Daemon:
             if self.opts.events == "changes" and ev["kind"] == "update":
                 continue
             payload = P.pack(ev)
-            self.z.put(key, payload)
+            self._put(key, payload)
             self._record(key, payload)
 
     def _error(self, env_key: str, err: P.ProtocolError, item: _Item | None) -> None:
@@ -299,7 +303,7 @@ class Daemon:
         if item is not None and item.query is not None:
             item.query.reply_err(payload)
             self._finish(item)
-        self.z.put(key, payload)
+        self._put(key, payload)
         self._record(key, payload)
         log.debug(
             json.dumps(

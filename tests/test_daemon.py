@@ -1,0 +1,399 @@
+"""The daemon over real Zenoh sessions on loopback, in separate processes (SPEC 5)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from cep_supervisor import protocol as P
+from cep_supervisor.client import SupervisorClient, SupervisorError, SupervisorTimeout
+from cep_supervisor.recording import decoded
+from cep_supervisor.replay import batch_rows
+from cep_supervisor.scripted import hri_episode
+from cep_supervisor.transport import ZenohOptions, make_config
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def daemon(*args, port=None, record=None, sid="test"):
+    port = port or free_port()
+    cmd = [
+        sys.executable,
+        "-m",
+        "cep_supervisor.cli",
+        "serve",
+        "--model",
+        "hri_disassembly",
+        "--id",
+        sid,
+        "--log-level",
+        "warning",
+        *args,
+    ]
+    if not any(a in ("--connect", "--zenoh-config") for a in args):
+        cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
+    if record:
+        cmd += ["--record", str(record)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        yield proc, port
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def client(port) -> SupervisorClient:
+    c = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+    c.wait_for_supervisor(timeout=20)
+    return c
+
+
+def expected_feedback(messages):
+    """What the conformance interface (replay) answers for these states, per (env, seq)."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.session import Session
+
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    results = session.process([P.parse_state(m) for m in messages])
+    return {(r.sample.env, r.sample.seq): r.feedback for r in results}
+
+
+def test_stream_episodes_and_lock_step_evaluate(tmp_path):
+    episodes = [
+        hri_episode(name, env=i)
+        for i, name in enumerate(["cooperative-left", "collaborative-right", "switch-side"])
+    ]
+    want = expected_feedback([m for e in episodes for m in e])
+    with daemon(record=tmp_path / "rec.mcap") as (proc, port), client(port) as c:
+        for env in range(3):
+            c.watch(env)
+        time.sleep(0.3)
+        # envs 0 and 1 stream, interleaved; env 2 goes lock-step
+        for a, b in zip(episodes[0], episodes[1], strict=False):
+            c.publish(a)
+            c.publish(b)
+        for m in episodes[0][len(episodes[1]) :]:
+            c.publish(m)
+        for m in episodes[2]:
+            assert c.evaluate(m, timeout=5) == want[(2, m["seq"])]
+        for env in (0, 1):
+            for m in episodes[env]:
+                assert c.feedback(env, m["seq"], timeout=5) == want[(env, m["seq"])]
+        (status,) = c.status()
+        assert status["samples_in"] == status["feedback_out"] == sum(map(len, episodes))
+        assert status["environments"] == 3 and status["model"] == "hri-disassembly"
+        assert status["latency_ms"]["p50"] is not None
+    # the recording replays to exactly the feedback that was sent
+    out = tmp_path / "replayed.jsonl"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cep_supervisor.cli",
+            "replay",
+            "-q",
+            "--model",
+            "hri_disassembly",
+            str(tmp_path / "rec.mcap"),
+            "--out",
+            str(out),
+        ],
+        check=True,
+    )
+    replayed = [json.loads(line) for line in out.read_text().splitlines()]
+    recorded = [m for _, m in decoded(tmp_path / "rec.mcap", "feedback")]
+    key = lambda m: (m["env"], m["seq"])  # noqa: E731
+    assert sorted(replayed, key=key) == sorted(recorded, key=key)
+    assert len(recorded) == sum(map(len, episodes))
+
+
+def batch_message(messages, env_ids):
+    """One batch map from one state per environment."""
+    names = messages[0]["fields"].keys()
+    return {
+        "v": 1,
+        "env": env_ids,
+        "episode": [m["episode"] for m in messages],
+        "step": [m["step"] for m in messages],
+        "seq": [m["seq"] for m in messages],
+        "t": [m["t"] for m in messages],
+        "reset": [m["reset"] for m in messages],
+        "fields": {
+            n: {
+                "dtype": "<f8",
+                "shape": [len(messages), *np.shape(messages[0]["fields"][n])],
+                "data": np.array([m["fields"][n] for m in messages], dtype="<f8").tobytes(),
+            }
+            for n in names
+        },
+    }
+
+
+def test_batched_form(tmp_path):
+    n = 8
+    scenarios = ["cooperative-left", "collaborative-left", "cooperative-right", "wrong-way"]
+    episodes = [hri_episode(scenarios[i % 4], env=100 + i, wait=10 + i) for i in range(n)]
+    ticks = min(map(len, episodes))
+    want = expected_feedback([e[k] for k in range(ticks) for e in episodes])
+    got = []
+    with daemon(record=tmp_path / "b.mcap") as (proc, port), client(port) as c:
+        sub = c.z.declare_subscriber(
+            "cep/batch/g1/feedback", lambda s: got.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)
+        for k in range(ticks):
+            c.publish_batch(
+                "g1", batch_message([e[k] for e in episodes], [100 + i for i in range(n)])
+            )
+        deadline = time.monotonic() + 10
+        while len(got) < ticks and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+    assert len(got) == ticks
+    for msg in got:
+        for row in batch_rows(msg):
+            assert row == want[(row["env"], row["seq"])]
+
+
+def test_restart_mid_stream_times_out_then_goes_on():
+    port = free_port()
+    msgs = hri_episode("cooperative-left", env=7)
+    with daemon(port=port) as (proc, _), client(port) as c:
+        assert c.evaluate(msgs[0], timeout=5)["seq"] == 0
+        proc.kill()  # no goodbye
+        proc.wait()
+        t0 = time.monotonic()
+        with pytest.raises(SupervisorTimeout):
+            c.evaluate(msgs[1], timeout=1.0)
+        assert time.monotonic() - t0 < 3.0  # a clear timeout, never a hang
+        with daemon(port=port):
+            c.wait_for_supervisor(timeout=20)
+            deadline = time.monotonic() + 20
+            while True:  # the client's session reconnects by itself
+                try:
+                    fb = c.evaluate(msgs[2], timeout=1.0)
+                    break
+                except SupervisorTimeout:
+                    assert time.monotonic() < deadline
+            assert fb["seq"] == 2 and fb["env"] == 7
+
+
+def malformed(valid: dict, rng: np.random.Generator, kind: int) -> tuple[bytes, str]:
+    """One bad message of each kind SPEC 5 lists, and the code the daemon must answer with."""
+    m = dict(valid)
+    if kind == 0:
+        return b"\xc1\xff not msgpack", P.NOT_MSGPACK
+    if kind == 1:
+        return msgpack.packb([1, 2, 3]), P.NOT_A_MAP
+    if kind == 2:
+        return P.pack({**m, "v": 2}), P.BAD_VERSION
+    if kind == 3:
+        del m["episode"]
+        return P.pack(m), P.MISSING_FIELD
+    if kind == 4:
+        return P.pack({**m, "step": "seven"}), P.BAD_TYPE
+    if kind == 5:
+        return P.pack({**m, "fields": {**m["fields"], "tcp": [1.0, 2.0]}}), P.BAD_SHAPE
+    if kind == 6:
+        return P.pack({**m, "seq": float("nan")}), P.NON_FINITE
+    if kind == 7:
+        return P.pack({**m, "t": float("inf")}), P.NON_FINITE
+    if kind == 8:
+        return P.pack({**m, "fields": {"x": [0.5] * 3000}}), P.TOO_LARGE  # > 20000 bytes
+    return P.pack({**m, "fields": {**m["fields"], "keypoints": [[1.0] * 3] * 16}}), P.BAD_SHAPE
+
+
+def test_bad_input_never_hurts_good_input():
+    rng = np.random.default_rng(0)
+    valid = hri_episode("collaborative-left", env=1)
+    n_bad = 10_000
+    kinds = rng.integers(0, 10, size=n_bad)
+    feedback, errors = [], []
+    with daemon("--max-message-bytes", "20000") as (proc, port), client(port) as c:
+        c.z.declare_subscriber(
+            "cep/1/feedback", lambda s: feedback.append(P.unpack(s.payload.to_bytes()))
+        )
+        c.z.declare_subscriber(
+            "cep/bad/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
+        )
+        c.z.declare_subscriber(
+            "cep/1/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)
+        per_good = n_bad // len(valid)
+        sent_codes = []
+        for i, good in enumerate(valid):
+            for kind in kinds[i * per_good : (i + 1) * per_good]:
+                template = dict(good, env="bad")
+                payload, code = malformed(template, rng, int(kind))
+                c.put("cep/bad/state", payload)
+                sent_codes.append(code)
+            c.put("cep/1/state", P.pack(good))
+        for kind in kinds[len(valid) * per_good :]:
+            payload, code = malformed(dict(valid[0], env="bad"), rng, int(kind))
+            c.put("cep/bad/state", payload)
+            sent_codes.append(code)
+        deadline = time.monotonic() + 60
+        while (len(feedback) < len(valid) or len(errors) < n_bad) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        (status,) = c.status()
+        assert proc.poll() is None  # still up
+    assert [f["seq"] for f in feedback] == [m["seq"] for m in valid]  # all, in order
+    assert len(errors) == n_bad
+    got = sorted(e["code"] for e in errors)
+    assert got == sorted(sent_codes)
+    assert status["samples_in"] == n_bad + len(valid)
+    assert status["feedback_out"] == len(valid)
+    assert sum(status["rejected"].values()) == n_bad
+
+
+def test_two_daemons_behind_a_router_share_the_environments():
+    port = free_port()
+    conf = make_config(ZenohOptions(mode="router", listen=[f"tcp/127.0.0.1:{port}"]))
+    router = zenoh.open(conf)
+    try:
+        endpoint = f"tcp/127.0.0.1:{port}"
+        with (
+            daemon("--mode", "client", "--connect", endpoint, "--envs", "a$*", sid="left"),
+            daemon("--mode", "client", "--connect", endpoint, "--envs", "b$*", sid="right"),
+        ):
+            c = SupervisorClient(options=ZenohOptions(mode="client", connect=[endpoint]))
+            deadline = time.monotonic() + 20
+            while len(c.supervisors()) < 2:
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+            for env in ("a1", "a2", "b1", "b2"):
+                fb = c.evaluate(hri_episode("wrong-way", env=env)[0], timeout=5)
+                assert fb["env"] == env
+            served = {s["id"]: s["environments"] for s in c.status()}
+            assert served == {"left": 2, "right": 2}
+            c.close()
+    finally:
+        router.close()
+
+
+def make_certs(folder: Path) -> tuple[Path, Path, Path]:
+    ca_key, ca, key, csr, cert = (
+        folder / n for n in ("ca.key", "ca.pem", "srv.key", "srv.csr", "srv.pem")
+    )
+    ext = folder / "ext.cnf"
+    ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run = lambda *a: subprocess.run(["openssl", *a], check=True, capture_output=True)  # noqa: E731
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        str(ca_key),
+        "-out",
+        str(ca),
+        "-days",
+        "2",
+        "-subj",
+        "/CN=cep-test-ca",
+    )
+    run(
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        str(key),
+        "-out",
+        str(csr),
+        "-subj",
+        "/CN=localhost",
+    )
+    run(
+        "x509",
+        "-req",
+        "-in",
+        str(csr),
+        "-CA",
+        str(ca),
+        "-CAkey",
+        str(ca_key),
+        "-CAcreateserial",
+        "-out",
+        str(cert),
+        "-days",
+        "2",
+        "-extfile",
+        str(ext),
+    )
+    return ca, cert, key
+
+
+@pytest.mark.skipif(
+    not any(
+        os.access(os.path.join(p, "openssl"), os.X_OK)
+        for p in os.environ.get("PATH", "").split(os.pathsep)
+    ),
+    reason="openssl is needed to make the test certificates",
+)
+def test_tls_on_loopback(tmp_path):
+    ca, cert, key = make_certs(tmp_path)
+    port = free_port()
+    server = tmp_path / "server.json5"
+    server.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [f"tls/localhost:{port}"]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                "transport": {
+                    "link": {
+                        "tls": {
+                            "listen_private_key": str(key),
+                            "listen_certificate": str(cert),
+                            "root_ca_certificate": str(ca),
+                        }
+                    }
+                },
+            }
+        )
+    )
+    with daemon("--zenoh-config", str(server)):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+        with SupervisorClient(session=zenoh.open(conf)) as c:
+            c.wait_for_supervisor(timeout=20)
+            fb = c.evaluate(hri_episode("wrong-way", env=5)[0], timeout=5)
+            assert fb["env"] == 5 and fb["seq"] == 0
+            c.z.close()
+
+
+def test_evaluate_of_a_bad_state_raises_with_the_code():
+    with daemon() as (proc, port), client(port) as c:
+        bad = dict(hri_episode("wrong-way", env=3)[0], step="x")
+        with pytest.raises(SupervisorError) as exc:
+            c.evaluate(bad, timeout=5)
+        assert exc.value.code == P.BAD_TYPE and "step" in exc.value.detail
