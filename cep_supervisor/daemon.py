@@ -67,7 +67,8 @@ class Daemon:
         self.opts = options or DaemonOptions()
         self.limits = self.opts.limits or P.Limits()
         self.id = self.opts.supervisor_id or uuid.uuid4().hex[:8]
-        self.session = Session(Supervisor(model, n_envs=1))
+        skip = {"all": (), "changes": ("update",), "none": EVENT_KINDS}[self.opts.events]
+        self.session = Session(Supervisor(model, n_envs=1), skip_events=skip)
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
         self._queue: queue.Queue = queue.Queue()
@@ -169,7 +170,7 @@ class Daemon:
             "feedback_out": self.counters["feedback_out"],
             "rejected": rejected,
             "seq_gaps": self.counters["gaps"],
-            "environments": len(self.session.slots),
+            "environments": self.session.environments(),
             "queue": self._queue.qsize(),
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
@@ -287,12 +288,8 @@ class Daemon:
             self._publish_events(env_key, evs)
 
     def _publish_events(self, env_key: str, events: list[dict]) -> None:
-        if self.opts.events == "none":
-            return
         key = f"{self.opts.prefix}/{env_key}/events"
-        for ev in events:
-            if self.opts.events == "changes" and ev["kind"] == "update":
-                continue
+        for ev in events:  # the session left out the kinds not published
             payload = P.pack(ev)
             self._put(key, payload)
             self._record(key, payload)

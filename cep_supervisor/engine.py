@@ -476,6 +476,12 @@ class Supervisor:
                 raise ValueError(
                     "an environment appears twice in one batch; send its samples in separate calls"
                 )
+        if (
+            not full
+            and n == st.capacity
+            and (n == 1 and env[0] == 0 or np.array_equal(env, self._full_rows))
+        ):
+            full = True  # every environment, in order: no gather and scatter needed
         rows = None if full else env
         episode = (
             np.zeros(n, dtype=np.int64)

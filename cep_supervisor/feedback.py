@@ -94,28 +94,45 @@ class Feedback:
         return out
 
     def fired_lists(self) -> list[list[dict]]:
-        """`fired(i)` for every row, built in one pass over what fired."""
-        out: list[list[dict]] = [[] for _ in range(len(self))]
-        for sol, cond, value, mask in self._fired:
-            entry = {"solution": sol, "condition": cond, "value": value}
-            for i in np.flatnonzero(mask):
-                out[i].append(dict(entry))
-        return out
+        """`fired(i)` for every row: rows with the same conditions fired share one list (built
+        once per distinct combination, whatever the number of rows)."""
+        entries = [
+            {"solution": sol, "condition": cond, "value": value}
+            for sol, cond, value, _ in self._fired
+        ]
+        return _per_row(
+            [mask for *_, mask in self._fired],
+            entries,
+            len(self),
+            lambda chosen: [dict(e) for e in chosen],
+            [],
+        )
 
     def active_lists(self) -> list[dict[str, list[str]]]:
-        """`active(i)` for every row, built in one pass over the intervals."""
-        out = [{"situations": [], "steps": []} for _ in range(len(self))]
+        """`active(i)` for every row, shared likewise between rows with the same intervals."""
         keys, state = self._active
-        for kind, name, key in keys:
-            group = "situations" if kind == "situation" else "steps"
-            for i in np.flatnonzero(state[key]):
-                out[i][group].append(name)
-        return out
 
-    def events(self) -> list[Event]:
-        """All events of this tick, grouped by row, in the order the levels produced them."""
+        def build(chosen):
+            return {
+                "situations": [n for k, n in chosen if k == "situation"],
+                "steps": [n for k, n in chosen if k == "step"],
+            }
+
+        return _per_row(
+            [state[key] for *_, key in keys],
+            [(k, n) for k, n, _ in keys],
+            len(self),
+            build,
+            {"situations": [], "steps": []},
+        )
+
+    def events(self, skip: tuple[str, ...] = ()) -> list[Event]:
+        """The events of this tick (but those of the kinds in `skip`), grouped by row, in the
+        order the levels produced them."""
         out = []
         for kind, element, name, mask, episode, step, t in self._events:
+            if kind in skip:
+                continue
             for i in np.flatnonzero(mask):
                 out.append(
                     Event(int(i), kind, element, name, int(episode[i]), int(step[i]), float(t[i]))
@@ -145,3 +162,20 @@ class Feedback:
             "fired": self.fired(i),
             "active": self.active(i),
         }
+
+
+def _per_row(masks: list[np.ndarray], items: list, n: int, build, empty) -> list:
+    """For each row, build(the items whose mask is set in that row), computed once per
+    distinct combination of masks."""
+    if not masks:
+        return [empty] * n
+    code = np.zeros(n, dtype=object if len(masks) > 62 else np.int64)
+    for bit, mask in enumerate(masks):
+        code = code + (
+            np.asarray(mask, dtype=np.int64) << bit
+            if len(masks) <= 62
+            else np.asarray(mask, dtype=object) * (1 << bit)
+        )
+    combos, inverse = np.unique(code, return_inverse=True)
+    built = [build([item for bit, item in enumerate(items) if (int(c) >> bit) & 1]) for c in combos]
+    return [built[i] for i in inverse.ravel()]

@@ -261,13 +261,8 @@ def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
         arr = decode_array(value, key, Limits())
     elif isinstance(value, list):
         try:
-            arr = np.array(
-                [
-                    np.nan if v is None or isinstance(v, bool) and key != "reset" else v
-                    for v in value
-                ],
-                dtype=np.float64,
-            )
+            # None becomes NaN: missing, rejected below for the columns that need a value
+            arr = np.array(value, dtype=np.float64)
         except (TypeError, ValueError):
             raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of numbers") from None
     else:
@@ -369,3 +364,23 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
         fields,
         errors,
     )
+
+
+def encode_array(arr: np.ndarray) -> dict:
+    """The binary form of a numeric array (float64, int64, or bool as |u1)."""
+    arr = np.asarray(arr)
+    if arr.dtype == bool:
+        arr, dtype = arr.astype(np.uint8), "|u1"
+    elif np.issubdtype(arr.dtype, np.integer):
+        arr, dtype = arr.astype("<i8"), "<i8"
+    else:
+        arr, dtype = arr.astype("<f8"), "<f8"
+    return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def decode_native(value) -> np.ndarray:
+    """A numeric array in either wire form, in its own dtype (|u1 as bool)."""
+    if isinstance(value, dict):
+        arr = np.frombuffer(value["data"], dtype=DTYPES[value["dtype"]]).reshape(value["shape"])
+        return arr.astype(bool) if value["dtype"] == "|u1" else arr
+    return np.asarray(value)

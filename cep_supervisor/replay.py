@@ -84,7 +84,10 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
 
 def batch_rows(message: dict) -> list[dict]:
     """A batched feedback map as the per-environment feedback maps it stands for."""
-    keys = (
+    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
+    columns = {k: P.decode_native(message[k]).tolist() for k in numeric}
+    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active")})
+    order = (
         "env",
         "episode",
         "step",
@@ -98,7 +101,7 @@ def batch_rows(message: dict) -> list[dict]:
         "active",
     )
     return [
-        {"v": message["v"], **{k: message[k][i] for k in keys}} for i in range(len(message["env"]))
+        {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
     ]
 
 

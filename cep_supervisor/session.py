@@ -15,7 +15,10 @@ import numpy as np
 
 from . import protocol as P
 from .engine import Supervisor
+from .feedback import TERMINATE_NAMES
 from .kernels import EvaluationError
+
+_NO_SEQ = np.iinfo(np.int64).min  # no sample accepted yet
 
 
 @dataclass
@@ -30,11 +33,25 @@ class Result:
 
 
 class Session:
-    def __init__(self, supervisor: Supervisor):
+    def __init__(self, supervisor: Supervisor, skip_events: tuple[str, ...] = ()):
         self.sup = supervisor
+        self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
         self.slots: dict[object, int] = {}
-        self.last_seq: dict[object, int] = {}
+        self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
         self.counters: Counter = Counter()
+
+    def _last_seq(self, slots: np.ndarray) -> np.ndarray:
+        """The last accepted seq of each slot (_NO_SEQ for none), growing the table."""
+        top = int(slots.max(initial=0)) + 1
+        if top > len(self._last):
+            grown = np.full(max(top, 2 * len(self._last)), _NO_SEQ, dtype=np.int64)
+            grown[: len(self._last)] = self._last
+            self._last = grown
+        return np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
+
+    def environments(self) -> int:
+        """How many environments have had a sample accepted."""
+        return int(np.count_nonzero(self._last != _NO_SEQ))
 
     def slot(self, env) -> int:
         slot = self.slots.get(env)
@@ -45,7 +62,9 @@ class Session:
     def _admit(self, sample: P.StateSample) -> Result:
         """Seq and shape checks for one sample; an error Result, or an accepted one."""
         result = Result(sample)
-        last = self.last_seq.get(sample.env)
+        slot = self.slot(sample.env)
+        last = int(self._last_seq(np.array([slot]))[0])
+        last = None if last == _NO_SEQ else last
         if last is not None and sample.seq <= last:
             result.error = P.ProtocolError(
                 P.SEQ_REPEAT,
@@ -70,7 +89,7 @@ class Session:
                 )
             )
             self.counters["gaps"] += 1
-        self.last_seq[sample.env] = sample.seq
+        self._last[slot] = sample.seq
         return result
 
     def process(self, samples: list[P.StateSample]) -> list[Result]:
@@ -123,7 +142,7 @@ class Session:
             return
         for i, r in enumerate(batch):
             r.feedback = fb.message(i, seq=r.sample.seq, env=r.sample.env)
-        for ev in fb.events():
+        for ev in fb.events(self.skip_events):
             msg = ev.to_message()
             msg["env"] = batch[ev.env].sample.env
             batch[ev.env].events.append(msg)
@@ -137,40 +156,35 @@ class Session:
         """
         errors = list(batch.errors.values())
         self.counters["samples_in"] += len(batch)
-        keep = []
-        seen_envs = set()
-        for i, env in enumerate(batch.env):
-            if i in batch.errors:
-                continue
-            if env in seen_envs:
-                errors.append(
-                    P.ProtocolError(
-                        P.BAD_SHAPE,
-                        f"env {env!r} appears twice in the batch",
-                        int(batch.seq[i]),
-                        env,
-                    )
+        n = len(batch)
+        valid = np.ones(n, dtype=bool)
+        valid[list(batch.errors)] = False
+        # slots of the rows' environments (rows already rejected get a throwaway -1)
+        slots = np.array(
+            [self.slot(e) if valid[i] else -1 for i, e in enumerate(batch.env)], dtype=np.int64
+        )
+        first = np.zeros(n, dtype=bool)
+        first[np.unique(slots, return_index=True)[1]] = True
+        seq = np.where(valid, batch.seq, 0).astype(np.int64)
+        last = self._last_seq(slots)
+        known = last != _NO_SEQ
+        twice = valid & ~first
+        repeat = valid & first & known & (seq <= last)
+        gap = valid & first & known & (seq > last + 1)
+        for i in np.flatnonzero(twice | repeat | gap):
+            env, s = batch.env[i], int(seq[i])
+            if twice[i]:
+                msg = (P.BAD_SHAPE, f"env {env!r} appears twice in the batch")
+            elif repeat[i]:
+                msg = (
+                    P.SEQ_REPEAT,
+                    f"seq {s} repeats or precedes the last accepted seq {int(last[i])}",
                 )
-                continue
-            seq = int(batch.seq[i])
-            last = self.last_seq.get(env)
-            if last is not None and seq <= last:
-                errors.append(
-                    P.ProtocolError(
-                        P.SEQ_REPEAT,
-                        f"seq {seq} repeats or precedes the last accepted seq {last}",
-                        seq,
-                        env,
-                    )
-                )
-                continue
-            if last is not None and seq > last + 1:
-                errors.append(
-                    P.ProtocolError(P.SEQ_GAP, f"seq jumped from {last} to {seq}", seq, env)
-                )
+            else:
+                msg = (P.SEQ_GAP, f"seq jumped from {int(last[i])} to {s}")
                 self.counters["gaps"] += 1
-            seen_envs.add(env)
-            keep.append(i)
+            errors.append(P.ProtocolError(*msg, s, env))
+        keep = np.flatnonzero(valid & first & ~repeat).tolist()
         try:
             for name, arr in batch.fields.items():
                 self.sup.check_fields({name: arr[0]})
@@ -194,7 +208,7 @@ class Session:
                 episode=batch.episode[rows].astype(np.int64),
                 t=batch.t[rows],
                 reset=batch.reset[rows],
-                env=np.array([self.slot(e) for e in envs], dtype=np.int64),
+                env=slots[keep],
             )
         except (EvaluationError, ValueError) as exc:
             errors += [
@@ -203,26 +217,25 @@ class Session:
             ]
             self.counters[f"rejected:{P.EVALUATION}"] += len(keep)
             return None, errors, []
-        for i in keep:
-            self.last_seq[batch.env[i]] = int(batch.seq[i])
+        self._last[slots[keep]] = seq[keep]
         self.counters["feedback_out"] += len(keep)
-        message = {
+        message = {  # numeric columns in the binary array form of SPEC 5
             "v": P.VERSION,
             "group": batch.group,
             "env": envs,
-            "episode": fb.episode.tolist(),
-            "step": fb.step.astype(np.int64).tolist(),
-            "seq": batch.seq[rows].astype(np.int64).tolist(),
-            "reward": fb.reward.tolist(),
-            "has_reward": fb.has_reward.tolist(),
-            "terminate": [fb.terminate_name(j) for j in range(len(keep))],
-            "hint": fb.hint.tolist(),
-            "correction": fb.correction.tolist(),
+            "episode": P.encode_array(fb.episode),
+            "step": P.encode_array(fb.step.astype(np.int64)),
+            "seq": P.encode_array(batch.seq[rows].astype(np.int64)),
+            "reward": P.encode_array(fb.reward),
+            "has_reward": P.encode_array(fb.has_reward),
+            "terminate": [TERMINATE_NAMES[c] for c in fb.terminate.tolist()],
+            "hint": P.encode_array(fb.hint.astype(np.int64)),
+            "correction": P.encode_array(fb.correction),
             "fired": fb.fired_lists(),
             "active": fb.active_lists(),
         }
         events = []
-        for ev in fb.events():
+        for ev in fb.events(self.skip_events):
             msg = ev.to_message()
             msg["env"] = envs[ev.env]
             events.append(msg)

@@ -1,0 +1,269 @@
+"""The daemon end to end over Zenoh on loopback, beside a bare Zenoh echo in the same run.
+
+- lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
+  echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
+- sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback;
+- batched throughput at N = 4096 (binary arrays), env-samples per second end to end.
+
+    python bench/daemon.py [--seconds 60] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+from rich.console import Console
+from rich.table import Table
+
+from cep_supervisor import protocol as P
+from cep_supervisor.client import SupervisorClient
+from cep_supervisor.scripted import SCENARIOS, hri_episode
+
+ECHO = """
+import sys, time, zenoh, json
+c = zenoh.Config()
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("scouting/gossip/enabled", "false")
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+s = zenoh.open(c)
+def echo(q):
+    q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b"")
+    q.drop()
+qa = s.declare_queryable("echo/*/evaluate", echo)
+print("ready", flush=True)
+sys.stdin.read()
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_daemon(port: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cep_supervisor.cli",
+            "serve",
+            "--model",
+            "hri_disassembly",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--id",
+            "bench",
+            "--log-level",
+            "warning",
+        ]
+    )
+
+
+def stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def states(env, episodes: int = 50):
+    """An endless-enough stream of scripted states for one environment, seq increasing."""
+    seq = 0
+    names = list(SCENARIOS)
+    for ep in range(episodes):
+        for m in hri_episode(names[ep % len(names)], env=env, episode=ep, seq0=seq):
+            seq += 1
+            yield m
+
+
+def percentiles(xs) -> tuple[float, float]:
+    a = np.array(xs) * 1e3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
+    echo_conf = zenoh.Config()
+    echo_conf.insert_json5("scouting/multicast/enabled", "false")
+    echo_conf.insert_json5("scouting/gossip/enabled", "false")
+    echo_conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{echo_port}"]')
+    z = zenoh.open(echo_conf)
+    time.sleep(0.5)
+    stream = states("lock")
+    msgs = [next(stream) for _ in range(n)]
+    echo, sup = [], []
+    for m in msgs:  # alternate, so both see the same machine
+        payload = P.pack(m)
+        t0 = time.perf_counter()
+        for r in z.get("echo/0/evaluate", payload=payload, timeout=2.0):
+            assert r.ok is not None
+        t1 = time.perf_counter()
+        client.evaluate(m, timeout=2.0)
+        t2 = time.perf_counter()
+        echo.append(t1 - t0)
+        sup.append(t2 - t1)
+    z.close()
+    return {"echo": percentiles(echo[50:]), "evaluate": percentiles(sup[50:])}
+
+
+def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: float) -> dict:
+    seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
+    lock = threading.Lock()
+
+    def on_feedback(sample):
+        msg = P.unpack(sample.payload.to_bytes())
+        with lock:
+            seen[str(msg["env"])].append(msg["seq"])
+
+    subs = [client.z.declare_subscriber(f"cep/s{e}/feedback", on_feedback) for e in range(envs)]
+    time.sleep(0.5)
+    streams = [states(f"s{e}", episodes=10_000) for e in range(envs)]
+    sent = 0
+    start = time.perf_counter()
+    tick = 0
+    while time.perf_counter() - start < seconds:
+        target = start + tick / rate_hz
+        now = time.perf_counter()
+        if target > now:
+            time.sleep(target - now)
+        for e, s in enumerate(streams):
+            client.put(f"cep/s{e}/state", P.pack(next(s)))
+            sent += 1
+        tick += 1
+    elapsed = time.perf_counter() - start
+    deadline = time.monotonic() + 30
+    while sum(map(len, seen.values())) < sent and time.monotonic() < deadline:
+        time.sleep(0.1)
+    for sub in subs:
+        sub.undeclare()
+    got = sum(map(len, seen.values()))
+    reordered = sum(int(np.any(np.diff(v) <= 0)) for v in seen.values())
+    return {
+        "sent": sent,
+        "received": got,
+        "lost": sent - got,
+        "reordered_envs": reordered,
+        "offered_hz": sent / elapsed,
+        "seconds": elapsed,
+    }
+
+
+def batched(client: SupervisorClient, n: int, batches: int) -> dict:
+    eps = [hri_episode(list(SCENARIOS)[i % len(SCENARIOS)], wait=10 + i % 17) for i in range(32)]
+    arrays = {
+        k: [np.array([m["fields"][k] for m in e], dtype="<f8") for e in eps]
+        for k in eps[0][0]["fields"]
+    }
+    which = np.arange(n) % len(eps)
+    lengths = np.array([len(eps[i]) for i in which])
+    done = []
+    cv = threading.Condition()
+
+    def on_feedback(sample):
+        msg = P.unpack(sample.payload.to_bytes())
+        with cv:
+            done.append(len(msg["env"]))
+            cv.notify()
+
+    sub = client.z.declare_subscriber("cep/batch/big/feedback", on_feedback)
+    time.sleep(0.5)
+    env_ids = list(range(n))
+    msgs = []
+    for k in range(batches):
+        step = k % lengths
+        episode = k // lengths
+        fields = {}
+        for name, per_ep in arrays.items():
+            col = np.stack([per_ep[which[i]][step[i]] for i in range(n)])
+            fields[name] = {"dtype": "<f8", "shape": list(col.shape), "data": col.tobytes()}
+        msgs.append(
+            P.pack(
+                {
+                    "v": 1,
+                    "env": env_ids,
+                    "episode": episode.tolist(),
+                    "step": step.tolist(),
+                    "seq": [k] * n,
+                    "fields": fields,
+                }
+            )
+        )
+    start = time.perf_counter()
+    for k, payload in enumerate(msgs):
+        with cv:  # keep at most 2 batches in flight
+            cv.wait_for(lambda k=k: len(done) >= k - 2, timeout=30)
+        client.put("cep/batch/big/state", payload)
+    with cv:
+        cv.wait_for(lambda: len(done) >= batches, timeout=60)
+    elapsed = time.perf_counter() - start
+    sub.undeclare()
+    return {"env_samples_per_s": sum(done) / elapsed, "batches": len(done)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="streaming duration")
+    parser.add_argument("--quick", action="store_true", help="5 s of streaming, fewer queries")
+    args = parser.parse_args()
+    seconds = 5.0 if args.quick else args.seconds
+    port, echo_port = free_port(), free_port()
+    echo = subprocess.Popen(
+        [sys.executable, "-c", ECHO, f"tcp/127.0.0.1:{echo_port}"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    echo.stdout.readline()
+    daemon = start_daemon(port)
+    console = Console()
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=30)
+        ls = lock_step(client, echo_port, 500 if args.quick else 3000)
+        table = Table(title="lock-step evaluate, one environment (ms)")
+        for col in ("", "p50", "p99"):
+            table.add_column(col, justify="right")
+        table.add_row("bare Zenoh echo", *(f"{v:.3f}" for v in ls["echo"]))
+        table.add_row("cep-supervisor evaluate", *(f"{v:.3f}" for v in ls["evaluate"]))
+        table.add_row(
+            "ratio",
+            f"{ls['evaluate'][0] / ls['echo'][0]:.2f}x",
+            f"{ls['evaluate'][1] / ls['echo'][1]:.2f}x",
+        )
+        console.print(table)
+        st = streaming(client, 64, 1000.0, seconds)
+        table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
+        for col in ("sent", "received", "lost", "envs reordered", "offered samples/s"):
+            table.add_column(col, justify="right")
+        table.add_row(
+            f"{st['sent']:,}",
+            f"{st['received']:,}",
+            f"{st['lost']:,}",
+            str(st["reordered_envs"]),
+            f"{st['offered_hz']:,.0f}",
+        )
+        console.print(table)
+        b = batched(client, 4096, 20 if args.quick else 60)
+        table = Table(title="batched: N = 4096 environments per message")
+        table.add_column("env-samples/s end to end", justify="right")
+        table.add_column("batches", justify="right")
+        table.add_row(f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
+        console.print(table)
+        client.close()
+    finally:
+        stop(daemon)
+        echo.terminate()
+        echo.wait(timeout=10)
+
+
+if __name__ == "__main__":
+    main()
