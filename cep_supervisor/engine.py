@@ -563,9 +563,9 @@ class Supervisor:
         was_seen = fresh & L["seen"]
         for kind in ("step", "situation"):
             for el in self._elements[kind]:
-                events.append(("end", kind, el.name, was_seen & L[el.keys.active], *old))
+                events.append(("end", kind, el.name, was_seen & L[el.keys.active], old))
         for o in self._obs:
-            events.append(("end", "observation", o.name, was_seen & L[o.exists], *old))
+            events.append(("end", "observation", o.name, was_seen & L[o.exists], old))
         fill = self._state.fill
         rows = np.flatnonzero(fresh)
         for key in L:
@@ -584,8 +584,8 @@ class Supervisor:
             exists = L[o.exists]
             if o.present is None:  # present in every sample
                 new = ~exists
-                events.append(("new", "observation", o.name, new, *ev_info))
-                events.append(("update", "observation", o.name, exists, *ev_info))
+                events.append(("new", "observation", o.name, new, ev_info))
+                events.append(("update", "observation", o.name, exists, ev_info))
                 L[o.exists] = np.ones(n, dtype=bool)
                 L[o.just_new] = new
                 continue
@@ -594,7 +594,7 @@ class Supervisor:
             n_present = _count(p)
             if n_present == n and _count(exists) == n and not _count(pend):
                 # the steady state: tracked before, tracked now
-                events.append(("update", "observation", o.name, p, *ev_info))
+                events.append(("update", "observation", o.name, p, ev_info))
                 L[o.just_new] = ~p
                 continue
             just_new = L[o.just_new]
@@ -604,12 +604,12 @@ class Supervisor:
             cancel = miss & just_new
             ended = miss & ~just_new & (pend >= o.limit)
             going_pending = miss & ~just_new & ~was_pending & ~ended
-            events.append(("new", "observation", o.name, new, *ev_info))
-            events.append(("update", "observation", o.name, p & exists & ~was_pending, *ev_info))
-            events.append(("continue", "observation", o.name, p & was_pending, *ev_info))
-            events.append(("pending", "observation", o.name, going_pending, *ev_info))
-            events.append(("cancel", "observation", o.name, cancel, *ev_info))
-            events.append(("end", "observation", o.name, ended, *ev_info))
+            events.append(("new", "observation", o.name, new, ev_info))
+            events.append(("update", "observation", o.name, p & exists & ~was_pending, ev_info))
+            events.append(("continue", "observation", o.name, p & was_pending, ev_info))
+            events.append(("pending", "observation", o.name, going_pending, ev_info))
+            events.append(("cancel", "observation", o.name, cancel, ev_info))
+            events.append(("end", "observation", o.name, ended, ev_info))
             L[o.pend] = (pend + 1) * (miss & ~cancel & ~ended)
             L[o.exists] = (exists & ~cancel & ~ended) | new
             L[o.just_new] = new
@@ -646,12 +646,12 @@ class Supervisor:
             if act is not None and _count(act):
                 L[keys.start] = np.where(act, step, L[keys.start])
                 L[keys.start_t] = np.where(act, t, L[keys.start_t])
-                events.append(("start", kind, el.name, act, *ev_info))
+                events.append(("start", kind, el.name, act, ev_info))
                 active = active | act
             if deact is not None and _count(deact):
                 L[keys.end] = np.where(deact, step, L[keys.end])
                 L[keys.end_t] = np.where(deact, t, L[keys.end_t])
-                events.append(("end", kind, el.name, deact, *ev_info))
+                events.append(("end", kind, el.name, deact, ev_info))
                 active = active & ~deact
             L[keys.active] = active
 

@@ -69,7 +69,7 @@ class Feedback:
         self.corrected = corrected  # (N, A) bool: components the correction replaces
         self._fired = fired  # [(solution, condition, value, mask)]
         self._active = active  # ([("situation"|"step", name, state key)], the tick's state)
-        self._events = events  # [(kind, element, name, mask, episode, step, t)]
+        self._events = events  # [(kind, element, name, mask, (episode, step, t))]
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -130,7 +130,7 @@ class Feedback:
         """The events of this tick (but those of the kinds in `skip`), grouped by row, in the
         order the levels produced them."""
         out = []
-        for kind, element, name, mask, episode, step, t in self._events:
+        for kind, element, name, mask, (episode, step, t) in self._events:
             if kind in skip:
                 continue
             for i in np.flatnonzero(mask):

@@ -37,6 +37,7 @@ class Session:
         self.sup = supervisor
         self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
         self.slots: dict[object, int] = {}
+        self.groups: dict[str, set] = {}  # batch group -> its environments (its first batch's)
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
         self.counters: Counter = Counter()
 
@@ -160,6 +161,19 @@ class Session:
         valid = np.ones(n, dtype=bool)
         valid[list(batch.errors)] = False
         # slots of the rows' environments (rows already rejected get a throwaway -1)
+        members = self.groups.setdefault(batch.group, set(batch.env))
+        for i, env in enumerate(batch.env):
+            if valid[i] and env not in members:
+                errors.append(
+                    P.ProtocolError(
+                        P.UNKNOWN_ENV,
+                        f"env {env!r} is not in batch group {batch.group!r} (its "
+                        "environments are those of its first batch)",
+                        int(batch.seq[i]),
+                        env,
+                    )
+                )
+                valid[i] = False
         slots = np.array(
             [self.slot(e) if valid[i] else -1 for i, e in enumerate(batch.env)], dtype=np.int64
         )

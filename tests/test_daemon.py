@@ -397,3 +397,35 @@ def test_evaluate_of_a_bad_state_raises_with_the_code():
         with pytest.raises(SupervisorError) as exc:
             c.evaluate(bad, timeout=5)
         assert exc.value.code == P.BAD_TYPE and "step" in exc.value.detail
+
+
+def test_bad_batches_are_answered_row_by_row():
+    episodes = [hri_episode("collaborative-left", env=200 + i) for i in range(4)]
+    good = [batch_message([e[k] for e in episodes], [200, 201, 202, 203]) for k in range(3)]
+    feedback, errors = [], []
+    with daemon() as (proc, port), client(port) as c:
+        c.z.declare_subscriber(
+            "cep/batch/g/feedback", lambda s: feedback.append(P.unpack(s.payload.to_bytes()))
+        )
+        c.z.declare_subscriber(
+            "cep/batch/g/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)
+        c.publish_batch("g", good[0])
+        stranger = dict(good[1], env=[200, 201, 202, 999])  # 999 is not in group g
+        c.publish_batch("g", stranger)
+        c.publish_batch("g", dict(good[2], step=[2, 2, None, 2]))  # one row without a step
+        c.put("cep/batch/g/state", b"\x00 not msgpack")
+        deadline = time.monotonic() + 10
+        while (len(feedback) < 3 or len(errors) < 4) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert [len(f["env"]) for f in feedback] == [4, 3, 3]
+    # env 203 sat out the second batch: its third sample is a reported (accepted) seq gap
+    assert sorted(e["code"] for e in errors) == [
+        P.NON_FINITE,
+        P.NOT_MSGPACK,
+        P.SEQ_GAP,
+        P.UNKNOWN_ENV,
+    ]
+    assert next(e for e in errors if e["code"] == P.SEQ_GAP)["env"] == 203
+    assert next(e for e in errors if e["code"] == P.UNKNOWN_ENV)["env"] == 999
