@@ -73,6 +73,9 @@ class Daemon:
         self.latency_ns: deque = deque(maxlen=20000)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
+        self._busy = threading.Lock()  # held while the engine evaluates: one thing at a time
+        self._count_lock = threading.Lock()
+        self._in_flight = 0  # inputs queued and not yet answered
         self._zconf = make_config(zenoh_options)
         self._recorder = Recorder(self.opts.record) if self.opts.record else None
         self._started = time.time()
@@ -137,14 +140,29 @@ class Daemon:
 
     # ------------------------------------------------------------------------------ zenoh side
     def _on_state(self, sample: zenoh.Sample) -> None:
-        self._queue.put(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
+        self._enqueue(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
-        self._queue.put(_Item("batch", str(sample.key_expr), sample.payload.to_bytes()))
+        self._enqueue(_Item("batch", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        self._queue.put(_Item("evaluate", str(query.key_expr), payload, query))
+        item = _Item("evaluate", str(query.key_expr), payload, query)
+        # lock-step agents wait for this answer: when nothing is queued before it, answer it
+        # right here rather than hand it to the worker thread (a thread hop costs ~0.5 ms)
+        if self._busy.acquire(blocking=False):
+            try:
+                if not self._in_flight:  # nothing queued or being taken off the queue
+                    self._process_guarded([item])
+                    return
+            finally:
+                self._busy.release()
+        self._enqueue(item)
+
+    def _enqueue(self, item: _Item) -> None:
+        with self._count_lock:
+            self._in_flight += 1
+        self._queue.put(item)
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, P.pack(self.status()))
@@ -194,11 +212,17 @@ class Daemon:
                     items.append(self._queue.get_nowait())
                 except queue.Empty:
                     break
-            try:
-                self._process(items)
-            except Exception:  # noqa: BLE001 - the daemon must outlive any one input
-                log.exception("internal error while processing %d items", len(items))
-                self.counters["internal_errors"] += 1
+            with self._busy:
+                self._process_guarded(items)
+                with self._count_lock:
+                    self._in_flight -= len(items)
+
+    def _process_guarded(self, items: list[_Item]) -> None:
+        try:
+            self._process(items)
+        except Exception:  # noqa: BLE001 - the daemon must outlive any one input
+            log.exception("internal error while processing %d items", len(items))
+            self.counters["internal_errors"] += 1
 
     def _put(self, key: str, payload: bytes) -> None:
         # block rather than drop when Zenoh's queues are full: every answer must arrive
