@@ -115,8 +115,23 @@ def rtamt_inputs(fields, step):
     ]
 
 
-def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool) -> dict:
-    model = load_model("hri_disassembly")
+def model_without_approach():
+    """The HRI model less its two trajectory (Approach) conditions: the issue-2 workload."""
+    from cep_supervisor import compile_model
+    from cep_supervisor.model import resolve_model_path
+
+    text = resolve_model_path("hri_disassembly").read_text()
+    kept = [
+        block
+        for block in text.split("\n  [[solutions.conditions]]\n")
+        if not block.lstrip().startswith('name = "Approach"')
+    ]
+    return compile_model("\n  [[solutions.conditions]]\n".join(kept))
+
+
+def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool, model=None) -> dict:
+    full = model is None
+    model = model or load_model("hri_disassembly")
     work = Workload(n, eps)
     inputs = [work.tick(k) for k in range(ticks)]
     medians = {"engine": [], "floor": []}
@@ -124,15 +139,17 @@ def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool) -> dict:
     for _ in range(repeats):
         times = {"engine": [], "floor": []}
         sup, floor = Supervisor(model, n_envs=n), HriFloor(n)
+        floor = floor if full else None
         for fields, step, episode in inputs:
             t0 = time.perf_counter()
             fb = sup.step(fields, step=step, episode=episode)
             t1 = time.perf_counter()
-            reward, has, term, hint = floor.step(fields, step, episode)
+            if floor is not None:
+                reward, has, term, hint = floor.step(fields, step, episode)
             t2 = time.perf_counter()
             times["engine"].append(t1 - t0)
             times["floor"].append(t2 - t1)
-            agree &= bool(
+            agree &= floor is None or bool(
                 np.array_equal(fb.reward, reward)
                 and np.array_equal(fb.has_reward, has)
                 and np.array_equal(fb.terminate, term)
@@ -174,9 +191,13 @@ def main() -> None:
         "floor agrees",
     ):
         table.add_column(col, justify="right")
+    lean = model_without_approach()
+    rows_lean = []
     for n in args.sizes:
         ticks = args.ticks if n < 4096 else max(60, args.ticks // 3)
         r = measure(n, ticks, args.repeats, eps, with_rtamt=n <= 64)
+        r2 = measure(n, ticks, args.repeats, eps, with_rtamt=False, model=lean)
+        rows_lean.append((n, r2["engine"]))
         rt = f"{n / r['rtamt']:,.0f}" if "rtamt" in r else "-"
         table.add_row(
             str(n),
@@ -188,6 +209,12 @@ def main() -> None:
             "yes" if r["agree"] else "NO",
         )
     Console().print(table)
+    lean_table = Table(title="the same without the two Approach (trajectory) conditions")
+    for col in ("N", "engine env-ticks/s", "tick (us)"):
+        lean_table.add_column(col, justify="right")
+    for n, t in rows_lean:
+        lean_table.add_row(str(n), f"{n / t:,.0f}", f"{t * 1e6:,.1f}")
+    Console().print(lean_table)
 
 
 if __name__ == "__main__":
