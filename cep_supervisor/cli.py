@@ -119,7 +119,7 @@ def cmd_demo(args) -> int:
     import io
 
     model = _load(args.model)
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 132)
     table = Table(title=f"{model.name}: what the supervisor judged on the bundled episodes")
     for col in ("episode", "samples", "situations seen", "conditions fired", "return", "verdict"):
         table.add_column(col)

@@ -197,3 +197,12 @@ def test_binary_array_form_decodes():
     assert msg["a"]["data"] == arr.tobytes()
     with pytest.raises(P.ProtocolError, match="not_msgpack"):
         P.unpack(b"\xc1")
+
+
+def test_bundled_examples_are_the_scripted_episodes(tmp_path):
+    """The shipped example streams are what `python -m cep_supervisor.scripted` writes."""
+    from cep_supervisor.scripted import write_examples
+
+    fresh = {p.name: p.read_text() for p in write_examples(tmp_path)}
+    shipped = {p.name: p.read_text() for p in example_streams()}
+    assert fresh == shipped
