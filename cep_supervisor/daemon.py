@@ -247,14 +247,7 @@ class Daemon:
             env_key = self._env_of(item.key)
             try:
                 msg = P.unpack(item.payload, self.limits)
-                sample = P.parse_state(msg, self.limits, env=None)
-                if str(sample.env) != env_key:
-                    raise P.ProtocolError(
-                        P.BAD_TYPE,
-                        f"env {sample.env!r} of the payload is not the env {env_key!r} of the key",
-                        sample.seq,
-                        env_key,
-                    )
+                sample = P.parse_keyed_state(msg, env_key, self.limits)
             except P.ProtocolError as err:
                 err.env = env_key if err.env is None else err.env
                 self.counters["samples_in"] += 1

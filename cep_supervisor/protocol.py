@@ -158,14 +158,13 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
     return arr
 
 
-def parse_state(msg, limits: Limits | None = None, env=None) -> StateSample:
-    """Check a decoded `cep/<env>/state` map; `env` is the key's env where it came by key."""
+def parse_state(msg, limits: Limits | None = None) -> StateSample:
+    """Check a decoded `cep/<env>/state` map."""
     limits = limits or Limits()
     if not isinstance(msg, dict):
-        raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}", None, env)
+        raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}")
     seq = msg.get("seq") if _is_int(msg.get("seq")) else None
-    if env is None:
-        env = msg.get("env")
+    env = msg.get("env")
     if env is None or not isinstance(env, int | str) or isinstance(env, bool):
         raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
     if msg.get("v") != VERSION:
@@ -213,6 +212,20 @@ def parse_state(msg, limits: Limits | None = None, env=None) -> StateSample:
         if action.ndim != 1:
             raise ProtocolError(BAD_SHAPE, "field 'action' must be a flat array", seq, env)
     return StateSample(env, episode, step, seq, t, fields, action, reset)
+
+
+def parse_keyed_state(msg, key_env: str, limits: Limits | None = None) -> StateSample:
+    """A state that came on `<prefix>/<key_env>/state` (or `/evaluate`): its payload's `env`
+    must be the key's (compared as text)."""
+    sample = parse_state(msg, limits)
+    if str(sample.env) != key_env:
+        raise ProtocolError(
+            BAD_TYPE,
+            f"env {sample.env!r} of the payload is not the env {key_env!r} of the key",
+            sample.seq,
+            key_env,
+        )
+    return sample
 
 
 def unpack(payload: bytes, limits: Limits | None = None):

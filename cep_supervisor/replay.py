@@ -69,15 +69,7 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
             if inner.startswith("batch/"):
                 yield number, P.parse_batch(msg, inner[len("batch/") :])
                 continue
-            sample = P.parse_state(msg)
-            if str(sample.env) != inner:
-                raise P.ProtocolError(
-                    P.BAD_TYPE,
-                    f"env {sample.env!r} of the payload is not the env {inner!r} of the key",
-                    sample.seq,
-                    inner,
-                )
-            yield number, sample
+            yield number, P.parse_keyed_state(msg, inner)
         except P.ProtocolError as exc:
             yield number, exc
 
