@@ -177,7 +177,7 @@ def fit(stats: dict) -> dict:
     }
 
 
-_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -243,7 +243,7 @@ def _plane(m2: np.ndarray, last: np.ndarray):
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return (a * b).sum(axis=1)
+    return np.add.reduce(a * b, axis=1)  # (the ufunc itself: no Python wrapper per call)
 
 
 def fuzzy_membership(direction: np.ndarray, classes=slice(None)) -> np.ndarray:
