@@ -99,12 +99,9 @@ class _ElementPlan(NamedTuple):
     kind: str
     name: str
     keys: _IntervalKeys
-    start_t: object  # kernels (None where the part is absent)
-    general_t: object
-    general_f: object
-    end_t: object
-    end_f: object
     gates: tuple | None  # steps: active keys of the situations that gate it
+    start_parts: tuple  # the kernels an inactive element must pass to start, in order
+    stop_parts: tuple  # the kernels of which one ends an active element
 
 
 class _OutputPlan(NamedTuple):
@@ -290,11 +287,6 @@ class Supervisor:
                     kind,
                     el.name,
                     _interval_keys(kind, el.name),
-                    T(el.start),
-                    T(el.general),
-                    F(el.general),
-                    T(el.end),
-                    F(el.end),
                     # a step is interpreted while a situation of its solutions is
                     # active (SPEC 4.2, gating); situations are never gated
                     tuple(
@@ -303,6 +295,10 @@ class Supervisor:
                     )
                     if kind == "step"
                     else None,
+                    # starts where start and general are true and end is false (SPEC 4.2)
+                    tuple(k for k in (T(el.start), T(el.general), F(el.end)) if k is not None),
+                    # ends where general is false or end is true
+                    tuple(k for k in (F(el.general), T(el.end)) if k is not None),
                 )
                 for el in table.values()
             ]
@@ -632,15 +628,15 @@ class Supervisor:
             act = deact = None
             if n_active < n:
                 act = ~active if gate is None else ~active & gate
-                for part in (el.start_t, el.general_t, el.end_f):
-                    if part is not None and _count(act):  # nothing can start: skip the rest
-                        act = act & part(ctx)
+                for part in el.start_parts:
+                    if not _count(act):  # nothing can start: skip the rest
+                        break
+                    act = act & part(ctx)
             if n_active:
                 stop = None if gate is None else ~gate
-                for part in (el.general_f, el.end_t):
-                    if part is not None:
-                        value = part(ctx)
-                        stop = value if stop is None else stop | value
+                for part in el.stop_parts:
+                    value = part(ctx)
+                    stop = value if stop is None else stop | value
                 if stop is not None:
                     deact = active & stop
             if act is not None and _count(act):
