@@ -492,10 +492,9 @@ class Supervisor:
             missing = np.isnan(t)
             if missing.any():
                 t = np.where(missing, step * dt, t)
-        reset = (
-            np.zeros(n, dtype=bool) if reset is None else np.asarray(reset, dtype=bool).reshape(-1)
-        )
-        if not (len(episode) == len(t) == len(reset) == n):
+        if reset is not None:
+            reset = np.asarray(reset, dtype=bool).reshape(-1)
+        if not (len(episode) == len(t) == n and (reset is None or len(reset) == n)):
             raise ValueError("step, episode, t and reset must have the same length")
 
         field_arrays = self._fields(fields, n)
@@ -503,7 +502,9 @@ class Supervisor:
         events: list = []
 
         # -- episode boundaries: close everything of the old episode, start fresh
-        fresh = reset | (episode != L["episode"]) | ~L["seen"]
+        fresh = (episode != L["episode"]) | ~L["seen"]
+        if reset is not None:
+            fresh |= reset
         if _count(fresh):
             self._close_episodes(L, fresh, events)
         L["episode"] = episode

@@ -119,9 +119,12 @@ class Session:
         fields = {}
         for name in names:
             shape = self.sup.field_shape(name) or ()
-            arr = np.full((n,) + shape, np.nan)
-            for i, s in enumerate(samples):
-                value = s.fields.get(name)
+            values = [s.fields.get(name) for s in samples]
+            if all(v is not None and v.shape == shape for v in values):
+                fields[name] = np.stack(values)  # the common case: every sample has it
+                continue
+            arr = np.full((n,) + shape, np.nan)  # missing (or null) in some: NaN there
+            for i, value in enumerate(values):
                 if value is not None:
                     arr[i] = value
             fields[name] = arr
