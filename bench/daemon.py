@@ -199,8 +199,8 @@ def batched(client: SupervisorClient, n: int, batches: int) -> dict:
         )
     start = time.perf_counter()
     for k, payload in enumerate(msgs):
-        with cv:  # keep at most 2 batches in flight
-            cv.wait_for(lambda k=k: len(done) >= k - 2, timeout=30)
+        with cv:  # keep at most 4 batches in flight
+            cv.wait_for(lambda k=k: len(done) >= k - 4, timeout=30)
         client.put("cep/batch/big/state", payload)
     with cv:
         cv.wait_for(lambda: len(done) >= batches, timeout=60)

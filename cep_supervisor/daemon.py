@@ -298,11 +298,11 @@ class Daemon:
             self._put(key, payload)
             self._record(key, payload)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
-        by_env: dict = {}
-        for ev in events:
-            by_env.setdefault(str(ev["env"]), []).append(ev)
-        for env_key, evs in by_env.items():
-            self._publish_events(env_key, evs)
+        if events:  # like the feedback, the events of a batch travel as one message
+            payload = P.pack({"v": P.VERSION, "group": group, "events": events})
+            key = f"{self.opts.prefix}/batch/{group}/events"
+            self._put(key, payload)
+            self._record(key, payload)
 
     def _publish_events(self, env_key: str, events: list[dict]) -> None:
         key = f"{self.opts.prefix}/{env_key}/events"

@@ -157,10 +157,13 @@ def test_batched_form(tmp_path):
     episodes = [hri_episode(scenarios[i % 4], env=100 + i, wait=10 + i) for i in range(n)]
     ticks = min(map(len, episodes))
     want = expected_feedback([e[k] for k in range(ticks) for e in episodes])
-    got = []
+    got, events = [], []
     with daemon(record=tmp_path / "b.mcap") as (proc, port), client(port) as c:
         sub = c.z.declare_subscriber(
             "cep/batch/g1/feedback", lambda s: got.append(P.unpack(s.payload.to_bytes()))
+        )
+        evsub = c.z.declare_subscriber(
+            "cep/batch/g1/events", lambda s: events.append(P.unpack(s.payload.to_bytes()))
         )
         time.sleep(0.3)
         for k in range(ticks):
@@ -171,7 +174,11 @@ def test_batched_form(tmp_path):
         while len(got) < ticks and time.monotonic() < deadline:
             time.sleep(0.05)
         sub.undeclare()
+        evsub.undeclare()
     assert len(got) == ticks
+    # the events of a batch come as one message on the group's key
+    starts = {(e["env"], e["name"]) for m in events for e in m["events"] if e["kind"] == "start"}
+    assert (100, "HumanBehindRobot") in starts and (101, "CollaborativeHumanLeft") in starts
     for msg in got:
         for row in batch_rows(msg):
             assert row == want[(row["env"], row["seq"])]
