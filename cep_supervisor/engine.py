@@ -400,8 +400,14 @@ class Supervisor:
     # ------------------------------------------------------------------------------- inputs
     def _fields(self, fields: Mapping, n: int) -> dict[str, np.ndarray]:
         out = {}
+        shapes = self._shapes
         for name, value in fields.items():
-            arr = np.asarray(value, dtype=np.float64)
+            arr = value if type(value) is np.ndarray and value.dtype == np.float64 else \
+                np.asarray(value, dtype=np.float64)
+            shape = shapes.get(name)
+            if shape is not None and arr.shape[1:] == shape and arr.shape[0] == n:
+                out[name] = arr  # the common case, checked in one comparison
+                continue
             if arr.ndim == 0 or arr.shape[0] != n:
                 raise EvaluationError(
                     f"field {name!r}: expected a leading batch dimension of "
