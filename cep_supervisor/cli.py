@@ -159,6 +159,8 @@ def cmd_serve(args) -> int:
     """Run the supervisor daemon until SIGINT/SIGTERM."""
     import logging
 
+    import zenoh
+
     from . import protocol as P
     from .daemon import Daemon, DaemonOptions
     from .transport import ZenohOptions
@@ -177,7 +179,12 @@ def cmd_serve(args) -> int:
         supervisor_id=args.id,
         limits=P.Limits(max_message_bytes=args.max_message_bytes),
     )
-    Daemon(model, ZenohOptions.from_args(args), options).serve_forever()
+    try:
+        daemon = Daemon(model, ZenohOptions.from_args(args), options)
+        daemon.serve_forever()
+    except (zenoh.ZError, ValueError) as exc:  # e.g. the endpoint is taken, a bad config
+        print(f"error: cannot start the Zenoh session: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

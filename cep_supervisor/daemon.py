@@ -86,7 +86,12 @@ class Daemon:
     # ------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         p = self.opts.prefix
-        self.z = zenoh.open(self._zconf)
+        try:
+            self.z = zenoh.open(self._zconf)
+        except Exception:
+            if self._recorder is not None:
+                self._recorder.close()
+            raise
         self._decl = [
             self.z.declare_subscriber(f"{p}/{self.opts.envs}/state", self._on_state),
             self.z.declare_subscriber(f"{p}/batch/{self.opts.groups}/state", self._on_batch),

@@ -402,8 +402,11 @@ class Supervisor:
         out = {}
         shapes = self._shapes
         for name, value in fields.items():
-            arr = value if type(value) is np.ndarray and value.dtype == np.float64 else \
-                np.asarray(value, dtype=np.float64)
+            arr = (
+                value
+                if type(value) is np.ndarray and value.dtype == np.float64
+                else np.asarray(value, dtype=np.float64)
+            )
             shape = shapes.get(name)
             if shape is not None and arr.shape[1:] == shape and arr.shape[0] == n:
                 out[name] = arr  # the common case, checked in one comparison

@@ -436,3 +436,25 @@ def test_bad_batches_are_answered_row_by_row():
     ]
     assert next(e for e in errors if e["code"] == P.SEQ_GAP)["env"] == 203
     assert next(e for e in errors if e["code"] == P.UNKNOWN_ENV)["env"] == 999
+
+
+def test_an_endpoint_in_use_is_a_clear_error():
+    with daemon() as (proc, port), client(port):
+        second = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cep_supervisor.cli",
+                "serve",
+                "--model",
+                "hri_disassembly",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert second.returncode == 2
+    assert "error: cannot start the Zenoh session" in second.stderr
+    assert "Address already in use" in second.stderr
