@@ -416,9 +416,8 @@ class Supervisor:
                     f"field {name!r}: expected a leading batch dimension of "
                     f"{n}, got shape {arr.shape}"
                 )
-            shape = self._shapes.get(name)
             if shape is None:
-                self._shapes[name] = arr.shape[1:]
+                shapes[name] = arr.shape[1:]
             elif arr.shape[1:] != shape:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {shape} per sample, got {arr.shape[1:]}"

@@ -150,7 +150,7 @@ class Feedback:
         """Row i as the `cep/<env>/feedback` map of SPEC 5 (also the replay JSONL line)."""
         return {
             "v": 1,
-            "env": self.env[i] if env is None else env,
+            "env": int(self.env[i]) if env is None else env,
             "episode": int(self.episode[i]),
             "step": int(self.step[i]),
             "seq": seq,
@@ -166,16 +166,19 @@ class Feedback:
 
 def _per_row(masks: list[np.ndarray], items: list, n: int, build, empty) -> list:
     """For each row, build(the items whose mask is set in that row), computed once per
-    distinct combination of masks."""
+    distinct combination of masks (a row's combination: its mask bits, 62 to an int64)."""
     if not masks:
         return [empty] * n
-    code = np.zeros(n, dtype=object if len(masks) > 62 else np.int64)
+    codes = np.zeros((n, (len(masks) + 61) // 62), dtype=np.int64)
     for bit, mask in enumerate(masks):
-        code = code + (
-            np.asarray(mask, dtype=np.int64) << bit
-            if len(masks) <= 62
-            else np.asarray(mask, dtype=object) * (1 << bit)
-        )
-    combos, inverse = np.unique(code, return_inverse=True)
-    built = [build([item for bit, item in enumerate(items) if (int(c) >> bit) & 1]) for c in combos]
+        codes[:, bit // 62] |= np.asarray(mask, dtype=np.int64) << (bit % 62)
+    if codes.shape[1] == 1:
+        combos, inverse = np.unique(codes[:, 0], return_inverse=True)
+        combos = combos[:, None]
+    else:
+        combos, inverse = np.unique(codes, axis=0, return_inverse=True)
+    built = [
+        build([item for bit, item in enumerate(items) if (int(combo[bit // 62]) >> (bit % 62)) & 1])
+        for combo in combos
+    ]
     return [built[i] for i in inverse.ravel()]
