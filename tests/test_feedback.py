@@ -1,0 +1,99 @@
+"""Feedback: per-row lists built in one pass, wire messages, and the Python API around them."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import HEADER, clock_model, condition
+
+from cep_supervisor import Supervisor, compile_model, load_model
+from cep_supervisor.feedback import _per_row
+from cep_supervisor.scripted import hri_episode
+
+
+@pytest.mark.parametrize("k", [1, 5, 62, 63, 130])
+def test_per_row_lists_match_a_row_by_row_build(k):
+    rng = np.random.default_rng(k)
+    masks = [rng.random(50) < 0.3 for _ in range(k)]
+    got = _per_row(masks, list(range(k)), 50, lambda chosen: chosen, [])
+    assert got == [[j for j in range(k) if masks[j][i]] for i in range(50)]
+
+
+def test_batch_lists_equal_the_per_row_views():
+    episodes = [
+        hri_episode(name, env=i)
+        for i, name in enumerate(["cooperative-left", "collaborative-right", "switch-side"])
+    ]
+    sup = Supervisor(load_model("hri_disassembly"), n_envs=3)
+    for k in range(min(map(len, episodes))):
+        rows = [e[k]["fields"] for e in episodes]
+        fb = sup.step(
+            {n: np.array([r[n] for r in rows], dtype=float) for n in rows[0]}, step=[k] * 3
+        )
+        assert fb.fired_lists() == [fb.fired(i) for i in range(3)]
+        assert fb.active_lists() == [fb.active(i) for i in range(3)]
+        json.dumps(fb.message(0))  # plain Python types, ready for the wire
+
+
+def test_reset_forgets_an_environment():
+    sup = Supervisor(
+        compile_model(
+            HEADER
+            + clock_model(
+                '[observations.O.properties]\nD = "x - first(x)"',
+                condition("moved", "o.D > 0", reward=1, penalty=-1),
+            )
+        ),
+        n_envs=2,
+    )
+    sup.step({"x": np.array([1.0, 1.0])}, step=[0, 0])
+    assert sup.step({"x": np.array([2.0, 2.0])}, step=[1, 1]).reward.tolist() == [1, 1]
+    sup.reset(env=[1])  # env 1 starts afresh: its first(x) is taken again
+    assert sup.step({"x": np.array([3.0, 3.0])}, step=[2, 2]).reward.tolist() == [1, -1]
+
+
+def test_a_python_observer_supplies_properties(tmp_path, monkeypatch):
+    (tmp_path / "my_observers.py").write_text(
+        "import numpy as np\n"
+        "def speed(fields, n):\n"
+        "    return {'Speed': np.abs(np.asarray(fields['v'], dtype=float))}\n"
+        "speed.properties = ('Speed',)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    model = compile_model(
+        HEADER
+        + clock_model(
+            '[observations.O]\nobserver = "my_observers:speed"',
+            condition("fast", "o.Speed > 1", reward=1, penalty=-1),
+        )
+    )
+    sup = Supervisor(model, n_envs=2)
+    assert sup.step({"v": np.array([-3.0, 0.5])}, step=[0, 0]).reward.tolist() == [1, -1]
+
+
+def test_a_missing_observer_is_a_model_error():
+    from cep_supervisor import ModelError
+
+    with pytest.raises(ModelError, match="cannot load observer 'no_such_module:f'"):
+        compile_model(HEADER + clock_model('[observations.O]\nobserver = "no_such_module:f"'))
+
+
+def test_replay_realtime_keeps_the_recorded_pace(tmp_path, monkeypatch):
+    """With --realtime each sample waits for its recorded time (on a fake clock)."""
+    import cep_supervisor.replay as replay_module
+
+    msgs = hri_episode("collaborative-left")[:21]  # t from 0.0 to 0.2 s
+    src = tmp_path / "in.jsonl"
+    src.write_text("".join(json.dumps(m) + "\n" for m in msgs))
+    clock = {"now": 100.0, "slept": []}
+    monkeypatch.setattr(replay_module.time, "perf_counter", lambda: clock["now"])
+
+    def sleep(seconds):
+        clock["slept"].append(seconds)
+        clock["now"] += seconds
+
+    monkeypatch.setattr(replay_module.time, "sleep", sleep)
+    stats = replay_module.replay(load_model("hri_disassembly"), src, realtime=True)
+    assert stats.feedback == 21
+    assert sum(clock["slept"]) == pytest.approx(0.2)
+    assert len(clock["slept"]) == 20  # one wait before each sample after the first
