@@ -16,7 +16,6 @@ from . import syntax as S
 NUM, BOOL = "num", "bool"
 
 #: Functions of property expressions and constraints (SPEC 4).
-ELEMENTWISE = {"abs": 1, "sqrt": 1}
 FUNCTIONS = (
     "abs",
     "sqrt",
@@ -31,7 +30,6 @@ FUNCTIONS = (
     "min_distance",
     "Duration",
 )
-RESERVED_NAMES = ("dt", "step", "t")
 
 
 class TypeProblem(Exception):
@@ -76,14 +74,6 @@ class Builder:
 
     def const(self, value: float) -> Node:
         return self.node(("const", float(value)), NUM, ())
-
-
-@dataclass
-class Interval:
-    """What an instance name of kind STEPS::/SITUATIONS:: refers to."""
-
-    kind: str  # "step" | "situation"
-    name: str
 
 
 @dataclass

@@ -98,7 +98,7 @@ def _nearest(points, found):
     return row
 
 
-def _min_distance(points, found):
+def _min_distance(found):
     out = np.sqrt(found[2])
     out[np.isinf(out)] = NAN
     return out
@@ -306,8 +306,9 @@ class Compiler:
                     ("nearest",) + tuple(id(c) for c in node.children),
                     lambda ctx: _nearest_index(points(ctx), p(ctx)),
                 )
-                func = _nearest if name == "nearest" else _min_distance
-                return lambda ctx: func(points(ctx), found(ctx))
+                if name == "nearest":
+                    return lambda ctx: _nearest(points(ctx), found(ctx))
+                return lambda ctx: _min_distance(found(ctx))
             func = _FUNCS[name]
             if len(args) == 1:
                 (x,) = args
