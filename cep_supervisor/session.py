@@ -21,6 +21,19 @@ from .kernels import EvaluationError
 _NO_SEQ = np.iinfo(np.int64).min  # no sample accepted yet
 
 
+def _seq_problem(seq: int, last: int, env) -> P.ProtocolError | None:
+    """A repeat (to reject) or a gap (to report; the sample stands) in an environment's seq."""
+    if last == _NO_SEQ or seq == last + 1:
+        return None
+    if seq <= last:
+        return P.ProtocolError(
+            P.SEQ_REPEAT, f"seq {seq} repeats or precedes the last accepted seq {last}", seq, env
+        )
+    return P.ProtocolError(
+        P.SEQ_GAP, f"seq jumped from {last} to {seq}: {seq - last - 1} sample(s) missing", seq, env
+    )
+
+
 @dataclass
 class Result:
     """What one input produced: a feedback (with its events) or an error."""
@@ -65,30 +78,17 @@ class Session:
         result = Result(sample)
         slot = self.slot(sample.env)
         last = int(self._last_seq(np.array([slot]))[0])
-        last = None if last == _NO_SEQ else last
-        if last is not None and sample.seq <= last:
-            result.error = P.ProtocolError(
-                P.SEQ_REPEAT,
-                f"seq {sample.seq} repeats or precedes the last accepted seq {last}",
-                sample.seq,
-                sample.env,
-            )
+        problem = _seq_problem(sample.seq, last, sample.env)
+        if problem is not None and problem.code == P.SEQ_REPEAT:
+            result.error = problem
             return result
         try:
             self.sup.check_fields(sample.fields)
         except EvaluationError as exc:
             result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
             return result
-        if last is not None and sample.seq > last + 1:
-            result.warnings.append(
-                P.ProtocolError(
-                    P.SEQ_GAP,
-                    f"seq jumped from {last} to {sample.seq}: {sample.seq - last - 1} "
-                    "sample(s) missing",
-                    sample.seq,
-                    sample.env,
-                )
-            )
+        if problem is not None:  # a gap: reported, and the sample is accepted
+            result.warnings.append(problem)
             self.counters["gaps"] += 1
         self._last[slot] = sample.seq
         return result
@@ -191,16 +191,12 @@ class Session:
         for i in np.flatnonzero(twice | repeat | gap):
             env, s = batch.env[i], int(seq[i])
             if twice[i]:
-                msg = (P.BAD_SHAPE, f"env {env!r} appears twice in the batch")
-            elif repeat[i]:
-                msg = (
-                    P.SEQ_REPEAT,
-                    f"seq {s} repeats or precedes the last accepted seq {int(last[i])}",
+                errors.append(
+                    P.ProtocolError(P.BAD_SHAPE, f"env {env!r} appears twice in the batch", s, env)
                 )
-            else:
-                msg = (P.SEQ_GAP, f"seq jumped from {int(last[i])} to {s}")
-                self.counters["gaps"] += 1
-            errors.append(P.ProtocolError(*msg, s, env))
+                continue
+            errors.append(_seq_problem(s, int(last[i]), env))
+            self.counters["gaps"] += int(gap[i])
         keep = np.flatnonzero(valid & first & ~repeat).tolist()
         try:
             for name, arr in batch.fields.items():
