@@ -82,8 +82,10 @@ def _batch(x, n: int) -> np.ndarray:
 _HISTORIES = ("lag:", "first:", "path:")  # state keys of the per-episode histories
 
 
-def _trajectory_key(obs: str, step: str, stat: str) -> str:
-    return f"path:{obs}:{step}:{stat}"
+@cache
+def _path_keys(obs: str, step: str) -> dict[str, str]:
+    """The state keys of the running sums of a FUZZY observation's path during a step."""
+    return {stat: f"path:{obs}:{step}:{stat}" for stat in T.STAT_SHAPES}
 
 
 class _ObsPlan(NamedTuple):
@@ -220,7 +222,7 @@ class _Tick:
         if found is None:
             path = self.trajectories.get((obs, step))
             if path is None:  # the fit of a path, shared by every constraint on it
-                stats = {k: self.local[_trajectory_key(obs, step, k)] for k in T.STAT_SHAPES}
+                stats = {k: self.local[key] for k, key in _path_keys(obs, step).items()}
                 path = self.trajectories[(obs, step)] = T.features(stats, self.epsilon[obs])
             found = self.trajectories[node] = T.evaluate(path, arc, fuzzy)
         return found
@@ -387,8 +389,8 @@ class Supervisor:
                 for key in el.keys[1:]:
                     st.add(key, NAN, np.float64)
         for obs, step, _ in self._paths:
-            for stat, shape in T.STAT_SHAPES.items():
-                st.add(_trajectory_key(obs, step, stat), 0.0, np.float64, shape)
+            for stat, key in _path_keys(obs, step).items():
+                st.add(key, 0.0, np.float64, T.STAT_SHAPES[stat])
         for sol in self._solutions:
             st.add(sol.both, False, bool)
             for out in sol.outputs:
@@ -737,7 +739,7 @@ class Supervisor:
             active = L[interval.active]
             if not _count(active):
                 continue
-            keys = {k: _trajectory_key(obs, step, k) for k in T.STAT_SHAPES}
+            keys = _path_keys(obs, step)
             stats = {k: L[key] for k, key in keys.items()}
             restart = active & (L[interval.start] == ctx.step)  # the interval began this tick
             stats = T.add_points(stats, ctx.field(field), active, restart)
