@@ -158,15 +158,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
     return arr
 
 
-def parse_state(msg, limits: Limits | None = None) -> StateSample:
-    """Check a decoded `cep/<env>/state` map."""
-    limits = limits or Limits()
-    if not isinstance(msg, dict):
-        raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}")
-    seq = msg.get("seq") if _is_int(msg.get("seq")) else None
-    env = msg.get("env")
-    if env is None or not isinstance(env, int | str) or isinstance(env, bool):
-        raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
+def _check_version(msg: dict, seq=None, env=None) -> None:
     if msg.get("v") != VERSION:
         raise ProtocolError(
             BAD_VERSION,
@@ -174,21 +166,10 @@ def parse_state(msg, limits: Limits | None = None) -> StateSample:
             seq,
             env,
         )
-    seq = _whole(msg, "seq", None, env)
-    episode = _whole(msg, "episode", seq, env)
-    step = _whole(msg, "step", seq, env)
-    t = msg.get("t")
-    if t is not None:
-        if isinstance(t, bool) or not isinstance(t, int | float):
-            raise ProtocolError(BAD_TYPE, "field 't' must be a number of seconds", seq, env)
-        if not math.isfinite(t):
-            raise ProtocolError(NON_FINITE, "field 't' is not finite", seq, env)
-        t = float(t)
-    reset = msg.get("reset", False)
-    if reset is None:
-        reset = False
-    if not isinstance(reset, bool):
-        raise ProtocolError(BAD_TYPE, "field 'reset' must be a boolean", seq, env)
+
+
+def _decode_fields(msg: dict, limits: Limits, seq=None, env=None) -> dict[str, np.ndarray]:
+    """The `fields` map of a state or a batch, each value decoded to float64."""
     raw = msg.get("fields")
     if not isinstance(raw, dict):
         raise ProtocolError(
@@ -206,6 +187,35 @@ def parse_state(msg, limits: Limits | None = None) -> StateSample:
         if not isinstance(name, str):
             raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}", seq, env)
         fields[name] = decode_array(value, f"fields.{name}", limits, seq, env)
+    return fields
+
+
+def parse_state(msg, limits: Limits | None = None) -> StateSample:
+    """Check a decoded `cep/<env>/state` map."""
+    limits = limits or Limits()
+    if not isinstance(msg, dict):
+        raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}")
+    seq = msg.get("seq") if _is_int(msg.get("seq")) else None
+    env = msg.get("env")
+    if env is None or not isinstance(env, int | str) or isinstance(env, bool):
+        raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
+    _check_version(msg, seq, env)
+    seq = _whole(msg, "seq", None, env)
+    episode = _whole(msg, "episode", seq, env)
+    step = _whole(msg, "step", seq, env)
+    t = msg.get("t")
+    if t is not None:
+        if isinstance(t, bool) or not isinstance(t, int | float):
+            raise ProtocolError(BAD_TYPE, "field 't' must be a number of seconds", seq, env)
+        if not math.isfinite(t):
+            raise ProtocolError(NON_FINITE, "field 't' is not finite", seq, env)
+        t = float(t)
+    reset = msg.get("reset", False)
+    if reset is None:
+        reset = False
+    if not isinstance(reset, bool):
+        raise ProtocolError(BAD_TYPE, "field 'reset' must be a boolean", seq, env)
+    fields = _decode_fields(msg, limits, seq, env)
     action = msg.get("action")
     if action is not None:
         action = decode_array(action, "action", limits, seq, env)
@@ -293,11 +303,7 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
     limits = limits or Limits()
     if not isinstance(msg, dict):
         raise ProtocolError(NOT_A_MAP, f"a batch is a map, got {type(msg).__name__}")
-    if msg.get("v") != VERSION:
-        raise ProtocolError(
-            BAD_VERSION,
-            f"unsupported protocol version {msg.get('v')!r} (this supervisor speaks v={VERSION})",
-        )
+    _check_version(msg)
     env = msg.get("env")
     if not isinstance(env, list) or not env:
         raise ProtocolError(MISSING_FIELD, "field 'env' must be a non-empty array of ids")
@@ -319,26 +325,14 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
         or not all(isinstance(r, bool) or r is None for r in reset)
     ):
         raise ProtocolError(BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
-    raw = msg.get("fields")
-    if not isinstance(raw, dict):
-        raise ProtocolError(
-            MISSING_FIELD if raw is None else BAD_TYPE,
-            "field 'fields' must be a map of name -> array",
-        )
-    if len(raw) > limits.max_fields:
-        raise ProtocolError(TOO_LARGE, f"{len(raw)} fields exceed the limit of {limits.max_fields}")
-    fields = {}
-    for name, value in raw.items():
-        if not isinstance(name, str):
-            raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}")
-        arr = decode_array(value, f"fields.{name}", limits)
+    fields = _decode_fields(msg, limits)
+    for name, arr in fields.items():
         if arr.ndim == 0 or arr.shape[0] != n:
             raise ProtocolError(
                 BAD_SHAPE,
                 f"field 'fields.{name}' has shape {list(arr.shape)}; "
                 f"its leading dimension must be the batch's {n}",
             )
-        fields[name] = arr
     errors: dict[int, ProtocolError] = {}
     for i, e in enumerate(env):
         if e is None or isinstance(e, bool) or not isinstance(e, int | str):
