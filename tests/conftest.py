@@ -81,6 +81,22 @@ instances = { x = "STEPS::SA", y = "STEPS::SB" }
 """Steps SA and SB active where fields a and b are 1; conditions see them as x and y."""
 
 
+GATED = """
+[observations.O.properties]
+P = "p"
+G = "g"
+
+[steps.S]
+instances = { o = "O" }
+general = "o.P >= 0"
+
+[situations.Go]
+instances = { o = "O" }
+general = "o.G == 1"
+"""
+"""Step S (while p >= 0) in situation Go (while g == 1): a situation that can start alone."""
+
+
 class Driver:
     """Feeds one environment scalar fields tick by tick and keeps every feedback."""
 

@@ -176,25 +176,14 @@ def test_full_batches_and_partial_batches_mixed():
 
 def test_partial_batch_after_a_full_one_keeps_each_interval():
     """A situation that starts before its step (regression: state arrays once shared)."""
-    from conftest import HEADER
+    from conftest import GATED, HEADER
 
     from cep_supervisor import compile_model
 
     model = compile_model(
         HEADER
+        + GATED
         + """
-[observations.O.properties]
-P = "p"
-G = "g"
-
-[steps.S]
-instances = { o = "O" }
-general = "o.P >= 0"
-
-[situations.Go]
-instances = { o = "O" }
-general = "o.G == 1"
-
 [[solutions]]
 situation = "Go"
 step = "S"

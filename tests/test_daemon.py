@@ -31,22 +31,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@contextmanager
-def daemon(*args, port=None, record=None, sid="test"):
-    port = port or free_port()
-    cmd = [
+def serve_command(*args) -> list[str]:
+    return [
         sys.executable,
         "-m",
         "cep_supervisor.cli",
         "serve",
         "--model",
         "hri_disassembly",
-        "--id",
-        sid,
-        "--log-level",
-        "warning",
         *args,
     ]
+
+
+@contextmanager
+def daemon(*args, port=None, record=None, sid="test"):
+    port = port or free_port()
+    cmd = serve_command("--id", sid, "--log-level", "warning", *args)
     if not any(a in ("--connect", "--zenoh-config") for a in args):
         cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
     if record:
@@ -441,16 +441,7 @@ def test_bad_batches_are_answered_row_by_row():
 def test_an_endpoint_in_use_is_a_clear_error():
     with daemon() as (proc, port), client(port):
         second = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "cep_supervisor.cli",
-                "serve",
-                "--model",
-                "hri_disassembly",
-                "--listen",
-                f"tcp/127.0.0.1:{port}",
-            ],
+            serve_command("--listen", f"tcp/127.0.0.1:{port}"),
             capture_output=True,
             text=True,
             timeout=60,

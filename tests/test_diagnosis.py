@@ -2,21 +2,9 @@
 
 import numpy as np
 import pytest
-from conftest import clock_model, condition
+from conftest import GATED, clock_model, condition
 
-SIT = """
-[observations.O.properties]
-P = "p"
-G = "g"
-
-[steps.S]
-instances = { o = "O" }
-general = "o.P >= 0"
-
-[situations.Go]
-instances = { o = "O" }
-general = "o.G == 1"
-"""
+SIT = GATED
 
 
 def solution(conditions="", corrections=""):
