@@ -25,7 +25,7 @@ class ZenohOptions:
     overrides: list[str] = field(default_factory=list)  # "path/to/key:json5 value"
 
     @classmethod
-    def add_arguments(cls, parser, listen_default: bool = True) -> None:
+    def add_arguments(cls, parser) -> None:
         g = parser.add_argument_group("zenoh")
         g.add_argument("--zenoh-config", dest="zenoh_config", help="a Zenoh JSON5 config file")
         g.add_argument(
@@ -37,8 +37,8 @@ class ZenohOptions:
             "--listen",
             action="append",
             default=[],
-            help="endpoint to listen on (repeatable); default "
-            + (DEFAULT_LISTEN if listen_default else "none"),
+            help=f"endpoint to listen on (repeatable); default {DEFAULT_LISTEN}, unless "
+            "--connect or a config file is given",
         )
         g.add_argument(
             "--connect",
