@@ -9,6 +9,7 @@ from collections import Counter, defaultdict
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -188,6 +189,82 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def cmd_sim(args) -> int:
+    """Run the MuJoCo simulation with a reference controller and count the verdicts."""
+    from .adapters.sim.agent import run_episodes
+    from .adapters.sim.env import HriDisassemblyVectorEnv
+    from .adapters.sim.supervision import ZenohSupervisor
+    from .client import SupervisorClient, SupervisorTimeout
+    from .transport import DEFAULT_LISTEN
+
+    model = _load(args.model)
+    console = Console(stderr=True)
+    supervisor = None
+    if args.supervisor == "zenoh":
+        options = ZenohOptions.from_args(args)
+        if not options.connect and not options.config_file:
+            options.connect = [DEFAULT_LISTEN]
+        client = SupervisorClient(options=options, prefix=args.prefix)
+        try:
+            found = client.wait_for_supervisor(timeout=args.timeout)
+        except SupervisorTimeout as exc:
+            client.close()
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        console.print(f"supervisor {', '.join(found)} over Zenoh")
+        supervisor = ZenohSupervisor(
+            client, env_base=args.env_base, group=args.batch_group, timeout=args.timeout
+        )
+    env = HriDisassemblyVectorEnv(
+        args.envs,
+        model=model,
+        supervisor=supervisor,
+        corrective=args.corrective,
+        scenario=args.scenario,
+    )
+    wins = 0
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} episodes"),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=args.quiet,
+    ) as bar:
+        job = bar.add_task(f"{args.policy} policy", total=args.episodes, rate="")
+
+        def finished(result) -> None:
+            nonlocal wins
+            wins += result.verdict == "success"
+            done = bar.tasks[job].completed + 1
+            bar.update(job, advance=1, rate=f"success {wins / done:.1%}")
+
+        try:
+            summary = run_episodes(env, args.policy, args.episodes, args.seed, finished)
+        finally:
+            env.close()
+    table = Table(
+        title=f"{args.policy} policy, {args.episodes} episodes: the supervisor's verdicts"
+    )
+    for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return", "ticks"):
+        table.add_column(col, justify="left" if col == "scenario" else "right", no_wrap=True)
+    for name, eps in summary.by_scenario().items():
+        table.add_row(
+            name,
+            str(len(eps)),
+            str(sum(e.verdict == "success" for e in eps)),
+            str(sum(e.verdict == "failure" for e in eps)),
+            str(sum(e.verdict == "truncated" for e in eps)),
+            f"{np.mean([e.ret for e in eps]):+.1f}",
+            f"{np.mean([e.length for e in eps]):.0f}",
+        )
+    out = Console(width=None if sys.stdout.isatty() else 132)
+    out.print(table)
+    out.print(f"success rate: {summary.rate():.1%} ({args.policy} policy)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cep-supervisor", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -230,6 +307,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
+    p.add_argument("--policy", choices=["expert", "random"], default="expert")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--envs", type=int, default=4, help="environments stepped together")
+    p.add_argument("--scenario", help="fix the scenario (e.g. switch-side); default: drawn")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--corrective", action="store_true", help="execute the supervisor's corrections")
+    p.add_argument("--model", default="hri_disassembly", help="the supervisor's model")
+    p.add_argument(
+        "--supervisor",
+        choices=["in-process", "zenoh"],
+        default="in-process",
+        help="the engine in this process (default), or a daemon over Zenoh",
+    )
+    p.add_argument("--prefix", default="cep", help="key-expression prefix (zenoh)")
+    p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
+    p.add_argument(
+        "--batch-group", help="send each tick as one batch of this group (zenoh); default lock-step"
+    )
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    ZenohOptions.add_arguments(p)
+    p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("demo", help="the main job: judge the bundled example episodes")
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)

@@ -3,7 +3,9 @@
     with SupervisorClient(connect=["tcp/127.0.0.1:7447"]) as sup:
         sup.wait_for_supervisor(timeout=5.0)
         fb = sup.evaluate(state)                 # one state in, its feedback back
+        fbs = sup.evaluate_many(states)          # several environments, queried together
         sup.publish(state); fb = sup.feedback(env, seq)   # or streaming
+        fb = sup.evaluate_batch("g", batch)      # a batch in, the batch's feedback back
 
 A supervisor that does not answer in time raises `SupervisorTimeout`; a rejected state raises
 `SupervisorError` with the daemon's error code. Nothing ever blocks without a timeout.
@@ -112,6 +114,32 @@ class SupervisorClient:
             f"within {timeout} s (is a supervisor running?)"
         )
 
+    def evaluate_many(self, states: list[dict], timeout: float = 1.0) -> list[dict]:
+        """`evaluate` for several states (of different environments) at once: all queries
+        are sent before any reply is awaited. Replies come back in the order of `states`."""
+        pending = [
+            (
+                s,
+                self.z.get(
+                    f"{self.prefix}/{s['env']}/evaluate", payload=P.pack(s), timeout=timeout
+                ),
+            )
+            for s in states
+        ]
+        out = []
+        for state, replies in pending:
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(P.unpack(reply.ok.payload.to_bytes()))
+                    break
+                raise SupervisorError(P.unpack(reply.err.payload.to_bytes()))
+            else:
+                raise SupervisorTimeout(
+                    f"no feedback for env {state['env']} seq {state.get('seq')} "
+                    f"within {timeout} s (is a supervisor running?)"
+                )
+        return out
+
     # ------------------------------------------------------------------------------ streaming
     def _watch(self, env) -> queue.Queue:
         key = str(env)
@@ -135,7 +163,33 @@ class SupervisorClient:
         self.put(f"{self.prefix}/{state['env']}/state", P.pack(state))
 
     def publish_batch(self, group: str, batch: dict) -> None:
+        self._watch(f"batch/{group}")
         self.put(f"{self.prefix}/batch/{group}/state", P.pack(batch))
+
+    def evaluate_batch(self, group: str, batch: dict, timeout: float = 1.0) -> dict:
+        """Publish a batch and return its feedback (the message whose `seq` column equals the
+        batch's). A row the supervisor rejects raises `SupervisorError`."""
+        self.publish_batch(group, batch)
+        want = P.decode_native(batch["seq"]).tolist()
+        box = self._watch(f"batch/{group}")
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise SupervisorTimeout(
+                    f"no feedback for batch group {group!r} within {timeout} s "
+                    "(is a supervisor running?)"
+                )
+            try:
+                kind, msg = box.get(timeout=left)
+            except queue.Empty:
+                continue
+            if kind == "errors":
+                if msg.get("code") == P.SEQ_GAP or msg.get("seq") not in want:
+                    continue
+                raise SupervisorError(msg)
+            if P.decode_native(msg["seq"]).tolist() == want:
+                return msg
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish raw bytes, blocking rather than dropping when Zenoh's queues are full."""

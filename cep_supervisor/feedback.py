@@ -142,9 +142,7 @@ class Feedback:
 
     def apply(self, action: np.ndarray, low, high) -> np.ndarray:
         """The action to execute: each corrected component replaced, clipped to the bounds."""
-        action = np.asarray(action, dtype=np.float64)
-        executed = np.where(self.corrected, self.correction, action)
-        return np.clip(executed, low, high)
+        return apply_correction(action, self.corrected, self.correction, low, high)
 
     def message(self, i: int, seq=None, env=None) -> dict:
         """Row i as the `cep/<env>/feedback` map of SPEC 5 (also the replay JSONL line)."""
@@ -162,6 +160,13 @@ class Feedback:
             "fired": self.fired(i),
             "active": self.active(i),
         }
+
+
+def apply_correction(action, corrected, correction, low, high) -> np.ndarray:
+    """SPEC 4.2: the agent's action with each corrected component replaced by its correction,
+    clipped to the action bounds."""
+    executed = np.where(corrected, correction, np.asarray(action, dtype=np.float64))
+    return np.clip(executed, low, high)
 
 
 def _per_row(masks: list[np.ndarray], items: list, n: int, build, empty) -> list:

@@ -16,34 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .coco import STANDING
+
 DT = 0.01
 TCP_START = np.array([0.65, 0.0, 0.10])
 TARGET_LEFT_WORKER = np.array([0.55, -0.25])  # the cube opposite a worker on the robot's left
 TARGET_RIGHT_WORKER = np.array([0.55, 0.25])
 MAX_STEPS = 1000
-
-# A standing worker facing the table, COCO-17 order, offsets from the feet centre (x, y, z).
-_SKELETON = np.array(
-    [
-        [0.10, 0.00, 1.60],  # nose
-        [0.09, 0.03, 1.63],
-        [0.09, -0.03, 1.63],  # eyes
-        [0.05, 0.07, 1.60],
-        [0.05, -0.07, 1.60],  # ears
-        [0.00, 0.19, 1.42],
-        [0.00, -0.19, 1.42],  # shoulders
-        [0.12, 0.24, 1.18],
-        [0.12, -0.24, 1.18],  # elbows
-        [0.28, 0.18, 1.02],
-        [0.28, -0.18, 1.02],  # wrists
-        [0.00, 0.12, 0.95],
-        [0.00, -0.12, 0.95],  # hips
-        [0.03, 0.12, 0.50],
-        [0.03, -0.12, 0.50],  # knees
-        [0.00, 0.12, 0.06],
-        [0.00, -0.12, 0.06],  # ankles
-    ]
-)
 
 WORKER_SPOTS = {"behind": (-0.45, 0.0), "left": (0.40, 0.60), "right": (0.40, -0.60)}
 
@@ -61,7 +40,7 @@ SCENARIOS = {
 def skeleton(side: str, rng: np.random.Generator | None = None, noise: float = 0.0) -> np.ndarray:
     """The 17 keypoints (robot frame) of a worker standing at `side`."""
     cx, cy = WORKER_SPOTS[side]
-    points = _SKELETON.copy()
+    points = STANDING.copy()
     if side == "right":
         points[:, 1] *= -1
     if side == "behind":

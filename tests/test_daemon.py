@@ -4,18 +4,16 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
+from zenoh_helpers import client, daemon, free_port, serve_command
 
 from cep_supervisor import protocol as P
 from cep_supervisor.client import SupervisorClient, SupervisorError, SupervisorTimeout
@@ -23,51 +21,6 @@ from cep_supervisor.recording import decoded
 from cep_supervisor.replay import batch_rows
 from cep_supervisor.scripted import hri_episode
 from cep_supervisor.transport import ZenohOptions, make_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def serve_command(*args) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "cep_supervisor.cli",
-        "serve",
-        "--model",
-        "hri_disassembly",
-        *args,
-    ]
-
-
-@contextmanager
-def daemon(*args, port=None, record=None, sid="test"):
-    port = port or free_port()
-    cmd = serve_command("--id", sid, "--log-level", "warning", *args)
-    if not any(a in ("--connect", "--zenoh-config") for a in args):
-        cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
-    if record:
-        cmd += ["--record", str(record)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        yield proc, port
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-
-def client(port) -> SupervisorClient:
-    c = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
-    c.wait_for_supervisor(timeout=20)
-    return c
 
 
 def expected_feedback(messages):

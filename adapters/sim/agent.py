@@ -1,0 +1,96 @@
+"""Run episodes of the simulation with a reference controller and count the supervisor's
+verdicts: what `cep-supervisor sim` does.
+
+The supervisor is the engine in this process, or a daemon over Zenoh: then this process is an
+agent of the wire protocol, and the daemon sees (and can record) every sample.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .controllers import RandomPolicy, ScriptedExpert
+from .env import HriDisassemblyVectorEnv
+
+POLICIES = ("expert", "random")
+
+
+@dataclass
+class EpisodeResult:
+    scenario: str
+    verdict: str  # success, failure, or truncated (no verdict within max_steps)
+    ret: float
+    length: int
+
+
+@dataclass
+class Summary:
+    episodes: list[EpisodeResult] = field(default_factory=list)
+
+    def rate(self, verdict: str = "success") -> float:
+        if not self.episodes:
+            return 0.0
+        return sum(e.verdict == verdict for e in self.episodes) / len(self.episodes)
+
+    def by_scenario(self) -> dict[str, list[EpisodeResult]]:
+        out: dict[str, list[EpisodeResult]] = defaultdict(list)
+        for e in self.episodes:
+            out[e.scenario].append(e)
+        return dict(sorted(out.items()))
+
+
+def make_policy(name: str, env: HriDisassemblyVectorEnv, rng: np.random.Generator):
+    if name == "expert":
+        return ScriptedExpert(env.task.physics.start)
+    if name == "random":
+        return RandomPolicy(env.single_action_space.low, env.single_action_space.high, rng)
+    raise ValueError(f"unknown policy {name!r}; one of {', '.join(POLICIES)}")
+
+
+def run_episodes(
+    env: HriDisassemblyVectorEnv,
+    policy: str,
+    episodes: int,
+    seed: int = 0,
+    progress: Callable[[EpisodeResult], None] | None = None,
+) -> Summary:
+    """Run `episodes` whole episodes over the vector environment's rows; `progress` is called
+    with each finished episode."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    act = make_policy(policy, env, rng)
+    n = env.num_envs
+    labels = env.task.worker.describe(np.arange(n))
+    returns = np.zeros(n)
+    summary = Summary()
+    started = n  # episodes begun; rows whose episode would exceed the count stop counting
+    counting = np.ones(n, dtype=bool)
+    while len(summary.episodes) < episodes:
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        returns += reward
+        done = np.flatnonzero(terminated | truncated)
+        for i in done:
+            final = info["final_info"]
+            verdict = (
+                "success"
+                if final["success"][i]
+                else "failure"
+                if final["failure"][i]
+                else ("truncated")
+            )
+            result = EpisodeResult(labels[i], verdict, float(returns[i]), int(final["step"][i]))
+            if counting[i]:
+                summary.episodes.append(result)
+                if progress is not None:
+                    progress(result)
+            returns[i] = 0.0
+            counting[i] = started < episodes
+            started += 1
+        if len(done):
+            for i, label in zip(done, env.task.worker.describe(done), strict=True):
+                labels[i] = label
+    return summary

@@ -1,0 +1,211 @@
+"""The worker: a kinematic upper body whose 17 COCO keypoints the skeleton feed tracks.
+
+Paper section 5: the worker starts behind the robot (point 1), walks to its left or right
+(points 2, 3) at a random tick, and may switch sides, or switch the HRI mode, during the
+disassembly. Everything is vectorised over the batch of environments.
+
+A switch happens while the robot extracts: once the extraction progress passes a threshold
+drawn per episode (from `switch_progress`), so that it falls mid-extraction whatever the
+robot's speed. A side switch walks in front of the robot, through `CROSSING`, keeping clear of
+the TCP; a mode switch is immediate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cep_supervisor.coco import STANDING
+
+from . import scene
+
+FLOOR_Z = -0.9  # the floor, below the table top on which the robot stands
+SPOTS = {"behind": (-0.45, 0.0), "left": (0.45, 0.55), "right": (0.45, -0.55)}
+CROSSING = (0.15, 0.0)  # the waypoint of a walk from one side to the other
+FACING = scene.BASE_CENTRE  # a standing worker faces the part; a walking one, its way
+TURN_RATE = 4.0  # rad/s
+
+SIDES = {"left": 1, "right": -1}
+MODES = {"cooperative": 0, "collaborative": 1}
+
+# Named scenarios fix everything but the timing; `None` draws it all from WorkerConfig.
+SCENARIOS = {
+    "cooperative-left": dict(side="left", mode="cooperative"),
+    "cooperative-right": dict(side="right", mode="cooperative"),
+    "collaborative-left": dict(side="left", mode="collaborative"),
+    "collaborative-right": dict(side="right", mode="collaborative"),
+    "switch-side": dict(side="left", mode="cooperative", switch_side=True),
+    "switch-mode": dict(side="left", mode="cooperative", switch_mode=True),
+}
+for _spec in SCENARIOS.values():
+    _spec.setdefault("switch_side", False)
+    _spec.setdefault("switch_mode", False)
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    choose_tick: tuple[int, int] = (10, 100)  # the tick the worker leaves point 1, uniform
+    speed: float = 1.5  # m/s walking
+    p_collaborative: float = 0.5
+    p_switch_side: float = 0.15
+    p_switch_mode: float = 0.15
+    switch_progress: tuple[float, float] = (0.02, 0.2)  # extraction progress at a switch
+
+
+class Worker:
+    """The worker of N environments. `keypoints` is (N, 17, 3) in the robot frame."""
+
+    def __init__(self, n_envs: int, config: WorkerConfig | None = None, dt: float = 0.01):
+        self.config = config or WorkerConfig()
+        self.n = n_envs
+        self.step_length = self.config.speed * dt
+        self.position = np.tile(SPOTS["behind"], (n_envs, 1)).astype(float)
+        self.yaw = np.zeros(n_envs)  # heading, rad from +x
+        self.turn = TURN_RATE * dt
+        self.route = np.zeros((n_envs, 2, 2))  # the waypoints of the current walk
+        self.leg = np.zeros(n_envs, dtype=np.int64)  # the waypoint it walks to
+        self.legs = np.zeros(n_envs, dtype=np.int64)  # waypoints on the route; 0: standing
+        self.side = np.zeros(n_envs, dtype=np.int64)  # +1 left, -1 right: where it goes
+        self.mode = np.zeros(n_envs)  # 0 cooperative, 1 collaborative
+        self.choose_tick = np.zeros(n_envs, dtype=np.int64)
+        self.switch_side_at = np.full(n_envs, np.inf)  # progress that triggers a side switch
+        self.switch_mode_at = np.full(n_envs, np.inf)
+        self.arrived = np.zeros(n_envs, dtype=bool)
+        self.keypoints = np.zeros((n_envs, 17, 3))
+        self.target = np.zeros((n_envs, 2))
+        self._heading = np.zeros(n_envs)
+        self._pose()
+
+    # ---------------------------------------------------------------------------------- reset
+    def reset(self, rows, rng: np.random.Generator, scenario: dict | None = None) -> None:
+        """Draw the episode of each row: side, mode, when it leaves, whether it switches.
+        `scenario` (one of SCENARIOS, or a dict with those keys) fixes what it names."""
+        rows = np.atleast_1d(rows)
+        c = self.config
+        k = len(rows)
+        spec = scenario or {}
+        side = np.full(k, SIDES[spec["side"]]) if "side" in spec else rng.choice([1, -1], size=k)
+        mode = (
+            np.full(k, MODES[spec["mode"]], dtype=float)
+            if "mode" in spec
+            else (rng.random(k) < c.p_collaborative).astype(float)
+        )
+        switch_side = (
+            np.full(k, bool(spec["switch_side"]))
+            if "switch_side" in spec
+            else rng.random(k) < c.p_switch_side
+        )
+        switch_mode = (
+            np.full(k, bool(spec["switch_mode"]))
+            if "switch_mode" in spec
+            else rng.random(k) < c.p_switch_mode
+        )
+        self.position[rows] = SPOTS["behind"]
+        self.yaw[rows] = self._facing(self.position[rows])
+        self.legs[rows] = 0
+        self.leg[rows] = 0
+        self.side[rows] = side
+        self.mode[rows] = mode
+        self.choose_tick[rows] = rng.integers(c.choose_tick[0], c.choose_tick[1] + 1, size=k)
+        self.switch_side_at[rows] = np.where(
+            switch_side, rng.uniform(*c.switch_progress, k), np.inf
+        )
+        self.switch_mode_at[rows] = np.where(
+            switch_mode, rng.uniform(*c.switch_progress, k), np.inf
+        )
+        self.arrived[rows] = False
+        self._pose(rows)
+
+    # ----------------------------------------------------------------------------------- step
+    def step(self, tick: np.ndarray, progress: np.ndarray) -> None:
+        """Advance every worker by one tick; `tick` is each episode's step, `progress` the
+        robot's extraction progress."""
+        leave = tick == self.choose_tick
+        if leave.any():
+            self._walk(leave, self.side[leave], crossing=False)
+        left = tick >= self.choose_tick  # the worker has left point 1
+        switch = left & (progress >= self.switch_side_at)
+        if switch.any():
+            self.side[switch] *= -1
+            self.switch_side_at[switch] = np.inf
+            self._walk(switch, self.side[switch], crossing=True)
+        flip = left & (progress >= self.switch_mode_at)
+        if flip.any():
+            self.mode[flip] = 1.0 - self.mode[flip]
+            self.switch_mode_at[flip] = np.inf
+        walking = self.legs > 0
+        if walking.any():
+            self._advance(walking)
+        moving = walking | self._turning
+        if moving.any():
+            self._pose(np.flatnonzero(moving))
+
+    def _walk(self, rows: np.ndarray, side: np.ndarray, crossing: bool) -> None:
+        spot = np.where(side[:, None] > 0, SPOTS["left"], SPOTS["right"])
+        self.route[rows, 0] = CROSSING if crossing else spot
+        self.route[rows, 1] = spot
+        self.leg[rows] = 0
+        self.legs[rows] = 2 if crossing else 1
+        self.arrived[rows] = False
+
+    def _advance(self, rows: np.ndarray) -> None:
+        idx = np.flatnonzero(rows)
+        goal = self.route[idx, self.leg[idx]]
+        delta = goal - self.position[idx]
+        dist = np.hypot(delta[:, 0], delta[:, 1])
+        self._heading[idx] = np.arctan2(delta[:, 1], delta[:, 0])
+        reach = dist <= self.step_length
+        scale = np.where(reach, 1.0, self.step_length / np.maximum(dist, 1e-12))
+        self.position[idx] += delta * scale[:, None]
+        self.leg[idx[reach]] += 1
+        done = idx[reach & (self.leg[idx] == self.legs[idx])]
+        self.legs[done] = 0
+        self.arrived[done] = True
+
+    @staticmethod
+    def _facing(pos: np.ndarray) -> np.ndarray:
+        return np.arctan2(FACING[1] - pos[:, 1], FACING[0] - pos[:, 0])
+
+    @property
+    def _turning(self) -> np.ndarray:
+        return np.abs(self._yaw_error(np.arange(self.n))) > 1e-9
+
+    def _yaw_error(self, rows) -> np.ndarray:
+        walking = self.legs[rows] > 0
+        goal = np.where(walking, self._heading[rows], self._facing(self.position[rows]))
+        return (goal - self.yaw[rows] + np.pi) % (2 * np.pi) - np.pi
+
+    def _pose(self, rows=None) -> None:
+        """Turn the body towards its heading, then place its keypoints and the target."""
+        rows = np.arange(self.n) if rows is None else rows
+        self.yaw[rows] += np.clip(self._yaw_error(rows), -self.turn, self.turn)
+        pos = self.position[rows]
+        c, s = np.cos(self.yaw[rows])[:, None], np.sin(self.yaw[rows])[:, None]
+        bx, by, bz = STANDING[:, 0], STANDING[:, 1], STANDING[:, 2]
+        kp = self.keypoints[rows]
+        kp[..., 0] = pos[:, :1] + c * bx - s * by
+        kp[..., 1] = pos[:, 1:2] + s * bx + c * by
+        kp[..., 2] = bz + FLOOR_Z
+        self.keypoints[rows] = kp
+        # the place target: the cube on the side opposite the worker (NaN while the worker
+        # stands straight behind the robot, on neither side)
+        y = pos[:, 1:2]
+        target = np.where(y > 0, scene.TARGETS["right"], scene.TARGETS["left"])
+        target[y[:, 0] == 0] = np.nan
+        self.target[rows] = target
+
+    def describe(self, rows) -> list[str]:
+        """A scenario label for each row's episode, from what was drawn at its reset (e.g.
+        "collaborative-left" or "cooperative-right+switch-side")."""
+        out = []
+        for i in np.atleast_1d(rows):
+            label = ("collaborative" if self.mode[i] else "cooperative") + (
+                "-left" if self.side[i] > 0 else "-right"
+            )
+            if np.isfinite(self.switch_side_at[i]):
+                label += "+switch-side"
+            if np.isfinite(self.switch_mode_at[i]):
+                label += "+switch-mode"
+            out.append(label)
+        return out
