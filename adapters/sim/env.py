@@ -155,7 +155,8 @@ class HriDisassemblyEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         fb = self.core.reset(0, self.np_random, (options or {}).get("scenario"))
-        return self.task.observation()[0], self._info(fb, np.zeros(2), np.zeros(2, dtype=bool))
+        nothing = np.zeros_like(self.core.correction[0])
+        return self.task.observation()[0], self._info(fb, nothing, nothing.astype(bool))
 
     def step(self, action):
         executed, replaced, fb = self.core.step(action)
@@ -174,8 +175,8 @@ class HriDisassemblyEnv(gym.Env):
         return {
             "hint": fb.hint[0].copy(),
             "correction": fb.correction[0].copy(),
-            "executed_action": np.asarray(executed, dtype=np.float64).copy(),
-            "action_corrected": np.asarray(replaced, dtype=bool).copy(),
+            "executed_action": executed.copy(),
+            "action_corrected": replaced.copy(),
             "has_reward": bool(fb.has_reward[0]),
             "verdict": TERMINATE_NAMES[int(fb.terminate[0])],
             "fired": fb.fired(0),
@@ -275,7 +276,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
         return {
             "hint": fb.hint.copy(),
             "correction": fb.correction.copy(),
-            "executed_action": np.asarray(executed, dtype=np.float64).copy(),
+            "executed_action": executed.copy(),
             "action_corrected": (
                 np.zeros_like(self.core.corrected) if replaced is None else replaced.copy()
             ),

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from cep_supervisor.kernels import count_nonzero as _count
+
 from . import scene
 
 CONTROL_DT = 0.01  # s: the model's dt (one tick)
@@ -122,7 +124,7 @@ class Physics:
         self.setpoint = target
         self.executed = delta
         moved = (np.abs(self.tcp_true - self.tcp) > c.report_deadband).any(axis=1)
-        if moved.any():
+        if _count(moved):
             self.tcp[moved] = self.tcp_true[moved]
         self._update_progress()
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cep_supervisor.kernels import count_nonzero as _count
+
 from .physics import CONTROL_DT, Physics, PhysicsConfig
 from .worker import SCENARIOS, Worker, WorkerConfig
 
@@ -129,7 +131,7 @@ class HriTask:
         start = self.physics.start
         rel = self.keypoints - tcp[:, None, :]
         lost = np.isnan(rel)
-        if lost.any():
+        if _count(lost):
             rel = np.where(lost, self._last_seen, rel)
         self._last_seen = rel
         out = np.empty((self.n, OBSERVATION_SIZE), dtype=np.float32)

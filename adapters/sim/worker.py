@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cep_supervisor.coco import STANDING
+from cep_supervisor.kernels import count_nonzero as _count
 
 from . import scene
 
@@ -25,6 +26,7 @@ SPOTS = {"behind": (-0.45, 0.0), "left": (0.45, 0.55), "right": (0.45, -0.55)}
 CROSSING = (0.15, 0.0)  # the waypoint of a walk from one side to the other
 FACING = scene.BASE_CENTRE  # a standing worker faces the part; a walking one, its way
 TURN_RATE = 4.0  # rad/s
+_BX, _BY, _BZ = STANDING[:, 0], STANDING[:, 1], STANDING[:, 2] + FLOOR_Z
 
 SIDES = {"left": 1, "right": -1}
 MODES = {"cooperative": 0, "collaborative": 1}
@@ -71,10 +73,9 @@ class Worker:
         self.choose_tick = np.zeros(n_envs, dtype=np.int64)
         self.switch_side_at = np.full(n_envs, np.inf)  # progress that triggers a side switch
         self.switch_mode_at = np.full(n_envs, np.inf)
-        self.arrived = np.zeros(n_envs, dtype=bool)
         self.keypoints = np.zeros((n_envs, 17, 3))
         self.target = np.zeros((n_envs, 2))
-        self._heading = np.zeros(n_envs)
+        self._still = np.ones(n_envs, dtype=bool)  # standing, facing the part: nothing moves
         self._pose()
 
     # ---------------------------------------------------------------------------------- reset
@@ -102,7 +103,7 @@ class Worker:
             else rng.random(k) < c.p_switch_mode
         )
         self.position[rows] = SPOTS["behind"]
-        self.yaw[rows] = self._facing(self.position[rows])
+        self.yaw[rows] = np.arctan2(FACING[1] - SPOTS["behind"][1], FACING[0] - SPOTS["behind"][0])
         self.legs[rows] = 0
         self.leg[rows] = 0
         self.side[rows] = side
@@ -114,7 +115,7 @@ class Worker:
         self.switch_mode_at[rows] = np.where(
             switch_mode, rng.uniform(*c.switch_progress, k), np.inf
         )
-        self.arrived[rows] = False
+        self._still[rows] = True
         self._pose(rows)
 
     # ----------------------------------------------------------------------------------- step
@@ -122,24 +123,20 @@ class Worker:
         """Advance every worker by one tick; `tick` is each episode's step, `progress` the
         robot's extraction progress."""
         leave = tick == self.choose_tick
-        if leave.any():
+        if _count(leave):
             self._walk(leave, self.side[leave], crossing=False)
-        left = tick >= self.choose_tick  # the worker has left point 1
-        switch = left & (progress >= self.switch_side_at)
-        if switch.any():
+        # switches: once the worker has left point 1 and the extraction passed the threshold
+        switch = (progress >= self.switch_side_at) & (tick >= self.choose_tick)
+        if _count(switch):
             self.side[switch] *= -1
             self.switch_side_at[switch] = np.inf
             self._walk(switch, self.side[switch], crossing=True)
-        flip = left & (progress >= self.switch_mode_at)
-        if flip.any():
+        flip = (progress >= self.switch_mode_at) & (tick >= self.choose_tick)
+        if _count(flip):
             self.mode[flip] = 1.0 - self.mode[flip]
             self.switch_mode_at[flip] = np.inf
-        walking = self.legs > 0
-        if walking.any():
-            self._advance(walking)
-        moving = walking | self._turning
-        if moving.any():
-            self._pose(np.flatnonzero(moving))
+        if _count(self._still) < self.n:
+            self._move(np.flatnonzero(~self._still))
 
     def _walk(self, rows: np.ndarray, side: np.ndarray, crossing: bool) -> None:
         spot = np.where(side[:, None] > 0, SPOTS["left"], SPOTS["right"])
@@ -147,50 +144,46 @@ class Worker:
         self.route[rows, 1] = spot
         self.leg[rows] = 0
         self.legs[rows] = 2 if crossing else 1
-        self.arrived[rows] = False
+        self._still[rows] = False
 
-    def _advance(self, rows: np.ndarray) -> None:
-        idx = np.flatnonzero(rows)
-        goal = self.route[idx, self.leg[idx]]
-        delta = goal - self.position[idx]
+    def _move(self, rows: np.ndarray) -> None:
+        """One tick of the rows that walk or turn: a step towards the next waypoint, a turn
+        towards the heading (the way it walks, or the part once it stands)."""
+        pos = self.position[rows]
+        legs = self.legs[rows]
+        walking = legs > 0
+        delta = self.route[rows, np.minimum(self.leg[rows], 1)] - pos
         dist = np.hypot(delta[:, 0], delta[:, 1])
-        self._heading[idx] = np.arctan2(delta[:, 1], delta[:, 0])
-        reach = dist <= self.step_length
-        scale = np.where(reach, 1.0, self.step_length / np.maximum(dist, 1e-12))
-        self.position[idx] += delta * scale[:, None]
-        self.leg[idx[reach]] += 1
-        done = idx[reach & (self.leg[idx] == self.legs[idx])]
-        self.legs[done] = 0
-        self.arrived[done] = True
-
-    @staticmethod
-    def _facing(pos: np.ndarray) -> np.ndarray:
-        return np.arctan2(FACING[1] - pos[:, 1], FACING[0] - pos[:, 0])
-
-    @property
-    def _turning(self) -> np.ndarray:
-        return np.abs(self._yaw_error(np.arange(self.n))) > 1e-9
-
-    def _yaw_error(self, rows) -> np.ndarray:
-        walking = self.legs[rows] > 0
-        goal = np.where(walking, self._heading[rows], self._facing(self.position[rows]))
-        return (goal - self.yaw[rows] + np.pi) % (2 * np.pi) - np.pi
+        stride = np.where(walking, np.minimum(dist, self.step_length), 0.0)
+        pos += delta * (stride / np.maximum(dist, 1e-12))[:, None]
+        leg = self.leg[rows] + (walking & (dist <= self.step_length))
+        legs = np.where(leg >= legs, 0, legs)  # the last waypoint reached: standing
+        heading = np.where(
+            legs > 0,
+            np.arctan2(delta[:, 1], delta[:, 0]),
+            np.arctan2(FACING[1] - pos[:, 1], FACING[0] - pos[:, 0]),
+        )
+        error = (heading - self.yaw[rows] + np.pi) % (2 * np.pi) - np.pi
+        self.yaw[rows] += np.minimum(np.maximum(error, -self.turn), self.turn)
+        self.position[rows] = pos
+        self.leg[rows] = leg
+        self.legs[rows] = legs
+        self._still[rows] = (legs == 0) & (np.abs(error) <= self.turn)
+        self._pose(rows)
 
     def _pose(self, rows=None) -> None:
-        """Turn the body towards its heading, then place its keypoints and the target."""
-        rows = np.arange(self.n) if rows is None else rows
-        self.yaw[rows] += np.clip(self._yaw_error(rows), -self.turn, self.turn)
+        """Place the keypoints of the rows' bodies, and their place target."""
+        rows = slice(None) if rows is None else rows
         pos = self.position[rows]
         c, s = np.cos(self.yaw[rows])[:, None], np.sin(self.yaw[rows])[:, None]
-        bx, by, bz = STANDING[:, 0], STANDING[:, 1], STANDING[:, 2]
         kp = self.keypoints[rows]
-        kp[..., 0] = pos[:, :1] + c * bx - s * by
-        kp[..., 1] = pos[:, 1:2] + s * bx + c * by
-        kp[..., 2] = bz + FLOOR_Z
+        kp[..., 0] = pos[:, :1] + c * _BX - s * _BY
+        kp[..., 1] = pos[:, 1:] + s * _BX + c * _BY
+        kp[..., 2] = _BZ
         self.keypoints[rows] = kp
         # the place target: the cube on the side opposite the worker (NaN while the worker
         # stands straight behind the robot, on neither side)
-        y = pos[:, 1:2]
+        y = pos[:, 1:]
         target = np.where(y > 0, scene.TARGETS["right"], scene.TARGETS["left"])
         target[y[:, 0] == 0] = np.nan
         self.target[rows] = target
