@@ -67,7 +67,7 @@ def main() -> None:
         ax.set_ylabel("y (m)")
     axes[0, 0].set_xlim(-0.55, 0.9)
     axes[0, 0].set_ylim(-0.7, 0.7)
-    fig.suptitle("The scripted expert in the MuJoCo simulation, judged by the supervisor (top view)")
+    fig.suptitle("The scripted expert in the MuJoCo simulation, judged by the supervisor")
     fig.tight_layout()
     fig.savefig(OUT, dpi=110)
     print(OUT)
