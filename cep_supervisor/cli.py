@@ -191,9 +191,11 @@ def cmd_serve(args) -> int:
 
 def cmd_sim(args) -> int:
     """Run the MuJoCo simulation with a reference controller and count the verdicts."""
+    from .adapters.camera_skeleton.relay import ZenohSkeleton
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
     from .adapters.sim.supervision import ZenohSupervisor
+    from .adapters.sim.task import TaskConfig
     from .client import SupervisorClient, SupervisorTimeout
     from .transport import DEFAULT_LISTEN
 
@@ -215,12 +217,20 @@ def cmd_sim(args) -> int:
         supervisor = ZenohSupervisor(
             client, env_base=args.env_base, group=args.batch_group, timeout=args.timeout
         )
+    config = TaskConfig(skeleton=_fault_config(args))
+    feed = None
+    if args.skeleton == "zenoh":
+        feed = ZenohSkeleton.connect(
+            args.skeleton_connect, env_base=args.env_base, prefix=args.prefix, timeout=args.timeout
+        )
     env = HriDisassemblyVectorEnv(
         args.envs,
         model=model,
         supervisor=supervisor,
         corrective=args.corrective,
         scenario=args.scenario,
+        config=config,
+        skeleton_feed=feed,
     )
     wins = 0
     with Progress(
@@ -263,6 +273,92 @@ def cmd_sim(args) -> int:
     out.print(table)
     out.print(f"success rate: {summary.rate():.1%} ({args.policy} policy)")
     return 0
+
+
+def _add_fault_arguments(parser) -> None:
+    g = parser.add_argument_group("skeleton-tracker faults")
+    g.add_argument("--noise", type=float, default=0.02, help="m per axis (default 0.02)")
+    g.add_argument("--camera-hz", type=float, help="camera rate (default: every control tick)")
+    g.add_argument("--latency", type=int, default=0, help="frames of latency")
+    g.add_argument("--drop", type=float, default=0.0, help="probability a frame is lost")
+    g.add_argument("--low-confidence", type=float, default=0.0, help="per keypoint probability")
+    g.add_argument("--misidentify", type=float, default=0.0, help="per frame probability")
+
+
+def _fault_config(args):
+    from .adapters.camera_skeleton.feed import FaultConfig
+
+    try:
+        return FaultConfig(
+            noise=args.noise,
+            camera_hz=args.camera_hz,
+            latency=args.latency,
+            drop=args.drop,
+            low_confidence=args.low_confidence,
+            misidentify=args.misidentify,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def cmd_skeleton(args) -> int:
+    """The skeleton feed over Zenoh: relay the simulation's ground truth through the tracker's
+    faults, or send a recorded keypoint file."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from .adapters.camera_skeleton.recorded import RecordingError
+    from .adapters.camera_skeleton.relay import (
+        DEFAULT_SKELETON_LISTEN,
+        SkeletonRelay,
+        publish_recording,
+    )
+    from .transport import make_config
+
+    config = _fault_config(args)
+    options = ZenohOptions.from_args(args)
+    if not (options.listen or options.connect or options.config_file):
+        options.listen = [DEFAULT_SKELETON_LISTEN]
+    try:
+        session = zenoh.open(make_config(options))
+    except zenoh.ZError as exc:
+        print(f"error: cannot start the Zenoh session: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.recording:
+            try:
+                sent = publish_recording(
+                    session,
+                    args.recording,
+                    args.env,
+                    config,
+                    prefix=args.prefix,
+                    fps=args.fps,
+                    seed=args.seed,
+                    realtime=not args.fast,
+                    loops=args.loops,
+                )
+            except (RecordingError, OSError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+            print(f"sent {sent} frames to {args.prefix}/{args.env}/skeleton")
+            return 0
+        relay = SkeletonRelay(session, config, prefix=args.prefix, seed=args.seed)
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        print(
+            f"relaying {args.prefix}/*/skeleton/truth -> {args.prefix}/<env>/skeleton", flush=True
+        )
+        stop.wait()
+        relay.close()
+        print(json.dumps(relay.counters))
+        return 0
+    finally:
+        session.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -329,8 +425,39 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--skeleton",
+        choices=["in-process", "zenoh"],
+        default="in-process",
+        help="the tracker: in this process with the faults below (default), or the "
+        "`cep-supervisor skeleton` relay over Zenoh",
+    )
+    p.add_argument(
+        "--skeleton-connect",
+        default="tcp/127.0.0.1:7448",
+        help="the relay's endpoint (default tcp/127.0.0.1:7448)",
+    )
+    _add_fault_arguments(p)
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser(
+        "skeleton", help="the skeleton-tracking feed over Zenoh (noise, dropouts, ...)"
+    )
+    p.add_argument(
+        "--from",
+        dest="recording",
+        help="send this recorded keypoint file (JSON Lines) instead of relaying the simulation",
+    )
+    p.add_argument("--env", default="0", help="the environment a recording is sent to")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of a recording without t")
+    p.add_argument("--fast", action="store_true", help="send a recording as fast as possible")
+    p.add_argument("--loops", type=int, default=1, help="times to send a recording")
+    _add_fault_arguments(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
+    ZenohOptions.add_arguments(p)
+    p.set_defaults(func=cmd_skeleton)
 
     p = sub.add_parser("demo", help="the main job: judge the bundled example episodes")
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)

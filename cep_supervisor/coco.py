@@ -53,6 +53,16 @@ STANDING = np.array(
 )
 STANDING.setflags(write=False)
 
+# The same worker walking: the arms hang by the body.
+WALKING = STANDING.copy()
+WALKING[7:11] = [
+    [0.02, 0.22, 1.17],
+    [0.02, -0.22, 1.17],
+    [0.05, 0.23, 0.90],
+    [0.05, -0.23, 0.90],
+]  # elbows, wrists
+WALKING.setflags(write=False)
+
 # Bones between keypoints (indices into NAMES), for drawing a skeleton.
 BONES = (
     (5, 6), (5, 7), (7, 9), (6, 8), (8, 10), (5, 11), (6, 12), (11, 12),

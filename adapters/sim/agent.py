@@ -25,6 +25,10 @@ class EpisodeResult:
     verdict: str  # success, failure, or truncated (no verdict within max_steps)
     ret: float
     length: int
+    ended_by: tuple[str, ...] = ()  # the conditions whose verdict ended it
+
+    def __post_init__(self):
+        self.ended_by = tuple(self.ended_by)
 
 
 @dataclass
@@ -65,6 +69,12 @@ def run_episodes(
     act = make_policy(policy, env, rng)
     n = env.num_envs
     labels = env.task.worker.describe(np.arange(n))
+    terminal = {  # the conditions that end an episode
+        (sol.name, cond.name)
+        for sol in env.core.model.solutions
+        for cond in sol.conditions
+        if cond.terminate
+    }
     returns = np.zeros(n)
     summary = Summary()
     started = n  # episodes begun; rows whose episode would exceed the count stop counting
@@ -82,7 +92,14 @@ def run_episodes(
                 if final["failure"][i]
                 else ("truncated")
             )
-            result = EpisodeResult(labels[i], verdict, float(returns[i]), int(final["step"][i]))
+            ended_by = [
+                f["condition"]
+                for f in final["fired"][i]
+                if (f["solution"], f["condition"]) in terminal
+            ]
+            result = EpisodeResult(
+                labels[i], verdict, float(returns[i]), int(final["step"][i]), ended_by
+            )
             if counting[i]:
                 summary.episodes.append(result)
                 if progress is not None:

@@ -93,6 +93,9 @@ class Supervised:
 
     def close(self) -> None:
         self.supervisor.close()
+        close_feed = getattr(self.task.skeleton_feed, "close", None)
+        if close_feed is not None:
+            close_feed()
 
 
 def _observation_bounds() -> tuple[np.ndarray, np.ndarray]:
@@ -208,7 +211,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
     Autoreset is SAME_STEP: an environment that terminates or truncates is reset within the
     same `step`; its last observation and info are in `info["final_obs"]` and
     `info["final_info"]` (masks `_final_obs`, `_final_info`), as in Gymnasium's own vector
-    environments in that mode.
+    environments in that mode; `final_info["fired"]` holds the conditions of its last tick.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -260,14 +263,16 @@ class HriDisassemblyVectorEnv(VectorEnv):
         done = np.flatnonzero(terminated | truncated)
         if len(done):
             final_obs = np.full(self.num_envs, None, dtype=object)
+            fired = np.full(self.num_envs, None, dtype=object)  # the last tick's conditions
             for i in done:
                 final_obs[i] = obs[i].copy()
+                fired[i] = fb.fired(i)
             mask = np.zeros(self.num_envs, dtype=bool)
             mask[done] = True
+            final_info = {k: v.copy() for k, v in infos.items()}
+            final_info["fired"] = fired
             infos["final_obs"], infos["_final_obs"] = final_obs, mask
-            infos["final_info"] = {k: v.copy() for k, v in infos.items() if not k.startswith("_")}
-            infos["final_info"].pop("final_obs")
-            infos["_final_info"] = mask.copy()
+            infos["final_info"], infos["_final_info"] = final_info, mask.copy()
             self.core.reset(done, self.np_random, self.scenario)
             obs = self.task.observation()
         return obs, reward, terminated, truncated, infos

@@ -6,11 +6,12 @@ No supervisor here: `env.py` puts one around it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
+from cep_supervisor.adapters.camera_skeleton.feed import CameraSkeleton, FaultConfig
 from cep_supervisor.kernels import count_nonzero as _count
 
 from .physics import CONTROL_DT, Physics, PhysicsConfig
@@ -30,8 +31,16 @@ OBS = {
     "hri_mode": slice(64, 65),  # 0 cooperative, 1 collaborative
 }
 
-# turns ground-truth keypoints (N, 17, 3) of the given rows into what the tracker reports
-SkeletonFeed = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+class SkeletonFeed(Protocol):
+    """Turns the worker's ground-truth keypoints into what the tracker reports (NaN where it
+    lost them): `camera_skeleton.CameraSkeleton` and the feeds built on it."""
+
+    def reset(self, rows: np.ndarray, rng: np.random.Generator) -> None: ...
+
+    def observe(
+        self, truth: np.ndarray, rows: np.ndarray, t: np.ndarray, tcp: np.ndarray
+    ) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -39,6 +48,8 @@ class TaskConfig:
     max_steps: int = 1000  # ticks per episode: t_ep = step / max_steps
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
+    # the tracker's faults (SPEC 7: noise up to 0.02 m per axis); None: ground truth
+    skeleton: FaultConfig | None = field(default_factory=FaultConfig)
 
 
 def scenario_spec(scenario) -> dict | None:
@@ -65,6 +76,8 @@ class HriTask:
         self.n = n_envs
         self.physics = Physics(n_envs, self.config.physics)
         self.worker = Worker(n_envs, self.config.worker, CONTROL_DT)
+        if skeleton_feed is None and self.config.skeleton is not None:
+            skeleton_feed = CameraSkeleton(n_envs, self.config.skeleton, CONTROL_DT)
         self.skeleton_feed = skeleton_feed
         self.step_count = np.zeros(n_envs, dtype=np.int64)
         self.episode = np.full(n_envs, -1, dtype=np.int64)
@@ -73,12 +86,15 @@ class HriTask:
         self.action = np.zeros((n_envs, 2))  # the action executed to reach this sample
         self.keypoints = np.zeros((n_envs, 17, 3))  # as tracked (NaN where lost)
         self._last_seen = np.zeros((n_envs, 17, 3))  # last tracked keypoints, for the agent
+        self._all = np.arange(n_envs)
 
     def reset(self, rows, rng: np.random.Generator, scenario=None) -> None:
         rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
         lo, hi = self.config.physics.friction
         self.physics.reset(rows, rng.uniform(lo, hi, len(rows)))
         self.worker.reset(rows, rng, scenario_spec(scenario))
+        if self.skeleton_feed is not None:
+            self.skeleton_feed.reset(rows, rng)
         self.step_count[rows] = 0
         self.episode[rows] += 1
         self.seq[rows] += 1
@@ -98,13 +114,15 @@ class HriTask:
         self._track(None)
 
     def _track(self, rows) -> None:
-        truth = self.worker.keypoints if rows is None else self.worker.keypoints[rows]
-        which = np.arange(self.n) if rows is None else rows
-        seen = truth if self.skeleton_feed is None else self.skeleton_feed(truth, which)
-        if rows is None:
-            self.keypoints[:] = seen
+        """The keypoints the tracker reports for `rows` (all by default) at this tick."""
+        rows = self._all if rows is None else rows
+        truth = self.worker.keypoints[rows]
+        if self.skeleton_feed is None:
+            self.keypoints[rows] = truth
         else:
-            self.keypoints[rows] = seen
+            self.keypoints[rows] = self.skeleton_feed.observe(
+                truth, rows, self.step_count[rows] * CONTROL_DT, self.physics.tcp[rows]
+            )
 
     # --------------------------------------------------------------------------------- views
     @property

@@ -1,4 +1,5 @@
-"""The worker: a kinematic upper body whose 17 COCO keypoints the skeleton feed tracks.
+"""The worker: a kinematic body whose 17 COCO keypoints the skeleton feed tracks; it reaches
+for the table while it stands and lets its arms hang while it walks.
 
 Paper section 5: the worker starts behind the robot (point 1), walks to its left or right
 (points 2, 3) at a random tick, and may switch sides, or switch the HRI mode, during the
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cep_supervisor.coco import STANDING
+from cep_supervisor.coco import STANDING, WALKING
 from cep_supervisor.kernels import count_nonzero as _count
 
 from . import scene
@@ -26,7 +27,8 @@ SPOTS = {"behind": (-0.45, 0.0), "left": (0.45, 0.55), "right": (0.45, -0.55)}
 CROSSING = (0.15, 0.0)  # the waypoint of a walk from one side to the other
 FACING = scene.BASE_CENTRE  # a standing worker faces the part; a walking one, its way
 TURN_RATE = 4.0  # rad/s
-_BX, _BY, _BZ = STANDING[:, 0], STANDING[:, 1], STANDING[:, 2] + FLOOR_Z
+# the body's keypoints (worker frame, z from the table top): standing at the table, walking
+_POSES = np.stack([STANDING, WALKING]) + np.array([0.0, 0.0, FLOOR_Z])
 
 SIDES = {"left": 1, "right": -1}
 MODES = {"cooperative": 0, "collaborative": 1}
@@ -176,10 +178,11 @@ class Worker:
         rows = slice(None) if rows is None else rows
         pos = self.position[rows]
         c, s = np.cos(self.yaw[rows])[:, None], np.sin(self.yaw[rows])[:, None]
+        body = _POSES[(self.legs[rows] > 0).astype(np.int64)]  # (k, 17, 3)
         kp = self.keypoints[rows]
-        kp[..., 0] = pos[:, :1] + c * _BX - s * _BY
-        kp[..., 1] = pos[:, 1:] + s * _BX + c * _BY
-        kp[..., 2] = _BZ
+        kp[..., 0] = pos[:, :1] + c * body[..., 0] - s * body[..., 1]
+        kp[..., 1] = pos[:, 1:] + s * body[..., 0] + c * body[..., 1]
+        kp[..., 2] = body[..., 2]
         self.keypoints[rows] = kp
         # the place target: the cube on the side opposite the worker (NaN while the worker
         # stands straight behind the robot, on neither side)
