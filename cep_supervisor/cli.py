@@ -61,8 +61,23 @@ def _line_count(path: Path) -> int | None:
         return None
 
 
+def _recorded_model(source: Path):
+    """The model a daemon recording was judged by (its MCAP metadata), or None."""
+    from .model import compile_model
+    from .recording import MODEL_METADATA, read_metadata
+
+    recorded = read_metadata(source).get(MODEL_METADATA)
+    if not recorded or not recorded.get("text"):
+        return None
+    try:
+        return compile_model(recorded["text"], source=f"{source} (recorded model)")
+    except ModelError as exc:
+        for diag in exc.diagnostics:
+            print(diag, file=sys.stderr)
+        raise SystemExit(1) from None
+
+
 def cmd_replay(args) -> int:
-    model = _load(args.model)
     source = Path(args.input)
     if not source.exists():
         print(f"error: no such file {source}", file=sys.stderr)
@@ -73,6 +88,16 @@ def cmd_replay(args) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.model is not None:
+        model = _load(args.model)
+    else:
+        model = _recorded_model(source) if source.suffix.lower() == ".mcap" else None
+        if model is None:
+            print(
+                f"error: {source} does not say which model judged it: give --model",
+                file=sys.stderr,
+            )
+            return 2
     out = open(args.out, "w", encoding="utf-8") if args.out else None
     events = open(args.events, "w", encoding="utf-8") if args.events else None
     show = sys.stderr.isatty() and not args.quiet
@@ -96,6 +121,7 @@ def cmd_replay(args) -> int:
                 realtime=args.realtime,
                 on_error=None if args.quiet else print_error,
                 progress=lambda n: bar.update(task, completed=n) if n % 256 == 0 else None,
+                rrd=Path(args.rrd) if args.rrd else None,
             )
     finally:
         for fh in (out, events):
@@ -107,6 +133,8 @@ def cmd_replay(args) -> int:
         f"{stats.gaps} seq gaps; {rate:,.0f} samples/s",
         file=sys.stderr,
     )
+    if args.rrd:
+        print(f"Rerun recording: {args.rrd} (open it with: rerun {args.rrd})", file=sys.stderr)
     return 0 if stats.rejected == 0 else 3
 
 
@@ -116,43 +144,68 @@ def example_streams() -> list[Path]:
 
 
 def cmd_demo(args) -> int:
-    """Replay the bundled example episodes through the HRI model and show what was judged."""
-    import io
+    """The main job, on the embedded default: a supervisor daemon on a loopback Zenoh peer, the
+    MuJoCo simulation with the scripted expert as its agent for a few episodes of every
+    scenario, an MCAP recording and a Rerun timeline, and a summary of what was judged."""
+    from .adapters.sim.agent import local_daemon, run_through_daemon
+    from .adapters.sim.worker import SCENARIOS
+    from .recording import decoded
 
     model = _load(args.model)
-    console = Console(width=None if sys.stdout.isatty() else 132)
-    table = Table(title=f"{model.name}: what the supervisor judged on the bundled episodes")
-    for col in ("episode", "samples", "situations seen", "conditions fired", "return", "verdict"):
-        table.add_column(col)
-    for path in example_streams():
-        buf = io.StringIO()
-        replay(model, path, buf)
-        situations, fired, total, verdict = [], Counter(), 0.0, "-"
-        seen_episodes = defaultdict(int)
-        for line in buf.getvalue().splitlines():
-            fb = json.loads(line)
-            seen_episodes[fb["episode"]] += 1
-            for sit in fb["active"]["situations"]:
-                if sit not in situations:
-                    situations.append(sit)
-            for f in fb["fired"]:
-                fired[f["condition"]] += 1
-            total += fb["reward"]
-            if fb["terminate"] and verdict == "-":
-                verdict = f"{fb['terminate']} at step {fb['step']}"
+    folder = Path(args.out)
+    folder.mkdir(parents=True, exist_ok=True)
+    mcap, rrd = folder / "demo.mcap", folder / "demo.rrd"
+    for path in (mcap, rrd):
+        path.unlink(missing_ok=True)
+    results = {}
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} scenarios"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=not sys.stderr.isatty(),
+    ) as bar:
+        job = bar.add_task("demo", total=len(SCENARIOS))
+        with local_daemon(model, record=mcap, rerun=rrd) as (daemon, client):
+            for k, name in enumerate(SCENARIOS):
+                bar.update(job, description=name)
+                results[name] = run_through_daemon(
+                    client, model, name, args.episodes, env_base=100 * k, seed=args.seed
+                )
+                bar.advance(job)
+            counters = dict(daemon.counters)
+    seen: dict[int, list[str]] = defaultdict(list)  # scenario -> situations, in order
+    for _, ev in decoded(mcap, "events"):
+        k = int(ev["env"]) // 100
+        if ev["kind"] == "start" and ev["element"] == "situation" and ev["name"] not in seen[k]:
+            seen[k].append(ev["name"])
+    console = Console(width=None if sys.stdout.isatty() else 150)
+    table = Table(
+        title=f"{model.name}: the daemon judging the simulated expert, "
+        f"{args.episodes} episodes per scenario"
+    )
+    for col in ("scenario", "verdicts", "situations seen", "ended by", "mean return", "ticks"):
+        table.add_column(col, justify="right" if col in ("mean return", "ticks") else "left")
+    for k, (name, summary) in enumerate(results.items()):
+        verdicts = Counter(e.verdict for e in summary.episodes)
+        ended = Counter(c for e in summary.episodes for c in set(e.ended_by))
         table.add_row(
-            path.stem,
-            str(sum(seen_episodes.values())),
-            "\n".join(situations),
-            "\n".join(f"{k} x{v}" for k, v in fired.most_common()),
-            f"{total:+.0f}",
-            verdict,
+            name,
+            ", ".join(f"{v} {n}" for n, v in verdicts.most_common()),
+            "\n".join(seen[k]),
+            "\n".join(f"{c} x{v}" for c, v in ended.most_common()),
+            f"{np.mean([e.ret for e in summary.episodes]):+.1f}",
+            f"{np.mean([e.length for e in summary.episodes]):.0f}",
         )
     console.print(table)
+    rejected = sum(v for key, v in counters.items() if key.startswith("rejected:"))
     console.print(
-        "Replay one yourself: cep-supervisor replay --model hri_disassembly "
-        f"{example_streams()[0]} --out feedback.jsonl"
+        f"daemon: {counters.get('samples_in', 0)} samples in, "
+        f"{counters.get('feedback_out', 0)} feedback out, {rejected} rejected"
     )
+    console.print(f"recording: {mcap} ({mcap.stat().st_size / 1024:.0f} KiB), timeline: {rrd}")
+    console.print(f"see it: rerun {rrd}   replay it: cep-supervisor replay {mcap} --out fb.jsonl")
     return 0
 
 
@@ -176,6 +229,8 @@ def cmd_serve(args) -> int:
         envs=args.envs,
         groups=args.groups,
         record=args.record,
+        rerun=args.rerun,
+        rerun_url=args.rerun_url,
         events=args.events,
         supervisor_id=args.id,
         limits=P.Limits(max_message_bytes=args.max_message_bytes),
@@ -374,11 +429,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_models)
 
     p = sub.add_parser("replay", help="run a recorded stream through the engine")
-    p.add_argument("--model", required=True, help="a model file or a built-in model name")
+    p.add_argument(
+        "--model",
+        help="a model file or a built-in model name (default for a daemon's MCAP recording: "
+        "the model it recorded)",
+    )
     p.add_argument("input", help="a recording: MCAP from the daemon, or JSON Lines of states")
     p.add_argument("--out", help="write one JSON line per feedback here")
     p.add_argument("--events", help="write the interval and observation events here (JSONL)")
     p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
+    p.add_argument("--rrd", help="write a Rerun recording of what was judged here (.rrd)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
     p.set_defaults(func=cmd_replay)
 
@@ -392,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--groups", default="*", help="the batch groups served (default *)")
     p.add_argument("--record", help="record everything that passes to this MCAP file")
+    p.add_argument("--rerun", help="write the Rerun timeline of what is judged to this .rrd file")
+    p.add_argument(
+        "--rerun-url", help="or stream it to a running Rerun viewer (rerun+http://HOST:9876/proxy)"
+    )
     p.add_argument(
         "--events",
         choices=["all", "changes", "none"],
@@ -459,8 +523,13 @@ def build_parser() -> argparse.ArgumentParser:
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_skeleton)
 
-    p = sub.add_parser("demo", help="the main job: judge the bundled example episodes")
+    p = sub.add_parser(
+        "demo", help="the main job: the daemon judging the simulated expert, recorded and drawn"
+    )
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)
+    p.add_argument("--episodes", type=int, default=2, help="episodes per scenario (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="cep-demo", help="folder for demo.mcap and demo.rrd")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -25,7 +25,7 @@ import zenoh
 from . import protocol as P
 from .engine import Supervisor
 from .model import Model
-from .recording import Recorder
+from .recording import MODEL_METADATA, Recorder
 from .session import Session
 from .transport import ZenohOptions, make_config
 
@@ -40,6 +40,8 @@ class DaemonOptions:
     envs: str = "*"  # the share of environments this daemon serves (a key-expression chunk)
     groups: str = "*"  # batch groups served
     record: str | None = None  # MCAP file
+    rerun: str | None = None  # .rrd file of the timeline (timeline.py)
+    rerun_url: str | None = None  # or a running Rerun viewer
     events: str = "changes"  # all | changes (all but `update`) | none
     limits: P.Limits | None = None
     supervisor_id: str | None = None
@@ -78,6 +80,17 @@ class Daemon:
         self._in_flight = 0  # inputs queued and not yet answered
         self._zconf = make_config(zenoh_options)
         self._recorder = Recorder(self.opts.record) if self.opts.record else None
+        if self._recorder is not None:  # a recording says which model judged it
+            self._recorder.add_metadata(
+                MODEL_METADATA, {"name": model.name, "sha256": model.sha256, "text": model.text}
+            )
+        self._timeline = None
+        if self.opts.rerun or self.opts.rerun_url:
+            from .timeline import BackgroundTimeline, Timeline  # Rerun only when asked for
+
+            self._timeline = BackgroundTimeline(
+                Timeline(model, path=self.opts.rerun, url=self.opts.rerun_url)
+            )
         self._started = time.time()
         self.z: zenoh.Session | None = None
         self._worker: threading.Thread | None = None
@@ -127,6 +140,8 @@ class Daemon:
             self._worker.join(timeout=10)
         if self._recorder is not None:
             self._recorder.close()
+        if self._timeline is not None:
+            self._timeline.close()
         if self.z is not None:
             self.z.close()
         log.info(json.dumps({"event": "stopped", "id": self.id, "counters": dict(self.counters)}))
@@ -284,6 +299,8 @@ class Daemon:
             self._record(key, payload)
             self._publish_events(env_key, result.events)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
+            if self._timeline is not None:
+                self._timeline.submit(sample, result.feedback, result.events)
 
     def _process_batch(self, item: _Item) -> None:
         group = item.key[len(self.opts.prefix) + len("/batch/") :].rsplit("/", 1)[0]
@@ -308,6 +325,11 @@ class Daemon:
             key = f"{self.opts.prefix}/batch/{group}/events"
             self._put(key, payload)
             self._record(key, payload)
+        if self._timeline is not None and message is not None:
+            rows = {env: i for i, env in enumerate(batch.env)}
+            for row in P.batch_rows(message):
+                evs = [e for e in events if e["env"] == row["env"]]
+                self._timeline.submit(batch.sample(rows[row["env"]]), row, evs)
 
     def _publish_events(self, env_key: str, events: list[dict]) -> None:
         key = f"{self.opts.prefix}/{env_key}/events"

@@ -126,6 +126,7 @@ class Model:
     solutions: list[Solution]
     source: str = "<string>"
     sha256: str = ""
+    text: str = ""  # the model file, as compiled (recordings carry it)
     warnings: list[str] = field(default_factory=list)
 
     def summary(self) -> dict[str, int]:
@@ -316,6 +317,7 @@ class _Compiler:
             solutions=solutions,
             source=self.source,
             sha256=hashlib.sha256(self.text.encode()).hexdigest(),
+            text=self.text,
         )
         used_steps = {s.step for s in solutions}
         for step in steps:

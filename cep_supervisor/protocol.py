@@ -273,6 +273,19 @@ class BatchSample:
     def __len__(self) -> int:
         return len(self.env)
 
+    def sample(self, i: int) -> StateSample:
+        """Row i as the per-environment state it stands for."""
+        t = float(self.t[i])
+        return StateSample(
+            env=self.env[i],
+            episode=int(self.episode[i]),
+            step=int(self.step[i]),
+            seq=int(self.seq[i]),
+            t=None if t != t else t,
+            fields={k: v[i] for k, v in self.fields.items()},
+            reset=bool(self.reset[i]),
+        )
+
 
 def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
     value = msg.get(key)
@@ -391,3 +404,26 @@ def decode_native(value) -> np.ndarray:
         arr = np.frombuffer(value["data"], dtype=DTYPES[value["dtype"]]).reshape(value["shape"])
         return arr.astype(bool) if value["dtype"] == "|u1" else arr
     return np.asarray(value)
+
+
+def batch_rows(message: dict) -> list[dict]:
+    """A batched feedback map as the per-environment feedback maps it stands for."""
+    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
+    columns = {k: decode_native(message[k]).tolist() for k in numeric}
+    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active")})
+    order = (
+        "env",
+        "episode",
+        "step",
+        "seq",
+        "reward",
+        "has_reward",
+        "terminate",
+        "hint",
+        "correction",
+        "fired",
+        "active",
+    )
+    return [
+        {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
+    ]

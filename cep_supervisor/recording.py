@@ -45,6 +45,11 @@ class Recorder:
             )
             self.count += 1
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        with self._lock:
+            if not self._closed:
+                self._writer.add_metadata(name, data)
+
     def close(self) -> None:
         with self._lock:
             if self._closed:
@@ -60,6 +65,15 @@ def read_messages(path: str | Path) -> Iterator[tuple[str, int, bytes]]:
         reader = make_reader(fh)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
             yield channel.topic, message.log_time, message.data
+
+
+MODEL_METADATA = "cep-supervisor/model"  # name, sha256, text of the model that judged
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The metadata records of an MCAP file, by name."""
+    with open(path, "rb") as fh:
+        return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
 
 
 def topic_kind(topic: str) -> str:

@@ -74,29 +74,6 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
             yield number, exc
 
 
-def batch_rows(message: dict) -> list[dict]:
-    """A batched feedback map as the per-environment feedback maps it stands for."""
-    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
-    columns = {k: P.decode_native(message[k]).tolist() for k in numeric}
-    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active")})
-    order = (
-        "env",
-        "episode",
-        "step",
-        "seq",
-        "reward",
-        "has_reward",
-        "terminate",
-        "hint",
-        "correction",
-        "fired",
-        "active",
-    )
-    return [
-        {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
-    ]
-
-
 def replay(
     model: Model,
     source: Path,
@@ -106,9 +83,16 @@ def replay(
     realtime: bool = False,
     on_error=None,
     progress=None,
+    rrd: Path | None = None,
 ) -> ReplayStats:
-    """Run `source` through a fresh engine; write feedback lines to the file object `out`."""
+    """Run `source` through a fresh engine; write feedback lines to the file object `out`,
+    and with `rrd` the Rerun timeline of what was judged (timeline.py)."""
     session = Session(Supervisor(model, n_envs=1))
+    timeline = None
+    if rrd is not None:
+        from .timeline import Timeline  # Rerun only when asked for
+
+        timeline = Timeline(model, path=rrd)
     stats = ReplayStats()
     started = time.perf_counter()
     first_t = None
@@ -139,6 +123,8 @@ def replay(
         if events_out is not None:
             for ev in result.events:
                 events_out.write(json.dumps(ev, separators=(",", ":")) + "\n")
+        if timeline is not None and result.sample is not None:
+            timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
     items = read_mcap(source) if source.suffix.lower() == ".mcap" else read_jsonl(source)
@@ -159,9 +145,11 @@ def replay(
             for err in errors:
                 failed = Result(None, error=err) if err.code != P.SEQ_GAP else None
                 _emit(lineno, failed or Result(None, warnings=[err]))
-            for row in batch_rows(message) if message else []:
+            rows = {env: i for i, env in enumerate(item.env)}
+            for row in P.batch_rows(message) if message else []:
                 evs = [e for e in events if e["env"] == row["env"]]
-                _emit(lineno, Result(None, feedback=row, events=evs))
+                sample = item.sample(rows[row["env"]])
+                _emit(lineno, Result(sample, feedback=row, events=evs))
             continue
         stats.samples += 1
         if realtime:
@@ -177,6 +165,8 @@ def replay(
             flush(chunk)
             chunk = []
     flush(chunk)
+    if timeline is not None:
+        timeline.close()
     stats.seconds = time.perf_counter() - started
     return stats
 

@@ -17,8 +17,8 @@ from zenoh_helpers import client, daemon, free_port, serve_command
 
 from cep_supervisor import protocol as P
 from cep_supervisor.client import SupervisorClient, SupervisorError, SupervisorTimeout
+from cep_supervisor.protocol import batch_rows
 from cep_supervisor.recording import decoded
-from cep_supervisor.replay import batch_rows
 from cep_supervisor.scripted import hri_episode
 from cep_supervisor.transport import ZenohOptions, make_config
 

@@ -160,11 +160,13 @@ def test_check_prints_errors_with_positions(tmp_path):
     assert f"{bad}:6:17: error: syntax error: unexpected the end of the text" in proc.stderr
 
 
-def test_bundled_examples_and_demo(capsys):
+def test_bundled_examples_replay(tmp_path):
     assert {p.stem for p in example_streams()} >= {"cooperative-left", "switch-side"}
-    assert main(["demo"]) == 0
-    out = capsys.readouterr().out
-    assert "success" in out and "failure" in out
+    for path in example_streams():
+        out = tmp_path / f"{path.stem}.jsonl"
+        assert main(["replay", "--model", "hri_disassembly", str(path), "--out", str(out)]) == 0
+        verdicts = [json.loads(line)["terminate"] for line in out.read_text().splitlines()]
+        assert verdicts[-1] == ("failure" if path.stem == "wrong-way" else "success")
 
 
 def test_protocol_errors_name_the_field():

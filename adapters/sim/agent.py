@@ -7,8 +7,10 @@ agent of the wire protocol, and the daemon sees (and can record) every sample.
 
 from __future__ import annotations
 
+import socket
 from collections import defaultdict
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +18,7 @@ import numpy as np
 from .controllers import RandomPolicy, ScriptedExpert
 from .env import HriDisassemblyVectorEnv
 
-POLICIES = ("expert", "random")
+POLICIES = ("expert", "random", "wrong-way")
 
 
 @dataclass
@@ -47,9 +49,24 @@ class Summary:
         return dict(sorted(out.items()))
 
 
+def terminal_conditions(model) -> set[tuple[str, str]]:
+    """(solution, condition) of every condition that ends an episode."""
+    return {
+        (sol.name, cond.name)
+        for sol in model.solutions
+        for cond in sol.conditions
+        if cond.terminate
+    }
+
+
+def ending(fired: list[dict], terminal: set[tuple[str, str]]) -> list[str]:
+    """The names of the fired conditions that end the episode."""
+    return [f["condition"] for f in fired if (f["solution"], f["condition"]) in terminal]
+
+
 def make_policy(name: str, env: HriDisassemblyVectorEnv, rng: np.random.Generator):
-    if name == "expert":
-        return ScriptedExpert(env.task.physics.start)
+    if name in ("expert", "wrong-way"):
+        return ScriptedExpert(env.task.physics.start, wrong_way=name == "wrong-way")
     if name == "random":
         return RandomPolicy(env.single_action_space.low, env.single_action_space.high, rng)
     raise ValueError(f"unknown policy {name!r}; one of {', '.join(POLICIES)}")
@@ -69,12 +86,7 @@ def run_episodes(
     act = make_policy(policy, env, rng)
     n = env.num_envs
     labels = env.task.worker.describe(np.arange(n))
-    terminal = {  # the conditions that end an episode
-        (sol.name, cond.name)
-        for sol in env.core.model.solutions
-        for cond in sol.conditions
-        if cond.terminate
-    }
+    terminal = terminal_conditions(env.core.model)
     returns = np.zeros(n)
     summary = Summary()
     started = n  # episodes begun; rows whose episode would exceed the count stop counting
@@ -92,11 +104,7 @@ def run_episodes(
                 if final["failure"][i]
                 else ("truncated")
             )
-            ended_by = [
-                f["condition"]
-                for f in final["fired"][i]
-                if (f["solution"], f["condition"]) in terminal
-            ]
+            ended_by = ending(final["fired"][i], terminal)
             result = EpisodeResult(
                 labels[i], verdict, float(returns[i]), int(final["step"][i]), ended_by
             )
@@ -111,3 +119,60 @@ def run_episodes(
             for i, label in zip(done, env.task.worker.describe(done), strict=True):
                 labels[i] = label
     return summary
+
+
+# ------------------------------------------------------------------ through a local daemon
+@contextmanager
+def local_daemon(model, *, record=None, rerun=None, port: int | None = None):
+    """A supervisor daemon in this process on loopback (a free port unless given), and a
+    client connected to it: yields (daemon, client)."""
+    from cep_supervisor.client import SupervisorClient
+    from cep_supervisor.daemon import Daemon, DaemonOptions
+    from cep_supervisor.transport import ZenohOptions
+
+    port = port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    daemon = Daemon(
+        model,
+        ZenohOptions(listen=[endpoint]),
+        DaemonOptions(record=str(record) if record else None, rerun=str(rerun) if rerun else None),
+    )
+    daemon.start()
+    client = SupervisorClient(connect=[endpoint])
+    try:
+        client.wait_for_supervisor(timeout=20)
+        yield daemon, client
+    finally:
+        client.close()
+        daemon.stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_through_daemon(
+    client,
+    model,
+    scenario: str,
+    episodes: int,
+    *,
+    policy: str = "expert",
+    env_base: int = 0,
+    seed: int = 0,
+    config=None,
+) -> Summary:
+    """`episodes` episodes of one scenario, one environment each, judged by the daemon that
+    `client` reaches (lock-step over Zenoh)."""
+    from .supervision import ZenohSupervisor
+
+    supervisor = ZenohSupervisor(client, env_base=env_base, timeout=10.0, owns_client=False)
+    env = HriDisassemblyVectorEnv(
+        episodes, model=model, supervisor=supervisor, scenario=scenario, config=config
+    )
+    try:
+        return run_episodes(env, policy, episodes, seed=seed)
+    finally:
+        env.close()

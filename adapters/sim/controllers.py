@@ -20,12 +20,21 @@ UNSURE = 0.1  # m: a worker whose nearest keypoint is this close to y = 0 is cha
 
 
 class ScriptedExpert:
-    """speed: m per tick along the slot; place_speed: m per tick towards the place target."""
+    """speed: m per tick along the slot; place_speed: m per tick towards the place target;
+    wrong_way: extract towards the worker in cooperative mode too (the mistake the reference
+    model must catch, for the failing recording)."""
 
-    def __init__(self, tcp_start, speed: float = 0.002, place_speed: float = 0.003):
+    def __init__(
+        self,
+        tcp_start,
+        speed: float = 0.002,
+        place_speed: float = 0.003,
+        wrong_way: bool = False,
+    ):
         self.tcp_start = np.asarray(tcp_start, dtype=np.float64).reshape(-1, 3)
         self.speed = speed
         self.place_speed = place_speed
+        self.wrong_way = wrong_way
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs = np.atleast_2d(obs).astype(np.float64)
@@ -38,7 +47,7 @@ class ScriptedExpert:
         behind = nearest_abs[:, 0] < 0.0
         side = np.where(nearest_abs[:, 1] > 0.0, 1.0, -1.0)  # +1: worker on the left
         collaborative = obs[:, OBS["hri_mode"]][:, 0] > 0.5
-        direction = np.where(collaborative, side, -side)  # along y
+        direction = np.where(collaborative | self.wrong_way, side, -side)  # along y
         disp = tcp_rel[:, 1]
         extracted = (~collaborative) & (direction * disp >= CLEAR)
         action = np.zeros((n, 2))

@@ -93,11 +93,13 @@ class ZenohSupervisor:
         env_base: int = 0,
         group: str | None = None,
         timeout: float = 2.0,
+        owns_client: bool = True,
     ):
         self.client = client
         self.env_base = env_base
         self.group = group
         self.timeout = timeout
+        self.owns_client = owns_client  # close the client with this supervisor
 
     def judge(self, task: HriTask, rows: np.ndarray | None, reset: bool) -> WireFeedback:
         rows = np.arange(task.n) if rows is None else np.asarray(rows)
@@ -119,7 +121,8 @@ class ZenohSupervisor:
         return WireFeedback(messages=self.client.evaluate_many(states, self.timeout))
 
     def close(self) -> None:
-        self.client.close()
+        if self.owns_client:
+            self.client.close()
 
 
 def state_message(task: HriTask, row: int, env: int, reset: bool, fields=None) -> dict:

@@ -1,0 +1,178 @@
+"""The Rerun timeline, the shipped recordings and the demo (issue 7)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rrc
+from zenoh_helpers import client, free_port, serve_command
+
+from cep_supervisor import load_model
+from cep_supervisor import protocol as P
+from cep_supervisor.adapters.sim.recordings import RECORDINGS
+from cep_supervisor.cli import main
+from cep_supervisor.recording import MODEL_METADATA, decoded, read_metadata
+from cep_supervisor.replay import replay
+from cep_supervisor.scripted import hri_episode
+from cep_supervisor.timeline import BackgroundTimeline, Timeline
+
+RECORDINGS_DIR = Path(__file__).parent.parent / "recordings"
+MODEL = load_model("hri_disassembly")
+
+
+def rrd_rows(path: Path) -> dict[str, list[dict]]:
+    """Every temporal row of an .rrd file, read back with Rerun's own reader, by entity."""
+    out = defaultdict(list)
+    for chunk in rrc.RrdReader(path).stream().collect().stream().to_chunks():
+        if chunk.is_static:
+            continue
+        columns = chunk.to_record_batch().to_pydict()
+        for i in range(chunk.num_rows):
+            out[chunk.entity_path].append({k: v[i] for k, v in columns.items()})
+    for rows in out.values():
+        rows.sort(key=lambda r: r["step"])
+    return out
+
+
+def lanes(rows: dict[str, list[dict]]) -> dict[tuple[str, str], list[tuple[int, str]]]:
+    """(element, name) -> [(step, "active" | "inactive")] of every interval lane."""
+    out = {}
+    for entity, entries in rows.items():
+        parts = entity.strip("/").split("/")
+        if len(parts) == 5 and parts[3] in ("situation", "step"):
+            out[(parts[3], parts[4])] = [(r["step"], r["StateChange:state"][0]) for r in entries]
+    return out
+
+
+def test_interval_lanes_start_and_end_on_the_engines_events(tmp_path):
+    source = RECORDINGS_DIR / "switch-side.mcap"
+    rrd, events = tmp_path / "out.rrd", tmp_path / "events.jsonl"
+    with open(events, "w") as ev:
+        stats = replay(MODEL, source, None, events_out=ev, rrd=rrd)
+    assert stats.rejected == 0
+    expected = defaultdict(list)
+    for line in events.read_text().splitlines():
+        e = json.loads(line)
+        if e["element"] in ("situation", "step") and e["kind"] in ("start", "end"):
+            state = "active" if e["kind"] == "start" else "inactive"
+            expected[(e["element"], e["name"])].append((e["step"], state))
+    rows = rrd_rows(rrd)
+    got = lanes(rows)
+    assert got == dict(expected)
+    # the side switch is there: Left then Right, the one ending where the other starts
+    left, right = (
+        got[("situation", "CooperativeHumanLeft")],
+        got[("situation", "CooperativeHumanRight")],
+    )
+    assert left[0][1] == "active" and left[1][1] == "inactive"
+    assert right[0] == (left[1][0], "active")
+    # rewards, fired conditions, hints and the 3-D view are logged on the same ticks
+    feedback = [json.loads(x) for x in _replay_lines(source)]
+    rewarded = [fb["step"] for fb in feedback if fb["has_reward"]]
+    assert [r["step"] for r in rows["/env/0/ep0/reward"]] == rewarded
+    hinted = [fb["step"] for fb in feedback if any(fb["hint"])]
+    assert [r["step"] for r in rows["/env/0/ep0/hint/dy"]] == hinted
+    assert len(rows["/env/0/ep0/world/tcp"]) == len(feedback)
+    keypoints = rows["/env/0/ep0/world/keypoints"][10]["Points3D:positions"]
+    assert 10 <= len(keypoints) <= 17
+    texts = [r["TextLog:text"][0] for r in rows["/env/0/ep0/events"]]
+    assert "start situation CooperativeHumanRight" in texts
+    assert any(t.startswith("new observation Human") for t in texts)
+
+
+def _replay_lines(source: Path) -> list[str]:
+    import io
+
+    buf = io.StringIO()
+    replay(MODEL, source, buf)
+    return buf.getvalue().splitlines()
+
+
+@pytest.mark.parametrize("name", list(RECORDINGS))
+def test_each_shipped_recording_replays_to_its_outcome(name):
+    path = RECORDINGS_DIR / f"{name}.mcap"
+    assert path.stat().st_size < 1024 * 1024
+    recorded = read_metadata(path)[MODEL_METADATA]
+    assert recorded["sha256"] == MODEL.sha256  # judged by the model shipped today
+    feedback = [json.loads(x) for x in _replay_lines(path)]
+    # replaying reproduces the recorded feedback exactly
+    assert feedback == [fb for _, fb in decoded(path, "feedback")]
+    last = feedback[-1]
+    fired = {f["condition"] for fb in feedback for f in fb["fired"]}
+    if name == "wrong-way":
+        assert last["terminate"] == "failure"
+        assert "Incorrect disassembly" in {f["condition"] for f in last["fired"]}
+    else:
+        assert last["terminate"] == "success"
+        assert "Static" in fired and "TCP direction" in fired
+        ending = "Correct disassembly" if name.startswith("collaborative") else "Reached"
+        assert ending in {f["condition"] for f in last["fired"]}
+    situations = {s for fb in feedback for s in fb["active"]["situations"]}
+    if name == "switch-side":
+        assert {"CooperativeHumanLeft", "CooperativeHumanRight"} <= situations
+
+
+def test_replay_takes_the_model_from_a_recording(capsys, tmp_path):
+    out = tmp_path / "fb.jsonl"
+    assert main(["replay", str(RECORDINGS_DIR / "collaborative-left.mcap"), "--out", str(out)]) == 0
+    assert json.loads(out.read_text().splitlines()[-1])["terminate"] == "success"
+
+
+def test_the_daemon_draws_its_timeline_without_waiting_for_it(tmp_path):
+    rrd = tmp_path / "daemon.rrd"
+    port = free_port()
+    cmd = serve_command("--id", "rr", "--log-level", "warning", "--rerun", str(rrd),
+                        "--listen", f"tcp/127.0.0.1:{port}")  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        c = client(port)
+        states = hri_episode("collaborative-right", env=5)
+        feedback = [c.evaluate(s, timeout=10) for s in states]
+        c.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr.read().decode()
+    rows = rrd_rows(rrd)
+    rewarded = [fb["step"] for fb in feedback if fb["has_reward"]]
+    assert [r["step"] for r in rows["/env/5/ep0/reward"]] == rewarded
+    got = lanes(rows)
+    assert got[("situation", "CollaborativeHumanRight")][0][1] == "active"
+
+
+def test_a_full_queue_drops_timeline_rows_rather_than_wait(tmp_path):
+    class Slow(Timeline):
+        def log(self, *a):
+            time.sleep(0.05)
+            super().log(*a)
+
+    bg = BackgroundTimeline(Slow(MODEL, path=tmp_path / "slow.rrd"), max_queue=2)
+    sample = P.parse_state(hri_episode("cooperative-left")[0])
+    fb = {"has_reward": True, "reward": 1.0, "fired": [], "hint": [0, 0], "correction": [0, 0]}
+    t0 = time.perf_counter()
+    for _ in range(50):
+        bg.submit(sample, fb, [])
+    assert time.perf_counter() - t0 < 0.5  # the caller never waited for Rerun
+    assert bg.dropped > 0
+    bg.close()
+
+
+def test_the_demo_runs_the_daemon_the_simulation_and_writes_both_files(tmp_path, capsys):
+    assert main(["demo", "--episodes", "1", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for name in ("cooperative-left", "collaborative-right", "switch-side", "switch-mode"):
+        assert name in out
+    assert "0 rejected" in out and "1 success" in out
+    mcap, rrd = tmp_path / "demo.mcap", tmp_path / "demo.rrd"
+    stats = replay(MODEL, mcap, None)
+    assert stats.rejected == 0 and stats.terminations.get("success", 0) >= 6
+    rows = rrd_rows(rrd)
+    assert any("/situation/CooperativeHumanRight" in e for e in rows)
+    assert np.all([len(v) > 0 for v in rows.values()])
