@@ -1,15 +1,19 @@
 """The supervisor's view as a Rerun recording: what a person debugging a task model wants to see
 per environment, on the `step` and `time` timelines (SPEC 6).
 
-Per environment `env/<env>/ep<episode>/` (an episode's steps restart at 0, so each episode has
-its own entities):
-- `situation/<name>`, `step/<name>`: one interval lane each (`rr.StateConfiguration`, static,
-  and an `rr.StateChange` "active" at the interval's start event, "inactive" at its end);
-- `reward`: the consolidated reward on the ticks that had one; `fired/<solution>/<condition>`:
-  each fired condition's value; `hint/<action>`, `correction/<action>`: the corrective feedback;
-- `events`: the interval and observation events as a text log;
-- `world/tcp`, `world/path`, `world/keypoints` (COCO-17, with its skeleton), `world/target`
-  in 3-D, robot frame.
+Entities, with `E` = `env<env>/ep<episode>` (an episode's steps restart at 0, so each episode
+has its own):
+- `intervals/E/situation/<name>`, `intervals/E/step/<name>`: one interval lane each
+  (`rr.StateConfiguration`, static, and an `rr.StateChange` "active" at the interval's start
+  event, "inactive" at its end);
+- `reward/E`: the consolidated reward on the ticks that had one;
+  `fired/E/<situation>/<step>/<condition>`: each fired condition's value;
+  `hint/E/<action>`, `correction/E/<action>`: the corrective feedback;
+- `events/E`: the interval and observation events as a text log (not the per-tick `update`);
+- `world/E/tcp`, `world/E/path`, `world/E/keypoints` (COCO-17, with its skeleton),
+  `world/E/target` in 3-D, robot frame.
+
+Each kind has a subtree of its own so that the default layout (`BLUEPRINT`) can give it a view.
 
 `Timeline` buffers rows per entity and sends them as columns, in the caller's thread
 (replay); `BackgroundTimeline` hands the work to a thread of its own, so that the daemon's hot
@@ -25,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from .coco import BONES, NAMES
 from .model import Model
@@ -34,6 +39,27 @@ log = logging.getLogger("cep_supervisor.timeline")
 ACTIVE, INACTIVE = "active", "inactive"
 LANE_COLOURS = {"situation": 0x42A5F5FF, "step": 0x66BB6AFF}
 PATH_EVERY = 5  # ticks between updates of the TCP path
+
+
+# The default layout: the interval lanes and the feedback on the left, the 3-D scene and the
+# events on the right.
+BLUEPRINT = rrb.Blueprint(
+    rrb.Horizontal(
+        rrb.Vertical(
+            rrb.StateTimelineView(name="situations and steps", origin="/intervals"),
+            rrb.TimeSeriesView(name="reward", origin="/reward"),
+            rrb.TimeSeriesView(name="fired conditions", origin="/fired"),
+            row_shares=[3, 1, 2],
+        ),
+        rrb.Vertical(
+            rrb.Spatial3DView(name="TCP, worker, target", origin="/world"),
+            rrb.TextLogView(name="events", origin="/events"),
+            row_shares=[3, 2],
+        ),
+        column_shares=[3, 2],
+    ),
+    collapse_panels=True,
+)
 
 
 def _name(value) -> str:
@@ -74,6 +100,7 @@ class Timeline:
             self.rec.connect_grpc(url)
         else:
             raise ValueError("a Timeline needs a file path or a viewer url")
+        self.rec.send_blueprint(BLUEPRINT)
         self.path = path
         self.flush_every = flush_every
         self._pending = 0
@@ -113,22 +140,22 @@ class Timeline:
     # ---------------------------------------------------------------------------------- tick
     def log(self, sample, feedback: dict, events: list[dict]) -> None:
         """One judged sample: the state (a protocol.StateSample), its feedback map and events."""
-        base = f"env/{_name(sample.env)}/ep{int(sample.episode)}"
+        base = f"env{_name(sample.env)}/ep{int(sample.episode)}"
         step = int(sample.step)
         t = float(sample.t) if sample.t is not None else step * self.model.dt
         for ev in events:
             self._event(base, step, t, ev)
         if feedback.get("has_reward"):
-            self._add(f"{base}/reward", "scalar", step, t, float(feedback["reward"]))
+            self._add(f"reward/{base}", "scalar", step, t, float(feedback["reward"]))
         for f in feedback.get("fired", ()):
-            path = f"{base}/fired/{_name(f['solution'])}/{_name(f['condition'])}"
+            path = f"fired/{base}/{_name(f['solution'])}/{_name(f['condition'])}"
             self._add(path, "scalar", step, t, float(f["value"]))
         names = self.model.action_names
         for kind in ("hint", "correction"):
             values = feedback.get(kind) or ()
             if any(values):
                 for name, value in zip(names, values, strict=False):
-                    self._add(f"{base}/{kind}/{name}", "scalar", step, t, float(value))
+                    self._add(f"{kind}/{base}/{name}", "scalar", step, t, float(value))
         self._world(base, step, t, sample.fields)
         self._pending += 1
         if self._pending >= self.flush_every:
@@ -138,10 +165,10 @@ class Timeline:
         kind, element, name = ev["kind"], ev["element"], ev["name"]
         if kind == "update":
             return  # every tick of a present observation: no news
-        self._add(f"{base}/events", "text", step, t, f"{kind} {element} {name}")
+        self._add(f"events/{base}", "text", step, t, f"{kind} {element} {name}")
         if element not in LANE_COLOURS or kind not in ("start", "end"):
             return
-        lane = f"{base}/{element}/{_name(name)}"
+        lane = f"intervals/{base}/{element}/{_name(name)}"
         self._style(
             lane,
             rr.StateConfiguration(
@@ -158,31 +185,31 @@ class Timeline:
         if tcp is not None and np.shape(tcp) == (3,):
             tcp = np.asarray(tcp, dtype=np.float64)
             self._style(
-                f"{base}/world/tcp", rr.Points3D.from_fields(radii=0.006, colors=0xFFA726FF)
+                f"world/{base}/tcp", rr.Points3D.from_fields(radii=0.006, colors=0xFFA726FF)
             )
-            self._add(f"{base}/world/tcp", "points", step, t, (tcp[None], None))
+            self._add(f"world/{base}/tcp", "points", step, t, (tcp[None], None))
             path = self._paths.setdefault(base, [])
             if step == 0:
                 path.clear()
             path.append(tcp)
             if len(path) > 1 and step % PATH_EVERY == 0:
-                self._add(f"{base}/world/path", "strip", step, t, np.array(path))
+                self._add(f"world/{base}/path", "strip", step, t, np.array(path))
         keypoints = fields.get("keypoints")
         if keypoints is not None and np.shape(keypoints) == (17, 3):
             kp = np.asarray(keypoints, dtype=np.float64)
             seen = np.isfinite(kp).all(axis=1)
-            self._style(f"{base}/world/keypoints", rr.Points3D.from_fields(radii=0.01, class_ids=0))
+            self._style(f"world/{base}/keypoints", rr.Points3D.from_fields(radii=0.01, class_ids=0))
             self._add(
-                f"{base}/world/keypoints", "points", step, t, (kp[seen], np.flatnonzero(seen))
+                f"world/{base}/keypoints", "points", step, t, (kp[seen], np.flatnonzero(seen))
             )
         target = fields.get("target")
         if target is not None and np.shape(target) == (2,) and np.isfinite(target).all():
             self._style(
-                f"{base}/world/target",
+                f"world/{base}/target",
                 rr.Boxes3D.from_fields(half_sizes=[[0.02, 0.02, 0.02]], colors=0xE53935FF),
             )
             self._add(
-                f"{base}/world/target", "box", step, t, [float(target[0]), float(target[1]), 0.02]
+                f"world/{base}/target", "box", step, t, [float(target[0]), float(target[1]), 0.02]
             )
 
     # --------------------------------------------------------------------------------- flush

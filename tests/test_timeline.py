@@ -45,8 +45,8 @@ def lanes(rows: dict[str, list[dict]]) -> dict[tuple[str, str], list[tuple[int, 
     """(element, name) -> [(step, "active" | "inactive")] of every interval lane."""
     out = {}
     for entity, entries in rows.items():
-        parts = entity.strip("/").split("/")
-        if len(parts) == 5 and parts[3] in ("situation", "step"):
+        parts = entity.strip("/").split("/")  # intervals/env<env>/ep<k>/<element>/<name>
+        if parts[0] == "intervals":
             out[(parts[3], parts[4])] = [(r["step"], r["StateChange:state"][0]) for r in entries]
     return out
 
@@ -76,13 +76,13 @@ def test_interval_lanes_start_and_end_on_the_engines_events(tmp_path):
     # rewards, fired conditions, hints and the 3-D view are logged on the same ticks
     feedback = [json.loads(x) for x in _replay_lines(source)]
     rewarded = [fb["step"] for fb in feedback if fb["has_reward"]]
-    assert [r["step"] for r in rows["/env/0/ep0/reward"]] == rewarded
+    assert [r["step"] for r in rows["/reward/env0/ep0"]] == rewarded
     hinted = [fb["step"] for fb in feedback if any(fb["hint"])]
-    assert [r["step"] for r in rows["/env/0/ep0/hint/dy"]] == hinted
-    assert len(rows["/env/0/ep0/world/tcp"]) == len(feedback)
-    keypoints = rows["/env/0/ep0/world/keypoints"][10]["Points3D:positions"]
+    assert [r["step"] for r in rows["/hint/env0/ep0/dy"]] == hinted
+    assert len(rows["/world/env0/ep0/tcp"]) == len(feedback)
+    keypoints = rows["/world/env0/ep0/keypoints"][10]["Points3D:positions"]
     assert 10 <= len(keypoints) <= 17
-    texts = [r["TextLog:text"][0] for r in rows["/env/0/ep0/events"]]
+    texts = [r["TextLog:text"][0] for r in rows["/events/env0/ep0"]]
     assert "start situation CooperativeHumanRight" in texts
     assert any(t.startswith("new observation Human") for t in texts)
 
@@ -142,7 +142,7 @@ def test_the_daemon_draws_its_timeline_without_waiting_for_it(tmp_path):
     assert proc.returncode == 0, proc.stderr.read().decode()
     rows = rrd_rows(rrd)
     rewarded = [fb["step"] for fb in feedback if fb["has_reward"]]
-    assert [r["step"] for r in rows["/env/5/ep0/reward"]] == rewarded
+    assert [r["step"] for r in rows["/reward/env5/ep0"]] == rewarded
     got = lanes(rows)
     assert got[("situation", "CollaborativeHumanRight")][0][1] == "active"
 
@@ -174,5 +174,5 @@ def test_the_demo_runs_the_daemon_the_simulation_and_writes_both_files(tmp_path,
     stats = replay(MODEL, mcap, None)
     assert stats.rejected == 0 and stats.terminations.get("success", 0) >= 6
     rows = rrd_rows(rrd)
-    assert any("/situation/CooperativeHumanRight" in e for e in rows)
+    assert any(e.endswith("/situation/CooperativeHumanRight") for e in rows)
     assert np.all([len(v) > 0 for v in rows.values()])
