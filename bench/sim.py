@@ -83,7 +83,7 @@ def run_env(n: int, steps: int) -> float:
 
 ROWS = [
     ("mujoco", "2 x mj_step per tick", run_mujoco),
-    ("task", "physics + worker + observation", run_task),
+    ("task", "physics, worker, skeleton feed, observation", run_task),
     ("env", "Gymnasium env + in-process supervisor", run_env),
 ]
 

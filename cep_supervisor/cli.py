@@ -273,6 +273,12 @@ def cmd_sim(args) -> int:
             client, env_base=args.env_base, group=args.batch_group, timeout=args.timeout
         )
     config = TaskConfig(skeleton=_fault_config(args))
+    physics = None
+    if args.link:
+        if args.envs != 1:
+            print("error: --link drives one robot: use --envs 1", file=sys.stderr)
+            return 2
+        physics = _linked_robot(args)
     feed = None
     if args.skeleton == "zenoh":
         feed = ZenohSkeleton.connect(
@@ -286,6 +292,7 @@ def cmd_sim(args) -> int:
         scenario=args.scenario,
         config=config,
         skeleton_feed=feed,
+        physics=physics,
     )
     wins = 0
     with Progress(
@@ -328,6 +335,23 @@ def cmd_sim(args) -> int:
     out.print(table)
     out.print(f"success rate: {summary.rate():.1%} ({args.policy} policy)")
     return 0
+
+
+def _linked_robot(args):
+    """The simulated LBR iiwa on one end of a CAN bus, and the simulation's physics on the
+    other (the deployment path: policy -> link -> robot), stepped lock-step."""
+    from .adapters.iiwa_fri.link import LinkedPhysics, RobotLink, open_bus
+    from .adapters.iiwa_fri.robot import SimulatedRobot
+
+    robot_bus = open_bus(args.can_interface, args.can_channel)
+    controller_bus = open_bus(args.can_interface, args.can_channel)
+    robot = SimulatedRobot(robot_bus)
+    return LinkedPhysics(
+        RobotLink(controller_bus),
+        reset_robot=robot.reset,
+        pump=robot.step,
+        owns=(robot_bus, controller_bus),
+    )
 
 
 def _add_fault_arguments(parser) -> None:
@@ -501,6 +525,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="tcp/127.0.0.1:7448",
         help="the relay's endpoint (default tcp/127.0.0.1:7448)",
     )
+    p.add_argument(
+        "--link",
+        action="store_true",
+        help="drive the simulated LBR iiwa through the CAN link (iiwa_fri), with its 3 N stop",
+    )
+    p.add_argument("--can-interface", default="virtual", help="python-can interface (virtual)")
+    p.add_argument("--can-channel", default="cep-iiwa", help="python-can channel")
     _add_fault_arguments(p)
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_sim)

@@ -42,9 +42,10 @@ class Supervised:
         corrective: bool = False,
         config: TaskConfig | None = None,
         skeleton_feed: SkeletonFeed | None = None,
+        physics=None,
     ):
         self.model = load_model(model) if isinstance(model, str) else model
-        self.task = HriTask(n_envs, config, skeleton_feed)
+        self.task = HriTask(n_envs, config, skeleton_feed, physics)
         self.supervisor = supervisor or InProcessSupervisor(self.model, n_envs)
         self.corrective = corrective
         self.low = np.asarray(self.model.action_low, dtype=np.float64)
@@ -93,9 +94,10 @@ class Supervised:
 
     def close(self) -> None:
         self.supervisor.close()
-        close_feed = getattr(self.task.skeleton_feed, "close", None)
-        if close_feed is not None:
-            close_feed()
+        for part in (self.task.skeleton_feed, self.task.physics):
+            close = getattr(part, "close", None)  # a feed or a robot link over the network
+            if close is not None:
+                close()
 
 
 def _observation_bounds() -> tuple[np.ndarray, np.ndarray]:
@@ -136,6 +138,7 @@ class HriDisassemblyEnv(gym.Env):
         config: TaskConfig | None = None,
         skeleton_feed: SkeletonFeed | None = None,
         render_mode: str | None = None,
+        physics=None,
     ):
         self.core = Supervised(
             1,
@@ -144,6 +147,7 @@ class HriDisassemblyEnv(gym.Env):
             corrective=corrective,
             config=config,
             skeleton_feed=skeleton_feed,
+            physics=physics,
         )
         self.observation_space, self.action_space = _spaces(self.core.model)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -226,6 +230,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
         config: TaskConfig | None = None,
         skeleton_feed: SkeletonFeed | None = None,
         scenario=None,
+        physics=None,
     ):
         self.core = Supervised(
             num_envs,
@@ -234,6 +239,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
             corrective=corrective,
             config=config,
             skeleton_feed=skeleton_feed,
+            physics=physics,
         )
         self.num_envs = num_envs
         self.scenario = scenario

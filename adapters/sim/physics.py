@@ -16,7 +16,8 @@ contacts here are frictionless and the peg-slot friction is Coulomb friction on 
 joint (`frictionloss`), set each tick to mu times the normal force that the slot's floor and
 walls exert on the peg at the end of the previous tick. Out of the slot there is no normal
 force and so no friction. The measured force is the total constraint force on the peg from the
-base (normal and friction), in the robot frame, in newtons.
+base (normal and friction), plus any force applied to the peg from outside (MuJoCo's
+`xfrc_applied`: a collision, a push), in the robot frame, in newtons.
 
 The reported TCP has a deadband too: it changes only once the TCP has moved more than
 `report_deadband` from the last reported position (0.05 mm, below the repeatability of an LBR
@@ -64,6 +65,7 @@ class Physics:
         self.datas = [mujoco.MjData(m) for m in self.models]
         self.substeps = max(1, round(CONTROL_DT / base.opt.timestep))
         self._site = base.site("tcp").id
+        self._body = base.body("tcp").id
         self._y_dof = base.joint("y").dofadr[0]
         self._worker = base.body("worker").mocapid[0]
         self.start = np.zeros((n_envs, 3))  # TCP at the start of the episode
@@ -131,7 +133,9 @@ class Physics:
     def _measure(self, i: int) -> None:
         d = self.datas[i]
         self.tcp_true[i] = d.site_xpos[self._site]
-        self.force[i] = d.qfrc_constraint[:3]  # slide joints along x, y, z: the world axes
+        # slide joints along x, y, z: the world axes; plus any push from outside (a collision
+        # with the worker, a test's spike), as the arm's joint-torque sensors would feel it
+        self.force[i] = d.qfrc_constraint[:3] + d.xfrc_applied[self._body, :3]
 
     def _normal(self, i: int) -> float:
         """The normal force of the slot on the peg: its floor (z) and walls (x)."""

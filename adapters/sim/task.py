@@ -71,10 +71,12 @@ class HriTask:
         n_envs: int,
         config: TaskConfig | None = None,
         skeleton_feed: SkeletonFeed | None = None,
+        physics=None,
     ):
         self.config = config or TaskConfig()
         self.n = n_envs
-        self.physics = Physics(n_envs, self.config.physics)
+        # the MuJoCo scenes, or anything with their interface (the robot link of iiwa_fri)
+        self.physics = physics if physics is not None else Physics(n_envs, self.config.physics)
         self.worker = Worker(n_envs, self.config.worker, CONTROL_DT)
         if skeleton_feed is None and self.config.skeleton is not None:
             skeleton_feed = CameraSkeleton(n_envs, self.config.skeleton, CONTROL_DT)

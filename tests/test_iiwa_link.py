@@ -1,0 +1,307 @@
+"""The compliance link to the LBR iiwa (issue 9): frames, the robot's safety behaviour, faults
+on the bus, and the deployment path, on python-can's virtual interface."""
+
+from __future__ import annotations
+
+import itertools
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cep_supervisor.adapters.iiwa_fri import frames as F
+from cep_supervisor.adapters.iiwa_fri.link import LinkedPhysics, LinkError, RobotLink, open_bus
+from cep_supervisor.adapters.iiwa_fri.robot import SafetyConfig, SimulatedRobot
+from cep_supervisor.adapters.sim.controllers import ScriptedExpert
+from cep_supervisor.adapters.sim.env import HriDisassemblyEnv
+
+_channels = itertools.count()
+
+
+@pytest.fixture
+def buses():
+    """A robot bus and a controller bus on a fresh virtual channel."""
+    name = f"test-{next(_channels)}"
+    robot_bus, controller_bus = open_bus(channel=name), open_bus(channel=name)
+    yield robot_bus, controller_bus
+    robot_bus.shutdown()
+    controller_bus.shutdown()
+
+
+# ----------------------------------------------------------------------------------- codec
+FRAMES = [
+    F.Setpoint(7, (0.65, -0.02, 0.04)),
+    F.Reset(3),
+    F.Heartbeat(123456, from_robot=False),
+    F.Heartbeat(9, from_robot=True),
+    F.State(7, 42, (0.65, 0.01, 0.04), (0.1, -0.2, 1.5), F.HOLDING, F.SAFETY_OK),
+    F.State(8, 43, (0.6, 0.0, 0.04), (3.5, 0.0, 0.0), F.STOPPED, F.SAFETY_FORCE),
+    F.Refused(9, F.STEP_TOO_LARGE),
+]
+
+
+@pytest.mark.parametrize("frame", FRAMES, ids=lambda f: type(f).__name__)
+def test_every_frame_round_trips(frame):
+    msg = F.encode(frame)
+    assert msg.is_fd and not msg.is_extended_id and len(msg.data) <= 64
+    back = F.decode(msg)
+    assert type(back) is type(frame)
+    for name in frame.__dataclass_fields__:
+        np.testing.assert_allclose(getattr(back, name), getattr(frame, name), rtol=1e-6)
+
+
+@given(
+    seq=st.integers(0, 0xFFFF),
+    xyz=st.tuples(*[st.floats(-2, 2, width=32)] * 3),
+)
+@settings(max_examples=200, deadline=None)
+def test_setpoints_round_trip_for_any_value(seq, xyz):
+    back = F.decode(F.encode(F.Setpoint(seq, xyz)))
+    assert back.seq == seq and back.position == xyz
+
+
+def _raw(ident, data, extended=False):
+    return can.Message(arbitration_id=ident, data=data, is_fd=True, is_extended_id=extended)
+
+
+@pytest.mark.parametrize(
+    "msg, message",
+    [
+        (_raw(0x123, bytes(15)), "unknown frame id 0x123"),
+        (_raw(F.SETPOINT_ID, bytes(15), extended=True), "unknown frame id"),
+        (_raw(F.SETPOINT_ID, bytes(14)), "14 bytes, expected 15"),
+        (_raw(F.SETPOINT_ID, bytes([2]) + bytes(14)), "version 2, expected 1"),
+        (_raw(F.SETPOINT_ID, F.encode(F.Setpoint(1, (np.nan, 0, 0))).data), "not finite"),
+        (_raw(F.RESET_ID, bytes([1]) + bytes(6)), "without its magic"),
+        (_raw(F.STATE_ID, bytes(F.encode(FRAMES[4]).data[:-2]) + bytes([9, 0])), "status 9"),
+        (_raw(F.REFUSED_ID, bytes([1, 0, 0, 7])), "reason 7"),
+    ],
+)
+def test_malformed_frames_are_rejected_with_what_is_wrong(msg, message):
+    with pytest.raises(F.FrameError, match=message):
+        F.decode(msg)
+
+
+# ---------------------------------------------------------------------------- the robot end
+def robot_and_link(buses, **safety):
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus, safety=SafetyConfig(**safety))
+    robot.reset(friction=0.05)
+    return robot, RobotLink(controller_bus)
+
+
+def move(robot, link, target):
+    link.send_setpoint(target)
+    robot.step()
+    return link.wait_state()
+
+
+def test_setpoints_move_the_robot_and_states_come_back(buses):
+    robot, link = robot_and_link(buses)
+    start = np.array(robot.physics.start[0])
+    for k in range(1, 21):
+        state = move(robot, link, start + [0.0, 0.002 * k, 0.0])
+    assert state.status == F.FOLLOWING and state.safety == F.SAFETY_OK
+    assert state.seq == link.seq and state.tick == 20
+    assert state.tcp[1] - start[1] == pytest.approx(0.04, abs=0.003)
+    assert np.linalg.norm(state.force) < 1.0  # tared at the grasp: sliding friction only
+
+
+@given(spike_at=st.integers(1, 30), size=st.floats(3.5, 40.0))
+@settings(max_examples=25, deadline=None)
+def test_a_force_spike_always_stops_the_robot_within_one_control_period(spike_at, size):
+    name = f"spike-{next(_channels)}"
+    with open_bus(channel=name) as robot_bus, open_bus(channel=name) as controller_bus:
+        robot = SimulatedRobot(robot_bus)
+        robot.reset(friction=0.05)
+        link = RobotLink(controller_bus)
+        start = np.array(robot.physics.start[0])
+        body = robot.physics.models[0].body("tcp").id
+        for k in range(1, 40):
+            data = robot.physics.datas[0]
+            data.xfrc_applied[body, :3] = [0.0, size, 0.0] if k == spike_at else 0.0
+            state = move(robot, link, start + [0.0, 0.002 * k, 0.0])
+            if k < spike_at:
+                assert state.status == F.FOLLOWING
+            elif k == spike_at:  # the period of the spike reports the stop
+                assert state.status == F.STOPPED and state.safety == F.SAFETY_FORCE
+                stopped_at = np.array(state.tcp)
+            else:  # latched: setpoints are refused, the robot brakes and stays
+                assert state.status == F.STOPPED
+                braking = np.linalg.norm(np.array(state.tcp[:2]) - stopped_at[:2])
+                assert braking < 5e-3  # the spike's momentum, damped; it follows no setpoint
+        assert link.refusals and all(r.reason == F.STOPPED_REFUSAL for r in link.refusals)
+        assert state.tcp[1] - start[1] < 0.002 * spike_at + 5e-3  # it stopped where it was hit
+
+
+def test_the_stop_latches_until_an_explicit_reset(buses):
+    robot, link = robot_and_link(buses, force_limit=3.0)
+    start = np.array(robot.physics.start[0])
+    for k in range(1, 15):  # push into the slot's wall: the contact force rises past 3 N
+        state = move(robot, link, start + [0.0025 * k, 0.0, 0.0])
+        if state.status == F.STOPPED:
+            break
+    assert state.status == F.STOPPED and robot.counters["stops"] == 1
+    for _ in range(5):
+        state = move(robot, link, start)
+        assert state.status == F.STOPPED
+    link.reset_safety()
+    robot.step()
+    state = link.wait_state()
+    assert state.status == F.HOLDING and state.safety == F.SAFETY_OK
+    state = move(robot, link, start)
+    assert state.status == F.FOLLOWING
+
+
+def test_the_watchdog_holds_position_when_setpoints_stop(buses):
+    robot, link = robot_and_link(buses, watchdog=3)
+    start = np.array(robot.physics.start[0])
+    for k in range(1, 11):
+        move(robot, link, start + [0.0, 0.0025 * k, 0.0])
+    held = []
+    for _ in range(30):  # no more setpoints
+        robot.step()
+        held.append(link.wait_state())
+    assert [s.status for s in held[:3]] == [F.FOLLOWING] * 3
+    assert all(s.status == F.HOLDING for s in held[3:])
+    ys = np.array([s.tcp[1] for s in held[10:]])
+    assert np.ptp(ys) == 0.0  # it holds: exactly still once settled
+    state = move(robot, link, np.array(held[-1].tcp) + [0.0, 0.001, 0.0])
+    assert state.status == F.FOLLOWING  # setpoints again: it follows again
+
+
+@pytest.mark.parametrize(
+    "offset, reason",
+    [([0.5, 0.0, 0.0], F.OUTSIDE_WORKSPACE), ([0.0, 0.06, 0.0], F.STEP_TOO_LARGE)],
+)
+def test_unsafe_setpoints_are_refused_with_a_reason(buses, offset, reason):
+    robot, link = robot_and_link(buses)
+    start = np.array(robot.physics.start[0])
+    before = move(robot, link, start)
+    seq = link.send_setpoint(start + offset)
+    robot.step()
+    state = link.wait_state()
+    assert link.refusals[-1] == F.Refused(seq, reason)
+    assert state.seq == before.seq  # the refused setpoint was not applied
+    np.testing.assert_allclose(state.tcp, before.tcp, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- faults on the bus
+class LossyBus(can.BusABC):
+    """A virtual bus that loses the frames sent on the ticks listed (or fails sending)."""
+
+    def __init__(self, channel, lose=(), fail=False):
+        self._inner = open_bus(channel=channel)
+        self.lose, self.fail, self.sent = set(lose), fail, 0
+        super().__init__(channel=channel)
+
+    def send(self, msg, timeout=None):
+        self.sent += 1
+        if self.fail:
+            raise can.CanOperationError("bus off")
+        if self.sent not in self.lose:
+            self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self._inner.recv(timeout), False
+
+    def shutdown(self):
+        self._inner.shutdown()
+        super().shutdown()
+
+
+def test_lost_state_frames_are_a_clear_stale_state_error():
+    name = f"lossy-{next(_channels)}"
+    robot_bus = LossyBus(name, lose={3})  # the robot's third frame is lost
+    controller_bus = open_bus(channel=name)
+    try:
+        robot = SimulatedRobot(robot_bus)
+        robot.reset()
+        link = RobotLink(controller_bus, timeout=0.05)
+        start = np.array(robot.physics.start[0])
+        move(robot, link, start)
+        move(robot, link, start)
+        link.send_setpoint(start)
+        robot.step()
+        with pytest.raises(LinkError, match="no state from the robot within 0.05 s"):
+            link.wait_state(after_tick=2)
+        state = move(robot, link, start)  # the next period's state comes through again
+        assert state.tick == 4
+    finally:
+        robot_bus.shutdown()
+        controller_bus.shutdown()
+
+
+def test_a_bus_error_on_send_is_counted_and_raised_clearly():
+    name = f"off-{next(_channels)}"
+    bus = LossyBus(name, fail=True)
+    try:
+        link = RobotLink(bus)
+        with pytest.raises(LinkError, match="cannot send Setpoint: bus off"):
+            link.send_setpoint([0.65, 0.0, 0.04])
+        assert link.counters["bus_errors"] == 1
+    finally:
+        bus.shutdown()
+
+
+def test_malformed_frames_on_the_bus_are_counted_and_skipped(buses):
+    robot, link = robot_and_link(buses)
+    robot_bus, controller_bus = buses
+    controller_bus.send(_raw(F.SETPOINT_ID, bytes(3)))  # garbage to the robot
+    robot_bus.send(_raw(0x7FF, bytes(8)))  # and to the controller
+    state = move(robot, link, np.array(robot.physics.start[0]))
+    assert robot.counters["malformed"] == 1 and link.counters["malformed"] == 1
+    assert state.status == F.FOLLOWING
+
+
+def test_heartbeats_are_answered(buses):
+    robot, link = robot_and_link(buses)
+    link.heartbeat(77)
+    robot.step()
+    robot_bus, controller_bus = buses
+    seen = [F.decode(m) for m in iter(lambda: controller_bus.recv(0.01), None)]
+    assert F.Heartbeat(77, from_robot=True) in seen
+
+
+# ------------------------------------------------------------------------- deployment path
+def test_the_policy_drives_the_robot_through_the_link_with_the_supervisor_watching(buses):
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    link = RobotLink(controller_bus)
+    env = HriDisassemblyEnv(physics=LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step))
+    for scenario in ("cooperative-right", "collaborative-left"):
+        obs, _ = env.reset(seed=3, options={"scenario": scenario})
+        expert = ScriptedExpert(env.task.physics.start[0])
+        while True:
+            obs, _, terminated, truncated, info = env.step(expert(obs)[0])
+            if terminated or truncated:
+                break
+        assert info["verdict"] == "success", scenario
+    assert robot.counters["stops"] == 0 and robot.counters["refused"] == 0
+    # every frame sent (a reset per episode, then the setpoints) was answered by a state
+    assert link.counters["states"] == link.counters["sent"]
+
+
+def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_path):
+    import subprocess
+    import sys
+
+    from zenoh_helpers import daemon
+
+    from cep_supervisor.recording import decoded
+
+    record = tmp_path / "deploy.mcap"
+    with daemon(record=record) as (_, port):
+        out = subprocess.run(
+            [sys.executable, "-m", "cep_supervisor.cli", "sim", "--link", "--envs", "1",
+             "--episodes", "2", "--scenario", "collaborative-right", "--supervisor", "zenoh",
+             "--connect", f"tcp/127.0.0.1:{port}", "--can-channel", "bridge-test", "-q"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "success rate: 100.0%" in out.stdout
+    feedback = [fb for _, fb in decoded(record, "feedback")]
+    assert sum(fb["terminate"] == "success" for fb in feedback) == 2
+    assert len([s for _, s in decoded(record, "evaluate")]) == len(feedback)
