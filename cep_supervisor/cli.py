@@ -249,29 +249,11 @@ def cmd_sim(args) -> int:
     from .adapters.camera_skeleton.relay import ZenohSkeleton
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
-    from .adapters.sim.supervision import ZenohSupervisor
     from .adapters.sim.task import TaskConfig
-    from .client import SupervisorClient, SupervisorTimeout
-    from .transport import DEFAULT_LISTEN
 
     model = _load(args.model)
     console = Console(stderr=True)
-    supervisor = None
-    if args.supervisor == "zenoh":
-        options = ZenohOptions.from_args(args)
-        if not options.connect and not options.config_file:
-            options.connect = [DEFAULT_LISTEN]
-        client = SupervisorClient(options=options, prefix=args.prefix)
-        try:
-            found = client.wait_for_supervisor(timeout=args.timeout)
-        except SupervisorTimeout as exc:
-            client.close()
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        console.print(f"supervisor {', '.join(found)} over Zenoh")
-        supervisor = ZenohSupervisor(
-            client, env_base=args.env_base, group=args.batch_group, timeout=args.timeout
-        )
+    supervisor = _zenoh_supervisor(args, group=args.batch_group)
     config = TaskConfig(skeleton=_fault_config(args))
     physics = None
     if args.link:
@@ -440,6 +422,110 @@ def cmd_skeleton(args) -> int:
         session.close()
 
 
+def _need_torch():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print(
+            "error: training needs PyTorch: pip install 'cep-supervisor[train]' "
+            "(on a CPU-only machine, first: pip install torch==2.13.0)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+
+
+def _zenoh_supervisor(args, group: str | None = None):
+    """With `--supervisor zenoh`, a daemon over Zenoh as the environments' judge (else None);
+    an error exit when none answers."""
+    if args.supervisor != "zenoh":
+        return None
+    from .adapters.sim.supervision import ZenohSupervisor
+    from .client import SupervisorClient, SupervisorTimeout
+    from .transport import DEFAULT_LISTEN
+
+    options = ZenohOptions.from_args(args)
+    if not options.connect and not options.config_file:
+        options.connect = [DEFAULT_LISTEN]
+    client = SupervisorClient(options=options, prefix=getattr(args, "prefix", "cep"))
+    try:
+        found = client.wait_for_supervisor(timeout=args.timeout)
+    except SupervisorTimeout as exc:
+        client.close()
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    Console(stderr=True).print(f"supervisor {', '.join(found)} over Zenoh")
+    return ZenohSupervisor(client, env_base=args.env_base, group=group, timeout=args.timeout)
+
+
+def cmd_train(args) -> int:
+    """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
+    checkpoints (best.pt, last.pt) in --out."""
+    _need_torch()
+    from .policies.train import Run, train
+
+    run = Run(
+        agent=args.agent,
+        feedback=args.feedback,
+        steps=args.steps,
+        seed=args.seed,
+        envs=args.envs,
+        preset=args.preset,
+        out=args.out or f"runs/{args.agent}-{args.feedback}-{args.seed}",
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+    )
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn(f"[bold]{run.agent} {run.feedback}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} steps"),
+        TextColumn("{task.fields[last]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=args.quiet,
+    ) as bar:
+        job = bar.add_task("train", total=run.steps, last="")
+
+        def progress(step, row):
+            if row is None:
+                bar.update(job, completed=step)
+                return
+            last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
+            bar.update(job, completed=step, last=last)
+            if args.quiet:
+                return
+            console.print(
+                f"step {step}: eval success {row['eval_success']:.1%} "
+                f"(return {row['eval_return']:+.1f}), train success {row['train_success']:.1%}, "
+                f"{row['sps']:.0f} steps/s"
+            )
+
+        result = train(run, supervisor=_zenoh_supervisor(args), progress=progress)
+    print(
+        f"{run.agent} {run.feedback}: final eval success {result['final_success']:.1%}, "
+        f"best {result['best_success']:.1%} after {result['steps']} steps "
+        f"({result['episodes']} episodes); curve and checkpoints in {run.out}"
+    )
+    return 0
+
+
+def cmd_eval(args) -> int:
+    """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
+    _need_torch()
+    from .adapters.sim.env import HriDisassemblyVectorEnv
+    from .policies.train import Scale, evaluate, load
+
+    agent, run = load(args.checkpoint)
+    space = HriDisassemblyVectorEnv(1).single_action_space
+    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
+    success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
+    print(
+        f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
+        f"{args.episodes} episodes, mean return {ret:+.1f}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cep-supervisor", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -553,6 +639,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_skeleton)
+
+    p = sub.add_parser("train", help="train SAC, DDPG or PPO with the supervisor's feedback")
+    p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac")
+    p.add_argument(
+        "--feedback",
+        choices=["evaluative", "corrective", "hint-gradient", "decay"],
+        default="corrective",
+    )
+    p.add_argument("--steps", type=int, default=50_000, help="environment steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=int, default=4, help="environments stepped together")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--out", help="folder for the curve and checkpoints")
+    p.add_argument("--eval-every", type=int, default=5000)
+    p.add_argument("--eval-episodes", type=int, default=40)
+    p.add_argument("--supervisor", choices=["in-process", "zenoh"], default="in-process")
+    p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
+    p.add_argument("--timeout", type=float, default=5.0)
+    p.add_argument("-q", "--quiet", action="store_true")
+    ZenohOptions.add_arguments(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="the success rate of a trained agent's checkpoint")
+    p.add_argument("checkpoint")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--envs", type=int, default=8)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
         "demo", help="the main job: the daemon judging the simulated expert, recorded and drawn"

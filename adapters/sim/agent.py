@@ -74,23 +74,24 @@ def make_policy(name: str, env: HriDisassemblyVectorEnv, rng: np.random.Generato
 
 def run_episodes(
     env: HriDisassemblyVectorEnv,
-    policy: str,
+    policy,
     episodes: int,
     seed: int = 0,
     progress: Callable[[EpisodeResult], None] | None = None,
 ) -> Summary:
-    """Run `episodes` whole episodes over the vector environment's rows; `progress` is called
-    with each finished episode."""
+    """Run `episodes` whole episodes over the vector environment's rows with a policy (one of
+    POLICIES, or a function of the observations); `progress` is called with each finished
+    episode."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    act = make_policy(policy, env, rng)
+    act = make_policy(policy, env, rng) if isinstance(policy, str) else policy
     n = env.num_envs
     labels = env.task.worker.describe(np.arange(n))
     terminal = terminal_conditions(env.core.model)
     returns = np.zeros(n)
     summary = Summary()
-    started = n  # episodes begun; rows whose episode would exceed the count stop counting
-    counting = np.ones(n, dtype=bool)
+    started = n  # episodes begun; only the first `episodes` of them are counted
+    counting = np.arange(n) < episodes
     while len(summary.episodes) < episodes:
         obs, reward, terminated, truncated, info = env.step(act(obs))
         returns += reward

@@ -7,10 +7,11 @@
 - reward: the supervisor's consolidated evaluative feedback (0 where nothing fired);
 - terminated: the supervisor's verdict (a `terminate = "success" | "failure"` condition fired),
   in `info["verdict"]`; truncated: `max_steps` ticks passed without a verdict;
-- `info["hint"]`, `info["correction"]`: the corrective feedback for the *next* action (SPEC
-  4.2); with `corrective=True` the environment executes it: each corrected component of the
-  agent's next action is replaced, and `info["executed_action"]` is the action executed, the
-  one an agent should learn from.
+- `info["hint"]`, `info["correction"]`, `info["corrects"]` (the components a correction
+  replaces): the corrective feedback for the *next* action (SPEC 4.2; after an autoreset, the
+  new episode's); with `corrective=True` the environment executes it: each corrected component
+  of the agent's next action is replaced, and `info["executed_action"]` is the action executed,
+  the one an agent should learn from.
 """
 
 from __future__ import annotations
@@ -182,6 +183,7 @@ class HriDisassemblyEnv(gym.Env):
         return {
             "hint": fb.hint[0].copy(),
             "correction": fb.correction[0].copy(),
+            "corrects": fb.corrected[0].copy(),
             "executed_action": executed.copy(),
             "action_corrected": replaced.copy(),
             "has_reward": bool(fb.has_reward[0]),
@@ -281,12 +283,17 @@ class HriDisassemblyVectorEnv(VectorEnv):
             infos["final_info"], infos["_final_info"] = final_info, mask.copy()
             self.core.reset(done, self.np_random, self.scenario)
             obs = self.task.observation()
+            # the corrective feedback for the next action is the new episode's
+            for key, value in (("hint", self.core.hint), ("correction", self.core.correction)):
+                infos[key][done] = value[done]
+            infos["corrects"][done] = self.core.corrected[done]
         return obs, reward, terminated, truncated, infos
 
     def _infos(self, fb, executed, replaced) -> dict[str, Any]:
         return {
             "hint": fb.hint.copy(),
             "correction": fb.correction.copy(),
+            "corrects": fb.corrected.copy(),  # the components the correction would replace
             "executed_action": executed.copy(),
             "action_corrected": (
                 np.zeros_like(self.core.corrected) if replaced is None else replaced.copy()

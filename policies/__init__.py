@@ -1,0 +1,9 @@
+"""SAC, DDPG and PPO that learn from the supervisor's feedback (SPEC 2 `policies/`), installed
+as `cep_supervisor.policies`.
+
+Modules: `networks` (two hidden layers, 128 and 64), `buffer` (the replay buffer of executed
+actions and hints), `sac`, `ddpg`, `ppo` (one readable module per agent), `modes` (evaluative,
+corrective, hint-gradient, decay), `presets` (the paper's hyperparameters and a CPU preset),
+`train` (the loop, evaluation, checkpoints, CSV), `wrapper` (the supervisor around any
+Gymnasium environment).
+"""

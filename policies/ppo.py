@@ -1,0 +1,136 @@
+"""Proximal policy optimisation (Schulman et al. 2017), clipped objective, generalised
+advantage estimation, a Gaussian policy in [-1, 1] action units. With executed corrections the
+rollout stores the executed action and its log-probability under the behaviour policy, so the
+ratio is that of the action that was taken (paper 5.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .networks import ObsNorm, mlp
+from .presets import PPOConfig
+from .sac import hint_term
+
+
+class PPO:
+    on_policy = True
+
+    def __init__(self, n_obs: int, n_act: int, config: PPOConfig, seed: int = 0):
+        torch.manual_seed(seed)
+        self.config = config
+        self.norm = ObsNorm(n_obs)
+        self.actor = mlp(n_obs, n_act, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((n_act,), -0.5))
+        self.critic = mlp(n_obs, 1)
+        self.opt = torch.optim.Adam(
+            [*self.actor.parameters(), self.log_std, *self.critic.parameters()],
+            lr=config.lr,
+            eps=1e-5,
+        )
+        self.rng = np.random.default_rng(seed)
+
+    def _dist(self, x: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.actor(x), self.log_std.exp())
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
+        if deterministic:
+            return torch.clamp(self.actor(x), -1.0, 1.0).numpy()
+        return torch.clamp(self._dist(x).sample(), -1.0, 1.0).numpy()
+
+    @torch.no_grad()
+    def log_prob_and_value(self, obs: np.ndarray, action: np.ndarray):
+        """The behaviour policy's log-probability of the action executed, and V(s)."""
+        x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
+        a = torch.as_tensor(action, dtype=torch.float32)
+        return self._dist(x).log_prob(a).sum(-1).numpy(), self.critic(x).squeeze(-1).numpy()
+
+    @torch.no_grad()
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
+        return self.critic(x).squeeze(-1).numpy()
+
+    def observe(self, obs: np.ndarray) -> None:
+        self.norm.update(torch.as_tensor(obs, dtype=torch.float32))
+
+    def update(self, rollout: dict, use_hints: bool = False) -> dict[str, float]:
+        """rollout: obs (T, K, n), action (executed), logp, value, reward, done (terminated),
+        reset (the episode ended: terminated or truncated), final_value, hint, and
+        last_value (K,) of the states after the rollout."""
+        c = self.config
+        adv, ret = gae(rollout, c.gamma, c.gae_lambda)
+        flat = {k: torch.as_tensor(v.reshape(-1, *v.shape[2:]), dtype=torch.float32)
+                for k, v in rollout.items() if k not in ("last_value",)}  # fmt: skip
+        adv_t = torch.as_tensor(adv.reshape(-1), dtype=torch.float32)
+        ret_t = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)
+        n = len(adv_t)
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "hint_loss": 0.0}
+        for _ in range(c.epochs):
+            for idx in np.array_split(self.rng.permutation(n), max(1, n // c.minibatch)):
+                x = self.norm(flat["obs"][idx])
+                dist = self._dist(x)
+                logp = dist.log_prob(flat["action"][idx]).sum(-1)
+                ratio = (logp - flat["logp"][idx]).exp()
+                a = adv_t[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                policy_loss = -torch.min(
+                    ratio * a, torch.clamp(ratio, 1 - c.clip, 1 + c.clip) * a
+                ).mean()
+                value_loss = ((self.critic(x).squeeze(-1) - ret_t[idx]) ** 2).mean()
+                loss = (
+                    policy_loss
+                    + c.value_coef * value_loss
+                    - c.entropy * dist.entropy().sum(-1).mean()
+                )
+                hint_loss = torch.zeros(())
+                if use_hints:
+                    batch = {"hint": flat["hint"][idx], "action": flat["action"][idx]}
+                    hint_loss = hint_term(dist.mean, batch, c.hint_scale)
+                    loss = loss + c.hint_weight * hint_loss
+                self.opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(
+                    [*self.actor.parameters(), self.log_std, *self.critic.parameters()],
+                    c.max_grad_norm,
+                )
+                self.opt.step()
+                stats["policy_loss"] = policy_loss.item()
+                stats["value_loss"] = value_loss.item()
+                stats["hint_loss"] = hint_loss.item()
+        return stats
+
+    def state_dict(self) -> dict:
+        return {
+            "norm": self.norm.state_dict(),
+            "actor": self.actor.state_dict(),
+            "log_std": self.log_std.detach(),
+            "critic": self.critic.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.norm.load_state_dict(state["norm"])
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        with torch.no_grad():
+            self.log_std.copy_(state["log_std"])
+
+
+def gae(rollout: dict, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Advantages and returns. Where an episode ended (`reset`), nothing bootstraps across:
+    a terminated one from 0, a truncated one from the value of its last state (`final_value`,
+    taken before the environment reset itself)."""
+    reward, value = rollout["reward"], rollout["value"]
+    done, reset, final_value = rollout["done"], rollout["reset"], rollout["final_value"]
+    adv = np.zeros_like(reward)
+    last = np.zeros_like(reward[0])
+    next_value = rollout["last_value"]
+    for t in reversed(range(len(reward))):
+        bootstrap = np.where(reset[t], final_value[t], next_value)
+        delta = reward[t] + gamma * (1.0 - done[t]) * bootstrap - value[t]
+        last = delta + gamma * lam * (1.0 - reset[t]) * last
+        adv[t] = last
+        next_value = value[t]
+    return adv, adv + value

@@ -1,0 +1,223 @@
+"""Train SAC, DDPG or PPO on the HRI environment with the supervisor in the loop, evaluate,
+checkpoint, and log the learning curve (`cep-supervisor train`, `cep-supervisor eval`).
+
+The environment judges and returns the corrective feedback for the next action; this loop
+decides what to do with it (`modes.Feedback`): execute the correction or not, store the
+executed action, feed the hints to the actor. Evaluation runs the deterministic policy alone
+(no correction executed) on environments of its own, and counts the supervisor's verdicts.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cep_supervisor.adapters.sim.agent import run_episodes
+from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv
+
+from .buffer import ReplayBuffer
+from .ddpg import DDPG
+from .modes import MODES, Feedback
+from .ppo import PPO
+from .presets import PRESETS
+from .sac import SAC
+
+AGENTS = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
+CSV_FIELDS = (
+    "step", "episodes", "train_success", "eval_success", "eval_return", "p_correct",
+    "corrected", "sps", "loss",
+)  # fmt: skip
+
+
+@dataclass
+class Run:
+    agent: str = "sac"
+    feedback: str = "corrective"
+    steps: int = 50_000
+    seed: int = 0
+    envs: int = 4
+    preset: str = "cpu"
+    out: str = "runs/sac-corrective"
+    eval_every: int = 5_000
+    eval_episodes: int = 40
+
+
+def make_agent(name: str, n_obs: int, n_act: int, preset: str, seed: int, envs: int):
+    if name not in AGENTS:
+        raise ValueError(f"unknown agent {name!r}; one of {', '.join(AGENTS)}")
+    config = PRESETS[preset][name]
+    if name == "ddpg":
+        return DDPG(n_obs, n_act, config, seed, n_envs=envs)
+    return AGENTS[name](n_obs, n_act, config, seed)
+
+
+class Scale:
+    """Between the agents' [-1, 1] actions and the environment's bounds."""
+
+    def __init__(self, low, high):
+        self.mid, self.half = (high + low) / 2.0, (high - low) / 2.0
+
+    def to_env(self, unit):
+        return self.mid + self.half * unit
+
+    def to_unit(self, action):
+        return np.clip((action - self.mid) / self.half, -1.0, 1.0)
+
+
+def policy_of(agent, scale: Scale):
+    return lambda obs: scale.to_env(agent.act(obs, deterministic=True))
+
+
+def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, supervisor=None):
+    """(success rate, mean return) of the deterministic policy, no corrections executed."""
+    env = HriDisassemblyVectorEnv(envs, supervisor=supervisor)
+    try:
+        summary = run_episodes(env, policy_of(agent, scale), episodes, seed=seed)
+    finally:
+        env.close()
+    return summary.rate(), float(np.mean([e.ret for e in summary.episodes]))
+
+
+def save(path: Path, run: Run, agent, step: int, eval_success: float) -> None:
+    torch.save(
+        {
+            "run": asdict(run),
+            "state": agent.state_dict(),
+            "step": step,
+            "eval_success": eval_success,
+        },
+        path,
+    )
+
+
+def load(path: str | Path):
+    """(agent, Run) of a checkpoint."""
+    ckpt = torch.load(path, weights_only=False)
+    run = Run(**ckpt["run"])
+    env = HriDisassemblyVectorEnv(1)
+    n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
+    env.close()
+    agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
+    agent.load_state_dict(ckpt["state"])
+    return agent, run
+
+
+def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) -> dict:
+    """Train; returns the final and best evaluation. `progress(step, row)` after each step,
+    with the CSV row at an evaluation (None otherwise)."""
+    if run.feedback not in MODES:
+        raise ValueError(f"unknown feedback mode {run.feedback!r}; one of {', '.join(MODES)}")
+    out = Path(run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(run.seed)
+    env = HriDisassemblyVectorEnv(run.envs, supervisor=supervisor)
+    space = env.single_action_space
+    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
+    n_obs, n_act = env.single_observation_space.shape[0], space.shape[0]
+    agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
+    config = agent.config
+    feedback = Feedback(run.feedback, space.low, space.high, rng)
+    obs, info = env.reset(seed=run.seed)
+    hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
+    buffer = None if agent.on_policy else ReplayBuffer(config.buffer, n_obs, n_act, rng)
+    rollout_len = max(1, config.rollout // run.envs) if agent.on_policy else 0
+    rollout: dict[str, list] = {}
+    recent = deque(maxlen=50)
+    episodes, corrected_steps, step, loss, owed = 0, 0, 0, {}, 0.0
+    best, success = -1.0, None
+    next_eval = run.eval_every
+    started = time.perf_counter()
+    log = open(out / "learning_curve.csv", "w", newline="")
+    writer = csv.DictWriter(log, CSV_FIELDS)
+    writer.writeheader()
+    try:
+        while step < run.steps:
+            # ---- the agent's action, and what the feedback mode makes of the correction
+            if not agent.on_policy and step < config.learning_starts:
+                unit = rng.uniform(-1.0, 1.0, (run.envs, n_act))
+            else:
+                unit = agent.act(obs)
+            executed, replaced = feedback.executed(scale.to_env(unit), correction, corrects)
+            executed_unit = scale.to_unit(executed)
+            corrected_steps += int(replaced.any(axis=1).sum())
+            agent.observe(obs)
+            if agent.on_policy:
+                logp, value = agent.log_prob_and_value(obs, executed_unit)
+            next_obs, reward, terminated, truncated, info = env.step(executed)
+            done = terminated | truncated
+            real_next = next_obs.copy()  # the last observation of an episode that reset itself
+            for i in np.flatnonzero(done):
+                real_next[i] = info["final_obs"][i]
+            # ---- learn from what was executed
+            if agent.on_policy:
+                final_value = np.zeros(run.envs)
+                if truncated.any():
+                    final_value[truncated] = agent.value(real_next[truncated])
+                for key, val in (
+                    ("obs", obs), ("action", executed_unit), ("logp", logp), ("value", value),
+                    ("reward", reward), ("done", terminated.astype(np.float32)),
+                    ("reset", done.astype(np.float32)), ("final_value", final_value),
+                    ("hint", hint.astype(np.float32)),
+                ):  # fmt: skip
+                    rollout.setdefault(key, []).append(val)
+                if len(rollout["obs"]) == rollout_len:
+                    batch = {k: np.array(v) for k, v in rollout.items()}
+                    batch["last_value"] = agent.value(next_obs)
+                    loss = agent.update(batch, feedback.uses_hints)
+                    rollout = {}
+            else:
+                buffer.add(obs, executed_unit, reward, real_next, terminated, hint)
+                if step >= config.learning_starts:
+                    owed += config.updates_per_step * run.envs
+                    while owed >= 1.0:
+                        loss = agent.update(buffer.sample(config.batch), feedback.uses_hints)
+                        owed -= 1.0
+            # ---- the feedback for the next action, and the episodes that ended
+            hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
+            if done.any():
+                wins = info["final_info"]["success"][done]
+                recent.extend(wins)
+                feedback.episodes_ended(wins)
+                episodes += int(done.sum())
+            obs = next_obs
+            step += run.envs
+            if progress is not None:
+                progress(step, None)
+            if step >= next_eval or (eval_at_end and step >= run.steps):
+                next_eval += run.eval_every
+                success, ret = evaluate(
+                    agent,
+                    scale,
+                    run.eval_episodes,
+                    seed=10_000 + step,
+                    envs=min(8, run.eval_episodes),
+                )
+                row = {
+                    "step": step,
+                    "episodes": episodes,
+                    "train_success": round(float(np.mean(recent)) if recent else 0.0, 4),
+                    "eval_success": round(success, 4),
+                    "eval_return": round(ret, 2),
+                    "p_correct": round(feedback.decay.p, 3) if run.feedback == "decay" else "",
+                    "corrected": corrected_steps,
+                    "sps": round(step / (time.perf_counter() - started), 1),
+                    "loss": ";".join(f"{k}={v:.4g}" for k, v in loss.items()),
+                }
+                writer.writerow(row)
+                log.flush()
+                save(out / "last.pt", run, agent, step, success)
+                if success >= best:
+                    best = success
+                    save(out / "best.pt", run, agent, step, success)
+                if progress is not None:
+                    progress(step, row)
+    finally:
+        log.close()
+        env.close()
+    return {"final_success": success, "best_success": best, "steps": step, "episodes": episodes}

@@ -1,0 +1,287 @@
+"""The agents and the feedback modes (issue 8)."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from cep_supervisor.policies.buffer import ReplayBuffer
+from cep_supervisor.policies.ddpg import DDPG
+from cep_supervisor.policies.modes import MODES, DecaySchedule, Feedback
+from cep_supervisor.policies.ppo import PPO, gae
+from cep_supervisor.policies.presets import CPU
+from cep_supervisor.policies.sac import SAC
+from cep_supervisor.policies.train import Run, load, train
+
+N_OBS, N_ACT = 4, 2
+
+
+def bandit(rng, n):
+    """A one-step task: the best action is 0.6 * obs[:, :2]; reward = -squared error."""
+    obs = rng.uniform(-1, 1, (n, N_OBS)).astype(np.float32)
+    return obs, 0.6 * obs[:, :2]
+
+
+def bandit_reward(obs, action):
+    return -((action - 0.6 * obs[:, :2]) ** 2).sum(axis=1)
+
+
+def off_policy_gain(agent, updates=400):
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(5000, N_OBS, N_ACT, rng)
+    for _ in range(20):
+        obs, _ = bandit(rng, 100)
+        action = rng.uniform(-1, 1, (100, N_ACT)).astype(np.float32)
+        buf.add(obs, action, bandit_reward(obs, action), obs, np.ones(100), np.zeros((100, N_ACT)))
+        agent.observe(obs)
+    test_obs, _ = bandit(np.random.default_rng(1), 500)
+    before = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
+    for _ in range(updates):
+        agent.update(buf.sample(128))
+    after = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
+    return before, after
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SAC(N_OBS, N_ACT, replace(CPU["sac"], lr=3e-3), seed=0),
+    lambda: DDPG(N_OBS, N_ACT, replace(CPU["ddpg"], lr=3e-3), seed=0),
+], ids=["sac", "ddpg"])  # fmt: skip
+def test_off_policy_updates_improve_a_simple_objective(make):
+    before, after = off_policy_gain(make())
+    assert after > before + 0.1 and after > -0.1
+
+
+def test_ppo_updates_improve_a_simple_objective():
+    agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=3e-3, epochs=10, minibatch=64), seed=0)
+    rng = np.random.default_rng(0)
+    test_obs, _ = bandit(np.random.default_rng(1), 500)
+    before = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
+    for _ in range(15):
+        obs, _ = bandit(rng, 256)
+        agent.observe(obs)
+        action = agent.act(obs)
+        logp, value = agent.log_prob_and_value(obs, action)
+        rollout = {
+            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
+            "reward": bandit_reward(obs, action)[None].astype(np.float32),
+            "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
+            "final_value": np.zeros((1, 256), np.float32), "hint": np.zeros((1, 256, N_ACT)),
+            "last_value": np.zeros(256),
+        }  # fmt: skip
+        agent.update(rollout)
+    after = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
+    assert after > before + 0.1
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SAC(N_OBS, N_ACT, replace(CPU["sac"], lr=1e-2, hint_weight=50.0), seed=0),
+    lambda: DDPG(N_OBS, N_ACT, replace(CPU["ddpg"], lr=1e-2, hint_weight=50.0), seed=0),
+], ids=["sac", "ddpg"])  # fmt: skip
+def test_the_hint_gradient_term_moves_the_action_mean_the_hinted_way(make):
+    agent = make()
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+    agent.observe(obs)
+    hint = np.zeros((256, N_ACT), np.float32)
+    hint[:, 0] = 1.0  # component 0: more; component 1: no hint
+    batch = {
+        "obs": torch.as_tensor(obs), "next_obs": torch.as_tensor(obs),
+        "action": torch.zeros(256, N_ACT), "reward": torch.zeros(256), "done": torch.ones(256),
+        "hint": torch.as_tensor(hint),
+    }  # fmt: skip
+    before = agent.act(obs, deterministic=True).mean(axis=0)
+    for _ in range(60):
+        agent.update(batch, use_hints=True)
+    after = agent.act(obs, deterministic=True).mean(axis=0)
+    assert after[0] > before[0] + 0.2  # towards a + h * e = +0.5
+    assert after[0] == pytest.approx(0.5, abs=0.2)
+    # and without the hints the same updates do not push it there
+    agent2 = make()
+    agent2.observe(obs)
+    for _ in range(60):
+        agent2.update(batch, use_hints=False)
+    assert agent2.act(obs, deterministic=True).mean(axis=0)[0] < after[0] - 0.2
+
+
+def test_ppo_hint_term_moves_its_mean_too():
+    agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=1e-2, hint_weight=50.0, epochs=4), seed=0)
+    obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+    agent.observe(obs)
+    action = np.zeros((256, N_ACT), np.float32)
+    logp, value = agent.log_prob_and_value(obs, action)
+    hint = np.zeros((1, 256, N_ACT))
+    hint[..., 1] = -1.0
+    rollout = {
+        "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
+        "reward": np.zeros((1, 256), np.float32), "done": np.ones((1, 256), np.float32),
+        "reset": np.ones((1, 256), np.float32), "final_value": np.zeros((1, 256)),
+        "hint": hint, "last_value": np.zeros(256),
+    }  # fmt: skip
+    before = agent.act(obs, deterministic=True).mean(axis=0)
+    agent.update(rollout, use_hints=True)
+    after = agent.act(obs, deterministic=True).mean(axis=0)
+    assert after[1] < before[1] - 0.2
+
+
+def test_gae_does_not_bootstrap_across_episodes():
+    rollout = {
+        "reward": np.array([[1.0], [1.0], [1.0]]),
+        "value": np.array([[0.5], [0.5], [0.5]]),
+        "done": np.array([[0.0], [1.0], [0.0]]),  # terminated at t=1
+        "reset": np.array([[0.0], [1.0], [1.0]]),  # truncated at t=2
+        "final_value": np.array([[0.0], [0.0], [2.0]]),
+        "last_value": np.array([9.0]),  # the next episode's: never used for t=2
+    }
+    adv, ret = gae(rollout, gamma=1.0, lam=1.0)
+    assert ret[2, 0] == pytest.approx(1.0 + 2.0)  # truncated: bootstraps from its own last state
+    assert ret[1, 0] == pytest.approx(1.0)  # terminated: nothing after
+    assert ret[0, 0] == pytest.approx(2.0)
+
+
+# ------------------------------------------------------------------------------ the modes
+def test_each_mode_executes_what_it_says():
+    low, high = np.array([-0.02, -0.02]), np.array([0.02, 0.02])
+    action = np.array([[0.01, 0.01], [0.01, 0.01]])
+    correction = np.array([[0.0, -0.015], [0.0, 0.015]])
+    corrects = np.array([[False, True], [False, False]])
+    rng = np.random.default_rng(0)
+    for mode in ("evaluative", "hint-gradient"):
+        executed, replaced = Feedback(mode, low, high, rng).executed(action, correction, corrects)
+        np.testing.assert_array_equal(executed, action)
+        assert not replaced.any()
+    executed, replaced = Feedback("corrective", low, high, rng).executed(
+        action, correction, corrects
+    )
+    np.testing.assert_array_equal(executed, [[0.01, -0.015], [0.01, 0.01]])
+    np.testing.assert_array_equal(replaced, corrects)
+    assert Feedback("hint-gradient", low, high, rng).uses_hints
+    with pytest.raises(ValueError, match="unknown feedback mode"):
+        Feedback("sometimes", low, high, rng)
+
+
+def test_decay_corrects_less_as_the_agent_succeeds():
+    schedule = DecaySchedule(window=10, p_min=0.1)
+    assert schedule.p == 1.0
+    schedule.record([True] * 5 + [False] * 5)
+    assert schedule.p == pytest.approx(0.5)
+    schedule.record([True] * 10)
+    assert schedule.p == pytest.approx(0.1)  # never below p_min
+    fb = Feedback("decay", np.array([-1.0]), np.array([1.0]), np.random.default_rng(0), schedule)
+    corrects = np.ones((2000, 1), dtype=bool)
+    _, replaced = fb.executed(np.zeros((2000, 1)), np.ones((2000, 1)), corrects)
+    assert replaced.mean() == pytest.approx(0.1, abs=0.03)
+
+
+# ------------------------------------------------------------------------- training runs
+def test_the_executed_correction_is_what_is_stored_and_learnt_from(tmp_path, monkeypatch):
+    stored = []
+    original = ReplayBuffer.add
+
+    def spy(self, obs, action, reward, next_obs, done, hint):
+        stored.append(np.array(action))
+        original(self, obs, action, reward, next_obs, done, hint)
+
+    monkeypatch.setattr(ReplayBuffer, "add", spy)
+    executed = []
+    from cep_supervisor.adapters.sim import env as sim_env
+
+    step = sim_env.HriDisassemblyVectorEnv.step
+
+    def record(self, actions):
+        executed.append(np.array(actions))
+        return step(self, actions)
+
+    monkeypatch.setattr(sim_env.HriDisassemblyVectorEnv, "step", record)
+    # an agent that always pushes +y: the supervisor corrects it in half the situations
+    monkeypatch.setitem(CPU, "sac", replace(CPU["sac"], learning_starts=0, batch=16))
+    monkeypatch.setattr(
+        SAC, "act", lambda self, obs, deterministic=False: np.tile([0.0, 1.0], (len(obs), 1))
+    )
+    run = Run(agent="sac", feedback="corrective", steps=1200, envs=4, out=str(tmp_path),
+              eval_every=10_000, eval_episodes=2)  # fmt: skip
+    train(run)
+    n = len(stored)
+    ours = np.array(executed[:n])  # the training env's steps come first
+    np.testing.assert_allclose(np.array(stored), np.clip(ours / 0.02, -1, 1), atol=1e-6)
+    assert np.isclose(np.abs(np.array(stored)), 0.75).any()  # some were corrections (0.015 m)
+
+
+@pytest.mark.parametrize("agent", ["sac", "ddpg", "ppo"])
+@pytest.mark.parametrize("mode", MODES)
+def test_smoke_training_run_of_every_agent_in_every_mode(tmp_path, agent, mode):
+    run = Run(agent=agent, feedback=mode, steps=2048 if agent == "ppo" else 1100, envs=2,
+              out=str(tmp_path), eval_every=10_000, eval_episodes=2)  # fmt: skip
+    result = train(run)
+    assert result["steps"] >= run.steps
+    rows = list(csv.DictReader(open(tmp_path / "learning_curve.csv")))
+    assert rows and 0.0 <= float(rows[-1]["eval_success"]) <= 1.0
+    restored, back = load(tmp_path / "last.pt")
+    assert back.agent == agent and back.feedback == mode
+    obs = np.zeros((3, 65), np.float32)
+    assert restored.act(obs, deterministic=True).shape == (3, 2)
+
+
+class FieldsOnly(__import__("gymnasium").Env):
+    """The HRI task without a supervisor: it only reports its sample fields in info."""
+
+    def __init__(self):
+        from cep_supervisor.adapters.sim.env import HriDisassemblyEnv
+        from cep_supervisor.adapters.sim.task import HriTask
+
+        reference = HriDisassemblyEnv()
+        self.observation_space, self.action_space = (
+            reference.observation_space,
+            reference.action_space,
+        )
+        self.task = HriTask(1)
+
+    def _info(self):
+        return {"fields": {k: v[0].copy() for k, v in self.task.fields().items()}}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.task.reset(0, self.np_random, (options or {}).get("scenario"))
+        return self.task.observation()[0], self._info()
+
+    def step(self, action):
+        self.task.step(np.clip(np.asarray(action, np.float64), -0.02, 0.02)[None])
+        return self.task.observation()[0], 0.0, False, False, self._info()
+
+
+def test_the_wrapper_gives_any_env_the_supervisors_reward_and_corrections():
+    from cep_supervisor.adapters.sim.controllers import ScriptedExpert
+    from cep_supervisor.adapters.sim.env import HriDisassemblyEnv
+    from cep_supervisor.policies.wrapper import SupervisorWrapper
+
+    wrapped = SupervisorWrapper(FieldsOnly(), "hri_disassembly")
+    reference = HriDisassemblyEnv()
+    obs_w, info_w = wrapped.reset(seed=4, options={"scenario": "collaborative-left"})
+    obs_r, _ = reference.reset(seed=4, options={"scenario": "collaborative-left"})
+    expert = ScriptedExpert(reference.task.physics.start[0])
+    while True:
+        action = expert(obs_r)[0]
+        obs_w, r_w, term_w, _, info_w = wrapped.step(action)
+        obs_r, r_r, term_r, _, info_r = reference.step(action)
+        assert r_w == r_r and term_w == term_r
+        np.testing.assert_array_equal(info_w["hint"], info_r["hint"])
+        if term_r:
+            break
+    assert info_w["verdict"] == "success"
+    with pytest.raises(KeyError, match="info\\['fields'\\]"):
+        SupervisorWrapper(__import__("gymnasium").make("CartPole-v1"), "hri_disassembly").reset()
+
+
+def test_train_and_eval_commands(tmp_path, capsys):
+    from cep_supervisor.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--agent", "ddpg", "--feedback", "decay", "--steps", "1100",
+                 "--envs", "2", "--eval-every", "1000", "--eval-episodes", "2",
+                 "--out", str(out), "-q"]) == 0  # fmt: skip
+    assert "final eval success" in capsys.readouterr().out
+    assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
+    assert "over 3 episodes" in capsys.readouterr().out
