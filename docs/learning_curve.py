@@ -27,7 +27,7 @@ def main() -> None:
     for path in args.curves:
         rows = list(csv.DictReader(open(path)))
         steps = [int(r["step"]) for r in rows]
-        label = path.parent.name
+        label = path.stem
         ax.plot(steps, [100 * float(r["eval_success"]) for r in rows], marker="o",
                 label=f"{label}: evaluation (policy alone)")  # fmt: skip
         ax.plot(steps, [100 * float(r["train_success"]) for r in rows], ls="--",
