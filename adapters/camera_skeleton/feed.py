@@ -95,6 +95,11 @@ class CameraSkeleton:
         self._misid_points = np.zeros((n_envs, 17), dtype=bool)
         self._misid_slot = np.zeros((n_envs, 17), dtype=np.int64)  # which link point each takes
         self._rng = np.random.default_rng()
+        self._noise_only = (
+            c.camera_hz is None
+            and c.latency == 0
+            and not (c.drop or c.low_confidence or c.misidentify)
+        )
         self.frames = np.zeros(n_envs, dtype=np.int64)  # frames delivered this episode
         # of the frame being delivered: each keypoint's confidence, and whether the tracker
         # put it on the robot (NaN / False before the first frame)
@@ -122,6 +127,8 @@ class CameraSkeleton:
         tcp (k, 3) for where the robot's links are."""
         c = self.config
         rows = np.asarray(rows)
+        if self._noise_only and truth.shape[-1] == 3:
+            return self._noisy(truth, rows)
         if c.camera_hz is None:
             index = np.rint(np.asarray(t) / self.control_dt).astype(np.int64)
         else:
@@ -131,6 +138,16 @@ class CameraSkeleton:
             self._capture(rows[due], truth[due], tcp[due])
             self._frame_index[rows[due]] = index[due]
         return self._out[rows].copy()
+
+    def _noisy(self, truth: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The common case (a frame every tick, no latency, nothing lost or misplaced): the
+        truth plus noise, without the frame ring; the same draws as the general path."""
+        noise = self.config.noise
+        out = truth + self._rng.uniform(-noise, noise, truth.shape) if noise else truth.copy()
+        self._out[rows] = out
+        self.confidence[rows] = 1.0
+        self.frames[rows] += 1
+        return out
 
     def _capture(self, rows: np.ndarray, truth: np.ndarray, tcp: np.ndarray) -> None:
         c = self.config
