@@ -61,6 +61,10 @@ class DDPG:
     def observe(self, obs: np.ndarray) -> None:
         self.norm.update(torch.as_tensor(obs, dtype=torch.float32))
 
+    def episodes_ended(self, rows) -> None:
+        """A new episode starts its exploration noise from zero."""
+        self.noise.reset(rows)
+
     def update(self, batch: dict, use_hints: bool = False) -> dict[str, float]:
         c = self.config
         obs, next_obs = self.norm(batch["obs"]), self.norm(batch["next_obs"])

@@ -98,7 +98,7 @@ def save(path: Path, run: Run, agent, step: int, eval_success: float) -> None:
 
 def load(path: str | Path):
     """(agent, Run) of a checkpoint."""
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs
     run = Run(**ckpt["run"])
     env = HriDisassemblyVectorEnv(1)
     n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
@@ -181,6 +181,9 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
             # ---- the feedback for the next action, and the episodes that ended
             hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
             if done.any():
+                ended = getattr(agent, "episodes_ended", None)  # DDPG restarts its noise
+                if ended is not None:
+                    ended(np.flatnonzero(done))
                 wins = info["final_info"]["success"][done]
                 recent.extend(wins)
                 feedback.episodes_ended(wins)
