@@ -285,3 +285,19 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert "final eval success" in capsys.readouterr().out
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
+
+
+def test_the_stabilisation_step_of_the_reproduction():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parent.parent / "bench" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("reproduce", path)
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    steps = np.arange(1, 11) * 1000
+    rising = np.array([0.0, 0.2, 0.5, 0.8, 0.9, 0.92, 0.9, 0.91, 0.9, 0.92])
+    # smoothed over 3: 0.73 at 5000, 0.87 at 6000 (within 5 points of the final 0.908)
+    assert reproduce.stabilised(steps, rising) == 6000
+    assert reproduce.stabilised(steps, np.full(10, 0.5)) == 3000  # flat from the start
+    assert reproduce.stabilised(steps[:2], rising[:2]) is None  # too short to say
