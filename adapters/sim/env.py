@@ -130,26 +130,10 @@ class HriDisassemblyEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
-    def __init__(
-        self,
-        *,
-        model: Model | str = "hri_disassembly",
-        supervisor=None,
-        corrective: bool = False,
-        config: TaskConfig | None = None,
-        skeleton_feed: SkeletonFeed | None = None,
-        render_mode: str | None = None,
-        physics=None,
-    ):
-        self.core = Supervised(
-            1,
-            model=model,
-            supervisor=supervisor,
-            corrective=corrective,
-            config=config,
-            skeleton_feed=skeleton_feed,
-            physics=physics,
-        )
+    def __init__(self, *, render_mode: str | None = None, **options):
+        """options: those of `Supervised` (model, supervisor, corrective, config,
+        skeleton_feed, physics)."""
+        self.core = Supervised(1, **options)
         self.observation_space, self.action_space = _spaces(self.core.model)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata}")
@@ -222,27 +206,10 @@ class HriDisassemblyVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(
-        self,
-        num_envs: int = 8,
-        *,
-        model: Model | str = "hri_disassembly",
-        supervisor=None,
-        corrective: bool = False,
-        config: TaskConfig | None = None,
-        skeleton_feed: SkeletonFeed | None = None,
-        scenario=None,
-        physics=None,
-    ):
-        self.core = Supervised(
-            num_envs,
-            model=model,
-            supervisor=supervisor,
-            corrective=corrective,
-            config=config,
-            skeleton_feed=skeleton_feed,
-            physics=physics,
-        )
+    def __init__(self, num_envs: int = 8, *, scenario=None, **options):
+        """scenario: fixed for every episode (default: drawn); options: those of
+        `Supervised`."""
+        self.core = Supervised(num_envs, **options)
         self.num_envs = num_envs
         self.scenario = scenario
         self.single_observation_space, self.single_action_space = _spaces(self.core.model)

@@ -126,7 +126,8 @@ class ZenohSupervisor:
 
 
 def state_message(task: HriTask, row: int, env: int, reset: bool, fields=None) -> dict:
-    """Row `row` of the task as a `cep/<env>/state` map (SPEC 5; NaN travels as nil)."""
+    """Row `row` of the task as a `cep/<env>/state` map (SPEC 5): numeric arrays in the
+    binary form, where NaN is missing data as nil is."""
     fields = task.fields() if fields is None else fields
     return {
         "v": P.VERSION,
@@ -137,19 +138,8 @@ def state_message(task: HriTask, row: int, env: int, reset: bool, fields=None) -
         "seq": int(task.seq[row]),
         "reset": reset,
         "action": task.action[row].tolist(),
-        "fields": {k: _plain(v[row]) for k, v in fields.items()},
+        "fields": {k: P.encode_array(v[row]) for k, v in fields.items()},
     }
-
-
-def _plain(value: np.ndarray):
-    if value.ndim == 0:
-        v = float(value)
-        return None if v != v else v
-    return (
-        [_plain(v) for v in value]
-        if value.ndim > 1
-        else [None if x != x else x for x in value.tolist()]
-    )
 
 
 __all__ = ["InProcessSupervisor", "SupervisorError", "WireFeedback", "ZenohSupervisor"]
