@@ -15,7 +15,6 @@ import can
 import numpy as np
 
 from cep_supervisor.adapters.sim import scene
-from cep_supervisor.adapters.sim.physics import PhysicsConfig
 
 from . import frames as F
 
@@ -92,12 +91,11 @@ class LinkedPhysics:
     `pump` advances the robot when it runs in this process on its own clock (the simulated
     robot stepped lock-step; None for a robot that runs by itself)."""
 
-    def __init__(self, link: RobotLink, reset_robot=None, pump=None, config=None, owns=()):
+    def __init__(self, link: RobotLink, reset_robot=None, pump=None, owns=()):
         self.link = link
         self._owns = list(owns)  # buses to shut down with it
         self.reset_robot = reset_robot  # friction -> None: put a new part in (simulated robot)
         self.pump = pump
-        self.config = config or PhysicsConfig()
         self.n = 1
         self.start = np.zeros((1, 3))
         self.tcp = np.zeros((1, 3))
@@ -122,7 +120,7 @@ class LinkedPhysics:
         self._take(state)
 
     def step(self, action: np.ndarray) -> None:
-        delta = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -0.02, 0.02)
+        delta = np.asarray(action, dtype=np.float64).reshape(2)  # within the model's bounds
         self.setpoint[0] += delta
         target = self.start[0] + np.array([*self.setpoint[0], 0.0])
         self.link.send_setpoint(target)
