@@ -270,3 +270,20 @@ def test_the_sim_command_says_when_no_daemon_answers():
     )  # fmt: skip
     assert out.returncode == 2
     assert "no supervisor" in out.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["sim", "--link", "--envs", "2", "-q"], "--link drives one robot: use --envs 1"),
+        (["sim", "--drop", "1.5", "-q"], "drop must be a probability in [0, 1] (got 1.5)"),
+        (["skeleton", "--latency", "-1"], "latency must be >= 0 frames (got -1)"),
+    ],
+)
+def test_bad_command_line_settings_are_clear_errors(args, message):
+    out = subprocess.run(
+        [sys.executable, "-m", "cep_supervisor.cli", *args],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert message in out.stderr
