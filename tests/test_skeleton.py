@@ -344,3 +344,21 @@ def test_frame_messages_carry_nil_for_untracked_keypoints():
     kp[4] = np.nan
     msg = frame_message("e", 0.5, 50, kp)
     assert msg["keypoints"][4] is None and msg["keypoints"][0] == [0.0, 0.0, 0.0, 1.0]
+
+
+def test_the_agent_sees_the_last_tracked_keypoints_while_tracking_is_lost():
+    from cep_supervisor.adapters.sim.task import OBS
+
+    core = Supervised(1)
+    core.task.skeleton_feed = Blackout(set(range(30, 40)))
+    core.reset(0, np.random.default_rng(0), "cooperative-left")
+    for tick in range(1, 45):
+        core.step(np.zeros((1, 2)))
+        obs = core.task.observation()[0, OBS["keypoints"]].reshape(17, 3)
+        if tick == 29:
+            held = obs.copy()
+        if 30 <= tick < 40:
+            assert np.isnan(core.task.keypoints).all()  # the sample fields: unknown
+            np.testing.assert_array_equal(obs, held)  # the agent: the last tracked view
+    live = core.task.keypoints[0] - core.task.physics.tcp[0]
+    np.testing.assert_allclose(obs, live, atol=1e-6)  # tracked again: the live view

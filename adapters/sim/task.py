@@ -12,7 +12,6 @@ from typing import Protocol
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.feed import CameraSkeleton, FaultConfig
-from cep_supervisor.kernels import count_nonzero as _count
 
 from .physics import CONTROL_DT, Physics, PhysicsConfig
 from .worker import SCENARIOS, Worker, WorkerConfig
@@ -87,7 +86,8 @@ class HriTask:
         self.tcp_prev = np.zeros((n_envs, 3))
         self.action = np.zeros((n_envs, 2))  # the action executed to reach this sample
         self.keypoints = np.zeros((n_envs, 17, 3))  # as tracked (NaN where lost)
-        self._last_seen = np.zeros((n_envs, 17, 3))  # last tracked keypoints, for the agent
+        # each keypoint relative to the TCP, as last tracked: the agent's view of the worker
+        self._last_seen = np.zeros((n_envs, 17, 3))
         self._all = np.arange(n_envs)
 
     def reset(self, rows, rng: np.random.Generator, scenario=None) -> None:
@@ -102,8 +102,8 @@ class HriTask:
         self.seq[rows] += 1
         self.tcp_prev[rows] = self.physics.tcp[rows]
         self.action[rows] = 0.0
+        self._last_seen[rows] = 0.0  # nothing seen yet in this episode
         self._track(rows)
-        self._last_seen[rows] = np.nan_to_num(self.keypoints[rows] - self.physics.tcp[rows, None])
 
     def step(self, action: np.ndarray) -> None:
         """Execute one action (N, 2) in every row."""
@@ -125,6 +125,9 @@ class HriTask:
             self.keypoints[rows] = self.skeleton_feed.observe(
                 truth, rows, self.step_count[rows] * CONTROL_DT, self.physics.tcp[rows]
             )
+        # what the agent sees: each keypoint relative to the TCP, the last tracked one held
+        rel = self.keypoints[rows] - self.physics.tcp[rows, None, :]
+        self._last_seen[rows] = np.where(np.isnan(rel), self._last_seen[rows], rel)
 
     # --------------------------------------------------------------------------------- views
     @property
@@ -149,16 +152,11 @@ class HriTask:
         position (relative to the TCP); an unknown target reads as 0."""
         tcp = self.physics.tcp
         start = self.physics.start
-        rel = self.keypoints - tcp[:, None, :]
-        lost = np.isnan(rel)
-        if _count(lost):
-            rel = np.where(lost, self._last_seen, rel)
-        self._last_seen = rel
         out = np.empty((self.n, OBSERVATION_SIZE), dtype=np.float32)
         out[:, 0:3] = tcp - start
         out[:, 3:6] = self.tcp_prev - start
         out[:, 6:9] = self.physics.force
-        out[:, 9:60] = rel.reshape(self.n, -1)
+        out[:, 9:60] = self._last_seen.reshape(self.n, -1)
         out[:, 60:62] = self.worker.target - tcp[:, :2]
         out[:, 62] = self.step_count / self.config.max_steps
         out[:, 63] = self.physics.progress
