@@ -5,13 +5,16 @@ which each curve stabilised, and repeated evaluations of the best checkpoint.
 "Stabilised": the mean evaluation-success curve (over seeds) is smoothed with a moving
 average of 3 evaluations; its final value is the mean of the last 3 smoothed points; the
 curve stabilised at the first evaluation step from which the smoothed curve stays within 5
-points of that final value.
+points of that final value. A curve whose final value is under 50 % has not learned the task
+and has not stabilised within the budget ("-" in the table, "> budget" in docs/results.md).
 
-Runs that already have a learning curve in --out are not trained again, so an interrupted
-experiment goes on where it stopped.
+The budget fits 2 hours on a 2-core machine with 2 jobs: 40k environment steps for SAC and
+DDPG (one gradient update per environment step), 150k for PPO (on-policy, about 8x cheaper
+per step). A run that finished has a `result.json` in its folder and is not trained again, so
+an interrupted experiment goes on where it stopped.
 
-    python bench/reproduce.py                 # 3 agents x 4 modes x 5 seeds x 60k steps
-    python bench/reproduce.py --quick         # a smoke test: minutes
+    python bench/reproduce.py                 # 3 agents x 4 modes x 5 seeds, about 100 min
+    python bench/reproduce.py --quick         # a smoke test of the whole path: a minute
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
 
 import matplotlib
@@ -26,7 +32,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from rich.console import Console  # noqa: E402
+from rich.progress import (  # noqa: E402
+    BarColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table  # noqa: E402
 
 from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv  # noqa: E402
@@ -34,7 +48,12 @@ from cep_supervisor.policies.modes import MODES  # noqa: E402
 from cep_supervisor.policies.train import Run, Scale, evaluate, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
-WINDOW, BAND = 3, 0.05
+STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
+EVAL_EVERY = {"sac": 2_500, "ddpg": 2_500, "ppo": 10_000}
+# seconds per environment step with two jobs on this machine: orders the jobs, longest first,
+# and weighs the progress bar
+COST = {"sac": 1 / 180, "ddpg": 1 / 230, "ppo": 1 / 1600}
+WINDOW, BAND, LEARNED = 3, 0.05, 0.5
 
 
 def curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -45,11 +64,14 @@ def curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
-    """The first step from which the smoothed mean stays within BAND of its final value."""
+    """The first step from which the smoothed mean stays within BAND of its final value;
+    None when the curve is too short to say or ends under LEARNED (it never learned)."""
     if len(mean) < WINDOW:
         return None
     smooth = np.convolve(mean, np.ones(WINDOW) / WINDOW, mode="valid")
     final = smooth[-WINDOW:].mean()
+    if final < LEARNED:
+        return None
     inside = np.abs(smooth - final) <= BAND
     for i in range(len(smooth)):
         if inside[i:].all():
@@ -57,16 +79,42 @@ def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
     return None
 
 
-def main() -> None:
+def one_thread() -> None:
+    """The jobs share the cores: one torch thread each, not each job on every core."""
+    torch.set_num_threads(1)
+
+
+def train_one(run: Run) -> dict:
+    """One training run in a worker process; `result.json` marks it finished."""
+    started = time.perf_counter()
+    result = train(run)
+    result["seconds"] = round(time.perf_counter() - started, 1)
+    (Path(run.out) / "result.json").write_text(json.dumps(result))
+    return result
+
+
+def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> list[float]:
+    """Success rates of `evaluations` fresh evaluations of a checkpoint (unseen seeds)."""
+    model, _ = load(checkpoint)
+    space = HriDisassemblyVectorEnv(1).single_action_space
+    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
+    return [
+        evaluate(model, scale, episodes, seed=50_000 + 1000 * k, envs=min(8, episodes))[0]
+        for k in range(evaluations)
+    ]
+
+
+def parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=60_000)
+    parser.add_argument("--steps", type=int, help="for every agent (default: STEPS)")
     parser.add_argument("--envs", type=int, default=4)
-    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-every", type=int, help="for every agent (default: EVAL_EVERY)")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
+    parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
     parser.add_argument("--out", type=Path, default=Path("runs/reproduce"))
     parser.add_argument("--quick", action="store_true", help="a smoke test of the whole path")
     args = parser.parse_args()
@@ -74,62 +122,95 @@ def main() -> None:
         args.agents, args.modes, args.seeds = ["sac", "ppo"], ["evaluative", "corrective"], 2
         args.steps, args.eval_every, args.eval_episodes, args.final_evals = 2048, 1024, 2, 2
         args.envs = 2
+    return args
+
+
+def run_all(jobs: list, pool, console: Console, title: str) -> list:
+    """Run (function, argument, cost, label) jobs on the pool, longest first, with a progress
+    bar weighed by cost; the results in the order of `jobs`."""
+    results = [None] * len(jobs)
+    columns = (TextColumn(title), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+               TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())  # fmt: skip
+    with Progress(*columns, console=console) as progress:
+        bar = progress.add_task(title, total=sum(job[2] for job in jobs) or 1)
+        order = sorted(range(len(jobs)), key=lambda k: -jobs[k][2])
+        futures = {pool.submit(jobs[k][0], jobs[k][1]): k for k in order}
+        for future in as_completed(futures):
+            k = futures[future]
+            results[k] = future.result()
+            progress.console.print(f"{jobs[k][3]}: {results[k]}")
+            progress.advance(bar, jobs[k][2])
+    return results
+
+
+def main() -> None:
+    args = parse()
     console = Console()
-    results = {}
+    started = time.perf_counter()
+    folders, training = {}, []
     for agent in args.agents:
+        steps = args.steps or STEPS[agent]
         for mode in args.modes:
-            runs = []
+            folders[agent, mode] = []
             for seed in range(args.seeds):
                 out = args.out / f"{agent}-{mode}-{seed}"
-                if not (out / "learning_curve.csv").exists():
-                    console.print(f"training {agent} {mode} seed {seed}")
-                    run = Run(agent=agent, feedback=mode, steps=args.steps, seed=seed,
-                              envs=args.envs, out=str(out), eval_every=args.eval_every,
-                              eval_episodes=args.eval_episodes)  # fmt: skip
-                    train(run)
-                runs.append(out)
-            results[(agent, mode)] = runs
+                folders[agent, mode].append(out)
+                if (out / "result.json").exists():
+                    continue
+                run = Run(agent=agent, feedback=mode, steps=steps, seed=seed, envs=args.envs,
+                          out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
+                          eval_episodes=args.eval_episodes)  # fmt: skip
+                training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))
+    context = get_context("spawn")
+    with ProcessPoolExecutor(args.jobs, mp_context=context, initializer=one_thread) as pool:
+        if training:
+            run_all(training, pool, console, f"training ({len(training)} runs)")
+        curves = {key: [curve(r / "learning_curve.csv") for r in runs]
+                  for key, runs in folders.items()}  # fmt: skip
+        best_seed = {key: int(np.argmax([c[1].max() for c in cs])) for key, cs in curves.items()}
+        finals = run_all(
+            [(evaluate_best_job, (folders[key][best_seed[key]] / "best.pt", args.final_evals,
+              args.eval_episodes), 1.0, f"best of {key[0]} {key[1]}") for key in folders],
+            pool, console, "evaluating the best checkpoints",
+        )  # fmt: skip
+    report(args, curves, best_seed, dict(zip(folders, finals, strict=True)), console,
+           time.perf_counter() - started)  # fmt: skip
+
+
+def evaluate_best_job(job: tuple) -> list[float]:
+    return evaluate_best(*job)
+
+
+def report(args, curves, best_seed, finals, console: Console, seconds: float) -> None:
+    """The table, curves.png (like the paper's Fig. 6), curves.csv and summary.json."""
     table = Table(title="agent x feedback mode: evaluation success (the policy alone)")
     for col in ("agent", "mode", "seeds", "final (mean ± sd)", "stabilised at",
                 "best checkpoint, evaluated", "best seed"):  # fmt: skip
         table.add_column(col)
-    summary = []
+    summary, rows = [], []
     fig, axes = plt.subplots(1, len(args.agents), figsize=(5 * len(args.agents), 4), squeeze=False)
-    space = HriDisassemblyVectorEnv(1).single_action_space
-    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
-    for (agent, mode), runs in results.items():
-        curves = [curve(r / "learning_curve.csv") for r in runs]
-        n = min(len(c[0]) for c in curves)
-        steps = curves[0][0][:n]
-        values = np.array([c[1][:n] for c in curves])
+    for (agent, mode), cs in curves.items():
+        n = min(len(c[0]) for c in cs)
+        steps = cs[0][0][:n]
+        values = np.array([c[1][:n] for c in cs])
         mean, sd = values.mean(axis=0), values.std(axis=0)
         at = stabilised(steps, mean)
         ax = axes[0, args.agents.index(agent)]
         ax.plot(steps, 100 * mean, label=mode)
         ax.fill_between(steps, 100 * (mean - sd), 100 * (mean + sd), alpha=0.2)
-        best_seed = int(np.argmax([c[1].max() for c in curves]))
-        model, _ = load(runs[best_seed] / "best.pt")
-        finals = [
-            evaluate(model, scale, args.eval_episodes, seed=50_000 + k,
-                     envs=min(8, args.eval_episodes))[0]
-            for k in range(args.final_evals)
-        ]  # fmt: skip
-        row = {
-            "agent": agent,
-            "mode": mode,
-            "seeds": len(runs),
-            "final_mean": float(mean[-1]),
-            "final_sd": float(sd[-1]),
-            "stabilised": at,
-            "best_eval_mean": float(np.mean(finals)),
-            "best_eval_sd": float(np.std(finals)),
-            "best_seed": best_seed,
-        }
-        summary.append(row)
+        rows += [(agent, mode, int(s), round(float(m), 4), round(float(d), 4))
+                 for s, m, d in zip(steps, mean, sd, strict=True)]  # fmt: skip
+        best = finals[agent, mode]
+        summary.append({
+            "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
+            "final_mean": float(mean[-1]), "final_sd": float(sd[-1]), "stabilised": at,
+            "best_eval_mean": float(np.mean(best)), "best_eval_sd": float(np.std(best)),
+            "best_evals": best, "best_seed": best_seed[agent, mode],
+        })  # fmt: skip
         table.add_row(
-            agent, mode, str(len(runs)), f"{mean[-1]:.1%} ± {sd[-1]:.1%}",
-            "-" if at is None else f"{at:,}", f"{np.mean(finals):.1%} ± {np.std(finals):.1%}",
-            str(best_seed),
+            agent, mode, str(len(cs)), f"{mean[-1]:.1%} ± {sd[-1]:.1%}",
+            "-" if at is None else f"{at:,}", f"{np.mean(best):.1%} ± {np.std(best):.1%}",
+            str(best_seed[agent, mode]),
         )  # fmt: skip
     for k, agent in enumerate(args.agents):
         ax = axes[0, k]
@@ -142,9 +223,16 @@ def main() -> None:
     fig.tight_layout()
     args.out.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out / "curves.png", dpi=110)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    with open(args.out / "curves.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(("agent", "mode", "step", "mean", "sd"))
+        writer.writerows(rows)
+    (args.out / "summary.json").write_text(
+        json.dumps({"seconds": round(seconds, 1), "rows": summary}, indent=1)
+    )
     console.print(table)
-    console.print(f"curves: {args.out / 'curves.png'}, summary: {args.out / 'summary.json'}")
+    console.print(f"{seconds / 60:.1f} min; curves: {args.out / 'curves.png'}, "
+                  f"summary: {args.out / 'summary.json'}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -301,3 +301,4 @@ def test_the_stabilisation_step_of_the_reproduction():
     assert reproduce.stabilised(steps, rising) == 6000
     assert reproduce.stabilised(steps, np.full(10, 0.5)) == 3000  # flat from the start
     assert reproduce.stabilised(steps[:2], rising[:2]) is None  # too short to say
+    assert reproduce.stabilised(steps, np.full(10, 0.1)) is None  # flat, but never learned
