@@ -3,7 +3,8 @@
 - lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
   echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
 - sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback;
-- batched throughput at N = 4096 (binary arrays), env-samples per second end to end.
+- batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
+  bare Zenoh relay of the same messages, with and without `"detail": false` (target 500,000).
 
     python bench/daemon.py [--seconds 60] [--quick]
 """
@@ -28,7 +29,7 @@ from cep_supervisor.client import SupervisorClient
 from cep_supervisor.scripted import SCENARIOS, hri_episode
 
 ECHO = """
-import sys, time, zenoh, json
+import sys, time, zenoh, json, msgpack
 c = zenoh.Config()
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("scouting/gossip/enabled", "false")
@@ -38,6 +39,12 @@ def echo(q):
     q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b"")
     q.drop()
 qa = s.declare_queryable("echo/*/evaluate", echo)
+ack = s.declare_publisher("echo/batch/feedback")
+n = int(sys.argv[2])
+def relay(sample):  # the transport floor of a batch: take it in, answer with its env list
+    sample.payload.to_bytes()
+    ack.put(msgpack.packb({"env": list(range(n))}))
+sub = s.declare_subscriber("echo/batch/state", relay)
 print("ready", flush=True)
 sys.stdin.read()
 """
@@ -91,12 +98,16 @@ def percentiles(xs) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
+def session_to(port: int) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    return zenoh.open(conf)
+
+
 def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
-    echo_conf = zenoh.Config()
-    echo_conf.insert_json5("scouting/multicast/enabled", "false")
-    echo_conf.insert_json5("scouting/gossip/enabled", "false")
-    echo_conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{echo_port}"]')
-    z = zenoh.open(echo_conf)
+    z = session_to(echo_port)
     time.sleep(0.5)
     stream = states("lock")
     msgs = [next(stream) for _ in range(n)]
@@ -157,7 +168,9 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
     }
 
 
-def batched(client: SupervisorClient, n: int, batches: int) -> dict:
+def batch_payloads(n: int, batches: int, detail: bool, first_env: int = 0) -> list[bytes]:
+    """`batches` packed batch states of environments first_env.. first_env + n - 1 (scripted
+    episodes, binary arrays)."""
     eps = [hri_episode(list(SCENARIOS)[i % len(SCENARIOS)], wait=10 + i % 17) for i in range(32)]
     arrays = {
         k: [np.array([m["fields"][k] for m in e], dtype="<f8") for e in eps]
@@ -165,6 +178,25 @@ def batched(client: SupervisorClient, n: int, batches: int) -> dict:
     }
     which = np.arange(n) % len(eps)
     lengths = np.array([len(eps[i]) for i in which])
+    msgs = []
+    for k in range(batches):
+        step = k % lengths
+        fields = {}
+        for name, per_ep in arrays.items():
+            col = np.stack([per_ep[which[i]][step[i]] for i in range(n)])
+            fields[name] = {"dtype": "<f8", "shape": list(col.shape), "data": col.tobytes()}
+        msg = {"v": 1, "env": list(range(first_env, first_env + n)),
+               "episode": (k // lengths).tolist(), "step": step.tolist(), "seq": [k] * n,
+               "fields": fields}  # fmt: skip
+        if not detail:
+            msg["detail"] = False
+        msgs.append(P.pack(msg))
+    return msgs
+
+
+def batched(z: zenoh.Session, state_key: str, feedback_key: str, payloads: list[bytes]) -> dict:
+    """Env-samples per second with at most 4 batches in flight; the client decodes each
+    answer, as an agent would."""
     done = []
     cv = threading.Condition()
 
@@ -174,36 +206,15 @@ def batched(client: SupervisorClient, n: int, batches: int) -> dict:
             done.append(len(msg["env"]))
             cv.notify()
 
-    sub = client.z.declare_subscriber("cep/batch/big/feedback", on_feedback)
+    sub = z.declare_subscriber(feedback_key, on_feedback)
     time.sleep(0.5)
-    env_ids = list(range(n))
-    msgs = []
-    for k in range(batches):
-        step = k % lengths
-        episode = k // lengths
-        fields = {}
-        for name, per_ep in arrays.items():
-            col = np.stack([per_ep[which[i]][step[i]] for i in range(n)])
-            fields[name] = {"dtype": "<f8", "shape": list(col.shape), "data": col.tobytes()}
-        msgs.append(
-            P.pack(
-                {
-                    "v": 1,
-                    "env": env_ids,
-                    "episode": episode.tolist(),
-                    "step": step.tolist(),
-                    "seq": [k] * n,
-                    "fields": fields,
-                }
-            )
-        )
     start = time.perf_counter()
-    for k, payload in enumerate(msgs):
-        with cv:  # keep at most 4 batches in flight
+    for k, payload in enumerate(payloads):
+        with cv:
             cv.wait_for(lambda k=k: len(done) >= k - 4, timeout=30)
-        client.put("cep/batch/big/state", payload)
+        z.put(state_key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
     with cv:
-        cv.wait_for(lambda: len(done) >= batches, timeout=60)
+        cv.wait_for(lambda: len(done) >= len(payloads), timeout=60)
     elapsed = time.perf_counter() - start
     sub.undeclare()
     return {"env_samples_per_s": sum(done) / elapsed, "batches": len(done)}
@@ -217,7 +228,7 @@ def main() -> None:
     seconds = 5.0 if args.quick else args.seconds
     port, echo_port = free_port(), free_port()
     echo = subprocess.Popen(
-        [sys.executable, "-c", ECHO, f"tcp/127.0.0.1:{echo_port}"],
+        [sys.executable, "-c", ECHO, f"tcp/127.0.0.1:{echo_port}", "4096"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -252,11 +263,23 @@ def main() -> None:
             f"{st['offered_hz']:,.0f}",
         )
         console.print(table)
-        b = batched(client, 4096, 20 if args.quick else 60)
-        table = Table(title="batched: N = 4096 environments per message")
-        table.add_column("env-samples/s end to end", justify="right")
-        table.add_column("batches", justify="right")
-        table.add_row(f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
+        n, count = 4096, 20 if args.quick else 60
+        table = Table(title=f"batched: N = {n} environments per message")
+        for col in ("", "env-samples/s end to end", "batches"):
+            table.add_column(col, justify="right")
+        z = session_to(echo_port)
+        bare = batched(z, "echo/batch/state", "echo/batch/feedback",
+                       batch_payloads(n, count, detail=True))  # fmt: skip
+        z.close()
+        table.add_row("bare Zenoh relay", f"{bare['env_samples_per_s']:,.0f}", str(bare["batches"]))
+        rows = (
+            (True, "full", "cep-supervisor"),
+            (False, "lean", 'cep-supervisor, "detail": false'),
+        )
+        for k, (detail, group, name) in enumerate(rows):  # distinct environments per group
+            b = batched(client.z, f"cep/batch/{group}/state", f"cep/batch/{group}/feedback",
+                        batch_payloads(n, count, detail, first_env=k * n))  # fmt: skip
+            table.add_row(name, f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
         console.print(table)
         client.close()
     finally:

@@ -140,6 +140,29 @@ class Feedback:
         out.sort(key=lambda e: e.env)  # stable: keeps the level order within a row
         return out
 
+    def event_messages(self, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
+        """`events()` as the `events` messages of SPEC 5, each with its row's id from
+        `env_ids`: what the daemon publishes for a batch, without an Event per event."""
+        rows, out = [], []
+        for kind, element, name, mask, (episode, step, t) in self._events:
+            if kind in skip:
+                continue
+            idx = np.flatnonzero(mask)
+            rows += idx.tolist()
+            columns = (
+                idx.tolist(),
+                episode[idx].astype(np.int64).tolist(),
+                step[idx].astype(np.int64).tolist(),
+                t[idx].astype(np.float64).tolist(),
+            )
+            out += [
+                {"v": 1, "kind": kind, "element": element, "name": name, "episode": ep,
+                 "step": st, "t": at, "env": env_ids[i]}
+                for i, ep, st, at in zip(*columns, strict=True)
+            ]  # fmt: skip
+        order = sorted(range(len(out)), key=rows.__getitem__)  # stable, like events()
+        return [out[k] for k in order]
+
     def apply(self, action: np.ndarray, low, high) -> np.ndarray:
         """The action to execute: each corrected component replaced, clipped to the bounds."""
         return apply_correction(action, self.corrected, self.correction, low, high)

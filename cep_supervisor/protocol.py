@@ -269,6 +269,7 @@ class BatchSample:
     reset: np.ndarray
     fields: dict[str, np.ndarray]
     errors: dict[int, ProtocolError] = field(default_factory=dict)  # row -> why it is rejected
+    detail: bool = True  # answer with `fired` and `active` (false: the numeric columns only)
 
     def __len__(self) -> int:
         return len(self.env)
@@ -285,6 +286,9 @@ class BatchSample:
             fields={k: v[i] for k, v in self.fields.items()},
             reset=bool(self.reset[i]),
         )
+
+
+_FLAGS, _IDS = {bool, type(None)}, {int, str}
 
 
 def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
@@ -332,12 +336,14 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
     reset = msg.get("reset")
     if reset is None:
         reset = [False] * n
-    if (
-        not isinstance(reset, list)
-        or len(reset) != n
-        or not all(isinstance(r, bool) or r is None for r in reset)
-    ):
+    # type sets rather than a Python loop per row: msgpack gives exact bool, int, str, None
+    if not isinstance(reset, list) or len(reset) != n or not set(map(type, reset)) <= _FLAGS:
         raise ProtocolError(BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
+    detail = msg.get("detail", True)
+    if not isinstance(detail, bool):
+        raise ProtocolError(
+            BAD_TYPE, "field 'detail' must be a boolean (false: no 'fired' and 'active' back)"
+        )
     fields = _decode_fields(msg, limits)
     for name, arr in fields.items():
         if arr.ndim == 0 or arr.shape[0] != n:
@@ -347,9 +353,10 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
                 f"its leading dimension must be the batch's {n}",
             )
     errors: dict[int, ProtocolError] = {}
-    for i, e in enumerate(env):
-        if e is None or isinstance(e, bool) or not isinstance(e, int | str):
-            errors[i] = ProtocolError(BAD_TYPE, f"env[{i}] must be an integer or a string")
+    if not set(map(type, env)) <= _IDS:
+        for i, e in enumerate(env):
+            if e is None or isinstance(e, bool) or not isinstance(e, int | str):
+                errors[i] = ProtocolError(BAD_TYPE, f"env[{i}] must be an integer or a string")
     seq = columns["seq"]
     for key in ("seq", "episode", "step"):
         col = columns[key]
@@ -380,9 +387,10 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
         columns["step"],
         seq,
         t,
-        np.array([bool(r) for r in reset]),
+        np.array(reset, dtype=bool),  # None (no reset) is False
         fields,
         errors,
+        detail,
     )
 
 
@@ -407,10 +415,11 @@ def decode_native(value) -> np.ndarray:
 
 
 def batch_rows(message: dict) -> list[dict]:
-    """A batched feedback map as the per-environment feedback maps it stands for."""
+    """A batched feedback map as the per-environment feedback maps it stands for (without
+    `fired` and `active` where the batch asked for no detail)."""
     numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
     columns = {k: decode_native(message[k]).tolist() for k in numeric}
-    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active")})
+    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active") if k in message})
     order = (
         "env",
         "episode",
@@ -424,6 +433,7 @@ def batch_rows(message: dict) -> list[dict]:
         "fired",
         "active",
     )
+    order = [k for k in order if k in columns]
     return [
         {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
     ]

@@ -51,6 +51,8 @@ class Session:
         self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
         self.slots: dict[object, int] = {}
         self.groups: dict[str, set] = {}  # batch group -> its environments (its first batch's)
+        # batch group -> its last env list with every row valid, their slots, all distinct?
+        self._group_rows: dict[str, tuple[list, np.ndarray, bool]] = {}
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
         self.counters: Counter = Counter()
 
@@ -152,19 +154,20 @@ class Session:
             batch[ev.env].events.append(msg)
         self.counters["feedback_out"] += n
 
-    def process_batch(self, batch: P.BatchSample):
-        """Evaluate one batch message in one engine call.
-
-        Returns (feedback map for the accepted rows or None, errors, events): the feedback is the
-        `cep/batch/<group>/feedback` form, each key an array or list over the accepted rows.
-        """
-        errors = list(batch.errors.values())
-        self.counters["samples_in"] += len(batch)
-        n = len(batch)
-        valid = np.ones(n, dtype=bool)
-        valid[list(batch.errors)] = False
-        # slots of the rows' environments (rows already rejected get a throwaway -1)
-        members = self.groups.setdefault(batch.group, set(batch.env))
+    def _batch_slots(self, batch: P.BatchSample, valid: np.ndarray):
+        """(slot per row, -1 where the row is rejected; unknown-environment errors; whether the
+        environments are distinct). A group
+        sends the same environments batch after batch: its env list is compared with the last
+        one (one C-level list comparison) instead of looking up every id."""
+        known = self._group_rows.get(batch.group)
+        if known is not None and known[0] == batch.env:
+            return np.where(valid, known[1], -1), [], known[2]
+        members = self.groups.get(batch.group)
+        if members is None:  # a group's environments are the valid ones of its first batch
+            members = self.groups[batch.group] = {
+                e for i, e in enumerate(batch.env) if valid[i]
+            }  # fmt: skip
+        errors = []
         for i, env in enumerate(batch.env):
             if valid[i] and env not in members:
                 errors.append(
@@ -180,8 +183,31 @@ class Session:
         slots = np.array(
             [self.slot(e) if valid[i] else -1 for i, e in enumerate(batch.env)], dtype=np.int64
         )
-        first = np.zeros(n, dtype=bool)
-        first[np.unique(slots, return_index=True)[1]] = True
+        n = len(slots)
+        distinct = len(np.unique(slots)) == n
+        if valid.all():
+            self._group_rows[batch.group] = (list(batch.env), slots, distinct)
+        return slots, errors, distinct
+
+    def process_batch(self, batch: P.BatchSample):
+        """Evaluate one batch message in one engine call.
+
+        Returns (feedback map for the accepted rows or None, errors, events): the feedback is the
+        `cep/batch/<group>/feedback` form, each key an array or list over the accepted rows,
+        without `fired` and `active` when the batch said `"detail": false`.
+        """
+        errors = list(batch.errors.values())
+        self.counters["samples_in"] += len(batch)
+        n = len(batch)
+        valid = np.ones(n, dtype=bool)
+        valid[list(batch.errors)] = False
+        slots, unknown, distinct = self._batch_slots(batch, valid)
+        errors += unknown
+        if distinct:  # each environment once (rejected rows, all -1, are not looked at)
+            first = np.ones(n, dtype=bool)
+        else:
+            first = np.zeros(n, dtype=bool)
+            first[np.unique(slots, return_index=True)[1]] = True
         seq = np.where(valid, batch.seq, 0).astype(np.int64)
         last = self._last_seq(slots)
         known = last != _NO_SEQ
@@ -212,8 +238,10 @@ class Session:
                 self.counters[f"rejected:{err.code}"] += 1
         if not keep:
             return None, errors, []
-        rows = np.array(keep)
-        envs = [batch.env[i] for i in keep]
+        if len(keep) == n:  # the common case: every row accepted, no copies
+            rows, envs = slice(None), batch.env
+        else:
+            rows, envs = np.array(keep), [batch.env[i] for i in keep]
         try:
             fb = self.sup.step(
                 {k: v[rows] for k, v in batch.fields.items()},
@@ -221,7 +249,7 @@ class Session:
                 episode=batch.episode[rows].astype(np.int64),
                 t=batch.t[rows],
                 reset=batch.reset[rows],
-                env=slots[keep],
+                env=slots[rows],
             )
         except (EvaluationError, ValueError) as exc:
             errors += [
@@ -230,7 +258,7 @@ class Session:
             ]
             self.counters[f"rejected:{P.EVALUATION}"] += len(keep)
             return None, errors, []
-        self._last[slots[keep]] = seq[keep]
+        self._last[slots[rows]] = seq[rows]
         self.counters["feedback_out"] += len(keep)
         message = {  # numeric columns in the binary array form of SPEC 5
             "v": P.VERSION,
@@ -244,12 +272,7 @@ class Session:
             "terminate": [TERMINATE_NAMES[c] for c in fb.terminate.tolist()],
             "hint": P.encode_array(fb.hint.astype(np.int64)),
             "correction": P.encode_array(fb.correction),
-            "fired": fb.fired_lists(),
-            "active": fb.active_lists(),
         }
-        events = []
-        for ev in fb.events(self.skip_events):
-            msg = ev.to_message()
-            msg["env"] = envs[ev.env]
-            events.append(msg)
-        return message, errors, events
+        if batch.detail:  # per-row lists: the costly part of a large batch's answer
+            message["fired"], message["active"] = fb.fired_lists(), fb.active_lists()
+        return message, errors, fb.event_messages(envs, self.skip_events)

@@ -391,6 +391,59 @@ def test_bad_batches_are_answered_row_by_row():
     assert next(e for e in errors if e["code"] == P.UNKNOWN_ENV)["env"] == 999
 
 
+def test_a_group_sending_the_same_environments_keeps_every_check():
+    """The session remembers a group's env list; the checks a row needs still run."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.session import Session
+
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    episodes = [hri_episode("collaborative-left", env=i) for i in range(3)]
+
+    def batch(k, env_ids, group="g", **over):
+        msg = dict(batch_message([e[k] for e in episodes], env_ids), **over)
+        return P.parse_batch(P.unpack(P.pack(msg)), group)
+
+    # an id that is not an int or a string is a row error, not a crash of the session
+    message, errors, _ = session.process_batch(batch(0, [[1], 1, 2]))
+    assert message["env"] == [1, 2] and [e.code for e in errors] == [P.BAD_TYPE]
+    message, errors, _ = session.process_batch(batch(1, [[1], 1, 2]))
+    assert message["env"] == [1, 2]
+    assert [e.code for e in errors] == [P.BAD_TYPE]
+    # the remembered list answers like a looked-up one, and a bad row stays a row error
+    ok = session.process_batch(batch(0, [10, 11, 12], group="h"))[0]
+    assert ok["env"] == [10, 11, 12]
+    message, errors, _ = session.process_batch(batch(1, [10, 11, 12], group="h", seq=[1, None, 1]))
+    assert message["env"] == [10, 12] and [e.code for e in errors] == [P.NON_FINITE]
+    # an environment twice in a batch is rejected on every batch, not only the first
+    for k in (2, 3):
+        message, errors, _ = session.process_batch(batch(k, [20, 20, 21], group="d"))
+        assert message["env"] == [20, 21]
+        assert [e.code for e in errors] == [P.BAD_SHAPE], errors
+
+
+def test_a_batch_without_detail_gets_the_same_numbers_without_the_lists():
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.session import Session
+
+    episodes = [hri_episode(name, env=i) for i, name in enumerate(["switch-side", "wrong-way"])]
+    full, lean = (Session(Supervisor(load_model("hri_disassembly"))) for _ in range(2))
+    fired = 0
+    for k in range(min(map(len, episodes))):  # the whole wrong-way episode, to its failure
+        msg = batch_message([e[k] for e in episodes], [0, 1])
+        a = full.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+        b = lean.process_batch(P.parse_batch(P.unpack(P.pack(dict(msg, detail=False))), "g"))
+        assert "fired" not in b[0] and "active" not in b[0]
+        assert {k: v for k, v in a[0].items() if k not in ("fired", "active")} == b[0]
+        assert a[2] == b[2]  # the events are not detail: they come either way
+        fired += sum(map(len, a[0]["fired"]))
+        rows = batch_rows(b[0])
+        assert [r["seq"] for r in rows] == [e[k]["seq"] for e in episodes]
+    assert fired > 0
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_batch(dict(batch_message([e[0] for e in episodes], [0, 1]), detail="no"), "g")
+    assert err.value.code == P.BAD_TYPE and "detail" in err.value.detail
+
+
 def test_an_endpoint_in_use_is_a_clear_error():
     with daemon() as (proc, port), client(port):
         second = subprocess.run(
