@@ -53,6 +53,21 @@ def cmd_models(args) -> int:
     return 0
 
 
+def progress_bar(label: str, unit: str, console: Console, show: bool, transient=False):
+    """The commands' one progress bar: label, bar, done/total units, a note, elapsed time.
+    Tasks carry a `note` field (what the run has found so far, e.g. a success rate)."""
+    return Progress(
+        TextColumn(label),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} " + unit),
+        TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=not show,
+        transient=transient,
+    )
+
+
 def _line_count(path: Path) -> int | None:
     try:
         with open(path, "rb") as fh:
@@ -103,16 +118,8 @@ def cmd_replay(args) -> int:
     show = sys.stderr.isatty() and not args.quiet
     total = _line_count(source) if show and source.suffix.lower() != ".mcap" else None
     try:
-        with Progress(
-            TextColumn("replay"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total} samples"),
-            TimeElapsedColumn(),
-            transient=True,
-            disable=not show,
-            console=Console(stderr=True),
-        ) as bar:
-            task = bar.add_task("replay", total=total)
+        with progress_bar("replay", "samples", Console(stderr=True), show, transient=True) as bar:
+            task = bar.add_task("replay", total=total, note="")
             stats = replay(
                 model,
                 source,
@@ -158,15 +165,10 @@ def cmd_demo(args) -> int:
     for path in (mcap, rrd):
         path.unlink(missing_ok=True)
     results = {}
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} scenarios"),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-        disable=not sys.stderr.isatty(),
+    with progress_bar(
+        "[bold]{task.description}", "scenarios", Console(stderr=True), sys.stderr.isatty()
     ) as bar:
-        job = bar.add_task("demo", total=len(SCENARIOS))
+        job = bar.add_task("demo", total=len(SCENARIOS), note="")
         with local_daemon(model, record=mcap, rerun=rrd) as (daemon, client):
             for k, name in enumerate(SCENARIOS):
                 bar.update(job, description=name)
@@ -277,22 +279,14 @@ def cmd_sim(args) -> int:
         physics=physics,
     )
     wins = 0
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} episodes"),
-        TextColumn("{task.fields[rate]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=args.quiet,
-    ) as bar:
-        job = bar.add_task(f"{args.policy} policy", total=args.episodes, rate="")
+    with progress_bar("[bold]{task.description}", "episodes", console, not args.quiet) as bar:
+        job = bar.add_task(f"{args.policy} policy", total=args.episodes, note="")
 
         def finished(result) -> None:
             nonlocal wins
             wins += result.verdict == "success"
             done = bar.tasks[job].completed + 1
-            bar.update(job, advance=1, rate=f"success {wins / done:.1%}")
+            bar.update(job, advance=1, note=f"success {wins / done:.1%}")
 
         try:
             summary = run_episodes(env, args.policy, args.episodes, args.seed, finished)
@@ -475,23 +469,15 @@ def cmd_train(args) -> int:
         eval_episodes=args.eval_episodes,
     )
     console = Console(stderr=True)
-    with Progress(
-        TextColumn(f"[bold]{run.agent} {run.feedback}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} steps"),
-        TextColumn("{task.fields[last]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=args.quiet,
-    ) as bar:
-        job = bar.add_task("train", total=run.steps, last="")
+    with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, not args.quiet) as bar:
+        job = bar.add_task("train", total=run.steps, note="")
 
         def progress(step, row):
             if row is None:
                 bar.update(job, completed=step)
                 return
             last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
-            bar.update(job, completed=step, last=last)
+            bar.update(job, completed=step, note=last)
             if args.quiet:
                 return
             console.print(
