@@ -129,11 +129,13 @@ def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
 def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: float) -> dict:
     seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
     lock = threading.Lock()
+    last = [0.0]  # when the latest feedback arrived
 
     def on_feedback(sample):
         msg = P.unpack(sample.payload.to_bytes())
         with lock:
             seen[str(msg["env"])].append(msg["seq"])
+            last[0] = time.perf_counter()
 
     subs = [client.z.declare_subscriber(f"cep/s{e}/feedback", on_feedback) for e in range(envs)]
     time.sleep(0.5)
@@ -164,6 +166,7 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
         "lost": sent - got,
         "reordered_envs": reordered,
         "offered_hz": sent / elapsed,
+        "answered_hz": got / (last[0] - start) if got else 0.0,
         "seconds": elapsed,
     }
 
@@ -253,7 +256,9 @@ def main() -> None:
         console.print(table)
         st = streaming(client, 64, 1000.0, seconds)
         table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
-        for col in ("sent", "received", "lost", "envs reordered", "offered samples/s"):
+        columns = ("sent", "received", "lost", "envs reordered", "offered samples/s",
+                   "answered samples/s", "target samples/s")  # fmt: skip
+        for col in columns:
             table.add_column(col, justify="right")
         table.add_row(
             f"{st['sent']:,}",
@@ -261,6 +266,8 @@ def main() -> None:
             f"{st['lost']:,}",
             str(st["reordered_envs"]),
             f"{st['offered_hz']:,.0f}",
+            f"{st['answered_hz']:,.0f}",
+            "64,000",
         )
         console.print(table)
         n, count = 4096, 20 if args.quick else 60
