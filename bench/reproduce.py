@@ -56,11 +56,17 @@ COST = {"sac": 1 / 180, "ddpg": 1 / 230, "ppo": 1 / 1600}
 WINDOW, BAND, LEARNED = 3, 0.05, 0.5
 
 
-def curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+# the paper's Table 2 / section 5.4: steps to stabilise (evaluative, corrective), success
+PAPER = {"sac": ("120k", "60k", "97.3 %"), "ddpg": ("80k", "40k", "86.5 %"),
+         "ppo": ("> 200k", "60k", "94.8 %")}  # fmt: skip
+CURVES = ("eval_success", "train_success")  # the policy alone; training, corrections executed
+
+
+def curve(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(steps, {curve name: values}) of a learning_curve.csv."""
     rows = list(csv.DictReader(open(path)))
-    return np.array([int(r["step"]) for r in rows]), np.array(
-        [float(r["eval_success"]) for r in rows]
-    )
+    steps = np.array([int(r["step"]) for r in rows])
+    return steps, {k: np.array([float(r[k]) for r in rows]) for k in CURVES}
 
 
 def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
@@ -94,14 +100,21 @@ def train_one(run: Run) -> dict:
 
 
 def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> list[float]:
-    """Success rates of `evaluations` fresh evaluations of a checkpoint (unseen seeds)."""
+    """Success rates of `evaluations` fresh evaluations of a checkpoint (unseen seeds), kept
+    beside it in final_evals.json so that a report can be made again without them."""
+    kept = checkpoint.parent / "final_evals.json"
+    key = {"evaluations": evaluations, "episodes": episodes}
+    if kept.exists() and json.loads(kept.read_text())["key"] == key:
+        return json.loads(kept.read_text())["success"]
     model, _ = load(checkpoint)
     space = HriDisassemblyVectorEnv(1).single_action_space
     scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
-    return [
+    success = [
         evaluate(model, scale, episodes, seed=50_000 + 1000 * k, envs=min(8, episodes))[0]
         for k in range(evaluations)
     ]
+    kept.write_text(json.dumps({"key": key, "success": success}))
+    return success
 
 
 def parse() -> argparse.Namespace:
@@ -167,72 +180,111 @@ def main() -> None:
             run_all(training, pool, console, f"training ({len(training)} runs)")
         curves = {key: [curve(r / "learning_curve.csv") for r in runs]
                   for key, runs in folders.items()}  # fmt: skip
-        best_seed = {key: int(np.argmax([c[1].max() for c in cs])) for key, cs in curves.items()}
+        best_seed = {key: int(np.argmax([c[1]["eval_success"].max() for c in cs]))
+                     for key, cs in curves.items()}  # fmt: skip
         finals = run_all(
             [(evaluate_best_job, (folders[key][best_seed[key]] / "best.pt", args.final_evals,
               args.eval_episodes), 1.0, f"best of {key[0]} {key[1]}") for key in folders],
             pool, console, "evaluating the best checkpoints",
         )  # fmt: skip
+    worker_seconds = sum(
+        json.loads((r / "result.json").read_text())["seconds"]
+        for runs in folders.values()
+        for r in runs
+    )
     report(args, curves, best_seed, dict(zip(folders, finals, strict=True)), console,
-           time.perf_counter() - started)  # fmt: skip
+           {"this_invocation": round(time.perf_counter() - started, 1),
+            "training_in_workers": round(worker_seconds, 1)})  # fmt: skip
 
 
 def evaluate_best_job(job: tuple) -> list[float]:
     return evaluate_best(*job)
 
 
-def report(args, curves, best_seed, finals, console: Console, seconds: float) -> None:
-    """The table, curves.png (like the paper's Fig. 6), curves.csv and summary.json."""
+def mean_curves(cs: list) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The seeds' curves cut to the shortest: (steps, {name: (mean, sd)})."""
+    n = min(len(c[0]) for c in cs)
+    out = {}
+    for name in CURVES:
+        values = np.array([c[1][name][:n] for c in cs])
+        out[name] = values.mean(axis=0), values.std(axis=0)
+    return cs[0][0][:n], out
+
+
+def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> None:
+    """The table (also as table.md, beside the paper's numbers), curves.png (the policy alone,
+    and the training curve the paper's Fig. 6 shows), curves.csv and summary.json."""
     table = Table(title="agent x feedback mode: evaluation success (the policy alone)")
-    for col in ("agent", "mode", "seeds", "final (mean ± sd)", "stabilised at",
-                "best checkpoint, evaluated", "best seed"):  # fmt: skip
-        table.add_column(col)
+    for col in (
+        "agent",
+        "mode",
+        "seeds",
+        "final (mean ± sd)",
+        "stabilised at",
+        "training curve stabilised at",
+        "best checkpoint, evaluated",
+        "best seed",
+    ):
+        table.add_column(col)  # fmt: skip
     summary, rows = [], []
-    fig, axes = plt.subplots(1, len(args.agents), figsize=(5 * len(args.agents), 4), squeeze=False)
+    md = ["| agent | mode | final eval success, mean ± sd over seeds | stabilised (eval) | "
+          "stabilised (training curve) | best checkpoint, 10 evaluations | paper |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    fig, axes = plt.subplots(
+        2, len(args.agents), figsize=(5 * len(args.agents), 7.5), squeeze=False, sharex="col"
+    )
     for (agent, mode), cs in curves.items():
-        n = min(len(c[0]) for c in cs)
-        steps = cs[0][0][:n]
-        values = np.array([c[1][:n] for c in cs])
-        mean, sd = values.mean(axis=0), values.std(axis=0)
-        at = stabilised(steps, mean)
-        ax = axes[0, args.agents.index(agent)]
-        ax.plot(steps, 100 * mean, label=mode)
-        ax.fill_between(steps, 100 * (mean - sd), 100 * (mean + sd), alpha=0.2)
+        steps, stats = mean_curves(cs)
+        mean, sd = stats["eval_success"]
+        at = {name: stabilised(steps, m) for name, (m, _) in stats.items()}
+        for row, name in enumerate(CURVES):
+            m, d = stats[name]
+            ax = axes[row, args.agents.index(agent)]
+            ax.plot(steps, 100 * m, label=mode)
+            ax.fill_between(steps, 100 * (m - d), 100 * (m + d), alpha=0.15)
         rows += [(agent, mode, int(s), round(float(m), 4), round(float(d), 4))
                  for s, m, d in zip(steps, mean, sd, strict=True)]  # fmt: skip
         best = finals[agent, mode]
         summary.append({
             "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
-            "final_mean": float(mean[-1]), "final_sd": float(sd[-1]), "stabilised": at,
+            "final_mean": float(mean[-1]), "final_sd": float(sd[-1]),
+            "stabilised": at["eval_success"], "stabilised_training": at["train_success"],
             "best_eval_mean": float(np.mean(best)), "best_eval_sd": float(np.std(best)),
             "best_evals": best, "best_seed": best_seed[agent, mode],
         })  # fmt: skip
-        table.add_row(
-            agent, mode, str(len(cs)), f"{mean[-1]:.1%} ± {sd[-1]:.1%}",
-            "-" if at is None else f"{at:,}", f"{np.mean(best):.1%} ± {np.std(best):.1%}",
-            str(best_seed[agent, mode]),
-        )  # fmt: skip
+        when = {k: "-" if v is None else f"{v:,}" for k, v in at.items()}
+        cells = (f"{mean[-1]:.1%} ± {sd[-1]:.1%}", when["eval_success"], when["train_success"],
+                 f"{np.mean(best):.1%} ± {np.std(best):.1%}")  # fmt: skip
+        table.add_row(agent, mode, str(len(cs)), *cells, str(best_seed[agent, mode]))
+        paper = PAPER[agent]
+        paper_says = {"evaluative": f"stabilised {paper[0]}",
+                      "corrective": f"stabilised {paper[1]}, success {paper[2]}"}  # fmt: skip
+        paper_says = paper_says.get(mode, "")
+        md.append(f"| {agent.upper()} | {mode} | " + " | ".join(cells) + f" | {paper_says} |")
     for k, agent in enumerate(args.agents):
-        ax = axes[0, k]
-        ax.set_title(agent.upper())
-        ax.set_xlabel("environment steps")
-        ax.set_ylim(0, 102)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[0, 0].set_ylabel("evaluation success (%), mean ± sd over seeds")
+        axes[0, k].set_title(agent.upper())
+        axes[1, k].set_xlabel("environment steps")
+        for row in range(2):
+            axes[row, k].set_ylim(0, 102)
+            axes[row, k].grid(alpha=0.3)
+            axes[row, k].legend(fontsize=8)
+    axes[0, 0].set_ylabel("evaluation success (%), the policy alone")
+    axes[1, 0].set_ylabel("training success (%), last 50 episodes")
+    fig.suptitle("mean ± sd over seeds")
     fig.tight_layout()
     args.out.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out / "curves.png", dpi=110)
     with open(args.out / "curves.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(("agent", "mode", "step", "mean", "sd"))
+        writer.writerow(("agent", "mode", "step", "eval_mean", "eval_sd"))
         writer.writerows(rows)
+    (args.out / "table.md").write_text("\n".join(md) + "\n")
     (args.out / "summary.json").write_text(
-        json.dumps({"seconds": round(seconds, 1), "rows": summary}, indent=1)
+        json.dumps({"seconds": seconds, "rows": summary}, indent=1)
     )
     console.print(table)
-    console.print(f"{seconds / 60:.1f} min; curves: {args.out / 'curves.png'}, "
-                  f"summary: {args.out / 'summary.json'}")  # fmt: skip
+    console.print(f"{seconds}; {args.out / 'curves.png'}, {args.out / 'table.md'}, "
+                  f"{args.out / 'summary.json'}")  # fmt: skip
 
 
 if __name__ == "__main__":
