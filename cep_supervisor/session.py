@@ -156,9 +156,9 @@ class Session:
 
     def _batch_slots(self, batch: P.BatchSample, valid: np.ndarray):
         """(slot per row, -1 where the row is rejected; unknown-environment errors; whether the
-        environments are distinct). A group
-        sends the same environments batch after batch: its env list is compared with the last
-        one (one C-level list comparison) instead of looking up every id."""
+        environments are distinct). A group sends the same environments batch after batch: its
+        env list is compared with the last one (one C-level list comparison) instead of
+        looking up every id."""
         known = self._group_rows.get(batch.group)
         if known is not None and known[0] == batch.env:
             return np.where(valid, known[1], -1), [], known[2]
