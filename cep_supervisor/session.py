@@ -123,7 +123,8 @@ class Session:
             shape = self.sup.field_shape(name) or ()
             values = [s.fields.get(name) for s in samples]
             if all(v is not None and v.shape == shape for v in values):
-                fields[name] = np.stack(values)  # the common case: every sample has it
+                # the common case: every sample has it (one sample, lock-step: a view)
+                fields[name] = values[0][None] if n == 1 else np.stack(values)
                 continue
             arr = np.full((n,) + shape, np.nan)  # missing (or null) in some: NaN there
             for i, value in enumerate(values):
