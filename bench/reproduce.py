@@ -23,6 +23,7 @@ import argparse
 import csv
 import json
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
@@ -45,7 +46,7 @@ from rich.table import Table  # noqa: E402
 
 from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv  # noqa: E402
 from cep_supervisor.policies.modes import MODES  # noqa: E402
-from cep_supervisor.policies.train import Run, Scale, evaluate, load, train  # noqa: E402
+from cep_supervisor.policies.train import Run, Scale, evaluate_episodes, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
 STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
@@ -99,22 +100,30 @@ def train_one(run: Run) -> dict:
     return result
 
 
-def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> list[float]:
-    """Success rates of `evaluations` fresh evaluations of a checkpoint (unseen seeds), kept
-    beside it in final_evals.json so that a report can be made again without them."""
+def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
+    """`evaluations` fresh evaluations of a checkpoint (unseen seeds): their success rates, and
+    what ended the failed episodes ("cooperative: On time" ...). Kept beside the checkpoint in
+    final_evals.json, so that a report can be made again without them."""
     kept = checkpoint.parent / "final_evals.json"
     key = {"evaluations": evaluations, "episodes": episodes}
     if kept.exists() and json.loads(kept.read_text())["key"] == key:
-        return json.loads(kept.read_text())["success"]
+        return json.loads(kept.read_text())
     model, _ = load(checkpoint)
     space = HriDisassemblyVectorEnv(1).single_action_space
     scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
-    success = [
-        evaluate(model, scale, episodes, seed=50_000 + 1000 * k, envs=min(8, episodes))[0]
-        for k in range(evaluations)
-    ]
-    kept.write_text(json.dumps({"key": key, "success": success}))
-    return success
+    success, failures = [], Counter()
+    for k in range(evaluations):
+        summary = evaluate_episodes(model, scale, episodes, seed=50_000 + 1000 * k,
+                                    envs=min(8, episodes))  # fmt: skip
+        success.append(summary.rate())
+        failures.update(
+            f"{e.scenario.split('-')[0]}: {', '.join(e.ended_by) or e.verdict}"
+            for e in summary.episodes
+            if e.verdict != "success"
+        )
+    result = {"key": key, "success": success, "failures": dict(failures.most_common())}
+    kept.write_text(json.dumps(result))
+    return result
 
 
 def parse() -> argparse.Namespace:
@@ -197,7 +206,7 @@ def main() -> None:
             "training_in_workers": round(worker_seconds, 1)})  # fmt: skip
 
 
-def evaluate_best_job(job: tuple) -> list[float]:
+def evaluate_best_job(job: tuple) -> dict:
     return evaluate_best(*job)
 
 
@@ -244,13 +253,14 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
             ax.fill_between(steps, 100 * (m - d), 100 * (m + d), alpha=0.15)
         rows += [(agent, mode, int(s), round(float(m), 4), round(float(d), 4))
                  for s, m, d in zip(steps, mean, sd, strict=True)]  # fmt: skip
-        best = finals[agent, mode]
+        best = finals[agent, mode]["success"]
         summary.append({
             "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
             "final_mean": float(mean[-1]), "final_sd": float(sd[-1]),
             "stabilised": at["eval_success"], "stabilised_training": at["train_success"],
             "best_eval_mean": float(np.mean(best)), "best_eval_sd": float(np.std(best)),
             "best_evals": best, "best_seed": best_seed[agent, mode],
+            "best_failures": finals[agent, mode]["failures"],
         })  # fmt: skip
         when = {k: "-" if v is None else f"{v:,}" for k, v in at.items()}
         cells = (f"{mean[-1]:.1%} ± {sd[-1]:.1%}", when["eval_success"], when["train_success"],
@@ -278,6 +288,10 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
         writer = csv.writer(f)
         writer.writerow(("agent", "mode", "step", "eval_mean", "eval_sd"))
         writer.writerows(rows)
+    md += ["", "What ended the failed episodes of each best checkpoint (all its evaluations):", ""]
+    md += [f"- {row['agent'].upper()} {row['mode']}: " + (", ".join(
+        f"{why} {count}" for why, count in row["best_failures"].items()) or "none")
+        for row in summary]  # fmt: skip
     (args.out / "table.md").write_text("\n".join(md) + "\n")
     (args.out / "summary.json").write_text(
         json.dumps({"seconds": seconds, "rows": summary}, indent=1)

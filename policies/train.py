@@ -74,13 +74,20 @@ def policy_of(agent, scale: Scale):
     return lambda obs: scale.to_env(agent.act(obs, deterministic=True))
 
 
-def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, supervisor=None):
-    """(success rate, mean return) of the deterministic policy, no corrections executed."""
+def evaluate_episodes(agent, scale: Scale, episodes: int, seed: int, envs: int = 8,
+                      supervisor=None):  # fmt: skip
+    """The episodes (scenario, verdict, return, what ended them) of the deterministic policy,
+    no corrections executed."""
     env = HriDisassemblyVectorEnv(envs, supervisor=supervisor)
     try:
-        summary = run_episodes(env, policy_of(agent, scale), episodes, seed=seed)
+        return run_episodes(env, policy_of(agent, scale), episodes, seed=seed)
     finally:
         env.close()
+
+
+def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, supervisor=None):
+    """(success rate, mean return) of the deterministic policy, no corrections executed."""
+    summary = evaluate_episodes(agent, scale, episodes, seed, envs, supervisor)
     return summary.rate(), float(np.mean([e.ret for e in summary.episodes]))
 
 
