@@ -13,6 +13,8 @@ from .networks import ObsNorm, mlp
 from .presets import PPOConfig
 from .sac import hint_term
 
+LOG_RATIO = 20.0  # |log pi_new(a) - log pi_old(a)| beyond this is as good as infinite
+
 
 class PPO:
     on_policy = True
@@ -73,7 +75,10 @@ class PPO:
                 x = self.norm(flat["obs"][idx])
                 dist = self._dist(x)
                 logp = dist.log_prob(flat["action"][idx]).sum(-1)
-                ratio = (logp - flat["logp"][idx]).exp()
+                # bounded before exp: an executed action far from the policy (clamped to the
+                # action bounds, or a supervisor's correction) has a very low behaviour
+                # log-probability, and exp of the difference overflows to inf, then NaN
+                ratio = torch.clamp(logp - flat["logp"][idx], -LOG_RATIO, LOG_RATIO).exp()
                 a = adv_t[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 policy_loss = -torch.min(

@@ -107,6 +107,28 @@ def test_the_hint_gradient_term_moves_the_action_mean_the_hinted_way(make):
     assert agent2.act(obs, deterministic=True).mean(axis=0)[0] < after[0] - 0.2
 
 
+def test_ppo_stays_finite_when_an_executed_action_was_improbable():
+    """A correction (or an action clamped to the bounds) can be far from the policy: its
+    behaviour log-probability is tiny, and the update must not turn the weights into NaN."""
+    agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], epochs=4, minibatch=64), seed=0)
+    obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+    agent.observe(obs)
+    action = np.ones((256, N_ACT), np.float32)
+    _, value = agent.log_prob_and_value(obs, action)
+    rollout = {
+        "obs": obs[None], "action": action[None], "logp": np.full((1, 256), -1000.0),
+        "value": value[None], "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
+        "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
+        "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
+        "last_value": np.zeros(256),
+    }  # fmt: skip
+    agent.update(rollout)
+    state = agent.state_dict()
+    weights = [*state["actor"].values(), state["log_std"], *state["critic"].values()]
+    assert all(torch.isfinite(w).all() for w in weights)
+    assert np.isfinite(agent.act(obs, deterministic=True)).all()
+
+
 def test_ppo_hint_term_moves_its_mean_too():
     agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=1e-2, hint_weight=50.0, epochs=4), seed=0)
     obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
