@@ -44,9 +44,8 @@ from rich.progress import (  # noqa: E402
 )
 from rich.table import Table  # noqa: E402
 
-from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv  # noqa: E402
 from cep_supervisor.policies.modes import MODES  # noqa: E402
-from cep_supervisor.policies.train import Run, Scale, evaluate_episodes, load, train  # noqa: E402
+from cep_supervisor.policies.train import Run, evaluate_episodes, hri_scale, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
 STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
@@ -109,8 +108,7 @@ def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
     if kept.exists() and json.loads(kept.read_text())["key"] == key:
         return json.loads(kept.read_text())
     model, _ = load(checkpoint)
-    space = HriDisassemblyVectorEnv(1).single_action_space
-    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
+    scale = hri_scale()
     success, failures = [], Counter()
     for k in range(evaluations):
         summary = evaluate_episodes(model, scale, episodes, seed=50_000 + 1000 * k,

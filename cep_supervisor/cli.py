@@ -498,13 +498,10 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
     _need_torch()
-    from .adapters.sim.env import HriDisassemblyVectorEnv
-    from .policies.train import Scale, evaluate, load
+    from .policies.train import evaluate, hri_scale, load
 
     agent, run = load(args.checkpoint)
-    space = HriDisassemblyVectorEnv(1).single_action_space
-    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
-    success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
+    success, ret = evaluate(agent, hri_scale(), args.episodes, args.seed, envs=args.envs)
     print(
         f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
         f"{args.episodes} episodes, mean return {ret:+.1f}"

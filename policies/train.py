@@ -63,11 +63,25 @@ class Scale:
     def __init__(self, low, high):
         self.mid, self.half = (high + low) / 2.0, (high - low) / 2.0
 
+    @classmethod
+    def of(cls, space) -> Scale:
+        """The scale of a Box action space."""
+        return cls(space.low.astype(np.float64), space.high.astype(np.float64))
+
     def to_env(self, unit):
         return self.mid + self.half * unit
 
     def to_unit(self, action):
         return np.clip((action - self.mid) / self.half, -1.0, 1.0)
+
+
+def hri_scale() -> Scale:
+    """The scale of the HRI environment's actions, the ones `evaluate` drives."""
+    env = HriDisassemblyVectorEnv(1)
+    try:
+        return Scale.of(env.single_action_space)
+    finally:
+        env.close()
 
 
 def policy_of(agent, scale: Scale):
@@ -125,7 +139,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     rng = np.random.default_rng(run.seed)
     env = HriDisassemblyVectorEnv(run.envs, supervisor=supervisor)
     space = env.single_action_space
-    scale = Scale(space.low.astype(np.float64), space.high.astype(np.float64))
+    scale = Scale.of(space)
     n_obs, n_act = env.single_observation_space.shape[0], space.shape[0]
     agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
     config = agent.config

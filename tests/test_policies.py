@@ -309,7 +309,7 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert "over 3 episodes" in capsys.readouterr().out
 
 
-def test_the_stabilisation_step_of_the_reproduction():
+def reproduce_script():
     import importlib.util
     from pathlib import Path
 
@@ -317,6 +317,30 @@ def test_the_stabilisation_step_of_the_reproduction():
     spec = importlib.util.spec_from_file_location("reproduce", path)
     reproduce = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(reproduce)
+    return reproduce
+
+
+def test_the_reproduction_evaluates_a_best_checkpoint_once_and_says_why_it_failed(tmp_path):
+    import json
+
+    reproduce = reproduce_script()
+    run = Run(agent="sac", feedback="evaluative", steps=64, envs=2, out=str(tmp_path),
+              eval_every=64, eval_episodes=1)  # fmt: skip
+    train(run)
+    result = reproduce.evaluate_best(tmp_path / "best.pt", 2, 3)
+    assert len(result["success"]) == 2
+    failed = round(sum(3 * (1 - s) for s in result["success"]))
+    assert sum(result["failures"].values()) == failed
+    assert all(why.split(": ")[0] in ("cooperative", "collaborative") for why in result["failures"])
+    # kept beside the checkpoint: a second report reads it instead of evaluating again
+    kept = tmp_path / "final_evals.json"
+    kept.write_text(json.dumps(dict(result, success=[0.25, 0.75])))
+    assert reproduce.evaluate_best(tmp_path / "best.pt", 2, 3)["success"] == [0.25, 0.75]
+    assert len(reproduce.evaluate_best(tmp_path / "best.pt", 1, 3)["success"]) == 1  # new key
+
+
+def test_the_stabilisation_step_of_the_reproduction():
+    reproduce = reproduce_script()
     steps = np.arange(1, 11) * 1000
     rising = np.array([0.0, 0.2, 0.5, 0.8, 0.9, 0.92, 0.9, 0.91, 0.9, 0.92])
     # smoothed over 3: 0.73 at 5000, 0.87 at 6000 (within 5 points of the final 0.908)
