@@ -67,6 +67,20 @@ def read_messages(path: str | Path) -> Iterator[tuple[str, int, bytes]]:
             yield channel.topic, message.log_time, message.data
 
 
+def message_counts(path: str | Path) -> dict[str, int]:
+    """Messages per topic, from the file's summary (no message is read); empty if the file
+    has no statistics record."""
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    if summary is None or summary.statistics is None:
+        return {}
+    counts: dict[str, int] = {}
+    for channel_id, count in summary.statistics.channel_message_counts.items():
+        topic = summary.channels[channel_id].topic
+        counts[topic] = counts.get(topic, 0) + count
+    return counts
+
+
 MODEL_METADATA = "cep-supervisor/model"  # name, sha256, text of the model that judged
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from . import protocol as P
 from .engine import Supervisor
 from .model import Model
-from .recording import read_messages, topic_kind
+from .recording import message_counts, read_messages, topic_kind
 from .session import Result, Session
 
 #: how many input lines are evaluated together (micro-batched across environments)
@@ -57,11 +57,14 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
                 yield lineno, exc
 
 
+STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
+
+
 def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
     """(message number, sample, batch or ProtocolError) for every state in a daemon
     recording; the key's environment must be the payload's, as the daemon checks."""
     for number, (topic, _t, payload) in enumerate(read_messages(path), start=1):
-        if topic_kind(topic) not in ("state", "evaluate"):  # evaluate queries carry states
+        if topic_kind(topic) not in STATE_KINDS:
             continue
         inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
         try:
@@ -72,6 +75,14 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
             yield number, P.parse_keyed_state(msg, inner)
         except P.ProtocolError as exc:
             yield number, exc
+
+
+def mcap_state_count(path: Path) -> int | None:
+    """How many states `read_mcap` will yield, from the file's summary (None without one)."""
+    counts = message_counts(path)
+    if not counts:
+        return None
+    return sum(n for topic, n in counts.items() if topic_kind(topic) in STATE_KINDS)
 
 
 def replay(

@@ -18,8 +18,8 @@ from cep_supervisor import load_model
 from cep_supervisor import protocol as P
 from cep_supervisor.adapters.sim.recordings import RECORDINGS
 from cep_supervisor.cli import main
-from cep_supervisor.recording import MODEL_METADATA, decoded, read_metadata
-from cep_supervisor.replay import replay
+from cep_supervisor.recording import MODEL_METADATA, decoded, message_counts, read_metadata
+from cep_supervisor.replay import mcap_state_count, read_mcap, replay
 from cep_supervisor.scripted import hri_episode
 from cep_supervisor.timeline import BackgroundTimeline, Timeline
 
@@ -117,6 +117,14 @@ def test_each_shipped_recording_replays_to_its_outcome(name):
     situations = {s for fb in feedback for s in fb["active"]["situations"]}
     if name == "switch-side":
         assert {"CooperativeHumanLeft", "CooperativeHumanRight"} <= situations
+
+
+@pytest.mark.parametrize("name", list(RECORDINGS))
+def test_the_replay_progress_total_of_a_recording_is_its_number_of_states(name):
+    path = RECORDINGS_DIR / f"{name}.mcap"
+    states = sum(1 for _ in read_mcap(path))
+    assert mcap_state_count(path) == states
+    assert states < sum(message_counts(path).values())  # feedback and events are not counted
 
 
 def test_replay_takes_the_model_from_a_recording(capsys, tmp_path):
