@@ -185,13 +185,41 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
 
 
+EIGH_ROWS = 128  # up to this many rows a LAPACK call is faster than the closed form
+
+
 def _plane(m2: np.ndarray, last: np.ndarray):
     """The least-squares plane of each path from its scatter matrix `m2` (n, 3, 3): the
-    singular vector of the centred points with the smallest singular value (the eigenvector of
-    `m2` with the smallest eigenvalue), in closed form, which is an order of magnitude faster
-    than a batched LAPACK call on 3x3 matrices. Returns the normal (oriented as SPEC 4.2
+    singular vector of the centred points with the smallest singular value, i.e. the
+    eigenvector of `m2` with the smallest eigenvalue. Returns the normal (oriented as SPEC 4.2
     says), in-plane axes u (towards the last point) and v = normal x u, and whether the path
     is straight (its second principal variance negligible against the first)."""
+    if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
+        eigenvalues, vectors = np.linalg.eigh(m2)  # ascending
+        smallest, middle, largest = eigenvalues.T
+        normal = vectors[:, :, 0]
+    else:
+        normal, smallest, middle, largest = _smallest_eigenvector(m2)
+    straight = middle <= STRAIGHT * np.maximum(largest, 1e-300)
+    flip = (normal[:, 2] < -1e-12) | (
+        (np.abs(normal[:, 2]) <= 1e-12)
+        & ((normal[:, 0] < -1e-12) | ((np.abs(normal[:, 0]) <= 1e-12) & (normal[:, 1] < 0)))
+    )
+    normal = np.where(flip[:, None], -normal, normal)
+    u = last - _dot(last, normal)[:, None] * normal
+    u_norm = np.sqrt(_dot(u, u))
+    u = np.where(
+        (u_norm > 0)[:, None],
+        u / np.where(u_norm > 0, u_norm, 1.0)[:, None],
+        np.array([1.0, 0.0, 0.0]),
+    )
+    return normal, u, _cross(normal, u), straight
+
+
+def _smallest_eigenvector(m2: np.ndarray):
+    """(eigenvector of the smallest eigenvalue, the three eigenvalues ascending) of symmetric
+    3x3 matrices in closed form: an order of magnitude faster than a batched LAPACK call on
+    thousands of rows."""
     a00, a11, a22 = m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2]
     a01, a02, a12 = m2[:, 0, 1], m2[:, 0, 2], m2[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
@@ -208,7 +236,6 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     largest = q + 2.0 * p * np.cos(phi)
     smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
     middle = 3.0 * q - largest - smallest
-    straight = middle <= STRAIGHT * np.maximum(largest, 1e-300)
     # the null vector of (m2 - smallest I): the largest cross product of two of its rows
     shifted = m2 - smallest[:, None, None] * np.eye(3)
     crosses = np.stack(
@@ -227,19 +254,7 @@ def _plane(m2: np.ndarray, last: np.ndarray):
         best / np.where(norm > 0, norm, 1.0)[:, None],
         np.array([0.0, 0.0, 1.0]),
     )
-    flip = (normal[:, 2] < -1e-12) | (
-        (np.abs(normal[:, 2]) <= 1e-12)
-        & ((normal[:, 0] < -1e-12) | ((np.abs(normal[:, 0]) <= 1e-12) & (normal[:, 1] < 0)))
-    )
-    normal = np.where(flip[:, None], -normal, normal)
-    u = last - _dot(last, normal)[:, None] * normal
-    u_norm = np.sqrt(_dot(u, u))
-    u = np.where(
-        (u_norm > 0)[:, None],
-        u / np.where(u_norm > 0, u_norm, 1.0)[:, None],
-        np.array([1.0, 0.0, 0.0]),
-    )
-    return normal, u, _cross(normal, u), straight
+    return normal, smallest, middle, largest
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -242,8 +242,33 @@ def test_hri_place_along_the_intended_path():
     assert results[-1].feedback["terminate"] == "success"
 
 
+def random_arcs(rng, k: int) -> list[np.ndarray]:
+    return [
+        arc(
+            float(rng.uniform(30, 300)),
+            float(rng.uniform(0.02, 0.5)),
+            rng.normal(size=3),
+            n=int(rng.integers(5, 80)),
+            noise=float(rng.uniform(0, 0.003)),
+            seed=int(rng.integers(1000)),
+        )
+        for _ in range(k)
+    ]
+
+
+def test_a_large_batch_fits_as_each_path_alone():
+    """Past EIGH_ROWS rows the plane comes from the closed form, below from LAPACK: the two
+    give the same fit."""
+    paths = random_arcs(np.random.default_rng(3), T.EIGH_ROWS + 20)
+    alone = [T.stats_of_path(p) for p in paths]
+    batch = T.fit({k: np.concatenate([s[k] for s in alone]) for k in alone[0]})
+    for key in ("normal", "centre", "radius", "angle"):
+        each = np.concatenate([T.fit(s)[key] for s in alone])
+        np.testing.assert_allclose(batch[key], each, rtol=1e-7, atol=1e-9)
+
+
 def test_the_plane_is_the_svd_plane():
-    """The closed-form normal equals the smallest right singular vector of the centred points."""
+    """The fitted normal equals the smallest right singular vector of the centred points."""
     rng = np.random.default_rng(7)
     for _ in range(50):
         normal = rng.normal(size=3)
