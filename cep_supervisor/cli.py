@@ -15,7 +15,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from .model import ModelError, builtin_models, load_model
-from .replay import print_error, replay
+from .policies.modes import MODES as FEEDBACK_MODES  # numpy only: no torch at start
+from .replay import mcap_state_count, print_error, replay
 from .transport import ZenohOptions
 
 
@@ -116,7 +117,10 @@ def cmd_replay(args) -> int:
     out = open(args.out, "w", encoding="utf-8") if args.out else None
     events = open(args.events, "w", encoding="utf-8") if args.events else None
     show = sys.stderr.isatty() and not args.quiet
-    total = _line_count(source) if show and source.suffix.lower() != ".mcap" else None
+    total = None
+    if show:
+        is_mcap = source.suffix.lower() == ".mcap"
+        total = mcap_state_count(source) if is_mcap else _line_count(source)
     try:
         with progress_bar("replay", "samples", Console(stderr=True), show, transient=True) as bar:
             task = bar.add_task("replay", total=total, note="")
@@ -627,7 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac")
     p.add_argument(
         "--feedback",
-        choices=["evaluative", "corrective", "hint-gradient", "decay"],
+        choices=FEEDBACK_MODES,
         default="corrective",
     )
     p.add_argument("--steps", type=int, default=50_000, help="environment steps")

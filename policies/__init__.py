@@ -3,7 +3,8 @@ as `cep_supervisor.policies`.
 
 Modules: `networks` (two hidden layers, 128 and 64), `buffer` (the replay buffer of executed
 actions and hints), `sac`, `ddpg`, `ppo` (one readable module per agent), `modes` (evaluative,
-corrective, hint-gradient, decay), `presets` (the paper's hyperparameters and a CPU preset),
+corrective, hint-gradient, decay, corrective-imitation), `terms` (the actor-loss terms of hints
+and imitation), `presets` (the paper's hyperparameters and a CPU preset),
 `train` (the loop, evaluation, checkpoints, CSV), `wrapper` (the supervisor around any
 Gymnasium environment).
 """

@@ -10,7 +10,8 @@ import torch.nn.functional as Fn
 
 from .networks import ObsNorm, QNetwork, mlp
 from .presets import DDPGConfig
-from .sac import hint_term, soft_update
+from .sac import soft_update
+from .terms import feedback_loss
 
 
 class OUNoise:
@@ -65,7 +66,9 @@ class DDPG:
         """A new episode starts its exploration noise from zero."""
         self.noise.reset(rows)
 
-    def update(self, batch: dict, use_hints: bool = False) -> dict[str, float]:
+    def update(
+        self, batch: dict, use_hints: bool = False, imitate: bool = False
+    ) -> dict[str, float]:
         c = self.config
         obs, next_obs = self.norm(batch["obs"]), self.norm(batch["next_obs"])
         with torch.no_grad():
@@ -77,16 +80,16 @@ class DDPG:
         self.q_opt.step()
         action = torch.tanh(self.actor(obs))
         actor_loss = -self.q(obs, action).mean()
-        hint_loss = hint_term(action, batch, c.hint_scale) if use_hints else torch.zeros(())
+        extra, terms = feedback_loss(action, batch, c, use_hints, imitate)
         self.actor_opt.zero_grad()
-        (actor_loss + c.hint_weight * hint_loss).backward()
+        (actor_loss + extra).backward()
         self.actor_opt.step()
         soft_update(self.q, self.q_target, c.tau)
         soft_update(self.actor, self.actor_target, c.tau)
         return {
             "q_loss": q_loss.item(),
             "actor_loss": actor_loss.item(),
-            "hint_loss": hint_loss.item(),
+            **terms,
         }
 
     def state_dict(self) -> dict:

@@ -11,6 +11,11 @@ loop where a reader sees them.
 - `decay`: corrective, but each correction is executed only with probability
   p = max(p_min, 1 - s), s the success rate of the agent's last `window` training episodes:
   the supervisor corrects less as the agent learns (the paper's other future work).
+- `corrective-imitation`: corrective, and the actor also imitates the corrections it was
+  given: a behaviour-cloning term moves the policy's mean action towards the executed
+  correction on the components it replaced. Ours, not the paper's: with corrections executed a
+  wrong action costs the agent little (the supervisor rescues the episode), so the critic alone
+  does not teach the actor what the correction knew.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MODES = ("evaluative", "corrective", "hint-gradient", "decay")
+MODES = ("evaluative", "corrective", "hint-gradient", "decay", "corrective-imitation")
 
 
 @dataclass
@@ -55,6 +60,7 @@ class Feedback:
         self.rng = rng
         self.decay = decay or DecaySchedule()
         self.uses_hints = mode == "hint-gradient"
+        self.imitates = mode == "corrective-imitation"  # the executed corrections
 
     def executed(self, action: np.ndarray, correction: np.ndarray, corrects: np.ndarray):
         """(the action to execute, the mask of the components replaced)."""

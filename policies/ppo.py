@@ -11,7 +11,7 @@ from torch import nn
 
 from .networks import ObsNorm, mlp
 from .presets import PPOConfig
-from .sac import hint_term
+from .terms import feedback_loss
 
 LOG_RATIO = 20.0  # |log pi_new(a) - log pi_old(a)| beyond this is as good as infinite
 
@@ -58,10 +58,13 @@ class PPO:
     def observe(self, obs: np.ndarray) -> None:
         self.norm.update(torch.as_tensor(obs, dtype=torch.float32))
 
-    def update(self, rollout: dict, use_hints: bool = False) -> dict[str, float]:
+    def update(
+        self, rollout: dict, use_hints: bool = False, imitate: bool = False
+    ) -> dict[str, float]:
         """rollout: obs (T, K, n), action (executed), logp, value, reward, done (terminated),
-        reset (the episode ended: terminated or truncated), final_value, hint, and
-        last_value (K,) of the states after the rollout."""
+        reset (the episode ended: terminated or truncated), final_value, hint, corrected
+        (the components that were a correction executed), and last_value (K,) of the states
+        after the rollout."""
         c = self.config
         adv, ret = gae(rollout, c.gamma, c.gae_lambda)
         flat = {k: torch.as_tensor(v.reshape(-1, *v.shape[2:]), dtype=torch.float32)
@@ -69,7 +72,7 @@ class PPO:
         adv_t = torch.as_tensor(adv.reshape(-1), dtype=torch.float32)
         ret_t = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)
         n = len(adv_t)
-        stats = {"policy_loss": 0.0, "value_loss": 0.0, "hint_loss": 0.0}
+        stats = {"policy_loss": 0.0, "value_loss": 0.0}
         for _ in range(c.epochs):
             for idx in np.array_split(self.rng.permutation(n), max(1, n // c.minibatch)):
                 x = self.norm(flat["obs"][idx])
@@ -90,11 +93,9 @@ class PPO:
                     + c.value_coef * value_loss
                     - c.entropy * dist.entropy().sum(-1).mean()
                 )
-                hint_loss = torch.zeros(())
-                if use_hints:
-                    batch = {"hint": flat["hint"][idx], "action": flat["action"][idx]}
-                    hint_loss = hint_term(dist.mean, batch, c.hint_scale)
-                    loss = loss + c.hint_weight * hint_loss
+                batch = {k: flat[k][idx] for k in ("hint", "corrected", "action")}
+                extra, terms = feedback_loss(dist.mean, batch, c, use_hints, imitate)
+                loss = loss + extra
                 self.opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(
@@ -104,7 +105,7 @@ class PPO:
                 self.opt.step()
                 stats["policy_loss"] = policy_loss.item()
                 stats["value_loss"] = value_loss.item()
-                stats["hint_loss"] = hint_loss.item()
+                stats.update(terms)
         return stats
 
     def state_dict(self) -> dict:

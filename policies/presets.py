@@ -30,6 +30,7 @@ class SACConfig:
     updates_per_step: float = 1.0  # gradient updates per environment step
     hint_weight: float = 1.0  # the hint-gradient term's weight
     hint_scale: float = 0.5  # e in a + h * e, in [-1, 1] action units
+    imitation_weight: float = 1.0  # the imitation term's (mode corrective-imitation)
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class DDPGConfig:
     updates_per_step: float = 1.0
     hint_weight: float = 1.0
     hint_scale: float = 0.5
+    imitation_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hint_weight: float = 1.0
     hint_scale: float = 0.5
+    imitation_weight: float = 1.0
 
 
 PAPER = {"sac": SACConfig(), "ddpg": DDPGConfig(), "ppo": PPOConfig()}

@@ -11,6 +11,7 @@ import torch.nn.functional as Fn
 
 from .networks import ObsNorm, QNetwork, mlp
 from .presets import SACConfig
+from .terms import feedback_loss
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -62,7 +63,9 @@ class SAC:
     def observe(self, obs: np.ndarray) -> None:
         self.norm.update(torch.as_tensor(obs, dtype=torch.float32))
 
-    def update(self, batch: dict, use_hints: bool = False) -> dict[str, float]:
+    def update(
+        self, batch: dict, use_hints: bool = False, imitate: bool = False
+    ) -> dict[str, float]:
         c = self.config
         obs, next_obs = self.norm(batch["obs"]), self.norm(batch["next_obs"])
         alpha = self.log_alpha.exp().detach()
@@ -79,13 +82,13 @@ class SAC:
         self.q_opt.zero_grad()
         q_loss.backward()
         self.q_opt.step()
-        # ---- actor: maximise Q minus the entropy cost, plus the hint-gradient term
+        # ---- actor: maximise Q minus the entropy cost, plus the mode's feedback terms
         action, logp, mean = self.actor.sample(obs)
         q = torch.min(self.q1(obs, action), self.q2(obs, action))
         actor_loss = (alpha * logp - q).mean()
-        hint_loss = hint_term(mean, batch, c.hint_scale) if use_hints else torch.zeros(())
+        extra, terms = feedback_loss(mean, batch, c, use_hints, imitate)
         self.actor_opt.zero_grad()
-        (actor_loss + c.hint_weight * hint_loss).backward()
+        (actor_loss + extra).backward()
         self.actor_opt.step()
         # ---- entropy coefficient towards the target entropy
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
@@ -97,7 +100,7 @@ class SAC:
         return {
             "q_loss": q_loss.item(),
             "actor_loss": actor_loss.item(),
-            "hint_loss": hint_loss.item(),
+            **terms,
             "alpha": alpha.item(),
         }
 
@@ -119,17 +122,6 @@ class SAC:
         self.q2_target.load_state_dict(state["q2"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-
-
-def hint_term(mean: torch.Tensor, batch: dict, scale: float) -> torch.Tensor:
-    """D-COACH: on hinted components, the squared distance from the policy's mean action to
-    the executed action moved by `scale` in the hinted direction (clipped to [-1, 1])."""
-    hint = batch["hint"]
-    hinted = hint != 0
-    if not hinted.any():
-        return torch.zeros(())
-    goal = torch.clamp(batch["action"] + scale * hint, -1.0, 1.0)
-    return ((mean - goal) ** 2)[hinted].mean()
 
 
 @torch.no_grad()

@@ -184,20 +184,21 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     ("obs", obs), ("action", executed_unit), ("logp", logp), ("value", value),
                     ("reward", reward), ("done", terminated.astype(np.float32)),
                     ("reset", done.astype(np.float32)), ("final_value", final_value),
-                    ("hint", hint.astype(np.float32)),
+                    ("hint", hint.astype(np.float32)), ("corrected", replaced.astype(np.float32)),
                 ):  # fmt: skip
                     rollout.setdefault(key, []).append(val)
                 if len(rollout["obs"]) == rollout_len:
                     batch = {k: np.array(v) for k, v in rollout.items()}
                     batch["last_value"] = agent.value(next_obs)
-                    loss = agent.update(batch, feedback.uses_hints)
+                    loss = agent.update(batch, feedback.uses_hints, feedback.imitates)
                     rollout = {}
             else:
-                buffer.add(obs, executed_unit, reward, real_next, terminated, hint)
+                buffer.add(obs, executed_unit, reward, real_next, terminated, hint, replaced)
                 if step >= config.learning_starts:
                     owed += config.updates_per_step * run.envs
                     while owed >= 1.0:
-                        loss = agent.update(buffer.sample(config.batch), feedback.uses_hints)
+                        batch = buffer.sample(config.batch)
+                        loss = agent.update(batch, feedback.uses_hints, feedback.imitates)
                         owed -= 1.0
             # ---- the feedback for the next action, and the episodes that ended
             hint, correction, corrects = info["hint"], info["correction"], info["corrects"]

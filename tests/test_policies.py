@@ -36,7 +36,8 @@ def off_policy_gain(agent, updates=400):
     for _ in range(20):
         obs, _ = bandit(rng, 100)
         action = rng.uniform(-1, 1, (100, N_ACT)).astype(np.float32)
-        buf.add(obs, action, bandit_reward(obs, action), obs, np.ones(100), np.zeros((100, N_ACT)))
+        nothing = np.zeros((100, N_ACT))  # no hint, no correction
+        buf.add(obs, action, bandit_reward(obs, action), obs, np.ones(100), nothing, nothing)
         agent.observe(obs)
     test_obs, _ = bandit(np.random.default_rng(1), 500)
     before = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
@@ -70,7 +71,7 @@ def test_ppo_updates_improve_a_simple_objective():
             "reward": bandit_reward(obs, action)[None].astype(np.float32),
             "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
             "final_value": np.zeros((1, 256), np.float32), "hint": np.zeros((1, 256, N_ACT)),
-            "last_value": np.zeros(256),
+            "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
         }  # fmt: skip
         agent.update(rollout)
     after = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
@@ -91,7 +92,7 @@ def test_the_hint_gradient_term_moves_the_action_mean_the_hinted_way(make):
     batch = {
         "obs": torch.as_tensor(obs), "next_obs": torch.as_tensor(obs),
         "action": torch.zeros(256, N_ACT), "reward": torch.zeros(256), "done": torch.ones(256),
-        "hint": torch.as_tensor(hint),
+        "hint": torch.as_tensor(hint), "corrected": torch.zeros(256, N_ACT),
     }  # fmt: skip
     before = agent.act(obs, deterministic=True).mean(axis=0)
     for _ in range(60):
@@ -107,6 +108,51 @@ def test_the_hint_gradient_term_moves_the_action_mean_the_hinted_way(make):
     assert agent2.act(obs, deterministic=True).mean(axis=0)[0] < after[0] - 0.2
 
 
+def _imitation_batch(agent, on_policy: bool):
+    """256 states where component 1 was a correction executed (-0.75) and component 0 the
+    agent's own action (+0.5); no reward, no hint."""
+    obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+    agent.observe(obs)
+    action = np.tile(np.float32([0.5, -0.75]), (256, 1))
+    corrected = np.tile(np.float32([0.0, 1.0]), (256, 1))
+    if on_policy:
+        logp, value = agent.log_prob_and_value(obs, action)
+        batch = {
+            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
+            "reward": np.zeros((1, 256), np.float32), "done": np.ones((1, 256), np.float32),
+            "reset": np.ones((1, 256), np.float32), "final_value": np.zeros((1, 256)),
+            "hint": np.zeros((1, 256, N_ACT)), "corrected": corrected[None],
+            "last_value": np.zeros(256),
+        }  # fmt: skip
+    else:
+        batch = {
+            "obs": torch.as_tensor(obs), "next_obs": torch.as_tensor(obs),
+            "action": torch.as_tensor(action), "reward": torch.zeros(256),
+            "done": torch.ones(256), "hint": torch.zeros(256, N_ACT),
+            "corrected": torch.as_tensor(corrected),
+        }  # fmt: skip
+    return obs, batch
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SAC(N_OBS, N_ACT, replace(CPU["sac"], lr=3e-3, imitation_weight=50.0), seed=0),
+    lambda: DDPG(N_OBS, N_ACT, replace(CPU["ddpg"], lr=3e-3, imitation_weight=50.0), seed=0),
+    lambda: PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=1e-2, imitation_weight=50.0, epochs=4),
+                seed=0),
+], ids=["sac", "ddpg", "ppo"])  # fmt: skip
+def test_the_imitation_term_pulls_the_mean_to_the_executed_correction_only(make):
+    moved = {}
+    for imitate in (True, False):
+        agent = make()
+        obs, batch = _imitation_batch(agent, agent.on_policy)
+        for _ in range(1 if agent.on_policy else 100):
+            agent.update(batch, imitate=imitate)
+        moved[imitate] = agent.act(obs, deterministic=True).mean(axis=0)
+    assert moved[True][1] == pytest.approx(-0.75, abs=0.2)  # the corrected component
+    assert abs(moved[False][1] + 0.75) > 0.2  # the same updates without the term: elsewhere
+    assert abs(moved[True][0] - 0.5) > 0.2  # the agent's own component (+0.5): not cloned
+
+
 def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     """A correction (or an action clamped to the bounds) can be far from the policy: its
     behaviour log-probability is tiny, and the update must not turn the weights into NaN."""
@@ -120,7 +166,7 @@ def test_ppo_stays_finite_when_an_executed_action_was_improbable():
         "value": value[None], "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
         "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
         "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
-        "last_value": np.zeros(256),
+        "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
     }  # fmt: skip
     agent.update(rollout)
     state = agent.state_dict()
@@ -141,7 +187,7 @@ def test_ppo_hint_term_moves_its_mean_too():
         "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
         "reward": np.zeros((1, 256), np.float32), "done": np.ones((1, 256), np.float32),
         "reset": np.ones((1, 256), np.float32), "final_value": np.zeros((1, 256)),
-        "hint": hint, "last_value": np.zeros(256),
+        "hint": hint, "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
     }  # fmt: skip
     before = agent.act(obs, deterministic=True).mean(axis=0)
     agent.update(rollout, use_hints=True)
@@ -175,12 +221,13 @@ def test_each_mode_executes_what_it_says():
         executed, replaced = Feedback(mode, low, high, rng).executed(action, correction, corrects)
         np.testing.assert_array_equal(executed, action)
         assert not replaced.any()
-    executed, replaced = Feedback("corrective", low, high, rng).executed(
-        action, correction, corrects
-    )
-    np.testing.assert_array_equal(executed, [[0.01, -0.015], [0.01, 0.01]])
-    np.testing.assert_array_equal(replaced, corrects)
+    for mode in ("corrective", "corrective-imitation"):
+        executed, replaced = Feedback(mode, low, high, rng).executed(action, correction, corrects)
+        np.testing.assert_array_equal(executed, [[0.01, -0.015], [0.01, 0.01]])
+        np.testing.assert_array_equal(replaced, corrects)
     assert Feedback("hint-gradient", low, high, rng).uses_hints
+    assert Feedback("corrective-imitation", low, high, rng).imitates
+    assert not any(Feedback(m, low, high, rng).imitates for m in MODES[:4])
     with pytest.raises(ValueError, match="unknown feedback mode"):
         Feedback("sometimes", low, high, rng)
 
@@ -203,9 +250,9 @@ def test_the_executed_correction_is_what_is_stored_and_learnt_from(tmp_path, mon
     stored = []
     original = ReplayBuffer.add
 
-    def spy(self, obs, action, reward, next_obs, done, hint):
+    def spy(self, obs, action, reward, next_obs, done, hint, corrected):
         stored.append(np.array(action))
-        original(self, obs, action, reward, next_obs, done, hint)
+        original(self, obs, action, reward, next_obs, done, hint, corrected)
 
     monkeypatch.setattr(ReplayBuffer, "add", spy)
     executed = []
