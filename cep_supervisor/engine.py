@@ -739,9 +739,6 @@ class Supervisor:
             active = L[interval.active]
             if not _count(active):
                 continue
-            keys = _path_keys(obs, step)
-            stats = {k: L[key] for k, key in keys.items()}
+            stats = {k: L[key] for k, key in _path_keys(obs, step).items()}
             restart = active & (L[interval.start] == ctx.step)  # the interval began this tick
-            stats = T.add_points(stats, ctx.field(field), active, restart)
-            for k, key in keys.items():
-                L[key] = stats[k]
+            T.add_points(stats, ctx.field(field), active, restart)  # histories: in place
