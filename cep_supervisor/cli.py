@@ -133,6 +133,7 @@ def cmd_replay(args) -> int:
                 on_error=None if args.quiet else print_error,
                 progress=lambda n: bar.update(task, completed=n) if n % 256 == 0 else None,
                 rrd=Path(args.rrd) if args.rrd else None,
+                prefix=args.prefix,
             )
     finally:
         for fh in (out, events):
@@ -535,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write one JSON line per feedback here")
     p.add_argument("--events", help="write the interval and observation events here (JSONL)")
     p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
+    p.add_argument(
+        "--prefix", default="cep", help="key-expression prefix of an MCAP recording (default cep)"
+    )
     p.add_argument("--rrd", help="write a Rerun recording of what was judged here (.rrd)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
     p.set_defaults(func=cmd_replay)

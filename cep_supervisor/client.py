@@ -35,6 +35,23 @@ class SupervisorError(RuntimeError):
         self.seq = message.get("seq")
 
 
+def _reply_error(payload: bytes, state: dict) -> Exception:
+    """The exception for an error reply: the daemon's (a msgpack error message), or one
+    Zenoh itself sent (plain text, e.g. while a supervisor restarts)."""
+    try:
+        message = P.unpack(payload)
+    except P.ProtocolError:
+        text = payload.decode("utf-8", "replace")
+        if "timeout" in text.lower():
+            return SupervisorTimeout(
+                f"no feedback for env {state.get('env')} seq {state.get('seq')}: {text}"
+            )
+        return SupervisorError({"code": "transport", "detail": text, "seq": state.get("seq")})
+    if not isinstance(message, dict):
+        message = {"code": "transport", "detail": repr(message)}
+    return SupervisorError(message)
+
+
 class SupervisorClient:
     def __init__(
         self,
@@ -108,7 +125,7 @@ class SupervisorClient:
         for reply in replies:
             if reply.ok is not None:
                 return P.unpack(reply.ok.payload.to_bytes())
-            raise SupervisorError(P.unpack(reply.err.payload.to_bytes()))
+            raise _reply_error(reply.err.payload.to_bytes(), state)
         raise SupervisorTimeout(
             f"no feedback for env {state['env']} seq {state.get('seq')} "
             f"within {timeout} s (is a supervisor running?)"
@@ -132,7 +149,7 @@ class SupervisorClient:
                 if reply.ok is not None:
                     out.append(P.unpack(reply.ok.payload.to_bytes()))
                     break
-                raise SupervisorError(P.unpack(reply.err.payload.to_bytes()))
+                raise _reply_error(reply.err.payload.to_bytes(), state)
             else:
                 raise SupervisorTimeout(
                     f"no feedback for env {state['env']} seq {state.get('seq')} "

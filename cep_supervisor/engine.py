@@ -400,8 +400,10 @@ class Supervisor:
                 st.add(corr.key, 0, np.int64)
 
     # ------------------------------------------------------------------------------- inputs
-    def _fields(self, fields: Mapping, n: int) -> dict[str, np.ndarray]:
-        out = {}
+    def _fields(self, fields: Mapping, n: int) -> tuple[dict[str, np.ndarray], dict]:
+        """The fields as float64 batch arrays, checked against the field shapes; and the shapes
+        of fields seen for the first time (fixed once the tick succeeds)."""
+        out, new = {}, {}
         shapes = self._shapes
         for name, value in fields.items():
             arr = (
@@ -419,25 +421,23 @@ class Supervisor:
                     f"{n}, got shape {arr.shape}"
                 )
             if shape is None:
-                shapes[name] = arr.shape[1:]
+                new[name] = arr.shape[1:]
             elif arr.shape[1:] != shape:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {shape} per sample, got {arr.shape[1:]}"
                 )
             out[name] = arr
-        return out
+        return out, new
 
     def check_fields(self, fields: Mapping) -> None:
         """Raise EvaluationError if one sample's fields do not fit the field shapes (declared by
-        the model, or fixed by the first sample that carried the field)."""
+        the model, or fixed by the first tick that evaluated the field)."""
         for name, value in fields.items():
             shape = self._shapes.get(name)
             got = np.shape(value)
             if value is None or (got == () and np.isnan(value)):
                 continue  # missing data fits any shape
-            if shape is None:
-                self._shapes[name] = got
-            elif got != shape:
+            if shape is not None and got != shape:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {list(shape)}, got {list(got)}"
                 )
@@ -507,7 +507,7 @@ class Supervisor:
         if not (len(episode) == len(t) == n and (reset is None or len(reset) == n)):
             raise ValueError("step, episode, t and reset must have the same length")
 
-        field_arrays = self._fields(fields, n)
+        field_arrays, new_shapes = self._fields(fields, n)
         L = st.gather(rows)
         events: list = []
 
@@ -549,9 +549,17 @@ class Supervisor:
         ctx.prev = dict(L) if self._needs_prev else None
         self._intervals(ctx, L, "situation", events, ev_info)
         self._intervals(ctx, L, "step", events, ev_info)
-        self._record_paths(ctx, L)
-        fb = self._diagnose(ctx, L, env, episode, step)
+        kept = self._record_paths(ctx, L)
+        try:
+            fb = self._diagnose(ctx, L, env, episode, step)
+        except Exception:
+            for stats, rows, before in kept:  # a failed tick leaves the paths as they were
+                for k, v in before.items():
+                    stats[k][rows] = v
+            raise
         fb._events = events
+        if new_shapes:
+            self._shapes.update(new_shapes)
 
         L["ep_tick"] = L["ep_tick"] + 1
         L["last_step"] = step
@@ -731,14 +739,20 @@ class Supervisor:
             events=[],
         )
 
-    def _record_paths(self, ctx: _Tick, L: dict) -> None:
+    def _record_paths(self, ctx: _Tick, L: dict) -> list:
         """Append this tick's point to the path of every FUZZY observation during its step;
-        a step interval that started this tick starts a new path."""
+        a step interval that started this tick starts a new path. The sums are updated in
+        place (engine-owned histories); returns what the touched rows held before, for a
+        tick that fails later."""
+        kept = []
         for obs, step, field in self._paths:
             interval = _interval_keys("step", step)
             active = L[interval.active]
             if not _count(active):
                 continue
             stats = {k: L[key] for k, key in _path_keys(obs, step).items()}
+            rows = np.flatnonzero(active)
+            kept.append((stats, rows, {k: v[rows] for k, v in stats.items()}))
             restart = active & (L[interval.start] == ctx.step)  # the interval began this tick
-            T.add_points(stats, ctx.field(field), active, restart)  # histories: in place
+            T.add_points(stats, ctx.field(field), active, restart)
+        return kept

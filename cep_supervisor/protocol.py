@@ -80,6 +80,9 @@ def _is_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+MAX_WHOLE = 2**53  # |episode|, |step|, |seq| up to this: exact as float64 and as int64
+
+
 def _whole(msg: dict, key: str, seq, env) -> int:
     if key not in msg or msg[key] is None:
         raise ProtocolError(MISSING_FIELD, f"missing field {key!r}", seq, env)
@@ -91,10 +94,14 @@ def _whole(msg: dict, key: str, seq, env) -> int:
             raise ProtocolError(
                 BAD_TYPE, f"field {key!r} must be a whole number, got {value}", seq, env
             )
-        return int(value)
-    if not _is_int(value):
+        value = int(value)
+    elif not _is_int(value):
         raise ProtocolError(
             BAD_TYPE, f"field {key!r} must be an integer, got {type(value).__name__}", seq, env
+        )
+    if abs(value) > MAX_WHOLE:
+        raise ProtocolError(
+            BAD_TYPE, f"field {key!r} = {value} is outside the range +-2**53", seq, env
         )
     return value
 
@@ -159,7 +166,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
 
 
 def _check_version(msg: dict, seq=None, env=None) -> None:
-    if msg.get("v") != VERSION:
+    if not _is_int(msg.get("v")) or msg["v"] != VERSION:  # (true == 1 in Python)
         raise ProtocolError(
             BAD_VERSION,
             f"unsupported protocol version {msg.get('v')!r} (this supervisor speaks v={VERSION})",
@@ -195,7 +202,8 @@ def parse_state(msg, limits: Limits | None = None) -> StateSample:
     limits = limits or Limits()
     if not isinstance(msg, dict):
         raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}")
-    seq = msg.get("seq") if _is_int(msg.get("seq")) else None
+    seq = msg.get("seq")
+    seq = seq if _is_int(seq) and abs(seq) <= MAX_WHOLE else None  # for the error messages
     env = msg.get("env")
     if env is None or not isinstance(env, int | str) or isinstance(env, bool):
         raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
@@ -288,7 +296,7 @@ class BatchSample:
         )
 
 
-_FLAGS, _IDS = {bool, type(None)}, {int, str}
+_FLAGS, _IDS, _NUMBERS = {bool, type(None)}, {int, str}, {int, float, type(None)}
 
 
 def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
@@ -300,11 +308,10 @@ def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
     if isinstance(value, dict):
         arr = decode_array(value, key, Limits())
     elif isinstance(value, list):
-        try:
-            # None becomes NaN: missing, rejected below for the columns that need a value
-            arr = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of numbers") from None
+        if not set(map(type, value)) <= _NUMBERS:  # a bool is not a number here
+            raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of numbers")
+        # None becomes NaN: missing, rejected below for the columns that need a value
+        arr = np.array(value, dtype=np.float64)
     else:
         raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of {n}")
     if arr.shape != (n,):
@@ -312,6 +319,11 @@ def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
             BAD_SHAPE, f"field {key!r} has shape {list(arr.shape)}, the batch has {n} environments"
         )
     return arr
+
+
+def _known_seq(value: float) -> int | None:
+    """A batch row's seq for its error message, if it is one."""
+    return int(value) if np.isfinite(value) and abs(value) <= MAX_WHOLE else None
 
 
 def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
@@ -361,13 +373,13 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
     for key in ("seq", "episode", "step"):
         col = columns[key]
         bad = ~np.isfinite(col)
-        frac = np.isfinite(col) & (col != np.round(col))
+        frac = np.isfinite(col) & ((col != np.round(col)) | (np.abs(col) > MAX_WHOLE))
         for i in np.flatnonzero(bad | frac):
             if int(i) in errors:
                 continue
             code = NON_FINITE if bad[i] else BAD_TYPE
-            what = "is missing or not finite" if bad[i] else "must be a whole number"
-            s = int(seq[i]) if np.isfinite(seq[i]) else None
+            what = "is missing or not finite" if bad[i] else "must be a whole number (+-2**53)"
+            s = _known_seq(seq[i])
             errors[int(i)] = ProtocolError(code, f"{key}[{i}] {what}", s, env[i])
     t = columns["t"]
     for i in np.flatnonzero(np.isinf(t)):
@@ -376,7 +388,7 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
             ProtocolError(
                 NON_FINITE,
                 f"t[{i}] is not finite",
-                int(seq[i]) if np.isfinite(seq[i]) else None,
+                _known_seq(seq[i]),
                 env[i],
             ),
         )

@@ -95,6 +95,7 @@ def replay(
     on_error=None,
     progress=None,
     rrd: Path | None = None,
+    prefix: str = "cep",
 ) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
     and with `rrd` the Rerun timeline of what was judged (timeline.py)."""
@@ -138,7 +139,7 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
-    items = read_mcap(source) if source.suffix.lower() == ".mcap" else read_jsonl(source)
+    items = read_mcap(source, prefix) if source.suffix.lower() == ".mcap" else read_jsonl(source)
     for lineno, item in items:
         stats.lines += 1
         if progress:

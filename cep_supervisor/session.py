@@ -115,13 +115,51 @@ class Session:
         return results
 
     def _evaluate(self, batch: list[Result]) -> None:
+        """One engine tick for samples of distinct environments. If it fails, each sample is
+        evaluated alone, so that one bad sample costs no other its feedback (a failed tick
+        changes no engine state)."""
         n = len(batch)
         samples = [r.sample for r in batch]
-        names = {name for s in samples for name in s.fields}
+        try:
+            fields = self._stack_fields(samples)
+            fb = self.sup.step(
+                fields,
+                step=np.array([s.step for s in samples], dtype=np.float64),
+                episode=np.array([s.episode for s in samples], dtype=np.int64),
+                t=np.array([np.nan if s.t is None else s.t for s in samples]),
+                reset=np.array([s.reset for s in samples], dtype=bool),
+                env=np.array([self.slot(s.env) for s in samples], dtype=np.int64),
+            )
+        except (EvaluationError, ValueError) as exc:
+            if n > 1:
+                for r in batch:
+                    self._evaluate([r])
+                return
+            r = batch[0]
+            r.error = P.ProtocolError(P.EVALUATION, str(exc), r.sample.seq, r.sample.env)
+            self.counters[f"rejected:{P.EVALUATION}"] += 1
+            return
+        for i, r in enumerate(batch):
+            r.feedback = fb.message(i, seq=r.sample.seq, env=r.sample.env)
+        for ev in fb.events(self.skip_events):
+            msg = ev.to_message()
+            msg["env"] = batch[ev.env].sample.env
+            batch[ev.env].events.append(msg)
+        self.counters["feedback_out"] += n
+
+    def _stack_fields(self, samples: list[P.StateSample]) -> dict[str, np.ndarray]:
+        """The samples' fields as batch arrays, NaN where a sample lacks one. A field whose
+        shape is not fixed yet must have one shape in all of them (else ValueError)."""
+        n = len(samples)
         fields = {}
-        for name in names:
-            shape = self.sup.field_shape(name) or ()
+        for name in {name for s in samples for name in s.fields}:
             values = [s.fields.get(name) for s in samples]
+            shape = self.sup.field_shape(name)
+            if shape is None:  # not fixed yet: the first successful tick fixes it
+                shapes = {v.shape for v in values if v is not None}
+                if len(shapes) > 1:
+                    raise ValueError(f"field {name!r} comes in shapes {sorted(shapes)}")
+                (shape,) = shapes
             if all(v is not None and v.shape == shape for v in values):
                 # the common case: every sample has it (one sample, lock-step: a view)
                 fields[name] = values[0][None] if n == 1 else np.stack(values)
@@ -131,29 +169,7 @@ class Session:
                 if value is not None:
                     arr[i] = value
             fields[name] = arr
-        slots = np.array([self.slot(s.env) for s in samples], dtype=np.int64)
-        t = np.array([np.nan if s.t is None else s.t for s in samples])
-        try:
-            fb = self.sup.step(
-                fields,
-                step=np.array([s.step for s in samples], dtype=np.float64),
-                episode=np.array([s.episode for s in samples], dtype=np.int64),
-                t=t,
-                reset=np.array([s.reset for s in samples], dtype=bool),
-                env=slots,
-            )
-        except (EvaluationError, ValueError) as exc:
-            for r in batch:
-                r.error = P.ProtocolError(P.EVALUATION, str(exc), r.sample.seq, r.sample.env)
-                self.counters[f"rejected:{P.EVALUATION}"] += 1
-            return
-        for i, r in enumerate(batch):
-            r.feedback = fb.message(i, seq=r.sample.seq, env=r.sample.env)
-        for ev in fb.events(self.skip_events):
-            msg = ev.to_message()
-            msg["env"] = batch[ev.env].sample.env
-            batch[ev.env].events.append(msg)
-        self.counters["feedback_out"] += n
+        return fields
 
     def _batch_slots(self, batch: P.BatchSample, valid: np.ndarray):
         """(slot per row, -1 where the row is rejected; unknown-environment errors; whether the
@@ -164,9 +180,9 @@ class Session:
         if known is not None and known[0] == batch.env:
             return np.where(valid, known[1], -1), [], known[2]
         members = self.groups.get(batch.group)
-        if members is None:  # a group's environments are the valid ones of its first batch
+        if members is None:  # a group's environments are the well-typed ids of its first batch
             members = self.groups[batch.group] = {
-                e for i, e in enumerate(batch.env) if valid[i]
+                e for e in batch.env if type(e) in (int, str)
             }  # fmt: skip
         errors = []
         for i, env in enumerate(batch.env):

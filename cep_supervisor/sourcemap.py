@@ -87,7 +87,8 @@ class SourceMap:
             if stripped.startswith("[["):
                 end = stripped.find("]]")
                 keys = _split_key(stripped[2:end])
-                parent = self._resolve(keys, counters)
+                # the array itself: the enclosing arrays at their current element, then its key
+                parent = self._resolve(keys[:-1], counters) + tuple(keys[-1:])
                 idx = counters.get(parent, -1) + 1
                 counters[parent] = idx
                 # a new array element forgets the counters of arrays nested under the old one

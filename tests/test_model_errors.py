@@ -231,3 +231,36 @@ def test_the_reference_model_compiles_cleanly():
         "conditions": 25,
         "corrections": 8,
     }
+
+
+def test_an_error_in_a_later_array_element_points_at_that_element():
+    """[[solutions]] and [[solutions.conditions]] past the first: the line of the element
+    itself, not of the first one."""
+    second = """
+[steps.S2]
+instances = { o = "O" }
+general = "o.P > 0"
+
+[[solutions]]
+situation = "Always"
+step = "S2"
+instances = { o = "O" }
+
+  [[solutions.conditions]]
+  name = "fine"
+  constraint = "o.P > 1"
+  reward = 1
+
+  [[solutions.conditions]]
+  name = "broken"
+  constraint = "o.P >"
+  reward = 1
+"""
+    text = GOOD + second
+    d = one(text)
+    line = text.splitlines().index('  constraint = "o.P >"') + 1
+    assert d.line == line and "solutions[1].conditions[1]" in str(d), str(d)
+    d = one(
+        GOOD + second.replace('step = "S2"', 'step = "Nowhere"').replace('"o.P >"', '"o.P > 2"')
+    )
+    assert d.line == text.splitlines().index('step = "S2"') + 1, str(d)

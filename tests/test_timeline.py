@@ -18,7 +18,14 @@ from cep_supervisor import load_model
 from cep_supervisor import protocol as P
 from cep_supervisor.adapters.sim.recordings import RECORDINGS
 from cep_supervisor.cli import main
-from cep_supervisor.recording import MODEL_METADATA, decoded, message_counts, read_metadata
+from cep_supervisor.recording import (
+    MODEL_METADATA,
+    Recorder,
+    decoded,
+    message_counts,
+    read_messages,
+    read_metadata,
+)
 from cep_supervisor.replay import mcap_state_count, read_mcap, replay
 from cep_supervisor.scripted import hri_episode
 from cep_supervisor.timeline import BackgroundTimeline, Timeline
@@ -131,6 +138,21 @@ def test_replay_takes_the_model_from_a_recording(capsys, tmp_path):
     out = tmp_path / "fb.jsonl"
     assert main(["replay", str(RECORDINGS_DIR / "collaborative-left.mcap"), "--out", str(out)]) == 0
     assert json.loads(out.read_text().splitlines()[-1])["terminate"] == "success"
+
+
+def test_replay_reads_a_recording_made_under_another_prefix(tmp_path):
+    source = RECORDINGS_DIR / "cooperative-right.mcap"
+    moved = tmp_path / "robots.mcap"
+    recorder = Recorder(moved)
+    for name, data in read_metadata(source).items():
+        recorder.add_metadata(name, data)
+    for topic, t, payload in read_messages(source):
+        recorder.write("robots" + topic[len("cep") :], payload, t)
+    recorder.close()
+    out, again = tmp_path / "cep.jsonl", tmp_path / "robots.jsonl"
+    assert main(["replay", str(source), "--out", str(out), "-q"]) == 0
+    assert main(["replay", str(moved), "--prefix", "robots", "--out", str(again), "-q"]) == 0
+    assert again.read_text() == out.read_text() and out.read_text()
 
 
 def test_the_daemon_draws_its_timeline_without_waiting_for_it(tmp_path):

@@ -1,0 +1,138 @@
+"""The session (what the daemon and replay share): a bad sample is answered with its error and
+costs no other environment its feedback (SPEC 5)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import HEADER, clock_model, condition
+
+from cep_supervisor import Supervisor, compile_model, load_model
+from cep_supervisor import protocol as P
+from cep_supervisor.client import SupervisorError, SupervisorTimeout, _reply_error
+from cep_supervisor.scripted import hri_episode
+from cep_supervisor.session import Session
+
+
+def hri_session() -> Session:
+    return Session(Supervisor(load_model("hri_disassembly")))
+
+
+def parsed(messages: list[dict]) -> list[P.StateSample]:
+    return [P.parse_state(P.unpack(P.pack(m))) for m in messages]
+
+
+@pytest.mark.parametrize(
+    "key, value", [("seq", 2**63), ("seq", 1e300), ("episode", 2**63), ("step", -(2**62))]
+)
+def test_an_out_of_range_counter_is_rejected_and_the_others_answered(key, value):
+    good = hri_episode("cooperative-left", env=1)[0]
+    bad = dict(hri_episode("cooperative-left", env=2)[0], **{key: value})
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_state(P.unpack(P.pack(bad)))
+    assert err.value.code == P.BAD_TYPE and key in err.value.detail
+    P.pack(err.value.message())  # its error message goes on the wire
+    (result,) = hri_session().process(parsed([good]))
+    assert result.feedback is not None
+
+
+def test_a_batch_row_with_an_out_of_range_seq_is_a_row_error():
+    from test_daemon import batch_message
+
+    states = [hri_episode("collaborative-left", env=i)[0] for i in range(3)]
+    msg = dict(batch_message(states, [0, 1, 2]), seq=[0, 1e300, 0])
+    batch = P.parse_batch(P.unpack(P.pack(msg)), "g")
+    assert [(i, e.code, e.seq) for i, e in batch.errors.items()] == [(1, P.BAD_TYPE, None)]
+    message, errors, _ = hri_session().process_batch(batch)
+    assert message["env"] == [0, 2]
+    P.pack(errors[0].message())
+
+
+def test_booleans_are_not_counters_nor_versions():
+    from test_daemon import batch_message
+
+    states = [hri_episode("collaborative-left", env=i)[0] for i in range(2)]
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_batch(P.unpack(P.pack(dict(batch_message(states, [0, 1]), step=[True, 0]))), "g")
+    assert err.value.code == P.BAD_TYPE
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_state(dict(states[0], v=True))
+    assert err.value.code == P.BAD_VERSION
+
+
+def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
+    """A model without [fields]: the first tick that evaluates a field fixes its shape, so one
+    environment's malformed first sample cannot get every other environment rejected."""
+    model = compile_model(
+        HEADER
+        + clock_model(
+            '[observations.O.properties]\nZ = "tcp[2]"', condition("High", "o.Z > 0.5", reward=1)
+        )
+    )
+    session = Session(Supervisor(model))
+
+    def state(env, seq, tcp):
+        return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq,
+                "fields": {"tcp": tcp}}  # fmt: skip
+
+    # the malformed sample first, in the same micro-batch as a good one
+    first = session.process(parsed([state("bad", 0, [0.0, 1.0]), state(0, 0, [0.0, 0.0, 1.0])]))
+    assert first[0].error is not None and first[0].feedback is None
+    assert first[1].feedback is not None and first[1].feedback["reward"] == 1.0
+    later = session.process(parsed([state(0, 1, [0.0, 0.0, 1.0]), state("bad", 1, [0.0, 1.0])]))
+    assert later[0].feedback is not None
+    assert later[1].error.code == P.BAD_SHAPE  # now the shape is fixed, at admission
+    assert session.counters["feedback_out"] == 2
+
+
+def test_a_group_member_whose_first_row_was_bad_is_still_a_member():
+    from test_daemon import batch_message
+
+    session = hri_session()
+    episodes = [hri_episode("collaborative-left", env=i) for i in range(3)]
+
+    def batch(k, **over):
+        msg = dict(batch_message([e[k] for e in episodes], [0, 1, 2]), **over)
+        return P.parse_batch(P.unpack(P.pack(msg)), "g")
+
+    message, errors, _ = session.process_batch(batch(0, seq=[0, None, 0]))
+    assert message["env"] == [0, 2] and [e.code for e in errors] == [P.NON_FINITE]
+    message, errors, _ = session.process_batch(batch(1))
+    assert message["env"] == [0, 1, 2] and errors == []
+
+
+def test_a_failed_tick_leaves_the_engine_as_it_was(monkeypatch):
+    """The path sums of a trajectory constraint are updated in place: a tick that fails after
+    they were (here: forced) must put them back, so that its retry counts the point once."""
+    episode = hri_episode("cooperative-left", env=0)
+    place = next(k for k, m in enumerate(episode) if m["fields"]["tcp"][1] <= -0.1) + 5
+
+    def run(fail_at: int | None):
+        sup = Supervisor(load_model("hri_disassembly"))
+        out = []
+        for k, m in enumerate(episode):
+            fields = {n: np.asarray(v, dtype=float)[None] for n, v in m["fields"].items()}
+            if k == fail_at:
+                with monkeypatch.context() as patch:
+                    patch.setattr(sup, "_diagnose", lambda *a: (_ for _ in ()).throw(ValueError))
+                    with pytest.raises(ValueError):
+                        sup.step(fields, step=[m["step"]])
+            fb = sup.step(fields, step=[m["step"]])
+            out.append((float(fb.reward[0]), fb.fired(0)))
+        return out, sup._state.arrays
+
+    plain, plain_state = run(None)
+    assert any(f["condition"] == "Approach" for _, fired in plain[place:] for f in fired)
+    retried, retried_state = run(place)
+    assert retried == plain
+    for key, value in plain_state.items():
+        np.testing.assert_array_equal(retried_state[key], value, err_msg=key)
+
+
+def test_an_error_reply_that_zenoh_sent_is_a_timeout_or_a_transport_error():
+    state = {"env": 3, "seq": 9}
+    assert isinstance(_reply_error(b"Timeout", state), SupervisorTimeout)
+    err = _reply_error(b"\x00\x01 no route", state)
+    assert isinstance(err, SupervisorError) and err.code == "transport" and err.seq == 9
+    daemon_said = P.ProtocolError(P.BAD_TYPE, "field 'step'", seq=9).message()
+    assert _reply_error(P.pack(daemon_said), state).code == P.BAD_TYPE
