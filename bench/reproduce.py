@@ -5,15 +5,21 @@ which each curve stabilised, and repeated evaluations of the best checkpoint.
 "Stabilised": the mean evaluation-success curve (over seeds) is smoothed with a moving
 average of 3 evaluations; its final value is the mean of the last 3 smoothed points; the
 curve stabilised at the first evaluation step from which the smoothed curve stays within 5
-points of that final value. A curve whose final value is under 50 % has not learned the task
-and has not stabilised within the budget ("-" in the table, "> budget" in docs/results.md).
+points of that final value. It has not stabilised within the budget ("-" in the table,
+"> budget" in docs/results.md) when its final value is under 50 % (it has not learned the
+task) or when it still moves at the end (the last 3 smoothed points span more than 5 points:
+a steady climb would otherwise "stabilise" at its third-last point).
 
 The budget fits 2 hours on a 2-core machine with 2 jobs: 40k environment steps for SAC and
 DDPG (one gradient update per environment step), 150k for PPO (on-policy, about 8x cheaper
-per step). A run that finished has a `result.json` in its folder and is not trained again, so
-an interrupted experiment goes on where it stopped.
+per step). A run that finished has a `result.json` in its folder (with the settings it ran
+with) and is not trained again while those settings are asked for, so an interrupted
+experiment goes on where it stopped; a run made with other settings is trained again.
 
-    python bench/reproduce.py                 # 3 agents x 4 modes x 5 seeds, about 100 min
+The best checkpoint of each agent and mode is evaluated on seeds that no evaluation during
+training used (those are 10,000 + step), so that the episodes it was picked on do not count.
+
+    python bench/reproduce.py                 # 3 agents x 5 modes x 5 seeds, about 125 min
     python bench/reproduce.py --quick         # a smoke test of the whole path: a minute
 """
 
@@ -25,6 +31,7 @@ import json
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -54,6 +61,7 @@ EVAL_EVERY = {"sac": 2_500, "ddpg": 2_500, "ppo": 10_000}
 # and weighs the progress bar
 COST = {"sac": 1 / 180, "ddpg": 1 / 230, "ppo": 1 / 1600}
 WINDOW, BAND, LEARNED = 3, 0.05, 0.5
+FINAL_SEED = 1_000_000  # the final evaluations' first seed: past every training evaluation's
 
 
 # the paper's Table 2 / section 5.4: steps to stabilise (evaluative, corrective), success
@@ -71,13 +79,16 @@ def curve(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
     """The first step from which the smoothed mean stays within BAND of its final value;
-    None when the curve is too short to say or ends under LEARNED (it never learned)."""
+    None when the curve is too short to say, ends under LEARNED (it never learned) or still
+    moves over its last WINDOW smoothed points."""
     if len(mean) < WINDOW:
         return None
     smooth = np.convolve(mean, np.ones(WINDOW) / WINDOW, mode="valid")
     final = smooth[-WINDOW:].mean()
     if final < LEARNED:
         return None
+    if np.ptp(smooth[-WINDOW:]) > BAND:
+        return None  # still rising or falling at the end of the budget
     inside = np.abs(smooth - final) <= BAND
     for i in range(len(smooth)):
         if inside[i:].all():
@@ -90,11 +101,30 @@ def one_thread() -> None:
     torch.set_num_threads(1)
 
 
+def settings(run: Run) -> dict:
+    """What a finished run must have been made with to be kept."""
+    return {k: v for k, v in asdict(run).items() if k != "out"}
+
+
+def finished(run: Run) -> bool:
+    """Whether `run.out` holds this run, finished. A result.json from before results kept
+    their settings is taken when its curve has this run's evaluation steps."""
+    done = Path(run.out) / "result.json"
+    if not done.exists():
+        return False
+    kept = json.loads(done.read_text()).get("run")
+    if kept is not None:
+        return kept == settings(run)
+    steps, _ = curve(Path(run.out) / "learning_curve.csv")
+    return len(steps) > 0 and steps[0] == run.eval_every and steps[-1] == run.steps
+
+
 def train_one(run: Run) -> dict:
     """One training run in a worker process; `result.json` marks it finished."""
     started = time.perf_counter()
     result = train(run)
     result["seconds"] = round(time.perf_counter() - started, 1)
+    result["run"] = settings(run)
     (Path(run.out) / "result.json").write_text(json.dumps(result))
     return result
 
@@ -104,14 +134,14 @@ def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
     what ended the failed episodes ("cooperative: On time" ...). Kept beside the checkpoint in
     final_evals.json, so that a report can be made again without them."""
     kept = checkpoint.parent / "final_evals.json"
-    key = {"evaluations": evaluations, "episodes": episodes}
+    key = {"evaluations": evaluations, "episodes": episodes, "first_seed": FINAL_SEED}
     if kept.exists() and json.loads(kept.read_text())["key"] == key:
         return json.loads(kept.read_text())
     model, _ = load(checkpoint)
     scale = hri_scale()
     success, failures = [], Counter()
     for k in range(evaluations):
-        summary = evaluate_episodes(model, scale, episodes, seed=50_000 + 1000 * k,
+        summary = evaluate_episodes(model, scale, episodes, seed=FINAL_SEED + 1000 * k,
                                     envs=min(8, episodes))  # fmt: skip
         success.append(summary.rate())
         failures.update(
@@ -135,13 +165,15 @@ def parse() -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
-    parser.add_argument("--out", type=Path, default=Path("runs/reproduce"))
+    parser.add_argument("--out", type=Path, help="default runs/reproduce (--quick: -quick)")
     parser.add_argument("--quick", action="store_true", help="a smoke test of the whole path")
     args = parser.parse_args()
     if args.quick:
         args.agents, args.modes, args.seeds = ["sac", "ppo"], ["evaluative", "corrective"], 2
         args.steps, args.eval_every, args.eval_episodes, args.final_evals = 2048, 1024, 2, 2
         args.envs = 2
+    if args.out is None:  # a smoke test never mixes its short runs into the real ones
+        args.out = Path("runs/reproduce-quick" if args.quick else "runs/reproduce")
     return args
 
 
@@ -175,11 +207,11 @@ def main() -> None:
             for seed in range(args.seeds):
                 out = args.out / f"{agent}-{mode}-{seed}"
                 folders[agent, mode].append(out)
-                if (out / "result.json").exists():
-                    continue
                 run = Run(agent=agent, feedback=mode, steps=steps, seed=seed, envs=args.envs,
                           out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
                           eval_episodes=args.eval_episodes)  # fmt: skip
+                if finished(run):
+                    continue
                 training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))
     context = get_context("spawn")
     with ProcessPoolExecutor(args.jobs, mp_context=context, initializer=one_thread) as pool:
@@ -209,13 +241,17 @@ def evaluate_best_job(job: tuple) -> dict:
 
 
 def mean_curves(cs: list) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """The seeds' curves cut to the shortest: (steps, {name: (mean, sd)})."""
+    """The seeds' curves cut to the shortest: (steps, {name: (mean, sample sd)})."""
     n = min(len(c[0]) for c in cs)
     out = {}
     for name in CURVES:
         values = np.array([c[1][name][:n] for c in cs])
-        out[name] = values.mean(axis=0), values.std(axis=0)
+        out[name] = values.mean(axis=0), values.std(axis=0, ddof=min(1, len(cs) - 1))
     return cs[0][0][:n], out
+
+
+def sample_sd(values) -> float:
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
 def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> None:
@@ -235,7 +271,8 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
         table.add_column(col)  # fmt: skip
     summary, rows = [], []
     md = ["| agent | mode | final eval success, mean ± sd over seeds | stabilised (eval) | "
-          "stabilised (training curve) | best checkpoint, 10 evaluations | paper |",
+          f"stabilised (training curve) | best checkpoint, {args.final_evals} evaluations | "
+          "paper |",
           "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     fig, axes = plt.subplots(
         2, len(args.agents), figsize=(5 * len(args.agents), 7.5), squeeze=False, sharex="col"
@@ -256,13 +293,13 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
             "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
             "final_mean": float(mean[-1]), "final_sd": float(sd[-1]),
             "stabilised": at["eval_success"], "stabilised_training": at["train_success"],
-            "best_eval_mean": float(np.mean(best)), "best_eval_sd": float(np.std(best)),
+            "best_eval_mean": float(np.mean(best)), "best_eval_sd": sample_sd(best),
             "best_evals": best, "best_seed": best_seed[agent, mode],
             "best_failures": finals[agent, mode]["failures"],
         })  # fmt: skip
         when = {k: "-" if v is None else f"{v:,}" for k, v in at.items()}
         cells = (f"{mean[-1]:.1%} ± {sd[-1]:.1%}", when["eval_success"], when["train_success"],
-                 f"{np.mean(best):.1%} ± {np.std(best):.1%}")  # fmt: skip
+                 f"{np.mean(best):.1%} ± {sample_sd(best):.1%}")  # fmt: skip
         table.add_row(agent, mode, str(len(cs)), *cells, str(best_seed[agent, mode]))
         paper = PAPER[agent]
         paper_says = {"evaluative": f"stabilised {paper[0]}",

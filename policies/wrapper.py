@@ -6,9 +6,12 @@ name to value, as in a `cep/<env>/state` message) at `reset` and at every `step`
 judges each sample with the engine in this process: the reward becomes the supervisor's
 consolidated feedback, `terminated` its verdict (or the environment's own), and the info gains
 `hint`, `correction`, `corrects` (for the next action) and `verdict`. With `corrective=True` it
-also executes the corrections, as the HRI environment does.
+also executes the corrections, as the HRI environment does, and `info["executed_action"]` is
+the action executed: the one an agent must learn from. Stable-Baselines3 stores the action
+its policy proposed, not the executed one, so with SB3 use the evaluative form (or a replay
+buffer that reads `executed_action`); this package's own loop (`train.py`) stores it.
 
-    env = SupervisorWrapper(MyRobotEnv(), "my_task.toml", corrective=True)
+    env = SupervisorWrapper(MyRobotEnv(), "my_task.toml")
     model = stable_baselines3.SAC("MlpPolicy", env).learn(10_000)
 """
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -395,3 +396,22 @@ def test_the_stabilisation_step_of_the_reproduction():
     assert reproduce.stabilised(steps, np.full(10, 0.5)) == 3000  # flat from the start
     assert reproduce.stabilised(steps[:2], rising[:2]) is None  # too short to say
     assert reproduce.stabilised(steps, np.full(10, 0.1)) is None  # flat, but never learned
+    climbing = np.linspace(0.5, 0.95, 10)  # 5 points per evaluation: not levelled off
+    assert reproduce.stabilised(steps, climbing) is None
+
+
+def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(tmp_path):
+    reproduce = reproduce_script()
+    run = Run(agent="sac", feedback="corrective", steps=3000, out=str(tmp_path), eval_every=1000)
+    assert not reproduce.finished(run)
+    with open(tmp_path / "learning_curve.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, ["step", "train_success", "eval_success"])
+        writer.writeheader()
+        writer.writerows({"step": k * 1000, "train_success": 0, "eval_success": 0}
+                         for k in (1, 2, 3))  # fmt: skip
+    (tmp_path / "result.json").write_text(json.dumps({"steps": 3000}))  # settings not kept
+    assert reproduce.finished(run)  # its curve has this run's evaluation steps
+    assert not reproduce.finished(replace(run, steps=6000))  # a --quick run, say
+    (tmp_path / "result.json").write_text(json.dumps({"run": reproduce.settings(run)}))
+    assert reproduce.finished(run)
+    assert not reproduce.finished(replace(run, eval_episodes=7))
