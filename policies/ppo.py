@@ -1,7 +1,13 @@
 """Proximal policy optimisation (Schulman et al. 2017), clipped objective, generalised
 advantage estimation, a Gaussian policy in [-1, 1] action units. With executed corrections the
 rollout stores the executed action and its log-probability under the behaviour policy, so the
-ratio is that of the action that was taken (paper 5.3)."""
+ratio is that of the action that was taken (paper 5.3).
+
+Two details keep the ratio honest: the observation normaliser is frozen while a rollout is
+collected and learnt from (the rollout's observations are folded into it after the update),
+so the update sees the inputs the behaviour policy saw; and a sampled action is returned
+unclamped (the environment clamps it), so its log-probability is that of the sample, not of
+the bound it would be clamped to."""
 
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ class PPO:
             eps=1e-5,
         )
         self.rng = np.random.default_rng(seed)
+        self._seen: list[torch.Tensor] = []  # this rollout's observations, for the normaliser
 
     def _dist(self, x: torch.Tensor) -> torch.distributions.Normal:
         return torch.distributions.Normal(self.actor(x), self.log_std.exp())
@@ -41,7 +48,7 @@ class PPO:
         x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
         if deterministic:
             return torch.clamp(self.actor(x), -1.0, 1.0).numpy()
-        return torch.clamp(self._dist(x).sample(), -1.0, 1.0).numpy()
+        return self._dist(x).sample().numpy()  # unclamped: the environment clamps
 
     @torch.no_grad()
     def log_prob_and_value(self, obs: np.ndarray, action: np.ndarray):
@@ -56,7 +63,8 @@ class PPO:
         return self.critic(x).squeeze(-1).numpy()
 
     def observe(self, obs: np.ndarray) -> None:
-        self.norm.update(torch.as_tensor(obs, dtype=torch.float32))
+        """Kept for the normaliser, which takes them in after the next update."""
+        self._seen.append(torch.as_tensor(obs, dtype=torch.float32))
 
     def update(
         self, rollout: dict, use_hints: bool = False, imitate: bool = False
@@ -106,6 +114,9 @@ class PPO:
                 stats["policy_loss"] = policy_loss.item()
                 stats["value_loss"] = value_loss.item()
                 stats.update(terms)
+        if self._seen:
+            self.norm.update(torch.cat(self._seen))
+            self._seen = []
         return stats
 
     def state_dict(self) -> dict:

@@ -166,6 +166,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 unit = agent.act(obs)
             executed, replaced = feedback.executed(scale.to_env(unit), correction, corrects)
             executed_unit = scale.to_unit(executed)
+            if agent.on_policy:  # its own sample, unclamped, where no correction replaced it
+                executed_unit = np.where(replaced, executed_unit, unit)
             corrected_steps += int(replaced.any(axis=1).sum())
             agent.observe(obs)
             if agent.on_policy:

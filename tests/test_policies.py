@@ -113,7 +113,7 @@ def _imitation_batch(agent, on_policy: bool):
     """256 states where component 1 was a correction executed (-0.75) and component 0 the
     agent's own action (+0.5); no reward, no hint."""
     obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
-    agent.observe(obs)
+    agent.norm.update(torch.as_tensor(obs))  # the statistics before and after the updates
     action = np.tile(np.float32([0.5, -0.75]), (256, 1))
     corrected = np.tile(np.float32([0.0, 1.0]), (256, 1))
     if on_policy:
@@ -152,6 +152,30 @@ def test_the_imitation_term_pulls_the_mean_to_the_executed_correction_only(make)
     assert moved[True][1] == pytest.approx(-0.75, abs=0.2)  # the corrected component
     assert abs(moved[False][1] + 0.75) > 0.2  # the same updates without the term: elsewhere
     assert abs(moved[True][0] - 0.5) > 0.2  # the agent's own component (+0.5): not cloned
+
+
+def test_ppo_learns_from_what_the_behaviour_policy_saw_and_sampled():
+    """The normaliser is frozen while a rollout is collected and learnt from, so before any
+    gradient step the ratio is 1 (with lr = 0 the clipped loss is minus the mean normalised
+    advantage: 0); and a sampled action is not clamped before its log-probability is taken."""
+    agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=0.0, epochs=1, minibatch=256), seed=0)
+    obs = np.random.default_rng(0).uniform(5, 10, (256, N_OBS)).astype(np.float32)
+    mean = agent.norm.mean.clone()
+    agent.observe(obs)
+    assert torch.equal(agent.norm.mean, mean)  # not while the rollout is collected
+    action = agent.act(obs)
+    assert np.abs(action).max() > 1.0 and np.abs(agent.act(obs, deterministic=True)).max() <= 1
+    logp, value = agent.log_prob_and_value(obs, action)
+    rollout = {
+        "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
+        "reward": np.linspace(-1, 1, 256, dtype=np.float32)[None],
+        "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
+        "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
+        "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
+    }  # fmt: skip
+    stats = agent.update(rollout)
+    assert stats["policy_loss"] == pytest.approx(0.0, abs=1e-6)
+    assert not torch.equal(agent.norm.mean, mean)  # taken in after the update
 
 
 def test_ppo_stays_finite_when_an_executed_action_was_improbable():
