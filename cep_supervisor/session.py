@@ -34,6 +34,11 @@ def _seq_problem(seq: int, last: int, env) -> P.ProtocolError | None:
     )
 
 
+def _missing(value: np.ndarray) -> bool:
+    """nil (a NaN number): missing data, which fits a field of any shape."""
+    return value.shape == () and bool(np.isnan(value))
+
+
 @dataclass
 class Result:
     """What one input produced: a feedback (with its events) or an error."""
@@ -156,10 +161,10 @@ class Session:
             values = [s.fields.get(name) for s in samples]
             shape = self.sup.field_shape(name)
             if shape is None:  # not fixed yet: the first successful tick fixes it
-                shapes = {v.shape for v in values if v is not None}
+                shapes = {v.shape for v in values if v is not None and not _missing(v)}
                 if len(shapes) > 1:
                     raise ValueError(f"field {name!r} comes in shapes {sorted(shapes)}")
-                (shape,) = shapes
+                shape = shapes.pop() if shapes else ()
             if all(v is not None and v.shape == shape for v in values):
                 # the common case: every sample has it (one sample, lock-step: a view)
                 fields[name] = values[0][None] if n == 1 else np.stack(values)

@@ -83,6 +83,10 @@ def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
     assert later[0].feedback is not None
     assert later[1].error.code == P.BAD_SHAPE  # now the shape is fixed, at admission
     assert session.counters["feedback_out"] == 2
+    # nil is missing data: in a fresh session it fits the shape the others fix in that tick
+    fresh = Session(Supervisor(model))
+    nil = fresh.process(parsed([state("new", 0, None), state("other", 0, [0.0, 0.0, 1.0])]))
+    assert [r.feedback is not None for r in nil] == [True, True]
 
 
 def test_a_group_member_whose_first_row_was_bad_is_still_a_member():
