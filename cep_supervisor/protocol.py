@@ -364,6 +364,13 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
                 f"field 'fields.{name}' has shape {list(arr.shape)}; "
                 f"its leading dimension must be the batch's {n}",
             )
+    action = msg.get("action")
+    if action is not None:  # not evaluated, but a malformed one is still bad input
+        action = decode_array(action, "action", limits)
+        if action.ndim != 2 or action.shape[0] != n:
+            raise ProtocolError(
+                BAD_SHAPE, f"field 'action' has shape {list(action.shape)}, not [{n}, actions]"
+            )
     errors: dict[int, ProtocolError] = {}
     if not set(map(type, env)) <= _IDS:
         for i, e in enumerate(env):

@@ -94,6 +94,15 @@ class Session:
         except EvaluationError as exc:
             result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
             return result
+        if sample.action is not None and sample.action.shape != (self.sup.n_actions,):
+            result.error = P.ProtocolError(
+                P.BAD_SHAPE,
+                f"field 'action' has {sample.action.size} components, the model "
+                f"{self.sup.n_actions} ({', '.join(self.sup.model.action_names)})",
+                sample.seq,
+                sample.env,
+            )
+            return result
         if problem is not None:  # a gap: reported, and the sample is accepted
             result.warnings.append(problem)
             self.counters["gaps"] += 1

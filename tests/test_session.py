@@ -140,3 +140,15 @@ def test_an_error_reply_that_zenoh_sent_is_a_timeout_or_a_transport_error():
     assert isinstance(err, SupervisorError) and err.code == "transport" and err.seq == 9
     daemon_said = P.ProtocolError(P.BAD_TYPE, "field 'step'", seq=9).message()
     assert _reply_error(P.pack(daemon_said), state).code == P.BAD_TYPE
+
+
+def test_an_action_of_the_wrong_shape_is_bad_shape():
+    from test_daemon import batch_message
+
+    state = hri_episode("cooperative-left", env=1)[0]
+    (result,) = hri_session().process(parsed([dict(state, action=[0.0] * 5)]))
+    assert result.error.code == P.BAD_SHAPE and "dx, dy" in result.error.detail
+    states = [hri_episode("collaborative-left", env=i)[0] for i in range(2)]
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_batch(dict(batch_message(states, [0, 1]), action=[0.0, 0.0]), "g")
+    assert err.value.code == P.BAD_SHAPE
