@@ -54,7 +54,7 @@ class Session:
     def __init__(self, supervisor: Supervisor, skip_events: tuple[str, ...] = ()):
         self.sup = supervisor
         self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
-        self.slots: dict[object, int] = {}
+        self.slots: dict[str, int] = {}  # environment (as text) -> engine row
         self.groups: dict[str, set] = {}  # batch group -> its environments (its first batch's)
         # batch group -> its last env list with every row valid, their slots, all distinct?
         self._group_rows: dict[str, tuple[list, np.ndarray, bool]] = {}
@@ -75,9 +75,12 @@ class Session:
         return int(np.count_nonzero(self._last != _NO_SEQ))
 
     def slot(self, env) -> int:
-        slot = self.slots.get(env)
+        """The engine row of an environment. Its identity is its text, as in its key
+        expression: `0` and `"0"` are the same environment `cep/0`."""
+        key = str(env)
+        slot = self.slots.get(key)
         if slot is None:
-            slot = self.slots[env] = len(self.slots)
+            slot = self.slots[key] = len(self.slots)
         return slot
 
     def _admit(self, sample: P.StateSample) -> Result:
@@ -119,11 +122,12 @@ class Session:
             if r.error is not None:
                 self.counters[f"rejected:{r.error.code}"] += 1
                 continue
-            if r.sample.env in envs:
+            env = str(r.sample.env)  # its identity (see `slot`)
+            if env in envs:
                 self._evaluate(batch)
                 batch, envs = [], set()
             batch.append(r)
-            envs.add(r.sample.env)
+            envs.add(env)
         if batch:
             self._evaluate(batch)
         return results

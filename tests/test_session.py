@@ -152,3 +152,11 @@ def test_an_action_of_the_wrong_shape_is_bad_shape():
     with pytest.raises(P.ProtocolError) as err:
         P.parse_batch(dict(batch_message(states, [0, 1]), action=[0.0, 0.0]), "g")
     assert err.value.code == P.BAD_SHAPE
+
+
+def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
+    first, second = hri_episode("cooperative-left", env=4)[:2]
+    results = hri_session().process(parsed([first, dict(second, env="4")]))
+    assert [r.error for r in results] == [None, None]
+    assert [r.warnings for r in results] == [[], []]  # one seq counter: 0 then 1, no gap
+    assert results[1].feedback["env"] == "4"  # answered as it was named
