@@ -1,4 +1,4 @@
-"""The four ways an agent takes the supervisor's feedback (issue 8), applied in the training
+"""The ways an agent takes the supervisor's feedback (issue 8), applied in the training
 loop where a reader sees them.
 
 - `evaluative`: the supervisor's reward only; the agent's own action is executed and stored.
