@@ -549,14 +549,8 @@ class Supervisor:
         ctx.prev = dict(L) if self._needs_prev else None
         self._intervals(ctx, L, "situation", events, ev_info)
         self._intervals(ctx, L, "step", events, ev_info)
-        kept = self._record_paths(ctx, L)
-        try:
-            fb = self._diagnose(ctx, L, env, episode, step)
-        except Exception:
-            for stats, rows, before in kept:  # a failed tick leaves the paths as they were
-                for k, v in before.items():
-                    stats[k][rows] = v
-            raise
+        self._record_paths(ctx, L)
+        fb = self._diagnose(ctx, L, env, episode, step)
         fb._events = events
         if new_shapes:
             self._shapes.update(new_shapes)
@@ -739,20 +733,17 @@ class Supervisor:
             events=[],
         )
 
-    def _record_paths(self, ctx: _Tick, L: dict) -> list:
+    def _record_paths(self, ctx: _Tick, L: dict) -> None:
         """Append this tick's point to the path of every FUZZY observation during its step;
-        a step interval that started this tick starts a new path. The sums are updated in
-        place (engine-owned histories); returns what the touched rows held before, for a
-        tick that fails later."""
-        kept = []
+        a step interval that started this tick starts a new path."""
         for obs, step, field in self._paths:
             interval = _interval_keys("step", step)
             active = L[interval.active]
             if not _count(active):
                 continue
-            stats = {k: L[key] for k, key in _path_keys(obs, step).items()}
-            rows = np.flatnonzero(active)
-            kept.append((stats, rows, {k: v[rows] for k, v in stats.items()}))
+            keys = _path_keys(obs, step)
+            stats = {k: L[key] for k, key in keys.items()}
             restart = active & (L[interval.start] == ctx.step)  # the interval began this tick
-            T.add_points(stats, ctx.field(field), active, restart)
-        return kept
+            stats = T.add_points(stats, ctx.field(field), active, restart)
+            for k, key in keys.items():
+                L[key] = stats[k]

@@ -77,19 +77,19 @@ def empty_stats(n: int) -> dict[str, np.ndarray]:
 
 
 def add_points(stats: dict, points: np.ndarray, mask: np.ndarray, restart: np.ndarray) -> dict:
-    """Append `points` (n, 3) to the sums on the rows of `mask`, in place (the sums are their
-    owner's alone: the engine's per-episode histories); `restart` rows begin a new path first.
-    Points with a missing coordinate are not appended. Returns `stats`."""
+    """The sums after appending `points` (n, 3) on the rows of `mask`; `restart` rows begin a
+    new path first. Points with a missing coordinate are not appended."""
+    out = dict(stats)
     reset = np.flatnonzero(restart)
     if len(reset):
-        for v in stats.values():
-            v[reset] = 0.0
+        for k, v in stats.items():
+            out[k] = v.copy()
+            out[k][reset] = 0.0
     rows = np.flatnonzero(mask & np.isfinite(points).all(axis=1))
     if not len(rows):
-        return stats
-    every = len(rows) == len(points)  # no gather and scatter needed
-    sub = dict(stats) if every else {k: v[rows] for k, v in stats.items()}
-    p = points if every else points[rows]
+        return out
+    sub = {k: v[rows] for k, v in out.items()}
+    p = points[rows]
     first = np.where((sub["count"] == 0)[:, None], p, sub["first"])
     q = p - first
     sub["first"] = first
@@ -101,11 +101,9 @@ def add_points(stats: dict, points: np.ndarray, mask: np.ndarray, restart: np.nd
     sub["s2"] = sub["s2"] + qq
     sub["s3"] = sub["s3"] + qq[:, :, :, None] * q[:, None, None, :]
     for k, v in sub.items():
-        if every:
-            stats[k][...] = v
-        else:
-            stats[k][rows] = v
-    return stats
+        arr = out[k] = out[k].copy() if out[k] is stats[k] else out[k]
+        arr[rows] = v
+    return out
 
 
 def stats_of_path(points: np.ndarray) -> dict:

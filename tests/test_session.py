@@ -106,8 +106,9 @@ def test_a_group_member_whose_first_row_was_bad_is_still_a_member():
 
 
 def test_a_failed_tick_leaves_the_engine_as_it_was(monkeypatch):
-    """The path sums of a trajectory constraint are updated in place: a tick that fails after
-    they were (here: forced) must put them back, so that its retry counts the point once."""
+    """A tick that fails (here: forced, after the paths of the trajectory constraints took
+    this tick's point) leaves the engine as it was, so that its retry counts the point once;
+    the session's sample-by-sample retry relies on it."""
     episode = hri_episode("cooperative-left", env=0)
     place = next(k for k, m in enumerate(episode) if m["fields"]["tcp"][1] <= -0.1) + 5
 
