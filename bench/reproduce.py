@@ -96,6 +96,16 @@ def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
     return None
 
 
+def reached(steps: np.ndarray, mean: np.ndarray, level: float = LEARNED) -> int | None:
+    """The first step at which the smoothed mean reaches `level` (None: never): how fast a
+    curve gets to a working policy, whether or not it levels off within the budget."""
+    if len(mean) < WINDOW:
+        return None
+    smooth = np.convolve(mean, np.ones(WINDOW) / WINDOW, mode="valid")
+    hit = np.flatnonzero(smooth >= level)
+    return int(steps[hit[0] + WINDOW - 1]) if len(hit) else None
+
+
 def one_thread() -> None:
     """The jobs share the cores: one torch thread each, not each job on every core."""
     torch.set_num_threads(1)
@@ -265,15 +275,16 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
         "final (mean ± sd)",
         "stabilised at",
         "training curve stabilised at",
+        "eval first at 50 %",
         "best checkpoint, evaluated",
         "best seed",
     ):
         table.add_column(col)  # fmt: skip
     summary, rows = [], []
     md = ["| agent | mode | final eval success, mean ± sd over seeds | stabilised (eval) | "
-          f"stabilised (training curve) | best checkpoint, {args.final_evals} evaluations | "
-          "paper |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+          "stabilised (training curve) | eval first at 50 % | best checkpoint, "
+          f"{args.final_evals} evaluations | paper |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     fig, axes = plt.subplots(
         2, len(args.agents), figsize=(5 * len(args.agents), 7.5), squeeze=False, sharex="col"
     )
@@ -281,6 +292,7 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
         steps, stats = mean_curves(cs)
         mean, sd = stats["eval_success"]
         at = {name: stabilised(steps, m) for name, (m, _) in stats.items()}
+        at["half"] = reached(steps, mean)
         for row, name in enumerate(CURVES):
             m, d = stats[name]
             ax = axes[row, args.agents.index(agent)]
@@ -293,13 +305,14 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
             "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
             "final_mean": float(mean[-1]), "final_sd": float(sd[-1]),
             "stabilised": at["eval_success"], "stabilised_training": at["train_success"],
+            "first_at_half": at["half"],
             "best_eval_mean": float(np.mean(best)), "best_eval_sd": sample_sd(best),
             "best_evals": best, "best_seed": best_seed[agent, mode],
             "best_failures": finals[agent, mode]["failures"],
         })  # fmt: skip
         when = {k: "-" if v is None else f"{v:,}" for k, v in at.items()}
         cells = (f"{mean[-1]:.1%} ± {sd[-1]:.1%}", when["eval_success"], when["train_success"],
-                 f"{np.mean(best):.1%} ± {sample_sd(best):.1%}")  # fmt: skip
+                 when["half"], f"{np.mean(best):.1%} ± {sample_sd(best):.1%}")  # fmt: skip
         table.add_row(agent, mode, str(len(cs)), *cells, str(best_seed[agent, mode]))
         paper = PAPER[agent]
         paper_says = {"evaluative": f"stabilised {paper[0]}",

@@ -422,6 +422,9 @@ def test_the_stabilisation_step_of_the_reproduction():
     assert reproduce.stabilised(steps, np.full(10, 0.1)) is None  # flat, but never learned
     climbing = np.linspace(0.5, 0.95, 10)  # 5 points per evaluation: not levelled off
     assert reproduce.stabilised(steps, climbing) is None
+    # how fast it gets to 50 %: smoothed over 3, 0.5 first at 4000 (0.2, 0.5, 0.8)
+    assert reproduce.reached(steps, rising) == 4000
+    assert reproduce.reached(steps, np.full(10, 0.1)) is None
 
 
 def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(tmp_path):
