@@ -182,6 +182,10 @@ def malformed(valid: dict, rng: np.random.Generator, kind: int) -> tuple[bytes, 
         return P.pack({**m, "t": float("inf")}), P.NON_FINITE
     if kind == 8:
         return P.pack({**m, "fields": {"x": [0.5] * 3000}}), P.TOO_LARGE  # > 20000 bytes
+    if kind == 10:  # past int64 in the engine's counters: once a crash of the whole tick
+        return P.pack({**m, "seq": 2**63}), P.BAD_TYPE
+    if kind == 11:
+        return P.pack({**m, "v": True}), P.BAD_VERSION
     return P.pack({**m, "fields": {**m["fields"], "keypoints": [[1.0] * 3] * 16}}), P.BAD_SHAPE
 
 
@@ -189,7 +193,7 @@ def test_bad_input_never_hurts_good_input():
     rng = np.random.default_rng(0)
     valid = hri_episode("collaborative-left", env=1)
     n_bad = 10_000
-    kinds = rng.integers(0, 10, size=n_bad)
+    kinds = rng.integers(0, 12, size=n_bad)
     feedback, errors = [], []
     with daemon("--max-message-bytes", "20000") as (proc, port), client(port) as c:
         c.z.declare_subscriber(
