@@ -278,6 +278,7 @@ class BatchSample:
     fields: dict[str, np.ndarray]
     errors: dict[int, ProtocolError] = field(default_factory=dict)  # row -> why it is rejected
     detail: bool = True  # answer with `fired` and `active` (false: the numeric columns only)
+    action: np.ndarray | None = None  # (N, actions): the actions executed, if sent
 
     def __len__(self) -> int:
         return len(self.env)
@@ -292,6 +293,7 @@ class BatchSample:
             seq=int(self.seq[i]),
             t=None if t != t else t,
             fields={k: v[i] for k, v in self.fields.items()},
+            action=None if self.action is None else self.action[i],
             reset=bool(self.reset[i]),
         )
 
@@ -410,6 +412,7 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
         fields,
         errors,
         detail,
+        action,
     )
 
 

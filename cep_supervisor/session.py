@@ -97,20 +97,25 @@ class Session:
         except EvaluationError as exc:
             result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
             return result
-        if sample.action is not None and sample.action.shape != (self.sup.n_actions,):
-            result.error = P.ProtocolError(
-                P.BAD_SHAPE,
-                f"field 'action' has {sample.action.size} components, the model "
-                f"{self.sup.n_actions} ({', '.join(self.sup.model.action_names)})",
-                sample.seq,
-                sample.env,
-            )
-            return result
+        if sample.action is not None:
+            try:
+                self._check_action(sample.action)
+            except EvaluationError as exc:
+                result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
+                return result
         if problem is not None:  # a gap: reported, and the sample is accepted
             result.warnings.append(problem)
             self.counters["gaps"] += 1
         self._last[slot] = sample.seq
         return result
+
+    def _check_action(self, action: np.ndarray) -> None:
+        """EvaluationError unless one sample's action has a component per model action."""
+        if action.shape != (self.sup.n_actions,):
+            raise EvaluationError(
+                f"field 'action' has {action.size} components, the model "
+                f"{self.sup.n_actions} ({', '.join(self.sup.model.action_names)})"
+            )
 
     def process(self, samples: list[P.StateSample]) -> list[Result]:
         """Evaluate samples in their order; one Result per sample, in the same order."""
@@ -262,6 +267,8 @@ class Session:
         try:
             for name, arr in batch.fields.items():
                 self.sup.check_fields({name: arr[0]})
+            if batch.action is not None:
+                self._check_action(batch.action[0])
         except EvaluationError as exc:
             errors += [
                 P.ProtocolError(P.BAD_SHAPE, str(exc), int(batch.seq[i]), batch.env[i])

@@ -153,6 +153,11 @@ def test_an_action_of_the_wrong_shape_is_bad_shape():
     with pytest.raises(P.ProtocolError) as err:
         P.parse_batch(dict(batch_message(states, [0, 1]), action=[0.0, 0.0]), "g")
     assert err.value.code == P.BAD_SHAPE
+    wide = P.parse_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 3] * 2), "g")
+    message, errors, _ = hri_session().process_batch(wide)
+    assert message is None and [e.code for e in errors] == [P.BAD_SHAPE] * 2
+    fine = P.parse_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 2] * 2), "g")
+    assert hri_session().process_batch(fine)[0]["env"] == [0, 1]
 
 
 def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
