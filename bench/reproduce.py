@@ -10,16 +10,17 @@ points of that final value. It has not stabilised within the budget ("-" in the 
 task) or when it still moves at the end (the last 3 smoothed points span more than 5 points:
 a steady climb would otherwise "stabilise" at its third-last point).
 
-The budget fits 2 hours on a 2-core machine with 2 jobs: 40k environment steps for SAC and
-DDPG (one gradient update per environment step), 150k for PPO (on-policy, about 8x cheaper
-per step). A run that finished has a `result.json` in its folder (with the settings it ran
-with) and is not trained again while those settings are asked for, so an interrupted
-experiment goes on where it stopped; a run made with other settings is trained again.
+The budget fits the issue's four modes in 2 hours on a 2-core machine with 2 jobs (all five:
+about 2 h 25 min): 40k environment steps for SAC and DDPG (one gradient update per environment
+step), 150k for PPO (on-policy, about 8x cheaper per step). A run that finished has a
+`result.json` in its folder (with the settings it ran with) and is not trained again while
+those settings are asked for, so an interrupted experiment goes on where it stopped; a run
+made with other settings is trained again.
 
 The best checkpoint of each agent and mode is evaluated on seeds that no evaluation during
 training used (those are 10,000 + step), so that the episodes it was picked on do not count.
 
-    python bench/reproduce.py                 # 3 agents x 5 modes x 5 seeds, about 125 min
+    python bench/reproduce.py                 # 3 agents x 5 modes x 5 seeds, about 145 min
     python bench/reproduce.py --quick         # a smoke test of the whole path: a minute
 """
 
