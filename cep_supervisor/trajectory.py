@@ -196,10 +196,9 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     is straight (its second principal variance negligible against the first)."""
     if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
         eigenvalues, vectors = np.linalg.eigh(m2)  # ascending
-        smallest, middle, largest = eigenvalues.T
-        normal = vectors[:, :, 0]
+        normal, middle, largest = vectors[:, :, 0], eigenvalues[:, 1], eigenvalues[:, 2]
     else:
-        normal, smallest, middle, largest = _smallest_eigenvector(m2)
+        normal, middle, largest = _smallest_eigenvector(m2)
     straight = middle <= STRAIGHT * np.maximum(largest, 1e-300)
     flip = (normal[:, 2] < -1e-12) | (
         (np.abs(normal[:, 2]) <= 1e-12)
@@ -217,9 +216,9 @@ def _plane(m2: np.ndarray, last: np.ndarray):
 
 
 def _smallest_eigenvector(m2: np.ndarray):
-    """(eigenvector of the smallest eigenvalue, the three eigenvalues ascending) of symmetric
-    3x3 matrices in closed form: an order of magnitude faster than a batched LAPACK call on
-    thousands of rows."""
+    """(eigenvector of the smallest eigenvalue, the middle and the largest eigenvalue) of
+    symmetric 3x3 matrices in closed form: an order of magnitude faster than a batched LAPACK
+    call on thousands of rows."""
     a00, a11, a22 = m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2]
     a01, a02, a12 = m2[:, 0, 1], m2[:, 0, 2], m2[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
@@ -254,7 +253,7 @@ def _smallest_eigenvector(m2: np.ndarray):
         best / np.where(norm > 0, norm, 1.0)[:, None],
         np.array([0.0, 0.0, 1.0]),
     )
-    return normal, smallest, middle, largest
+    return normal, middle, largest
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
