@@ -55,7 +55,7 @@ class Session:
         self.sup = supervisor
         self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
         self.slots: dict[str, int] = {}  # environment (as text) -> engine row
-        self.groups: dict[str, set] = {}  # batch group -> its environments (its first batch's)
+        self.groups: dict[str, set] = {}  # batch group -> its environments, as text
         # batch group -> its last env list with every row valid, their slots, all distinct?
         self._group_rows: dict[str, tuple[list, np.ndarray, bool]] = {}
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
@@ -92,30 +92,29 @@ class Session:
         if problem is not None and problem.code == P.SEQ_REPEAT:
             result.error = problem
             return result
-        try:
-            self.sup.check_fields(sample.fields)
-        except EvaluationError as exc:
-            result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
+        why = self._shape_problem(sample.fields, sample.action)
+        if why is not None:
+            result.error = P.ProtocolError(P.BAD_SHAPE, why, sample.seq, sample.env)
             return result
-        if sample.action is not None:
-            try:
-                self._check_action(sample.action)
-            except EvaluationError as exc:
-                result.error = P.ProtocolError(P.BAD_SHAPE, str(exc), sample.seq, sample.env)
-                return result
         if problem is not None:  # a gap: reported, and the sample is accepted
             result.warnings.append(problem)
             self.counters["gaps"] += 1
         self._last[slot] = sample.seq
         return result
 
-    def _check_action(self, action: np.ndarray) -> None:
-        """EvaluationError unless one sample's action has a component per model action."""
-        if action.shape != (self.sup.n_actions,):
-            raise EvaluationError(
+    def _shape_problem(self, fields: dict, action: np.ndarray | None) -> str | None:
+        """Why one sample's fields or action do not fit the model's shapes (bad_shape), or
+        None."""
+        try:
+            self.sup.check_fields(fields)
+        except EvaluationError as exc:
+            return str(exc)
+        if action is not None and action.shape != (self.sup.n_actions,):
+            return (
                 f"field 'action' has {action.size} components, the model "
                 f"{self.sup.n_actions} ({', '.join(self.sup.model.action_names)})"
             )
+        return None
 
     def process(self, samples: list[P.StateSample]) -> list[Result]:
         """Evaluate samples in their order; one Result per sample, in the same order."""
@@ -205,11 +204,11 @@ class Session:
         members = self.groups.get(batch.group)
         if members is None:  # a group's environments are the well-typed ids of its first batch
             members = self.groups[batch.group] = {
-                e for e in batch.env if type(e) in (int, str)
+                str(e) for e in batch.env if type(e) in (int, str)
             }  # fmt: skip
         errors = []
         for i, env in enumerate(batch.env):
-            if valid[i] and env not in members:
+            if valid[i] and str(env) not in members:  # identity: its text (see `slot`)
                 errors.append(
                     P.ProtocolError(
                         P.UNKNOWN_ENV,
@@ -264,15 +263,13 @@ class Session:
             errors.append(_seq_problem(s, int(last[i]), env))
             self.counters["gaps"] += int(gap[i])
         keep = np.flatnonzero(valid & first & ~repeat).tolist()
-        try:
-            for name, arr in batch.fields.items():
-                self.sup.check_fields({name: arr[0]})
-            if batch.action is not None:
-                self._check_action(batch.action[0])
-        except EvaluationError as exc:
+        why = self._shape_problem(  # a batch's columns: one shape for every row
+            {k: v[0] for k, v in batch.fields.items()},
+            None if batch.action is None else batch.action[0],
+        )
+        if why is not None:
             errors += [
-                P.ProtocolError(P.BAD_SHAPE, str(exc), int(batch.seq[i]), batch.env[i])
-                for i in keep
+                P.ProtocolError(P.BAD_SHAPE, why, int(batch.seq[i]), batch.env[i]) for i in keep
             ]
             keep = []
         for err in errors:

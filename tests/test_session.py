@@ -166,3 +166,12 @@ def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
     assert [r.error for r in results] == [None, None]
     assert [r.warnings for r in results] == [[], []]  # one seq counter: 0 then 1, no gap
     assert results[1].feedback["env"] == "4"  # answered as it was named
+    # and a batch group's members likewise
+    from test_daemon import batch_message
+
+    session = hri_session()
+    episodes = [hri_episode("collaborative-left", env=i) for i in range(2)]
+    for k, ids in enumerate(([0, 1], ["0", 1])):
+        msg = batch_message([e[k] for e in episodes], ids)
+        message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+        assert message["env"] == ids and errors == []
