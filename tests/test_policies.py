@@ -178,6 +178,23 @@ def test_ppo_learns_from_what_the_behaviour_policy_saw_and_sampled():
     assert not torch.equal(agent.norm.mean, mean)  # taken in after the update
 
 
+def test_the_training_loop_gives_ppo_its_unclamped_sample(tmp_path, monkeypatch):
+    """Where no correction replaced it, PPO's rollout holds the action it sampled, not the
+    action clamped to the bounds: its log-probability must be the sample's."""
+    seen = []
+    original = PPO.log_prob_and_value
+
+    def spy(self, obs, action):
+        seen.append(np.array(action))
+        return original(self, obs, action)
+
+    monkeypatch.setattr(PPO, "log_prob_and_value", spy)
+    run = Run(agent="ppo", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
+              eval_every=10_000, eval_episodes=2)  # fmt: skip
+    train(run, eval_at_end=False)
+    assert np.abs(np.concatenate(seen)).max() > 1.0
+
+
 def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     """A correction (or an action clamped to the bounds) can be far from the policy: its
     behaviour log-probability is tiny, and the update must not turn the weights into NaN."""
