@@ -1,6 +1,7 @@
 """Compile errors name the file, line and column (or key path) and say what is wrong (SPEC 4)."""
 
 import pytest
+from conftest import condition
 
 from cep_supervisor import ModelError, compile_model
 from cep_supervisor.model import load_model
@@ -236,7 +237,8 @@ def test_the_reference_model_compiles_cleanly():
 def test_an_error_in_a_later_array_element_points_at_that_element():
     """[[solutions]] and [[solutions.conditions]] past the first: the line of the element
     itself, not of the first one."""
-    second = """
+    second = (
+        """
 [steps.S2]
 instances = { o = "O" }
 general = "o.P > 0"
@@ -245,17 +247,10 @@ general = "o.P > 0"
 situation = "Always"
 step = "S2"
 instances = { o = "O" }
-
-  [[solutions.conditions]]
-  name = "fine"
-  constraint = "o.P > 1"
-  reward = 1
-
-  [[solutions.conditions]]
-  name = "broken"
-  constraint = "o.P >"
-  reward = 1
 """
+        + condition("fine", "o.P > 1", reward=1)
+        + condition("broken", "o.P >", reward=1)
+    )
     text = GOOD + second
     d = one(text)
     line = text.splitlines().index('  constraint = "o.P >"') + 1
