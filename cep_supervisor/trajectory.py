@@ -122,50 +122,54 @@ def arc_features(stats: dict):
 
 def fit(stats: dict) -> dict:
     """The fitted plane and circle of each row's path: `normal`, `u`, `v` (the plane's axes),
-    `centre` (absolute), `radius`, `angle` (degrees) and `length`."""
+    `centre` (absolute), `radius`, `angle` (degrees) and `length`.
+
+    Centring commutes with projecting on the plane, so the circle comes from the 3-D central
+    moments contracted with the plane's axes and projector: a few batched products instead of
+    one small operation per projected moment (what a tick costs at small N)."""
     n = stats["count"]
     safe_n = np.maximum(n, 1.0)
-    mu = stats["s1"] / safe_n[:, None]
-    s2 = stats["s2"]
+    mu = stats["s1"] / safe_n[:, None]  # the centroid, relative to the first point
+    s2, last = stats["s2"], stats["last"]
     m2 = s2 - safe_n[:, None, None] * mu[:, :, None] * mu[:, None, :]
-    normal, u, v, straight = _plane(m2, stats["last"])
-    # plane coordinates a = q.u, b = q.v: raw sums of their products up to the third order
-    s3u = (stats["s3"].reshape(-1, 9, 3) @ u[:, :, None]).reshape(-1, 3, 3)
-    s3v = (stats["s3"].reshape(-1, 9, 3) @ v[:, :, None]).reshape(-1, 3, 3)
-    s2u, s2v = (s2 @ u[:, :, None])[:, :, 0], (s2 @ v[:, :, None])[:, :, 0]
-    s2uu, s2uv, s2vv = _dot(s2u, u), _dot(s2u, v), _dot(s2v, v)
-    s3uuu, s3uuv = _dot((s3u @ u[:, :, None])[:, :, 0], u), _dot((s3u @ v[:, :, None])[:, :, 0], u)
-    s3uvv, s3vvv = _dot((s3v @ v[:, :, None])[:, :, 0], u), _dot((s3v @ v[:, :, None])[:, :, 0], v)
-    al, be = _dot(mu, u), _dot(mu, v)  # the centroid in plane coordinates
-    # central moments of the projected points
-    suu, suv, svv = s2uu - n * al * al, s2uv - n * al * be, s2vv - n * be * be
-    suuu = s3uuu - 3 * al * s2uu + 2 * n * al**3
-    suuv = s3uuv - 2 * al * s2uv - be * s2uu + 2 * n * al * al * be
-    suvv = s3uvv - be * 2 * s2uv - al * s2vv + 2 * n * al * be * be
-    svvv = s3vvv - 3 * be * s2vv + 2 * n * be**3
-    # Kasa circle about the centroid (centred coordinates: the linear terms vanish)
-    det = suu * svv - suv * suv
+    normal, axes, straight = _plane(m2, last)  # axes (n, 2, 3): u, v; plane coords axes @ q
+    u, v = axes[:, 0], axes[:, 1]
+    proj = _EYE - normal[:, :, None] * normal[:, None, :]  # onto the plane: axes.T @ axes
+    # Kasa circle about the centroid, in centred plane coordinates (no linear terms):
+    # M [a, b] = r with M the projected scatter and r_a = -sum_b C3_abb, where C3 are the
+    # central third moments: sum_jk C3_ijk P_jk = s3.P - mu (s2.P - 2 n mu.P.mu) - 2 s2 P mu
+    p_mu = (proj @ mu[:, :, None])[:, :, 0]
+    s2p = np.add.reduce((s2 * proj).reshape(-1, 9), axis=1)
+    w = (
+        (stats["s3"].reshape(-1, 3, 9) @ proj.reshape(-1, 9, 1))[:, :, 0]
+        - mu * (s2p - 2.0 * n * _dot(mu, p_mu))[:, None]
+        - 2.0 * (s2 @ p_mu[:, :, None])[:, :, 0]
+    )
+    r = -(axes @ w[:, :, None])  # (n, 2, 1)
+    scatter = axes @ m2 @ axes.transpose(0, 2, 1)  # (n, 2, 2)
+    suu, suv, svv = scatter[:, 0, 0], scatter[:, 0, 1], scatter[:, 1, 1]
+    det, trace = suu * svv - suv * suv, suu + svv
     ok = ~straight & (np.abs(det) > 0)
     det = np.where(ok, det, 1.0)
-    r1, r2 = -(suuu + suvv), -(suuv + svvv)
-    a = (svv * r1 - suv * r2) / det
-    b = (suu * r2 - suv * r1) / det
-    c = -(suu + svv) / safe_n
-    cx, cy = -a / 2.0, -b / 2.0
-    radius = np.sqrt(np.maximum(cx * cx + cy * cy - c, 0.0))
-    # the angle swept from the first to the last point about the centre
-    last = stats["last"]
-    first_u, first_v = -al - cx, -be - cy
-    last_u, last_v = _dot(last, u) - al - cx, _dot(last, v) - be - cy
+    # the centre -M^-1 r / 2, with M^-1 = (trace I - M) / det for a 2x2 M
+    c2 = ((scatter @ r)[:, :, 0] - trace[:, None] * r[:, :, 0]) / (2.0 * det[:, None])
+    radius = np.sqrt(np.maximum(_dot(c2, c2) + trace / safe_n, 0.0))
+    # the angle swept from the first to the last point about the centre, both in plane
+    # coordinates relative to it (the first point is the origin)
+    first = -(axes @ mu[:, :, None])[:, :, 0] - c2
+    end = (axes @ last[:, :, None])[:, :, 0] + first
     phi = np.degrees(
-        np.arctan2(first_u * last_v - first_v * last_u, first_u * last_u + first_v * last_v)
+        np.arctan2(
+            first[:, 0] * end[:, 1] - first[:, 1] * end[:, 0],
+            first[:, 0] * end[:, 0] + first[:, 1] * end[:, 1],
+        )
     )
-    centre = mu + cx[:, None] * u + cy[:, None] * v  # relative to the first point
+    centre = mu + (c2[:, None, :] @ axes)[:, 0]  # relative to the first point
     turned = _dot(stats["cross"] + _cross(last, centre), normal)
     estimate = np.degrees(turned / np.maximum(radius * radius, 1e-300))
-    candidates = phi[:, None] + np.array([-360.0, 0.0, 360.0])
-    pick = np.argmin(np.abs(candidates - estimate[:, None]), axis=1)
-    angle = np.clip(candidates[np.arange(len(pick)), pick], -359.999999, 359.999999)
+    turns = np.rint((estimate - phi) / 360.0)  # the candidate phi + 360 k nearest the estimate
+    angle = phi + 360.0 * np.minimum(np.maximum(turns, -1.0), 1.0)
+    angle = np.minimum(np.maximum(angle, -359.999999), 359.999999)
     return {
         "normal": normal,
         "u": u,
@@ -177,6 +181,7 @@ def fit(stats: dict) -> dict:
     }
 
 
+_EYE, _X = np.eye(3), np.array([1.0, 0.0, 0.0])
 _NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
@@ -192,8 +197,9 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     """The least-squares plane of each path from its scatter matrix `m2` (n, 3, 3): the
     singular vector of the centred points with the smallest singular value, i.e. the
     eigenvector of `m2` with the smallest eigenvalue. Returns the normal (oriented as SPEC 4.2
-    says), in-plane axes u (towards the last point) and v = normal x u, and whether the path
-    is straight (its second principal variance negligible against the first)."""
+    says), the in-plane axes (n, 2, 3): u (towards the last point) and v = normal x u, and
+    whether the path is straight (its second principal variance negligible against the
+    first)."""
     if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
         eigenvalues, vectors = np.linalg.eigh(m2)  # ascending
         normal, middle, largest = vectors[:, :, 0], eigenvalues[:, 1], eigenvalues[:, 2]
@@ -210,9 +216,11 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     u = np.where(
         (u_norm > 0)[:, None],
         u / np.where(u_norm > 0, u_norm, 1.0)[:, None],
-        np.array([1.0, 0.0, 0.0]),
+        _X,
     )
-    return normal, u, _cross(normal, u), straight
+    axes = np.empty((len(u), 2, 3))
+    axes[:, 0], axes[:, 1] = u, _cross(normal, u)
+    return normal, axes, straight
 
 
 def _smallest_eigenvector(m2: np.ndarray):
@@ -263,9 +271,9 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def fuzzy_membership(direction: np.ndarray, classes=slice(None)) -> np.ndarray:
     """(n, k) degrees 0..100 of each direction's membership in the 26 classes (or in the
     0-based `classes` given)."""
-    norm = np.linalg.norm(direction, axis=1, keepdims=True)
+    norm = np.sqrt(_dot(direction, direction))[:, None]
     unit = direction / np.where(norm > 0, norm, 1.0)
-    cos = np.clip(unit @ UNIT_CLASSES[classes].T, -1.0, 1.0)
+    cos = np.minimum(np.maximum(unit @ UNIT_CLASSES[classes].T, -1.0), 1.0)
     angle = np.degrees(np.arccos(cos))
     return 100.0 * skfuzzy.trimf(angle.ravel(), list(MEMBERSHIP)).reshape(angle.shape)
 
@@ -278,13 +286,6 @@ _OPS = {
     "==": np.equal,
     "!=": np.not_equal,
 }
-
-
-def holds(value: np.ndarray, bounds) -> np.ndarray:
-    out = np.ones(value.shape, dtype=bool)
-    for op, bound in bounds:
-        out &= _OPS[op](value, bound)
-    return out
 
 
 def features(stats: dict, epsilon: float) -> dict:
@@ -334,10 +335,10 @@ def evaluate(found: dict, arc, fuzzy) -> tuple[np.ndarray, np.ndarray]:
         return true, false
     ok = np.ones(len(rows), dtype=bool)
     if arc is not None:
-        for value, bound in zip(
+        for value, (op, bound) in zip(
             (found["angle"], found["radius"], found["length"]), arc, strict=True
         ):
-            ok &= holds(value, [bound])
+            ok &= _OPS[op](value, bound)
     if fuzzy is not None:
         for op, columns, values in _membership_bounds(fuzzy):
             degree = fuzzy_membership(found["direction"], columns)
