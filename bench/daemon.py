@@ -189,8 +189,8 @@ def batch_payloads(n: int, batches: int, detail: bool, first_env: int = 0) -> li
             col = np.stack([per_ep[which[i]][step[i]] for i in range(n)])
             fields[name] = {"dtype": "<f8", "shape": list(col.shape), "data": col.tobytes()}
         msg = {"v": 1, "env": list(range(first_env, first_env + n)),
-               "episode": (k // lengths).tolist(), "step": step.tolist(), "seq": [k] * n,
-               "fields": fields}  # fmt: skip
+               "episode": P.encode_array(k // lengths), "step": P.encode_array(step),
+               "seq": P.encode_array(np.full(n, k)), "fields": fields}  # fmt: skip
         if not detail:
             msg["detail"] = False
         msgs.append(P.pack(msg))

@@ -48,9 +48,10 @@ class _State:
         self.capacity = capacity
 
     def gather(self, rows) -> dict[str, np.ndarray]:
+        """The rows' arrays: the state's own for all rows (None), else copies."""
         if rows is None:
             return dict(self.arrays)
-        return {k: v[rows] for k, v in self.arrays.items()}
+        return {k: _take(v, rows) for k, v in self.arrays.items()}
 
     def scatter(self, rows, local: dict[str, np.ndarray]) -> None:
         if rows is None:
@@ -58,6 +59,11 @@ class _State:
         else:
             for k, v in local.items():
                 self.arrays[k][rows] = v
+
+
+def _take(arr: np.ndarray, rows) -> np.ndarray:
+    """A copy of the rows (a slice or indices) of a state array."""
+    return arr[rows].copy() if type(rows) is slice else arr[rows]
 
 
 class _IntervalKeys(NamedTuple):
@@ -191,7 +197,7 @@ class _Tick:
         if value is None or value.shape[1:] != shape:
             self.state.add(key, NAN, np.float64, shape)
             arr = self.state.arrays[key]
-            value = self.local[key] = arr if self.rows_are_all else arr[self.rows]
+            value = self.local[key] = arr if self.rows_are_all else _take(arr, self.rows)
         return value
 
     def lag(self, key: str, k: int, x):
@@ -464,12 +470,13 @@ class Supervisor:
         step = np.asarray(step, dtype=np.float64).reshape(-1)
         n = len(step)
         st = self._state
-        full = False
+        # the batch's state rows: None (all of them, in order: no gather and scatter), a
+        # slice (an ascending run: contiguous copies), or the indices themselves
         if env is None:
             if n > st.capacity:
                 self._grow(n)
-            full = n == st.capacity
             env = self._full_rows[:n]
+            rows = None if n == st.capacity else slice(0, n)
         else:
             env = np.asarray(env, dtype=np.int64).reshape(-1)
             if len(env) != n:
@@ -478,17 +485,15 @@ class Supervisor:
                 raise ValueError("environment indices must be >= 0")
             if n and env.max() >= st.capacity:
                 self._grow(int(env.max()) + 1)
-            if len(np.unique(env)) != n:
+            first = int(env[0]) if n else 0
+            if n and env[-1] - first == n - 1 and (n == 1 or not _count(np.diff(env) != 1)):
+                rows = None if n == st.capacity else slice(first, first + n)
+            elif len(np.unique(env)) != n:
                 raise ValueError(
                     "an environment appears twice in one batch; send its samples in separate calls"
                 )
-        if (
-            not full
-            and n == st.capacity
-            and (n == 1 and env[0] == 0 or np.array_equal(env, self._full_rows))
-        ):
-            full = True  # every environment, in order: no gather and scatter needed
-        rows = None if full else env
+            else:
+                rows = env
         episode = (
             np.zeros(n, dtype=np.int64)
             if episode is None
@@ -522,7 +527,7 @@ class Supervisor:
 
         ctx = _Tick()
         ctx.n = n
-        ctx.rows = env
+        ctx.rows = rows
         ctx.fields = field_arrays
         ctx.clean = {}
         ctx.shapes = self._shapes

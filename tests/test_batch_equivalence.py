@@ -85,7 +85,8 @@ def test_batch_equals_single_runs(seed, n, ticks):
     order=st.randoms(use_true_random=False),
 )
 def test_subsets_in_any_order_equal_single_runs(seed, n, ticks, order):
-    """Environments arriving in varying subsets (as the daemon sees them) change nothing."""
+    """Environments arriving in varying subsets (as the daemon sees them) change nothing: in
+    any order (rows by index), as ascending runs (rows by slice) or all of them."""
     streams = random_streams(seed, n, ticks)
     shared = Supervisor(MODEL, n_envs=1)  # grows as environments appear
     singles = [Supervisor(MODEL, n_envs=1) for _ in range(n)]
@@ -107,6 +108,7 @@ def test_subsets_in_any_order_equal_single_runs(seed, n, ticks, order):
                     {k2: np.asarray(v)[None] for k2, v in f.items()}, step=[step], episode=[episode]
                 )
                 assert digest(fb, j) == digest(one, 0), (k, e)
+                assert events_of(fb, j) == events_of(one, 0), (k, e)
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
