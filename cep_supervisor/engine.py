@@ -440,10 +440,10 @@ class Supervisor:
         the model, or fixed by the first tick that evaluated the field)."""
         for name, value in fields.items():
             shape = self._shapes.get(name)
-            got = np.shape(value)
-            if value is None or (got == () and np.isnan(value)):
-                continue  # missing data fits any shape
-            if shape is not None and got != shape:
+            got = value.shape if type(value) is np.ndarray else np.shape(value)
+            if got == shape or value is None or (got == () and np.isnan(value)):
+                continue  # it fits; missing data fits any shape
+            if shape is not None:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {list(shape)}, got {list(got)}"
                 )

@@ -148,20 +148,24 @@ class Feedback:
             if kind in skip:
                 continue
             idx = np.flatnonzero(mask)
-            rows += idx.tolist()
+            if not len(idx):
+                continue
+            rows.append(idx)
             columns = (
-                idx.tolist(),
                 episode[idx].astype(np.int64).tolist(),
                 step[idx].astype(np.int64).tolist(),
                 t[idx].astype(np.float64).tolist(),
+                map(env_ids.__getitem__, idx.tolist()),
             )
             out += [
                 {"v": 1, "kind": kind, "element": element, "name": name, "episode": ep,
-                 "step": st, "t": at, "env": env_ids[i]}
-                for i, ep, st, at in zip(*columns, strict=True)
+                 "step": st, "t": at, "env": env}
+                for ep, st, at, env in zip(*columns, strict=True)
             ]  # fmt: skip
-        order = sorted(range(len(out)), key=rows.__getitem__)  # stable, like events()
-        return [out[k] for k in order]
+        if not rows:
+            return out
+        order = np.argsort(np.concatenate(rows), kind="stable")  # by row, like events()
+        return [out[k] for k in order.tolist()]
 
     def apply(self, action: np.ndarray, low, high) -> np.ndarray:
         """The action to execute: each corrected component replaced, clipped to the bounds."""

@@ -31,6 +31,7 @@ SEQ_GAP = "seq_gap"  # reported, the sample is still accepted
 EVALUATION = "evaluation_error"
 
 DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "|u1": np.uint8}
+_ITEMSIZE = {name: np.dtype(dtype).itemsize for name, dtype in DTYPES.items()}
 
 
 @dataclass
@@ -112,7 +113,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
     if isinstance(value, dict):
         try:
             dtype = DTYPES[value["dtype"]]
-            shape = tuple(int(d) for d in value["shape"])
+            shape = tuple(map(int, value["shape"]))
             data = value["data"]
         except (KeyError, TypeError, ValueError):
             raise ProtocolError(
@@ -122,7 +123,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
                 seq,
                 env,
             ) from None
-        if not isinstance(data, bytes | bytearray) or any(d < 0 for d in shape):
+        if not isinstance(data, bytes | bytearray) or min(shape, default=0) < 0:
             raise ProtocolError(BAD_TYPE, f"field {name!r}: data must be bytes", seq, env)
         count = math.prod(shape)
         if count > limits.max_array_elements:
@@ -132,7 +133,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
                 seq,
                 env,
             )
-        if len(data) != count * np.dtype(dtype).itemsize:
+        if len(data) != count * _ITEMSIZE[value["dtype"]]:
             raise ProtocolError(
                 BAD_SHAPE,
                 f"field {name!r}: {len(data)} bytes do not hold shape "

@@ -19,6 +19,7 @@ from .feedback import TERMINATE_NAMES
 from .kernels import EvaluationError
 
 _NO_SEQ = np.iinfo(np.int64).min  # no sample accepted yet
+_TERMINATE_NAMES = np.array(TERMINATE_NAMES, dtype=object)  # indexed by a whole column
 
 
 def _seq_problem(seq: int, last: int, env) -> P.ProtocolError | None:
@@ -87,7 +88,9 @@ class Session:
         """Seq and shape checks for one sample; an error Result, or an accepted one."""
         result = Result(sample)
         slot = self.slot(sample.env)
-        last = int(self._last_seq(np.array([slot]))[0])
+        if slot >= len(self._last):
+            self._last_seq(np.array([slot]))  # grows the table
+        last = int(self._last[slot])
         problem = _seq_problem(sample.seq, last, sample.env)
         if problem is not None and problem.code == P.SEQ_REPEAT:
             result.error = problem
@@ -174,6 +177,14 @@ class Session:
         shape is not fixed yet must have one shape in all of them (else ValueError)."""
         n = len(samples)
         fields = {}
+        if n == 1:  # lock-step: views of the sample's arrays
+            for name, value in samples[0].fields.items():
+                shape = self.sup.field_shape(name)
+                if shape is None or value.shape == shape:
+                    fields[name] = value[None]
+                else:  # nil (checked by _admit): NaN in the field's shape
+                    fields[name] = np.full((1,) + shape, np.nan)
+            return fields
         for name in {name for s in samples for name in s.fields}:
             values = [s.fields.get(name) for s in samples]
             shape = self.sup.field_shape(name)
@@ -183,8 +194,7 @@ class Session:
                     raise ValueError(f"field {name!r} comes in shapes {sorted(shapes)}")
                 shape = shapes.pop() if shapes else ()
             if all(v is not None and v.shape == shape for v in values):
-                # the common case: every sample has it (one sample, lock-step: a view)
-                fields[name] = values[0][None] if n == 1 else np.stack(values)
+                fields[name] = np.stack(values)  # the common case: every sample has it
                 continue
             arr = np.full((n,) + shape, np.nan)  # missing (or null) in some: NaN there
             for i, value in enumerate(values):
@@ -308,7 +318,7 @@ class Session:
             "seq": P.encode_array(batch.seq[rows].astype(np.int64)),
             "reward": P.encode_array(fb.reward),
             "has_reward": P.encode_array(fb.has_reward),
-            "terminate": [TERMINATE_NAMES[c] for c in fb.terminate.tolist()],
+            "terminate": _TERMINATE_NAMES[fb.terminate].tolist(),
             "hint": P.encode_array(fb.hint.astype(np.int64)),
             "correction": P.encode_array(fb.correction),
         }
