@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from functools import cache
 
 import numpy as np
 import zenoh
@@ -93,6 +94,41 @@ def states(env, episodes: int = 50):
             yield m
 
 
+@cache
+def _encoded_episodes() -> tuple[list[dict], ...]:
+    """One scripted episode of each scenario (two waits each), fields in the binary form, as
+    an agent process (the simulation's Zenoh supervisor) sends them."""
+    return tuple(
+        [
+            dict(m, fields={k: P.encode_array(np.asarray(v, dtype=np.float64))
+                            for k, v in m["fields"].items()})  # fmt: skip
+            for m in hri_episode(name, wait=wait)
+        ]
+        for name in SCENARIOS
+        for wait in (10, 23)
+    )
+
+
+class Restamped:
+    """An endless stream of one environment's states, packed: the scripted episodes in turn,
+    each message stamped with the environment, its episode and the next seq. Encoding ahead
+    of time keeps the sender from being what limits the rate it offers."""
+
+    def __init__(self, env: str, first: int):
+        self.env, self.episodes = env, _encoded_episodes()
+        self.which, self.pos, self.episode, self.seq = first % len(self.episodes), 0, 0, 0
+
+    def next_payload(self) -> bytes:
+        episode = self.episodes[self.which]
+        msg = dict(episode[self.pos], env=self.env, episode=self.episode, seq=self.seq)
+        self.seq += 1
+        self.pos += 1
+        if self.pos == len(episode):
+            self.pos, self.episode = 0, self.episode + 1
+            self.which = (self.which + 1) % len(self.episodes)
+        return P.pack(msg)
+
+
 def percentiles(xs) -> tuple[float, float]:
     a = np.array(xs) * 1e3
     return float(np.median(a)), float(np.percentile(a, 99))
@@ -139,7 +175,8 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
 
     subs = [client.z.declare_subscriber(f"cep/s{e}/feedback", on_feedback) for e in range(envs)]
     time.sleep(0.5)
-    streams = [states(f"s{e}", episodes=10_000) for e in range(envs)]
+    streams = [Restamped(f"s{e}", e) for e in range(envs)]
+    keys = [f"cep/s{e}/state" for e in range(envs)]
     sent = 0
     start = time.perf_counter()
     tick = 0
@@ -148,8 +185,8 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
         now = time.perf_counter()
         if target > now:
             time.sleep(target - now)
-        for e, s in enumerate(streams):
-            client.put(f"cep/s{e}/state", P.pack(next(s)))
+        for key, s in zip(keys, streams, strict=True):
+            client.put(key, s.next_payload())
             sent += 1
         tick += 1
     elapsed = time.perf_counter() - start

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import time
 from collections import Counter
@@ -53,6 +54,7 @@ from rich.progress import (  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from cep_supervisor.policies.modes import MODES  # noqa: E402
+from cep_supervisor.policies.presets import PRESETS  # noqa: E402
 from cep_supervisor.policies.train import Run, evaluate_episodes, hri_scale, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
@@ -113,21 +115,17 @@ def one_thread() -> None:
 
 
 def settings(run: Run) -> dict:
-    """What a finished run must have been made with to be kept."""
-    return {k: v for k, v in asdict(run).items() if k != "out"}
+    """What a finished run must have been made with to be kept: the run's settings and its
+    agent's hyperparameters (so that changing a preset trains again)."""
+    kept = {k: v for k, v in asdict(run).items() if k != "out"}
+    kept["config"] = asdict(PRESETS[run.preset][run.agent])
+    return kept
 
 
 def finished(run: Run) -> bool:
-    """Whether `run.out` holds this run, finished. A result.json from before results kept
-    their settings is taken when its curve has this run's evaluation steps."""
+    """Whether `run.out` holds this run, finished with the same settings."""
     done = Path(run.out) / "result.json"
-    if not done.exists():
-        return False
-    kept = json.loads(done.read_text()).get("run")
-    if kept is not None:
-        return kept == settings(run)
-    steps, _ = curve(Path(run.out) / "learning_curve.csv")
-    return len(steps) > 0 and steps[0] == run.eval_every and steps[-1] == run.steps
+    return done.exists() and json.loads(done.read_text()).get("run") == settings(run)
 
 
 def train_one(run: Run) -> dict:
@@ -145,7 +143,8 @@ def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
     what ended the failed episodes ("cooperative: On time" ...). Kept beside the checkpoint in
     final_evals.json, so that a report can be made again without them."""
     kept = checkpoint.parent / "final_evals.json"
-    key = {"evaluations": evaluations, "episodes": episodes, "first_seed": FINAL_SEED}
+    key = {"evaluations": evaluations, "episodes": episodes, "first_seed": FINAL_SEED,
+           "checkpoint": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}  # fmt: skip
     if kept.exists() and json.loads(kept.read_text())["key"] == key:
         return json.loads(kept.read_text())
     model, _ = load(checkpoint)

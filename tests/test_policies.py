@@ -426,6 +426,10 @@ def test_the_reproduction_evaluates_a_best_checkpoint_once_and_says_why_it_faile
     kept.write_text(json.dumps(dict(result, success=[0.25, 0.75])))
     assert reproduce.evaluate_best(tmp_path / "best.pt", 2, 3)["success"] == [0.25, 0.75]
     assert len(reproduce.evaluate_best(tmp_path / "best.pt", 1, 3)["success"]) == 1  # new key
+    # a run trained again (another seed) has another best checkpoint: nothing kept is reused
+    kept.write_text(json.dumps(dict(result, success=[0.25, 0.75])))
+    train(replace(run, seed=1))
+    assert reproduce.evaluate_best(tmp_path / "best.pt", 2, 3)["success"] != [0.25, 0.75]
 
 
 def test_the_stabilisation_step_of_the_reproduction():
@@ -448,14 +452,13 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(t
     reproduce = reproduce_script()
     run = Run(agent="sac", feedback="corrective", steps=3000, out=str(tmp_path), eval_every=1000)
     assert not reproduce.finished(run)
-    with open(tmp_path / "learning_curve.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, ["step", "train_success", "eval_success"])
-        writer.writeheader()
-        writer.writerows({"step": k * 1000, "train_success": 0, "eval_success": 0}
-                         for k in (1, 2, 3))  # fmt: skip
     (tmp_path / "result.json").write_text(json.dumps({"steps": 3000}))  # settings not kept
-    assert reproduce.finished(run)  # its curve has this run's evaluation steps
-    assert not reproduce.finished(replace(run, steps=6000))  # a --quick run, say
+    assert not reproduce.finished(run)
     (tmp_path / "result.json").write_text(json.dumps({"run": reproduce.settings(run)}))
     assert reproduce.finished(run)
+    assert not reproduce.finished(replace(run, steps=6000))  # a --quick run, say
     assert not reproduce.finished(replace(run, eval_episodes=7))
+    other = reproduce.settings(run)
+    other["config"]["batch"] = 4096  # trained with other hyperparameters
+    (tmp_path / "result.json").write_text(json.dumps({"run": other}))
+    assert not reproduce.finished(run)
