@@ -98,12 +98,15 @@ def states(env, episodes: int = 50):
 def _encoded_episodes() -> tuple[list[dict], ...]:
     """One scripted episode of each scenario (two waits each), fields in the binary form, as
     an agent process (the simulation's Zenoh supervisor) sends them."""
+
+    def encoded(m: dict) -> dict:
+        fields = {
+            k: P.encode_array(np.asarray(v, dtype=np.float64)) for k, v in m["fields"].items()
+        }
+        return dict(m, fields=fields)
+
     return tuple(
-        [
-            dict(m, fields={k: P.encode_array(np.asarray(v, dtype=np.float64))
-                            for k, v in m["fields"].items()})  # fmt: skip
-            for m in hri_episode(name, wait=wait)
-        ]
+        [encoded(m) for m in hri_episode(name, wait=wait)]
         for name in SCENARIOS
         for wait in (10, 23)
     )
