@@ -4,7 +4,8 @@
   echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
 - sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback;
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
-  bare Zenoh relay of the same messages, with and without `"detail": false` (target 500,000).
+  bare Zenoh relay of the same messages, with and without `"detail": false`, and lean from a
+  daemon that publishes no events (`serve --events none`) (target 500,000).
 
     python bench/daemon.py [--seconds 60] [--quick]
 """
@@ -57,7 +58,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_daemon(port: int) -> subprocess.Popen:
+def start_daemon(port: int, *options: str) -> subprocess.Popen:
     return subprocess.Popen(
         [
             sys.executable,
@@ -72,6 +73,7 @@ def start_daemon(port: int) -> subprocess.Popen:
             "bench",
             "--log-level",
             "warning",
+            *options,
         ]
     )
 
@@ -327,8 +329,21 @@ def main() -> None:
             b = batched(client.z, f"cep/batch/{group}/state", f"cep/batch/{group}/feedback",
                         batch_payloads(n, count, detail, first_env=k * n))  # fmt: skip
             table.add_row(name, f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
-        console.print(table)
         client.close()
+        # a daemon that publishes no events (`serve --events none`) and serves this one group
+        quiet_port = free_port()
+        quiet = start_daemon(quiet_port, "--events", "none")
+        try:
+            quiet_client = SupervisorClient(connect=[f"tcp/127.0.0.1:{quiet_port}"])
+            quiet_client.wait_for_supervisor(timeout=30)
+            b = batched(quiet_client.z, "cep/batch/lean/state", "cep/batch/lean/feedback",
+                        batch_payloads(n, count, detail=False))  # fmt: skip
+            quiet_client.close()
+        finally:
+            stop(quiet)
+        name = 'cep-supervisor --events none, "detail": false'
+        table.add_row(name, f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
+        console.print(table)
     finally:
         stop(daemon)
         echo.terminate()

@@ -200,7 +200,8 @@ def run_all(jobs: list, pool, console: Console, title: str) -> list:
         for future in as_completed(futures):
             k = futures[future]
             results[k] = future.result()
-            progress.console.print(f"{jobs[k][3]}: {results[k]}")
+            shown = {key: v for key, v in results[k].items() if key not in ("run", "key")}
+            progress.console.print(f"{jobs[k][3]}: {shown}")  # not the settings it was keyed by
             progress.advance(bar, jobs[k][2])
     return results
 
