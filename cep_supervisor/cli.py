@@ -241,6 +241,7 @@ def cmd_serve(args) -> int:
         events=args.events,
         supervisor_id=args.id,
         limits=P.Limits(max_message_bytes=args.max_message_bytes),
+        max_queue=args.max_queue,
     )
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
@@ -565,6 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--id", help="this supervisor's id (default: random)")
     p.add_argument("--max-message-bytes", type=int, default=16 * 1024 * 1024)
+    p.add_argument(
+        "--max-queue",
+        type=int,
+        default=65_536,
+        help="inputs held before the daemon stops reading (back-pressure; default 65536)",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_serve)

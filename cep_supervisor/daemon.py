@@ -45,6 +45,9 @@ class DaemonOptions:
     events: str = "changes"  # all | changes (all but `update`) | none
     limits: P.Limits | None = None
     supervisor_id: str | None = None
+    # inputs held before the daemon stops taking more: then Zenoh's own queues fill and
+    # publishers that block (congestion control BLOCK, as SupervisorClient's) wait for it
+    max_queue: int = 65_536
 
 
 class _Item:
@@ -73,7 +76,8 @@ class Daemon:
         self.session = Session(Supervisor(model, n_envs=1), skip_events=skip)
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.Queue = queue.Queue(maxsize=self.opts.max_queue)
+        self._queue_peak = 0  # the most inputs held at once
         self._stop = threading.Event()
         self._busy = threading.Lock()  # held while the engine evaluates: one thing at a time
         self._count_lock = threading.Lock()
@@ -182,7 +186,10 @@ class Daemon:
     def _enqueue(self, item: _Item) -> None:
         with self._count_lock:
             self._in_flight += 1
-        self._queue.put(item)
+        self._queue.put(item)  # blocks while the queue is full: back-pressure, not loss
+        held = self._queue.qsize()
+        if held > self._queue_peak:
+            self._queue_peak = held
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, P.pack(self.status()))
@@ -210,6 +217,7 @@ class Daemon:
             "seq_gaps": self.counters["gaps"],
             "environments": self.session.environments(),
             "queue": self._queue.qsize(),
+            "queue_peak": self._queue_peak,
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
                 for q in ("p50", "p90", "p99")

@@ -137,6 +137,33 @@ def test_batched_form(tmp_path):
             assert row == want[(row["env"], row["seq"])]
 
 
+def test_a_full_queue_holds_the_publishers_back_and_loses_nothing():
+    """With room for 16 inputs, a flood of states from blocking publishers waits for the daemon
+    (back-pressure through Zenoh) instead of piling up: every state gets its feedback, in
+    order, and the daemon never held more than 16."""
+    envs = [hri_episode("cooperative-left", env=f"f{i}", wait=5 + i) for i in range(6)]
+    feedback = {f"f{i}": [] for i in range(6)}
+    with daemon("--max-queue", "16") as (proc, port), client(port) as c:
+        for env, got in feedback.items():
+            c.z.declare_subscriber(
+                f"cep/{env}/feedback",
+                lambda s, got=got: got.append(P.unpack(s.payload.to_bytes())["seq"]),
+            )
+        time.sleep(0.3)
+        for k in range(max(map(len, envs))):
+            for episode in envs:
+                if k < len(episode):
+                    c.put(f"cep/{episode[k]['env']}/state", P.pack(episode[k]))
+        deadline = time.monotonic() + 60
+        while sum(map(len, feedback.values())) < sum(map(len, envs)):
+            assert time.monotonic() < deadline, "feedback missing"
+            time.sleep(0.05)
+        (status,) = c.status()
+    for episode in envs:
+        assert feedback[episode[0]["env"]] == [m["seq"] for m in episode]
+    assert 0 < status["queue_peak"] <= 16
+
+
 def test_restart_mid_stream_times_out_then_goes_on():
     port = free_port()
     msgs = hri_episode("cooperative-left", env=7)
