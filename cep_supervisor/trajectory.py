@@ -233,7 +233,7 @@ def _smallest_eigenvector(m2: np.ndarray):
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     p = np.sqrt(((a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1) / 6.0)
     safe_p = np.where(p > 0, p, 1.0)
-    b = (m2 - q[:, None, None] * np.eye(3)) / safe_p[:, None, None]
+    b = (m2 - q[:, None, None] * _EYE) / safe_p[:, None, None]
     det_b = (
         b[:, 0, 0] * (b[:, 1, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 1])
         - b[:, 0, 1] * (b[:, 1, 0] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 0])
@@ -244,7 +244,7 @@ def _smallest_eigenvector(m2: np.ndarray):
     smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
     middle = 3.0 * q - largest - smallest
     # the null vector of (m2 - smallest I): the largest cross product of two of its rows
-    shifted = m2 - smallest[:, None, None] * np.eye(3)
+    shifted = m2 - smallest[:, None, None] * _EYE
     crosses = np.stack(
         [
             _cross(shifted[:, 0], shifted[:, 1]),
