@@ -195,6 +195,9 @@ def test_binary_array_form_decodes():
     assert out.dtype == np.float64 and out.tolist() == arr.tolist()
     with pytest.raises(P.ProtocolError, match="bad_shape"):
         P.decode_array({**value, "shape": [4, 3]}, "x", P.Limits())
+    for bad in ({"shape": [-2, -3]}, {"shape": ["two", 3]}, {"dtype": "<c16"}, {"data": "x"}):
+        with pytest.raises(P.ProtocolError, match="bad_type"):
+            P.decode_array({**value, **bad}, "x", P.Limits())
     msg = P.unpack(P.pack({"a": value}))
     assert msg["a"]["data"] == arr.tobytes()
     with pytest.raises(P.ProtocolError, match="not_msgpack"):
