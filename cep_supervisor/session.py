@@ -40,6 +40,20 @@ def _missing(value: np.ndarray) -> bool:
     return value.shape == () and bool(np.isnan(value))
 
 
+class _OtherShape(ValueError):
+    """A field of another shape than the one fixed since the sample was admitted (by an
+    earlier tick of the same call): the sample is bad_shape."""
+
+
+def _in_shape(name: str, value: np.ndarray, shape: tuple) -> np.ndarray:
+    """The value as `shape`: itself, or NaN for nil (missing data fits any shape)."""
+    if value.shape == shape:
+        return value
+    if _missing(value):
+        return np.full(shape, np.nan)
+    raise _OtherShape(f"field {name!r}: expected shape {list(shape)}, got {list(value.shape)}")
+
+
 @dataclass
 class Result:
     """What one input produced: a feedback (with its events) or an error."""
@@ -161,8 +175,9 @@ class Session:
                     self._evaluate([r])
                 return
             r = batch[0]
-            r.error = P.ProtocolError(P.EVALUATION, str(exc), r.sample.seq, r.sample.env)
-            self.counters[f"rejected:{P.EVALUATION}"] += 1
+            code = P.BAD_SHAPE if isinstance(exc, _OtherShape) else P.EVALUATION
+            r.error = P.ProtocolError(code, str(exc), r.sample.seq, r.sample.env)
+            self.counters[f"rejected:{code}"] += 1
             return
         for i, r in enumerate(batch):
             r.feedback = fb.message(i, seq=r.sample.seq, env=r.sample.env)
@@ -182,8 +197,8 @@ class Session:
                 shape = self.sup.field_shape(name)
                 if shape is None or value.shape == shape:
                     fields[name] = value[None]
-                else:  # nil (checked by _admit): NaN in the field's shape
-                    fields[name] = np.full((1,) + shape, np.nan)
+                else:
+                    fields[name] = _in_shape(name, value, shape)[None]
             return fields
         for name in {name for s in samples for name in s.fields}:
             values = [s.fields.get(name) for s in samples]
@@ -199,7 +214,7 @@ class Session:
             arr = np.full((n,) + shape, np.nan)  # missing (or null) in some: NaN there
             for i, value in enumerate(values):
                 if value is not None:
-                    arr[i] = value
+                    arr[i] = _in_shape(name, value, shape)
             fields[name] = arr
         return fields
 

@@ -60,21 +60,25 @@ def test_booleans_are_not_counters_nor_versions():
     assert err.value.code == P.BAD_VERSION
 
 
-def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
-    """A model without [fields]: the first tick that evaluates a field fixes its shape, so one
-    environment's malformed first sample cannot get every other environment rejected."""
-    model = compile_model(
+def undeclared_tcp_model():
+    """A model without [fields], rewarding tcp[2] > 0.5: tcp's shape is fixed by its first
+    successful tick."""
+    return compile_model(
         HEADER
         + clock_model(
             '[observations.O.properties]\nZ = "tcp[2]"', condition("High", "o.Z > 0.5", reward=1)
         )
     )
-    session = Session(Supervisor(model))
 
-    def state(env, seq, tcp):
-        return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq,
-                "fields": {"tcp": tcp}}  # fmt: skip
 
+def state(env, seq: int, tcp) -> dict:
+    return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq, "fields": {"tcp": tcp}}
+
+
+def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
+    """A model without [fields]: the first tick that evaluates a field fixes its shape, so one
+    environment's malformed first sample cannot get every other environment rejected."""
+    session = Session(Supervisor(undeclared_tcp_model()))
     # the malformed sample first, in the same micro-batch as a good one
     first = session.process(parsed([state("bad", 0, [0.0, 1.0]), state(0, 0, [0.0, 0.0, 1.0])]))
     assert first[0].error is not None and first[0].feedback is None
@@ -84,7 +88,7 @@ def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
     assert later[1].error.code == P.BAD_SHAPE  # now the shape is fixed, at admission
     assert session.counters["feedback_out"] == 2
     # nil is missing data: in a fresh session it fits the shape the others fix in that tick
-    fresh = Session(Supervisor(model))
+    fresh = Session(Supervisor(undeclared_tcp_model()))
     nil = fresh.process(parsed([state("new", 0, None), state("other", 0, [0.0, 0.0, 1.0])]))
     assert [r.feedback is not None for r in nil] == [True, True]
 
@@ -175,3 +179,24 @@ def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
         msg = batch_message([e[k] for e in episodes], ids)
         message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
         assert message["env"] == ids and errors == []
+
+
+@pytest.mark.parametrize(
+    "second",
+    [
+        {"env": "bad", "seq": 0, "tcp": [0.0, 1.0]},  # another environment, same micro-batch
+        {"env": 0, "seq": 1, "tcp": [0.0, 1.0]},  # the same one: the next micro-batch
+        {"env": 0, "seq": 1, "tcp": 1.0},  # a number where a vector is fixed
+    ],
+)
+def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_another(second):
+    """An undeclared field's shape is fixed by the first tick that evaluates it, which can be
+    an earlier tick of the same call, after a later sample was admitted: that sample is still
+    bad_shape, not evaluated with the field missing (or broadcast)."""
+    first = state(0, 0, [0.0, 0.0, 1.0])
+    results = Session(Supervisor(undeclared_tcp_model())).process(
+        parsed([first, state(second["env"], second["seq"], second["tcp"])])
+    )
+    assert results[0].feedback is not None and results[0].feedback["reward"] == 1.0
+    assert results[1].feedback is None and results[1].error.code == P.BAD_SHAPE
+    assert "expected shape [3]" in results[1].error.detail
