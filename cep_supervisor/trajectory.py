@@ -59,7 +59,9 @@ CLASSES = np.array(
 )
 UNIT_CLASSES = CLASSES / np.linalg.norm(CLASSES, axis=1, keepdims=True)
 MEMBERSHIP = (0.0, 0.0, 45.0)  # skfuzzy.trimf corners, degrees
-STRAIGHT = 1e-12  # second over first principal variance below this: a straight path
+# a straight path: the projected scatter's determinant below this times its trace squared
+# (its second principal variance negligible against its first)
+STRAIGHT = 1e-12
 
 STAT_SHAPES = {  # the running sums kept per environment
     "count": (),
@@ -132,7 +134,7 @@ def fit(stats: dict) -> dict:
     mu = stats["s1"] / safe_n[:, None]  # the centroid, relative to the first point
     s2, last = stats["s2"], stats["last"]
     m2 = s2 - safe_n[:, None, None] * mu[:, :, None] * mu[:, None, :]
-    normal, axes, straight = _plane(m2, last)  # axes (n, 2, 3): u, v; plane coords axes @ q
+    normal, axes = _plane(m2, last)  # axes (n, 2, 3): u, v; plane coordinates are axes @ q
     u, v = axes[:, 0], axes[:, 1]
     proj = _EYE - normal[:, :, None] * normal[:, None, :]  # onto the plane: axes.T @ axes
     # Kasa circle about the centroid, in centred plane coordinates (no linear terms):
@@ -149,7 +151,10 @@ def fit(stats: dict) -> dict:
     scatter = axes @ m2 @ axes.transpose(0, 2, 1)  # (n, 2, 2)
     suu, suv, svv = scatter[:, 0, 0], scatter[:, 0, 1], scatter[:, 1, 1]
     det, trace = suu * svv - suv * suv, suu + svv
-    ok = ~straight & (np.abs(det) > 0)
+    # not straight: in the plane of the two largest principal axes, the determinant is their
+    # variances' product and the trace their sum (accurate whichever eigen-solver gave the
+    # plane; the closed form's eigenvalues alone are not, to 1e-12)
+    ok = det > STRAIGHT * trace * trace
     det = np.where(ok, det, 1.0)
     # the centre -M^-1 r / 2, with M^-1 = (trace I - M) / det for a 2x2 M
     c2 = ((scatter @ r)[:, :, 0] - trace[:, None] * r[:, :, 0]) / (2.0 * det[:, None])
@@ -197,15 +202,11 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     """The least-squares plane of each path from its scatter matrix `m2` (n, 3, 3): the
     singular vector of the centred points with the smallest singular value, i.e. the
     eigenvector of `m2` with the smallest eigenvalue. Returns the normal (oriented as SPEC 4.2
-    says), the in-plane axes (n, 2, 3): u (towards the last point) and v = normal x u, and
-    whether the path is straight (its second principal variance negligible against the
-    first)."""
+    says) and the in-plane axes (n, 2, 3): u (towards the last point) and v = normal x u."""
     if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
-        eigenvalues, vectors = np.linalg.eigh(m2)  # ascending
-        normal, middle, largest = vectors[:, :, 0], eigenvalues[:, 1], eigenvalues[:, 2]
+        normal = np.linalg.eigh(m2)[1][:, :, 0]  # eigenvalues ascending
     else:
-        normal, middle, largest = _smallest_eigenvector(m2)
-    straight = middle <= STRAIGHT * np.maximum(largest, 1e-300)
+        normal = _smallest_eigenvector(m2)
     flip = (normal[:, 2] < -1e-12) | (
         (np.abs(normal[:, 2]) <= 1e-12)
         & ((normal[:, 0] < -1e-12) | ((np.abs(normal[:, 0]) <= 1e-12) & (normal[:, 1] < 0)))
@@ -220,13 +221,12 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     )
     axes = np.empty((len(u), 2, 3))
     axes[:, 0], axes[:, 1] = u, _cross(normal, u)
-    return normal, axes, straight
+    return normal, axes
 
 
 def _smallest_eigenvector(m2: np.ndarray):
-    """(eigenvector of the smallest eigenvalue, the middle and the largest eigenvalue) of
-    symmetric 3x3 matrices in closed form: an order of magnitude faster than a batched LAPACK
-    call on thousands of rows."""
+    """The eigenvector of the smallest eigenvalue of symmetric 3x3 matrices, in closed form: an
+    order of magnitude faster than a batched LAPACK call on thousands of rows."""
     a00, a11, a22 = m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2]
     a01, a02, a12 = m2[:, 0, 1], m2[:, 0, 2], m2[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
@@ -240,9 +240,7 @@ def _smallest_eigenvector(m2: np.ndarray):
         + b[:, 0, 2] * (b[:, 1, 0] * b[:, 2, 1] - b[:, 1, 1] * b[:, 2, 0])
     )
     phi = np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0
-    largest = q + 2.0 * p * np.cos(phi)
     smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    middle = 3.0 * q - largest - smallest
     # the null vector of (m2 - smallest I): the largest cross product of two of its rows
     shifted = m2 - smallest[:, None, None] * _EYE
     crosses = np.stack(
@@ -261,7 +259,7 @@ def _smallest_eigenvector(m2: np.ndarray):
         best / np.where(norm > 0, norm, 1.0)[:, None],
         np.array([0.0, 0.0, 1.0]),
     )
-    return normal, middle, largest
+    return normal
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -267,6 +267,22 @@ def test_a_large_batch_fits_as_each_path_alone():
         np.testing.assert_allclose(batch[key], each, rtol=1e-7, atol=1e-9)
 
 
+def test_straight_paths_in_a_large_batch_are_straight():
+    """Past EIGH_ROWS rows the plane comes from the closed form, whose eigenvalues are not
+    accurate to the straightness threshold: a straight path must still have no angle and an
+    infinite radius, as it has alone (horizontal ones too, a TCP at constant height)."""
+    rng = np.random.default_rng(0)
+    stats = []
+    for i in range(T.EIGH_ROWS + 72):
+        d = rng.normal(size=3)
+        d[2] *= i % 2  # every other one horizontal
+        start = rng.uniform(-0.5, 0.5, 3)
+        end = start + 0.15 * d / np.linalg.norm(d)
+        stats.append(T.stats_of_path(np.linspace(start, end, int(rng.integers(5, 60)))))
+    batch = T.fit({k: np.concatenate([s[k] for s in stats]) for k in stats[0]})
+    assert np.isinf(batch["radius"]).all() and (batch["angle"] == 0.0).all()
+
+
 def test_the_plane_is_the_svd_plane():
     """The fitted normal equals the smallest right singular vector of the centred points."""
     rng = np.random.default_rng(7)
