@@ -216,6 +216,14 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _at_least_one(text: str) -> int:
+    """An argparse type: a whole number >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def cmd_serve(args) -> int:
     """Run the supervisor daemon until SIGINT/SIGTERM."""
     import logging
@@ -568,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-message-bytes", type=int, default=16 * 1024 * 1024)
     p.add_argument(
         "--max-queue",
-        type=int,
+        type=_at_least_one,
         default=65_536,
         help="inputs held before the daemon stops reading (back-pressure; default 65536)",
     )

@@ -76,6 +76,8 @@ class Daemon:
         self.session = Session(Supervisor(model, n_envs=1), skip_events=skip)
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
+        if self.opts.max_queue < 1:  # (queue.Queue takes 0 for unbounded)
+            raise ValueError(f"max_queue must be at least 1, got {self.opts.max_queue}")
         self._queue: queue.Queue = queue.Queue(maxsize=self.opts.max_queue)
         self._queue_peak = 0  # the most inputs held at once
         self._stop = threading.Event()

@@ -486,3 +486,11 @@ def test_an_endpoint_in_use_is_a_clear_error():
     assert second.returncode == 2
     assert "error: cannot start the Zenoh session" in second.stderr
     assert "Address already in use" in second.stderr
+
+
+def test_a_queue_of_no_room_is_refused():
+    """`--max-queue 0` would be Python's unbounded queue: refused rather than taken."""
+    run = subprocess.run(
+        serve_command("--max-queue", "0"), capture_output=True, text=True, timeout=60
+    )
+    assert run.returncode == 2 and "--max-queue: must be at least 1" in run.stderr
