@@ -715,6 +715,9 @@ class Supervisor:
         hint = np.zeros((n, self.n_actions), dtype=np.int8)
         correction = np.zeros((n, self.n_actions), dtype=np.float64)
         corrected = np.zeros((n, self.n_actions), dtype=bool)
+        # a batch of all rows works on the state's own arrays, which a later batch of some
+        # rows writes into in place: the Feedback keeps copies of the intervals it reports
+        active = {key: L[key].copy() for *_, key in self._active_keys} if ctx.rows_are_all else L
         for key, components in reversed(self._corr_order):  # so that the first listed wins
             mask = hinted.get(key)
             if mask is None:
@@ -734,7 +737,7 @@ class Supervisor:
             correction=correction,
             corrected=corrected,
             fired=fired,
-            active=(self._active_keys, L),
+            active=(self._active_keys, active),
             events=[],
         )
 

@@ -198,3 +198,22 @@ step = "S"
     fb = sup.step({"p": [-1.0], "g": [1.0]}, step=[2], env=[0])
     assert fb.active(0) == {"situations": ["Go"], "steps": []}
     assert [e.kind for e in fb.events() if e.element == "situation"] == []  # no second start
+
+
+def test_a_feedback_keeps_its_intervals_after_later_ticks():
+    """A tick of all rows works on the engine's own state arrays; a later tick of some rows
+    writes into them in place: the first tick's Feedback still reports its own intervals."""
+    streams = random_streams(1, 2, 120)
+    sup = Supervisor(MODEL, n_envs=2)
+
+    def fields(rows):
+        return {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
+
+    for k in range(0, 118, 2):
+        rows = [streams[0][k], streams[1][k]]
+        fb = sup.step(fields(rows), step=[r[1] for r in rows], episode=[r[2] for r in rows])
+        before = fb.active_lists()
+        later = streams[1][k + 1]
+        sup.step(fields([later]), step=[later[1]], episode=[later[2]], env=[1])
+        sup.reset([1])  # the next full tick starts env 1 afresh: a new episode for it
+        assert fb.active_lists() == before, k
