@@ -224,6 +224,9 @@ def _at_least_one(text: str) -> int:
     return value
 
 
+_at_least_one.__name__ = "int"  # what argparse names in "invalid int value: 'abc'"
+
+
 def cmd_serve(args) -> int:
     """Run the supervisor daemon until SIGINT/SIGTERM."""
     import logging

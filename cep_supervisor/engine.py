@@ -427,7 +427,8 @@ class Supervisor:
                     f"{n}, got shape {arr.shape}"
                 )
             if shape is None:
-                new[name] = arr.shape[1:]
+                if arr.ndim > 1 or not np.isnan(arr).all():  # nil alone fits any shape
+                    new[name] = arr.shape[1:]
             elif arr.shape[1:] != shape:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {shape} per sample, got {arr.shape[1:]}"
@@ -522,7 +523,9 @@ class Supervisor:
             fresh |= reset
         if _count(fresh):
             self._close_episodes(L, fresh, events)
-        L["episode"] = episode
+        # the state keeps its own copies: a tick of all rows hands the state its arrays, the
+        # caller's and the Feedback's among them, which a later tick of some rows writes into
+        L["episode"] = episode.copy() if rows is None else episode
         L["seen"] = np.ones(n, dtype=bool)
 
         ctx = _Tick()
@@ -561,8 +564,8 @@ class Supervisor:
             self._shapes.update(new_shapes)
 
         L["ep_tick"] = L["ep_tick"] + 1
-        L["last_step"] = step
-        L["last_t"] = t
+        L["last_step"] = step.copy() if rows is None else step
+        L["last_t"] = t.copy() if rows is None else t
         st.scatter(rows, L)
         return fb
 
@@ -601,7 +604,7 @@ class Supervisor:
                 events.append(("new", "observation", o.name, new, ev_info))
                 events.append(("update", "observation", o.name, exists, ev_info))
                 L[o.exists] = np.ones(n, dtype=bool)
-                L[o.just_new] = new
+                L[o.just_new] = new.copy()  # the event keeps `new`: the state must not share it
                 continue
             p = o.present(ctx)
             pend = L[o.pend]
@@ -626,7 +629,7 @@ class Supervisor:
             events.append(("end", "observation", o.name, ended, ev_info))
             L[o.pend] = (pend + 1) * (miss & ~cancel & ~ended)
             L[o.exists] = (exists & ~cancel & ~ended) | new
-            L[o.just_new] = new
+            L[o.just_new] = new.copy()  # (as above)
             if n_present != n:
                 ctx.unknown_mask[o.name] = np.where(p, 0.0, NAN)
 

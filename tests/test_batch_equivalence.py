@@ -200,20 +200,31 @@ step = "S"
     assert [e.kind for e in fb.events() if e.element == "situation"] == []  # no second start
 
 
-def test_a_feedback_keeps_its_intervals_after_later_ticks():
+def test_a_feedback_keeps_what_it_says_after_later_ticks():
     """A tick of all rows works on the engine's own state arrays; a later tick of some rows
-    writes into them in place: the first tick's Feedback still reports its own intervals."""
+    writes into them in place: the first tick's Feedback still says what it said (intervals,
+    messages, events), and the caller's step and episode arrays are left alone."""
     streams = random_streams(1, 2, 120)
     sup = Supervisor(MODEL, n_envs=2)
 
     def fields(rows):
         return {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
 
+    def said(fb):
+        return (
+            fb.active_lists(),
+            [fb.message(i) for i in (0, 1)],
+            [events_of(fb, i) for i in (0, 1)],
+        )
+
     for k in range(0, 118, 2):
         rows = [streams[0][k], streams[1][k]]
-        fb = sup.step(fields(rows), step=[r[1] for r in rows], episode=[r[2] for r in rows])
-        before = fb.active_lists()
+        step = np.array([r[1] for r in rows], dtype=np.float64)
+        episode = np.array([r[2] for r in rows], dtype=np.int64)
+        fb = sup.step(fields(rows), step=step, episode=episode)
+        before, given = said(fb), (step.copy(), episode.copy())
         later = streams[1][k + 1]
-        sup.step(fields([later]), step=[later[1]], episode=[later[2]], env=[1])
+        sup.step(fields([later]), step=[later[1] + 1000], episode=[later[2] + 7], env=[1])
         sup.reset([1])  # the next full tick starts env 1 afresh: a new episode for it
-        assert fb.active_lists() == before, k
+        assert said(fb) == before, k
+        assert np.array_equal(step, given[0]) and np.array_equal(episode, given[1]), k

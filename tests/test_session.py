@@ -200,3 +200,14 @@ def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_another(second)
     assert results[0].feedback is not None and results[0].feedback["reward"] == 1.0
     assert results[1].feedback is None and results[1].error.code == P.BAD_SHAPE
     assert "expected shape [3]" in results[1].error.detail
+
+
+def test_nil_alone_does_not_fix_a_field_shape():
+    """nil fits any shape: a first tick where an undeclared field is only nil leaves its shape
+    open for the first real value."""
+    session = Session(Supervisor(undeclared_tcp_model()))
+    first, second = state(0, 0, [0.0, 0.0, 1.0]), state(0, 1, [0.0, 0.0, 1.0])
+    first["fields"]["y"], second["fields"]["y"] = None, [1.0, 2.0]  # y: sent, not used
+    results = [session.process(parsed([m]))[0] for m in (first, second)]
+    assert [r.error for r in results] == [None, None]
+    assert results[1].feedback["reward"] == 1.0
