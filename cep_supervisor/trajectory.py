@@ -196,6 +196,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 EIGH_ROWS = 128  # up to this many rows a LAPACK call is faster than the closed form
+CLOSED_FORM_GAP = 1e-3  # beyond: rows whose middle eigenvalue is below this of the largest
 
 
 def _plane(m2: np.ndarray, last: np.ndarray):
@@ -206,7 +207,13 @@ def _plane(m2: np.ndarray, last: np.ndarray):
     if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
         normal = np.linalg.eigh(m2)[1][:, :, 0]  # eigenvalues ascending
     else:
-        normal = _smallest_eigenvector(m2)
+        normal, middle, largest = _smallest_eigenvector(m2)
+        # the closed form's eigenvalues are good to about 1e-9 of the largest, so its normal
+        # is poor where the two smallest are close (nearly straight paths, short arcs of
+        # large radius): those rows go to LAPACK, and a large batch fits as each path alone
+        poor = np.flatnonzero(middle < CLOSED_FORM_GAP * largest)
+        if len(poor):
+            normal[poor] = np.linalg.eigh(m2[poor])[1][:, :, 0]
     flip = (normal[:, 2] < -1e-12) | (
         (np.abs(normal[:, 2]) <= 1e-12)
         & ((normal[:, 0] < -1e-12) | ((np.abs(normal[:, 0]) <= 1e-12) & (normal[:, 1] < 0)))
@@ -225,8 +232,9 @@ def _plane(m2: np.ndarray, last: np.ndarray):
 
 
 def _smallest_eigenvector(m2: np.ndarray):
-    """The eigenvector of the smallest eigenvalue of symmetric 3x3 matrices, in closed form: an
-    order of magnitude faster than a batched LAPACK call on thousands of rows."""
+    """(eigenvector of the smallest eigenvalue, the middle and the largest eigenvalue) of
+    symmetric 3x3 matrices in closed form: several times faster than a batched LAPACK call on
+    thousands of rows."""
     a00, a11, a22 = m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2]
     a01, a02, a12 = m2[:, 0, 1], m2[:, 0, 2], m2[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
@@ -240,7 +248,9 @@ def _smallest_eigenvector(m2: np.ndarray):
         + b[:, 0, 2] * (b[:, 1, 0] * b[:, 2, 1] - b[:, 1, 1] * b[:, 2, 0])
     )
     phi = np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0
+    largest = q + 2.0 * p * np.cos(phi)
     smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    middle = 3.0 * q - largest - smallest
     # the null vector of (m2 - smallest I): the largest cross product of two of its rows
     shifted = m2 - smallest[:, None, None] * _EYE
     crosses = np.stack(
@@ -259,7 +269,7 @@ def _smallest_eigenvector(m2: np.ndarray):
         best / np.where(norm > 0, norm, 1.0)[:, None],
         np.array([0.0, 0.0, 1.0]),
     )
-    return normal
+    return normal, middle, largest
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

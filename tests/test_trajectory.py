@@ -283,6 +283,26 @@ def test_straight_paths_in_a_large_batch_are_straight():
     assert np.isinf(batch["radius"]).all() and (batch["angle"] == 0.0).all()
 
 
+def test_short_arcs_of_large_radius_in_a_large_batch_fit_as_alone():
+    """A few millimetres of a circle of metres: the two smallest principal variances are close,
+    where the closed form's normal is poor; a large batch must still fit each path as it is
+    fitted alone."""
+    rng = np.random.default_rng(3)
+    stats, alone = [], []
+    for _ in range(T.EIGH_ROWS + 72):
+        radius, chord = 10 ** rng.uniform(-1, 1), 10 ** rng.uniform(-3, -2)
+        span = 2 * np.arcsin(chord / (2 * radius))
+        theta = np.linspace(0, span, int(rng.integers(20, 400)))
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))  # a random orientation
+        flat = np.stack([radius * np.cos(theta), radius * np.sin(theta), 0 * theta], 1)
+        stats.append(T.stats_of_path(flat @ q.T + rng.uniform(-1, 1, 3)))
+        alone.append(T.fit(stats[-1]))
+    batch = T.fit({k: np.concatenate([s[k] for s in stats]) for k in stats[0]})
+    for key in ("radius", "angle"):
+        each = np.concatenate([a[key] for a in alone])
+        np.testing.assert_allclose(batch[key], each, rtol=1e-6)
+
+
 def test_the_plane_is_the_svd_plane():
     """The fitted normal equals the smallest right singular vector of the centred points."""
     rng = np.random.default_rng(7)
