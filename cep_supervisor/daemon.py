@@ -99,6 +99,7 @@ class Daemon:
             )
         self._started = time.time()
         self.z: zenoh.Session | None = None
+        self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
         self._worker: threading.Thread | None = None
         self._decl: list = []
 
@@ -144,6 +145,8 @@ class Daemon:
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=10)
+        for publisher in self._event_publishers.values():
+            publisher.undeclare()
         if self._recorder is not None:
             self._recorder.close()
         if self._timeline is not None:
@@ -321,7 +324,10 @@ class Daemon:
             self.counters[f"rejected:{err.code}"] += 1
             self._error(f"batch/{group}", err, item)
             return
-        message, errors, events = self.session.process_batch(batch)
+        events_key = f"{self.opts.prefix}/batch/{group}/events"
+        message, errors, events = self.session.process_batch(
+            batch, events=self._events_wanted(events_key)
+        )
         for err in errors:
             self._error(f"batch/{group}", err, None)
         if message is not None:
@@ -332,14 +338,26 @@ class Daemon:
             self.latency_ns.append(time.perf_counter_ns() - item.received)
         if events:  # like the feedback, the events of a batch travel as one message
             payload = P.pack({"v": P.VERSION, "group": group, "events": events})
-            key = f"{self.opts.prefix}/batch/{group}/events"
-            self._put(key, payload)
-            self._record(key, payload)
+            self._event_publishers[events_key].put(payload)
+            self._record(events_key, payload)
         if self._timeline is not None and message is not None:
             rows = {env: i for i, env in enumerate(batch.env)}
             for row in P.batch_rows(message):
                 evs = [e for e in events if e["env"] == row["env"]]
                 self._timeline.submit(batch.sample(rows[row["env"]]), row, evs)
+
+    def _events_wanted(self, key: str) -> bool:
+        """Whether a batch's events are worth making: for the recording, the timeline, or a
+        subscriber of `key` (Zenoh's matching status). A batch of thousands of environments
+        has hundreds of events a tick, as costly to make as the rest of its answer."""
+        publisher = self._event_publishers.get(key)
+        if publisher is None:
+            publisher = self._event_publishers[key] = self.z.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        if self._recorder is not None or self._timeline is not None:
+            return True
+        return publisher.matching_status.matching
 
     def _publish_events(self, env_key: str, events: list[dict]) -> None:
         key = f"{self.opts.prefix}/{env_key}/events"

@@ -253,12 +253,13 @@ class Session:
             self._group_rows[batch.group] = (list(batch.env), slots, distinct)
         return slots, errors, distinct
 
-    def process_batch(self, batch: P.BatchSample):
+    def process_batch(self, batch: P.BatchSample, events: bool = True):
         """Evaluate one batch message in one engine call.
 
         Returns (feedback map for the accepted rows or None, errors, events): the feedback is the
         `cep/batch/<group>/feedback` form, each key an array or list over the accepted rows,
-        without `fired` and `active` when the batch said `"detail": false`.
+        without `fired` and `active` when the batch said `"detail": false`; the events are not
+        made (an empty list) when `events` is False.
         """
         errors = list(batch.errors.values())
         self.counters["samples_in"] += len(batch)
@@ -339,4 +340,4 @@ class Session:
         }
         if batch.detail:  # per-row lists: the costly part of a large batch's answer
             message["fired"], message["active"] = fb.fired_lists(), fb.active_lists()
-        return message, errors, fb.event_messages(envs, self.skip_events)
+        return message, errors, fb.event_messages(envs, self.skip_events) if events else []

@@ -164,6 +164,37 @@ def test_a_full_queue_holds_the_publishers_back_and_loses_nothing():
     assert 0 < status["queue_peak"] <= 16
 
 
+def test_batch_events_reach_a_subscriber_that_comes_later():
+    """A batch's events are made only while someone subscribes to them (or for a recording or
+    the timeline): a subscriber that comes after the first batches gets the events of the
+    batches after it, and every batch its feedback."""
+    episodes = [hri_episode("cooperative-left", env=300 + i, wait=12) for i in range(4)]
+    ids = [300 + i for i in range(4)]
+    feedback, events = [], []
+    with daemon() as (proc, port), client(port) as c:
+        c.z.declare_subscriber(
+            "cep/batch/e/feedback", lambda s: feedback.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)
+        c.publish_batch("e", batch_message([e[0] for e in episodes], ids))  # nobody listens
+        deadline = time.monotonic() + 10
+        while len(feedback) < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        c.z.declare_subscriber(
+            "cep/batch/e/events", lambda s: events.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.5)  # the subscriber is known to the daemon
+        for k in range(1, 15):
+            c.publish_batch("e", batch_message([e[k] for e in episodes], ids))
+        while len(feedback) < 15 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.2)
+    assert len(feedback) == 15
+    seen = {(e["env"], e["kind"], e["name"], e["step"]) for m in events for e in m["events"]}
+    assert not any(step == 0 for *_, step in seen)  # before it subscribed
+    assert any(kind == "start" and step > 0 for _, kind, _, step in seen)  # after
+
+
 def test_restart_mid_stream_times_out_then_goes_on():
     port = free_port()
     msgs = hri_episode("cooperative-left", env=7)
