@@ -195,10 +195,7 @@ class Session:
         if n == 1:  # lock-step: views of the sample's arrays
             for name, value in samples[0].fields.items():
                 shape = self.sup.field_shape(name)
-                if shape is None or value.shape == shape:
-                    fields[name] = value[None]
-                else:
-                    fields[name] = _in_shape(name, value, shape)[None]
+                fields[name] = (value if shape is None else _in_shape(name, value, shape))[None]
             return fields
         for name in {name for s in samples for name in s.fields}:
             values = [s.fields.get(name) for s in samples]
