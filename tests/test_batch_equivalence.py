@@ -228,3 +228,20 @@ def test_a_feedback_keeps_what_it_says_after_later_ticks():
         sup.reset([1])  # the next full tick starts env 1 afresh: a new episode for it
         assert said(fb) == before, k
         assert np.array_equal(step, given[0]) and np.array_equal(episode, given[1]), k
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 6))
+def test_batch_event_messages_are_the_events_as_messages(seed, n):
+    """What the daemon publishes for a batch (built from columns) is `events()` as SPEC 5
+    maps, in the same order: grouped by row, in level order within a row."""
+    streams = random_streams(seed, n, 60)
+    sup = Supervisor(MODEL, n_envs=n)
+    ids = [f"e{i}" for i in range(n)]
+    for k in range(60):
+        rows = [s[k] for s in streams]
+        fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
+        fb = sup.step(fields, step=[r[1] for r in rows], episode=[r[2] for r in rows])
+        for skip in ((), ("update",)):
+            want = [dict(e.to_message(), env=ids[e.env]) for e in fb.events(skip)]
+            assert fb.event_messages(ids, skip) == want, (k, skip)
