@@ -195,6 +195,49 @@ def test_batch_events_reach_a_subscriber_that_comes_later():
     assert any(kind == "start" and step > 0 for _, kind, _, step in seen)  # after
 
 
+def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
+    """The daemon (in this process, on a real loopback session) makes a group's events while
+    a subscriber of its events key is known (Zenoh's matching status), and always when it
+    records; the session makes none when told not to."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.daemon import Daemon, DaemonOptions
+    from cep_supervisor.session import Session
+
+    def until(check):
+        deadline = time.monotonic() + 10
+        while not check():
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+
+    model, key = load_model("hri_disassembly"), "cep/batch/g/events"
+    port = free_port()
+    d = Daemon(model, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]), DaemonOptions())
+    d.start()
+    try:
+        assert not d._events_wanted(key)
+        with client(port) as c:
+            sub = c.z.declare_subscriber(key, lambda s: None)
+            until(lambda: d._events_wanted(key))
+            sub.undeclare()
+            until(lambda: not d._events_wanted(key))
+    finally:
+        d.stop()
+    recording = Daemon(
+        model,
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+        DaemonOptions(record=str(tmp_path / "r.mcap")),
+    )
+    recording.start()
+    try:
+        assert recording._events_wanted(key)
+    finally:
+        recording.stop()
+    states = [hri_episode("cooperative-left", env=i)[0] for i in range(3)]
+    batch = P.parse_batch(P.unpack(P.pack(batch_message(states, [0, 1, 2]))), "g")
+    assert Session(Supervisor(model)).process_batch(batch)[2]  # the first tick's starts
+    assert Session(Supervisor(model)).process_batch(batch, events=False)[2] == []
+
+
 def test_restart_mid_stream_times_out_then_goes_on():
     port = free_port()
     msgs = hri_episode("cooperative-left", env=7)
