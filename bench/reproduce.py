@@ -55,7 +55,7 @@ from rich.table import Table  # noqa: E402
 
 from cep_supervisor.policies.modes import MODES  # noqa: E402
 from cep_supervisor.policies.presets import PRESETS  # noqa: E402
-from cep_supervisor.policies.train import Run, evaluate_episodes, hri_scale, load, train  # noqa: E402
+from cep_supervisor.policies.train import Run, evaluate_episodes, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
 STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
@@ -147,8 +147,7 @@ def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
            "checkpoint": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}  # fmt: skip
     if kept.exists() and json.loads(kept.read_text())["key"] == key:
         return json.loads(kept.read_text())
-    model, _ = load(checkpoint)
-    scale = hri_scale()
+    model, _, scale = load(checkpoint)
     success, failures = [], Counter()
     for k in range(evaluations):
         summary = evaluate_episodes(model, scale, episodes, seed=FINAL_SEED + 1000 * k,

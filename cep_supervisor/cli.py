@@ -515,10 +515,10 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
     _need_torch()
-    from .policies.train import evaluate, hri_scale, load
+    from .policies.train import evaluate, load
 
-    agent, run = load(args.checkpoint)
-    success, ret = evaluate(agent, hri_scale(), args.episodes, args.seed, envs=args.envs)
+    agent, run, scale = load(args.checkpoint)
+    success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
     print(
         f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
         f"{args.episodes} episodes, mean return {ret:+.1f}"

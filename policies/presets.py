@@ -11,6 +11,13 @@ The CPU preset changes, and why:
 Everything else (gamma 0.99, learning rate 5e-4, SAC's initial entropy coefficient 1, the
 Ornstein-Uhlenbeck noise theta 0.15, sigma 0.2, base scale 0.1, PPO's 2048-step rollouts and
 clip 0.2, networks of 128 and 64 units) is the paper's.
+
+In both presets, `action_range` says what an agent's action of +-1 means: "space", the bounds
+of the action space (+-0.02 m, the model's); "reach", what the controller executes in one tick
+(+-2.5 mm, the simulation's speed limit; docs/simulation.md). PPO needs "reach": with "space",
+seven eighths of its Gaussian's range move the TCP no further, nearly every sample is a full
+speed step, and its policy drove past the cube into the workspace's corner (docs/results.md).
+SAC and DDPG keep "space", the range their results were made with.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from dataclasses import dataclass, replace
 
 @dataclass(frozen=True)
 class SACConfig:
+    action_range: str = "space"  # or "reach" (above)
     buffer: int = 15_625
     batch: int = 4096
     gamma: float = 0.99
@@ -35,6 +43,7 @@ class SACConfig:
 
 @dataclass(frozen=True)
 class DDPGConfig:
+    action_range: str = "space"  # or "reach" (above)
     buffer: int = 15_625
     batch: int = 4096
     gamma: float = 0.99
@@ -52,6 +61,7 @@ class DDPGConfig:
 
 @dataclass(frozen=True)
 class PPOConfig:
+    action_range: str = "reach"  # or "space" (above)
     rollout: int = 2048  # environment steps per update, all environments together
     epochs: int = 16
     minibatch: int = 512

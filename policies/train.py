@@ -58,15 +58,21 @@ def make_agent(name: str, n_obs: int, n_act: int, preset: str, seed: int, envs: 
 
 
 class Scale:
-    """Between the agents' [-1, 1] actions and the environment's bounds."""
+    """Between the agents' [-1, 1] actions and the environment's (`action_range` in presets)."""
 
     def __init__(self, low, high):
+        low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
         self.mid, self.half = (high + low) / 2.0, (high - low) / 2.0
 
     @classmethod
-    def of(cls, space) -> Scale:
-        """The scale of a Box action space."""
-        return cls(space.low.astype(np.float64), space.high.astype(np.float64))
+    def of(cls, env, action_range: str = "space") -> Scale:
+        """The scale of a vector environment's actions: its action space's bounds ("space"),
+        or the part of them its controller executes in one tick ("reach")."""
+        if action_range == "space":
+            return cls(env.single_action_space.low, env.single_action_space.high)
+        if action_range == "reach":
+            return cls(*env.action_reach)
+        raise ValueError(f"unknown action_range {action_range!r}; one of space, reach")
 
     def to_env(self, unit):
         return self.mid + self.half * unit
@@ -74,14 +80,13 @@ class Scale:
     def to_unit(self, action):
         return np.clip((action - self.mid) / self.half, -1.0, 1.0)
 
+    def state_dict(self) -> dict:
+        low, high = self.mid - self.half, self.mid + self.half
+        return {"low": torch.as_tensor(low), "high": torch.as_tensor(high)}
 
-def hri_scale() -> Scale:
-    """The scale of the HRI environment's actions, the ones `evaluate` drives."""
-    env = HriDisassemblyVectorEnv(1)
-    try:
-        return Scale.of(env.single_action_space)
-    finally:
-        env.close()
+    @classmethod
+    def from_state_dict(cls, state: dict) -> Scale:
+        return cls(state["low"].numpy(), state["high"].numpy())
 
 
 def policy_of(agent, scale: Scale):
@@ -105,11 +110,12 @@ def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, super
     return summary.rate(), float(np.mean([e.ret for e in summary.episodes]))
 
 
-def save(path: Path, run: Run, agent, step: int, eval_success: float) -> None:
+def save(path: Path, run: Run, agent, scale: Scale, step: int, eval_success: float) -> None:
     torch.save(
         {
             "run": asdict(run),
             "state": agent.state_dict(),
+            "scale": scale.state_dict(),
             "step": step,
             "eval_success": eval_success,
         },
@@ -118,15 +124,19 @@ def save(path: Path, run: Run, agent, step: int, eval_success: float) -> None:
 
 
 def load(path: str | Path):
-    """(agent, Run) of a checkpoint."""
+    """(agent, Run, Scale) of a checkpoint: the scale its agent's actions were trained in
+    (checkpoints from before it was kept were trained in the action space's bounds)."""
     ckpt = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs
     run = Run(**ckpt["run"])
     env = HriDisassemblyVectorEnv(1)
-    n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
-    env.close()
+    try:
+        n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
+        scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env)
+    finally:
+        env.close()
     agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
     agent.load_state_dict(ckpt["state"])
-    return agent, run
+    return agent, run, scale
 
 
 def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) -> dict:
@@ -139,10 +149,10 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     rng = np.random.default_rng(run.seed)
     env = HriDisassemblyVectorEnv(run.envs, supervisor=supervisor)
     space = env.single_action_space
-    scale = Scale.of(space)
     n_obs, n_act = env.single_observation_space.shape[0], space.shape[0]
     agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
     config = agent.config
+    scale = Scale.of(env, config.action_range)
     feedback = Feedback(run.feedback, space.low, space.high, rng)
     obs, info = env.reset(seed=run.seed)
     hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
@@ -164,7 +174,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 unit = rng.uniform(-1.0, 1.0, (run.envs, n_act))
             else:
                 unit = agent.act(obs)
-            executed, replaced = feedback.executed(scale.to_env(unit), correction, corrects)
+            proposed = scale.to_env(np.clip(unit, -1.0, 1.0))  # within the agent's range
+            executed, replaced = feedback.executed(proposed, correction, corrects)
             executed_unit = scale.to_unit(executed)
             if agent.on_policy:  # its own sample, unclamped, where no correction replaced it
                 executed_unit = np.where(replaced, executed_unit, unit)
@@ -238,10 +249,10 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 }
                 writer.writerow(row)
                 log.flush()
-                save(out / "last.pt", run, agent, step, success)
+                save(out / "last.pt", run, agent, scale, step, success)
                 if success >= best:
                     best = success
-                    save(out / "best.pt", run, agent, step, success)
+                    save(out / "best.pt", run, agent, scale, step, success)
                 if progress is not None:
                     progress(step, row)
     finally:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -330,10 +330,45 @@ def test_smoke_training_run_of_every_agent_in_every_mode(tmp_path, agent, mode):
     assert result["steps"] >= run.steps
     rows = list(csv.DictReader(open(tmp_path / "learning_curve.csv")))
     assert rows and 0.0 <= float(rows[-1]["eval_success"]) <= 1.0
-    restored, back = load(tmp_path / "last.pt")
+    restored, back, scale = load(tmp_path / "last.pt")
     assert back.agent == agent and back.feedback == mode
     obs = np.zeros((3, 65), np.float32)
     assert restored.act(obs, deterministic=True).shape == (3, 2)
+    # the checkpoint keeps the range its actions were trained in (presets: `action_range`)
+    np.testing.assert_allclose(scale.half, 0.0025 if agent == "ppo" else 0.02)
+    np.testing.assert_allclose(scale.mid, 0.0)
+
+
+def test_a_checkpoint_from_before_the_scale_was_kept_acts_in_the_action_space(tmp_path):
+    run = Run(agent="sac", feedback="evaluative", steps=8, envs=2, out=str(tmp_path),
+              eval_every=10_000, eval_episodes=2)  # fmt: skip
+    train(run, eval_at_end=False)
+    sac = SAC(65, 2, CPU["sac"])
+    old = {"run": asdict(run), "state": sac.state_dict(), "step": 8, "eval_success": 0.0}
+    torch.save(old, tmp_path / "old.pt")
+    _, _, scale = load(tmp_path / "old.pt")
+    np.testing.assert_allclose(scale.half, 0.02)
+
+
+def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
+    """With `action_range = "reach"` every sampled action the environment is given is one the
+    controller executes whole (+-2.5 mm a tick)."""
+    from cep_supervisor.adapters.sim import env as sim_env
+
+    given = []
+    step = sim_env.HriDisassemblyVectorEnv.step
+
+    def record(self, actions):
+        given.append(np.array(actions))
+        return step(self, actions)
+
+    monkeypatch.setattr(sim_env.HriDisassemblyVectorEnv, "step", record)
+    run = Run(agent="ppo", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
+              eval_every=10_000, eval_episodes=2)  # fmt: skip
+    train(run, eval_at_end=False)
+    given = np.concatenate(given)
+    assert np.abs(given).max() <= 0.0025 + 1e-12
+    assert np.abs(given).max() > 0.002  # the whole reach is used, not a corner of it
 
 
 class FieldsOnly(__import__("gymnasium").Env):

@@ -210,6 +210,32 @@ def test_corrective_feedback_is_executed_only_when_asked():
         assert executed[0] == pytest.approx(action[0])  # the other component is the agent's
 
 
+def test_the_action_reach_is_what_the_controller_moves_in_one_tick():
+    from cep_supervisor.adapters.sim.physics import PhysicsConfig
+    from cep_supervisor.adapters.sim.task import TaskConfig
+
+    env = HriDisassemblyVectorEnv(1)
+    low, high = env.action_reach
+    np.testing.assert_allclose(high, 0.0025)
+    np.testing.assert_allclose(low, -0.0025)
+    # an action at the reach moves the TCP as far as one at the action space's bound
+    env.reset(seed=0, options={"scenario": "collaborative-left"})
+    start = env.task.physics.tcp_true.copy()
+    for _ in range(5):
+        env.step(high[None])
+    at_reach = env.task.physics.tcp_true - start
+    env.reset(seed=0, options={"scenario": "collaborative-left"})
+    for _ in range(5):
+        env.step(env.single_action_space.high[None])
+    np.testing.assert_allclose(env.task.physics.tcp_true - start, at_reach, atol=1e-9)
+    env.close()
+    # a controller faster than the action space: the reach is the whole space
+    fast = TaskConfig(physics=PhysicsConfig(max_step=0.05))
+    env = HriDisassemblyVectorEnv(1, config=fast)
+    np.testing.assert_allclose(env.action_reach[1], env.single_action_space.high)
+    env.close()
+
+
 def test_state_messages_are_valid_samples_of_the_wire_protocol():
     env = HriDisassemblyEnv()
     env.reset(seed=0)

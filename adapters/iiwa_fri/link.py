@@ -97,6 +97,7 @@ class LinkedPhysics:
         self.reset_robot = reset_robot  # friction -> None: put a new part in (simulated robot)
         self.pump = pump
         self.n = 1
+        self.reach = None  # the robot's own controller bounds a step; this side cannot tell
         self.start = np.zeros((1, 3))
         self.tcp = np.zeros((1, 3))
         self.tcp_true = self.tcp

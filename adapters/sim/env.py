@@ -90,6 +90,15 @@ class Supervised:
         self.correction[rows] = fb.correction
         self.corrected[rows] = fb.corrected
 
+    def action_reach(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high): the part of the action space the controller executes in one tick, the
+        action bounds clipped to the physics' `reach` (all of it where the physics does not
+        say, as over a robot link)."""
+        reach = getattr(self.task.physics, "reach", None)
+        if reach is None:
+            return self.low.copy(), self.high.copy()
+        return np.maximum(self.low, -reach), np.minimum(self.high, reach)
+
     def truncated(self, terminated: np.ndarray) -> np.ndarray:
         return (self.task.step_count >= self.task.config.max_steps) & ~terminated
 
@@ -143,6 +152,11 @@ class HriDisassemblyEnv(gym.Env):
     @property
     def task(self) -> HriTask:
         return self.core.task
+
+    @property
+    def action_reach(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of one environment's action that the controller executes in a tick."""
+        return self.core.action_reach()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -220,6 +234,11 @@ class HriDisassemblyVectorEnv(VectorEnv):
     @property
     def task(self) -> HriTask:
         return self.core.task
+
+    @property
+    def action_reach(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of one environment's action that the controller executes in a tick."""
+        return self.core.action_reach()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:

@@ -82,6 +82,12 @@ class Physics:
         self._ramp = ((np.arange(self.substeps) + 0.5) / self.substeps)[None, :, None]
 
     # ---------------------------------------------------------------------------------- reset
+    @property
+    def reach(self) -> float:
+        """The largest action component the controller executes in one tick (m); the rest of
+        the action space moves the TCP no further."""
+        return self.config.max_step
+
     def reset(self, rows, friction: np.ndarray) -> None:
         """Put the peg back in the middle of the slot, at rest, with the given friction."""
         for i, mu in zip(np.atleast_1d(rows), np.atleast_1d(friction), strict=True):
