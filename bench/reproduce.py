@@ -54,8 +54,8 @@ from rich.progress import (  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from cep_supervisor.policies.modes import MODES  # noqa: E402
-from cep_supervisor.policies.presets import PRESETS  # noqa: E402
-from cep_supervisor.policies.train import Run, evaluate_episodes, load, train  # noqa: E402
+from cep_supervisor.policies.presets import ACTION_RANGES  # noqa: E402
+from cep_supervisor.policies.train import Run, agent_config, evaluate_episodes, load, train  # noqa: E402
 
 AGENTS = ("sac", "ddpg", "ppo")
 STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
@@ -118,7 +118,7 @@ def settings(run: Run) -> dict:
     """What a finished run must have been made with to be kept: the run's settings and its
     agent's hyperparameters (so that changing a preset trains again)."""
     kept = {k: v for k, v in asdict(run).items() if k != "out"}
-    kept["config"] = asdict(PRESETS[run.preset][run.agent])
+    kept["config"] = asdict(agent_config(run))
     return kept
 
 
@@ -170,6 +170,8 @@ def parse() -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--steps", type=int, help="for every agent (default: STEPS)")
     parser.add_argument("--envs", type=int, default=4)
+    parser.add_argument("--action-range", choices=ACTION_RANGES,
+                        help="every agent's (default: each agent's preset's)")  # fmt: skip
     parser.add_argument("--eval-every", type=int, help="for every agent (default: EVAL_EVERY)")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
@@ -219,7 +221,8 @@ def main() -> None:
                 folders[agent, mode].append(out)
                 run = Run(agent=agent, feedback=mode, steps=steps, seed=seed, envs=args.envs,
                           out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
-                          eval_episodes=args.eval_episodes)  # fmt: skip
+                          eval_episodes=args.eval_episodes,
+                          action_range=args.action_range)  # fmt: skip
                 if finished(run):
                     continue
                 training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))

@@ -16,6 +16,7 @@ from rich.table import Table
 
 from .model import ModelError, builtin_models, load_model
 from .policies.modes import MODES as FEEDBACK_MODES  # numpy only: no torch at start
+from .policies.presets import ACTION_RANGES  # plain dataclasses: no torch either
 from .replay import mcap_state_count, print_error, replay
 from .transport import ZenohOptions
 
@@ -484,6 +485,7 @@ def cmd_train(args) -> int:
         out=args.out or f"runs/{args.agent}-{args.feedback}-{args.seed}",
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
+        action_range=args.action_range,
     )
     console = Console(stderr=True)
     with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, not args.quiet) as bar:
@@ -660,6 +662,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--envs", type=int, default=4, help="environments stepped together")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument(
+        "--action-range",
+        choices=ACTION_RANGES,
+        help="what the agent's +-1 means: the action space's bounds or the controller's reach "
+        "in one tick (default: the preset's; docs/policies.md)",
+    )
     p.add_argument("--out", help="folder for the curve and checkpoints")
     p.add_argument("--eval-every", type=int, default=5000)
     p.add_argument("--eval-episodes", type=int, default=40)

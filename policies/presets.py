@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+ACTION_RANGES = ("space", "reach")
+
 
 @dataclass(frozen=True)
 class SACConfig:

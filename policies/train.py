@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from .buffer import ReplayBuffer
 from .ddpg import DDPG
 from .modes import MODES, Feedback
 from .ppo import PPO
-from .presets import PRESETS
+from .presets import ACTION_RANGES, PRESETS
 from .sac import SAC
 
 AGENTS = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
@@ -46,15 +46,24 @@ class Run:
     out: str = "runs/sac-corrective"
     eval_every: int = 5_000
     eval_episodes: int = 40
+    action_range: str | None = None  # "space" or "reach"; None: the preset's (presets.py)
 
 
-def make_agent(name: str, n_obs: int, n_act: int, preset: str, seed: int, envs: int):
-    if name not in AGENTS:
-        raise ValueError(f"unknown agent {name!r}; one of {', '.join(AGENTS)}")
-    config = PRESETS[preset][name]
-    if name == "ddpg":
-        return DDPG(n_obs, n_act, config, seed, n_envs=envs)
-    return AGENTS[name](n_obs, n_act, config, seed)
+def agent_config(run: Run):
+    """The hyperparameters of a run's agent: its preset's, with the run's overrides."""
+    if run.agent not in AGENTS:
+        raise ValueError(f"unknown agent {run.agent!r}; one of {', '.join(AGENTS)}")
+    config = PRESETS[run.preset][run.agent]
+    if run.action_range is not None:  # checked by Scale.of
+        config = replace(config, action_range=run.action_range)
+    return config
+
+
+def make_agent(run: Run, n_obs: int, n_act: int):
+    config = agent_config(run)
+    if run.agent == "ddpg":
+        return DDPG(n_obs, n_act, config, run.seed, n_envs=run.envs)
+    return AGENTS[run.agent](n_obs, n_act, config, run.seed)
 
 
 class Scale:
@@ -72,7 +81,9 @@ class Scale:
             return cls(env.single_action_space.low, env.single_action_space.high)
         if action_range == "reach":
             return cls(*env.action_reach)
-        raise ValueError(f"unknown action_range {action_range!r}; one of space, reach")
+        raise ValueError(
+            f"unknown action range {action_range!r}; one of {', '.join(ACTION_RANGES)}"
+        )
 
     def to_env(self, unit):
         return self.mid + self.half * unit
@@ -134,7 +145,7 @@ def load(path: str | Path):
         scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env)
     finally:
         env.close()
-    agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
+    agent = make_agent(run, n_obs, n_act)
     agent.load_state_dict(ckpt["state"])
     return agent, run, scale
 
@@ -150,7 +161,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     env = HriDisassemblyVectorEnv(run.envs, supervisor=supervisor)
     space = env.single_action_space
     n_obs, n_act = env.single_observation_space.shape[0], space.shape[0]
-    agent = make_agent(run.agent, n_obs, n_act, run.preset, run.seed, run.envs)
+    agent = make_agent(run, n_obs, n_act)
     config = agent.config
     scale = Scale.of(env, config.action_range)
     feedback = Feedback(run.feedback, space.low, space.high, rng)

@@ -427,10 +427,13 @@ def test_train_and_eval_commands(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train", "--agent", "ddpg", "--feedback", "decay", "--steps", "1100",
                  "--envs", "2", "--eval-every", "1000", "--eval-episodes", "2",
-                 "--out", str(out), "-q"]) == 0  # fmt: skip
+                 "--out", str(out), "--action-range", "reach", "-q"]) == 0  # fmt: skip
     assert "final eval success" in capsys.readouterr().out
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
+    agent, run, scale = load(out / "best.pt")  # trained, and evaluated, in the reach
+    assert run.action_range == "reach" and agent.config.action_range == "reach"
+    np.testing.assert_allclose(scale.half, 0.0025)
 
 
 def reproduce_script():
@@ -493,6 +496,10 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(t
     assert reproduce.finished(run)
     assert not reproduce.finished(replace(run, steps=6000))  # a --quick run, say
     assert not reproduce.finished(replace(run, eval_episodes=7))
+    assert not reproduce.finished(replace(run, action_range="reach"))  # --action-range reach
+    assert reproduce.settings(replace(run, action_range="reach"))["config"]["action_range"] == (
+        "reach"
+    )
     other = reproduce.settings(run)
     other["config"]["batch"] = 4096  # trained with other hyperparameters
     (tmp_path / "result.json").write_text(json.dumps({"run": other}))
