@@ -117,7 +117,9 @@ def one_thread() -> None:
 def settings(run: Run) -> dict:
     """What a finished run must have been made with to be kept: the run's settings and its
     agent's hyperparameters (so that changing a preset trains again)."""
-    kept = {k: v for k, v in asdict(run).items() if k != "out"}
+    # the action range as resolved (in the config), not as asked for: `--action-range space`
+    # for an agent whose preset says "space" is the same run
+    kept = {k: v for k, v in asdict(run).items() if k not in ("out", "action_range")}
     kept["config"] = asdict(agent_config(run))
     return kept
 
@@ -183,8 +185,11 @@ def parse() -> argparse.Namespace:
         args.agents, args.modes, args.seeds = ["sac", "ppo"], ["evaluative", "corrective"], 2
         args.steps, args.eval_every, args.eval_episodes, args.final_evals = 2048, 1024, 2, 2
         args.envs = 2
-    if args.out is None:  # a smoke test never mixes its short runs into the real ones
-        args.out = Path("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    if args.out is None:  # a smoke test, or another range, never mixes into the real runs
+        name = "reproduce-quick" if args.quick else "reproduce"
+        if args.action_range is not None:
+            name += f"-{args.action_range}"
+        args.out = Path("runs") / name
     return args
 
 

@@ -6,8 +6,8 @@ ratio is that of the action that was taken (paper 5.3).
 Two details keep the ratio honest: the observation normaliser is frozen while a rollout is
 collected and learnt from (the rollout's observations are folded into it after the update),
 so the update sees the inputs the behaviour policy saw; and a sampled action is returned
-unclamped (the environment clamps it), so its log-probability is that of the sample, not of
-the bound it would be clamped to."""
+unclamped (the training loop clamps what it executes), so its log-probability is that of the
+sample, not of the bound it would be clamped to."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ class PPO:
         x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
         if deterministic:
             return torch.clamp(self.actor(x), -1.0, 1.0).numpy()
-        return self._dist(x).sample().numpy()  # unclamped: the environment clamps
+        return self._dist(x).sample().numpy()  # unclamped: the training loop clamps
 
     @torch.no_grad()
     def log_prob_and_value(self, obs: np.ndarray, action: np.ndarray):

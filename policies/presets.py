@@ -12,12 +12,9 @@ Everything else (gamma 0.99, learning rate 5e-4, SAC's initial entropy coefficie
 Ornstein-Uhlenbeck noise theta 0.15, sigma 0.2, base scale 0.1, PPO's 2048-step rollouts and
 clip 0.2, networks of 128 and 64 units) is the paper's.
 
-In both presets, `action_range` says what an agent's action of +-1 means: "space", the bounds
-of the action space (+-0.02 m, the model's); "reach", what the controller executes in one tick
-(+-2.5 mm, the simulation's speed limit; docs/simulation.md). PPO needs "reach": with "space",
-seven eighths of its Gaussian's range move the TCP no further, nearly every sample is a full
-speed step, and its policy drove past the cube into the workspace's corner (docs/results.md).
-SAC and DDPG keep "space", the range their results were made with.
+Ours in both presets, not the paper's: `action_range`, what an agent's action of +-1 means
+("space": the action space's bounds; "reach": what the controller executes in one tick). PPO
+uses "reach", SAC and DDPG "space"; docs/policies.md says why.
 """
 
 from __future__ import annotations

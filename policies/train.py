@@ -54,9 +54,17 @@ def agent_config(run: Run):
     if run.agent not in AGENTS:
         raise ValueError(f"unknown agent {run.agent!r}; one of {', '.join(AGENTS)}")
     config = PRESETS[run.preset][run.agent]
-    if run.action_range is not None:  # checked by Scale.of
-        config = replace(config, action_range=run.action_range)
+    if run.action_range is not None:
+        config = replace(config, action_range=checked_range(run.action_range))
     return config
+
+
+def checked_range(action_range: str) -> str:
+    if action_range not in ACTION_RANGES:
+        raise ValueError(
+            f"unknown action range {action_range!r}; one of {', '.join(ACTION_RANGES)}"
+        )
+    return action_range
 
 
 def make_agent(run: Run, n_obs: int, n_act: int):
@@ -77,13 +85,9 @@ class Scale:
     def of(cls, env, action_range: str = "space") -> Scale:
         """The scale of a vector environment's actions: its action space's bounds ("space"),
         or the part of them its controller executes in one tick ("reach")."""
-        if action_range == "space":
-            return cls(env.single_action_space.low, env.single_action_space.high)
-        if action_range == "reach":
+        if checked_range(action_range) == "reach":
             return cls(*env.action_reach)
-        raise ValueError(
-            f"unknown action range {action_range!r}; one of {', '.join(ACTION_RANGES)}"
-        )
+        return cls(env.single_action_space.low, env.single_action_space.high)
 
     def to_env(self, unit):
         return self.mid + self.half * unit
@@ -139,10 +143,12 @@ def load(path: str | Path):
     (checkpoints from before it was kept were trained in the action space's bounds)."""
     ckpt = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs
     run = Run(**ckpt["run"])
+    if "scale" not in ckpt:  # so that its agent's config says so too
+        run = replace(run, action_range="space")
     env = HriDisassemblyVectorEnv(1)
     try:
         n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
-        scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env)
+        scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env, "space")
     finally:
         env.close()
     agent = make_agent(run, n_obs, n_act)

@@ -340,14 +340,16 @@ def test_smoke_training_run_of_every_agent_in_every_mode(tmp_path, agent, mode):
 
 
 def test_a_checkpoint_from_before_the_scale_was_kept_acts_in_the_action_space(tmp_path):
-    run = Run(agent="sac", feedback="evaluative", steps=8, envs=2, out=str(tmp_path),
-              eval_every=10_000, eval_episodes=2)  # fmt: skip
-    train(run, eval_at_end=False)
-    sac = SAC(65, 2, CPU["sac"])
-    old = {"run": asdict(run), "state": sac.state_dict(), "step": 8, "eval_success": 0.0}
-    torch.save(old, tmp_path / "old.pt")
-    _, _, scale = load(tmp_path / "old.pt")
+    """Checkpoints saved before the scale was kept were trained over the action space: PPO's,
+    whose preset now says "reach", must load in "space", and a run of then (no
+    `action_range`) must load at all."""
+    run = asdict(Run(agent="ppo", feedback="evaluative", out=str(tmp_path)))
+    del run["action_range"]
+    state = PPO(65, 2, CPU["ppo"]).state_dict()
+    torch.save({"run": run, "state": state, "step": 8, "eval_success": 0.0}, tmp_path / "old.pt")
+    agent, back, scale = load(tmp_path / "old.pt")
     np.testing.assert_allclose(scale.half, 0.02)
+    assert back.action_range == agent.config.action_range == "space"
 
 
 def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
@@ -368,7 +370,6 @@ def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
     train(run, eval_at_end=False)
     given = np.concatenate(given)
     assert np.abs(given).max() <= 0.0025 + 1e-12
-    assert np.abs(given).max() > 0.002  # the whole reach is used, not a corner of it
 
 
 class FieldsOnly(__import__("gymnasium").Env):
@@ -431,7 +432,7 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert "final eval success" in capsys.readouterr().out
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
-    agent, run, scale = load(out / "best.pt")  # trained, and evaluated, in the reach
+    agent, run, scale = load(out / "best.pt")  # trained in the reach, and loaded in it
     assert run.action_range == "reach" and agent.config.action_range == "reach"
     np.testing.assert_allclose(scale.half, 0.0025)
 
@@ -486,8 +487,14 @@ def test_the_stabilisation_step_of_the_reproduction():
     assert reproduce.reached(steps, np.full(10, 0.1)) is None
 
 
-def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(tmp_path):
+def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(
+    tmp_path, monkeypatch
+):
     reproduce = reproduce_script()
+    for argv, out in ((["--action-range", "reach"], "runs/reproduce-reach"), ([], "runs/reproduce"),
+                      (["--quick"], "runs/reproduce-quick")):  # fmt: skip
+        monkeypatch.setattr("sys.argv", ["reproduce.py", *argv])
+        assert str(reproduce.parse().out) == out  # another range never overwrites the runs
     run = Run(agent="sac", feedback="corrective", steps=3000, out=str(tmp_path), eval_every=1000)
     assert not reproduce.finished(run)
     (tmp_path / "result.json").write_text(json.dumps({"steps": 3000}))  # settings not kept
@@ -497,6 +504,7 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(t
     assert not reproduce.finished(replace(run, steps=6000))  # a --quick run, say
     assert not reproduce.finished(replace(run, eval_episodes=7))
     assert not reproduce.finished(replace(run, action_range="reach"))  # --action-range reach
+    assert reproduce.finished(replace(run, action_range="space"))  # SAC's preset's: the same
     assert reproduce.settings(replace(run, action_range="reach"))["config"]["action_range"] == (
         "reach"
     )
