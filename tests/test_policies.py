@@ -288,6 +288,21 @@ def test_decay_corrects_less_as_the_agent_succeeds():
 
 
 # ------------------------------------------------------------------------- training runs
+def record_env_actions(monkeypatch) -> list:
+    """The actions every HRI vector environment is stepped with from now on, in order."""
+    from cep_supervisor.adapters.sim import env as sim_env
+
+    actions = []
+    step = sim_env.HriDisassemblyVectorEnv.step
+
+    def record(self, given):
+        actions.append(np.array(given))
+        return step(self, given)
+
+    monkeypatch.setattr(sim_env.HriDisassemblyVectorEnv, "step", record)
+    return actions
+
+
 def test_the_executed_correction_is_what_is_stored_and_learnt_from(tmp_path, monkeypatch):
     stored = []
     original = ReplayBuffer.add
@@ -297,16 +312,7 @@ def test_the_executed_correction_is_what_is_stored_and_learnt_from(tmp_path, mon
         original(self, obs, action, reward, next_obs, done, hint, corrected)
 
     monkeypatch.setattr(ReplayBuffer, "add", spy)
-    executed = []
-    from cep_supervisor.adapters.sim import env as sim_env
-
-    step = sim_env.HriDisassemblyVectorEnv.step
-
-    def record(self, actions):
-        executed.append(np.array(actions))
-        return step(self, actions)
-
-    monkeypatch.setattr(sim_env.HriDisassemblyVectorEnv, "step", record)
+    executed = record_env_actions(monkeypatch)
     # an agent that always pushes +y: the supervisor corrects it in half the situations
     monkeypatch.setitem(CPU, "sac", replace(CPU["sac"], learning_starts=0, batch=16))
     monkeypatch.setattr(
@@ -355,16 +361,7 @@ def test_a_checkpoint_from_before_the_scale_was_kept_acts_in_the_action_space(tm
 def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
     """With `action_range = "reach"` every sampled action the environment is given is one the
     controller executes whole (+-2.5 mm a tick)."""
-    from cep_supervisor.adapters.sim import env as sim_env
-
-    given = []
-    step = sim_env.HriDisassemblyVectorEnv.step
-
-    def record(self, actions):
-        given.append(np.array(actions))
-        return step(self, actions)
-
-    monkeypatch.setattr(sim_env.HriDisassemblyVectorEnv, "step", record)
+    given = record_env_actions(monkeypatch)
     run = Run(agent="ppo", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
               eval_every=10_000, eval_episodes=2)  # fmt: skip
     train(run, eval_at_end=False)
