@@ -282,6 +282,10 @@ def test_the_policy_drives_the_robot_through_the_link_with_the_supervisor_watchi
     assert robot.counters["stops"] == 0 and robot.counters["refused"] == 0
     # every frame sent (a reset per episode, then the setpoints) was answered by a state
     assert link.counters["states"] == link.counters["sent"]
+    # the robot's own controller bounds a step: the agents' range is the whole action space
+    low, high = env.action_reach
+    np.testing.assert_allclose(high, env.action_space.high)
+    np.testing.assert_allclose(low, env.action_space.low)
 
 
 def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_path):

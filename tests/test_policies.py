@@ -358,6 +358,15 @@ def test_a_checkpoint_from_before_the_scale_was_kept_acts_in_the_action_space(tm
     assert back.action_range == agent.config.action_range == "space"
 
 
+def test_an_unknown_action_range_is_a_clear_error(tmp_path):
+    from cep_supervisor.policies.train import agent_config
+
+    with pytest.raises(ValueError, match="unknown action range 'fast'; one of space, reach"):
+        agent_config(Run(agent="ppo", action_range="fast"))
+    with pytest.raises(ValueError, match="unknown action range"):
+        train(Run(agent="sac", action_range="fast", steps=8, envs=2, out=str(tmp_path)))
+
+
 def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
     """With `action_range = "reach"` every sampled action the environment is given is one the
     controller executes whole (+-2.5 mm a tick)."""

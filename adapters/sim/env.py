@@ -92,9 +92,9 @@ class Supervised:
 
     def action_reach(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high): the part of the action space the controller executes in one tick, the
-        action bounds clipped to the physics' `reach` (all of it where the physics does not
-        say, as over a robot link)."""
-        reach = getattr(self.task.physics, "reach", None)
+        action bounds clipped to the physics' `reach` (all of it where the physics cannot
+        tell, None: over a robot link)."""
+        reach = self.task.physics.reach
         if reach is None:
             return self.low.copy(), self.high.copy()
         return np.maximum(self.low, -reach), np.minimum(self.high, reach)
