@@ -2,7 +2,8 @@
 
 - lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
   echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
-- sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback;
+- sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback,
+  beside a bare Zenoh relay that answers each state with its own payload;
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
   bare Zenoh relay of the same messages, with and without `"detail": false`, and lean from a
   daemon that publishes no events (`serve --events none`) (target 500,000).
@@ -21,6 +22,7 @@ import threading
 import time
 from functools import cache
 
+import msgpack
 import numpy as np
 import zenoh
 from rich.console import Console
@@ -47,6 +49,11 @@ def relay(sample):  # the transport floor of a batch: take it in, answer with it
     sample.payload.to_bytes()
     ack.put(msgpack.packb({"env": list(range(n))}))
 sub = s.declare_subscriber("echo/batch/state", relay)
+def answer(sample):  # the transport floor of streaming: each state back on its feedback key
+    key = str(sample.key_expr)
+    s.put(key[: -len("state")] + "feedback", sample.payload.to_bytes(),
+          congestion_control=zenoh.CongestionControl.BLOCK)
+stream = s.declare_subscriber("echo/*/state", answer)
 print("ready", flush=True)
 sys.stdin.read()
 """
@@ -116,22 +123,37 @@ def _encoded_episodes() -> tuple[list[dict], ...]:
 
 class Restamped:
     """An endless stream of one environment's states, packed: the scripted episodes in turn,
-    each message stamped with the environment, its episode and the next seq. Encoding ahead
-    of time keeps the sender from being what limits the rate it offers."""
+    each message stamped with the environment, its episode and the next seq. Each state is
+    packed once ahead of time with its episode and seq left out; a message is that map with
+    the two appended (a msgpack map's keys may come in any order), so that the sender is not
+    what limits the rate it offers."""
 
     def __init__(self, env: str, first: int):
-        self.env, self.episodes = env, _encoded_episodes()
+        self.episodes = [[_without_counters(dict(m, env=env)) for m in ep]
+                         for ep in _encoded_episodes()]  # fmt: skip
         self.which, self.pos, self.episode, self.seq = first % len(self.episodes), 0, 0, 0
 
     def next_payload(self) -> bytes:
         episode = self.episodes[self.which]
-        msg = dict(episode[self.pos], env=self.env, episode=self.episode, seq=self.seq)
+        payload = episode[self.pos] + msgpack.packb(self.episode) + _SEQ + msgpack.packb(self.seq)
         self.seq += 1
         self.pos += 1
         if self.pos == len(episode):
             self.pos, self.episode = 0, self.episode + 1
             self.which = (self.which + 1) % len(self.episodes)
-        return P.pack(msg)
+        return payload
+
+
+_SEQ = msgpack.packb("seq")
+
+
+def _without_counters(msg: dict) -> bytes:
+    """msg packed without its episode and seq, as a map header that counts them and the
+    other entries, followed by the key "episode": the value, "seq" and its value follow."""
+    rest = {k: v for k, v in msg.items() if k not in ("episode", "seq")}
+    assert len(rest) + 2 < 16  # a fixmap: its header is one byte
+    packed = P.pack(rest)
+    return bytes([0x80 | (len(rest) + 2)]) + packed[1:] + msgpack.packb("episode")
 
 
 def percentiles(xs) -> tuple[float, float]:
@@ -167,7 +189,9 @@ def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
     return {"echo": percentiles(echo[50:]), "evaluate": percentiles(sup[50:])}
 
 
-def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: float) -> dict:
+def streaming(z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds: float) -> dict:
+    """Offer `envs` environments' states at `rate_hz` each on `<prefix>/s<e>/state` (blocking
+    when the receiver holds back), and count the answers on `<prefix>/s<e>/feedback`."""
     seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
     lock = threading.Lock()
     last = [0.0]  # when the latest feedback arrived
@@ -178,10 +202,10 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
             seen[str(msg["env"])].append(msg["seq"])
             last[0] = time.perf_counter()
 
-    subs = [client.z.declare_subscriber(f"cep/s{e}/feedback", on_feedback) for e in range(envs)]
+    subs = [z.declare_subscriber(f"{prefix}/s{e}/feedback", on_feedback) for e in range(envs)]
     time.sleep(0.5)
     streams = [Restamped(f"s{e}", e) for e in range(envs)]
-    keys = [f"cep/s{e}/state" for e in range(envs)]
+    keys = [f"{prefix}/s{e}/state" for e in range(envs)]
     sent = 0
     start = time.perf_counter()
     tick = 0
@@ -191,7 +215,7 @@ def streaming(client: SupervisorClient, envs: int, rate_hz: float, seconds: floa
         if target > now:
             time.sleep(target - now)
         for key, s in zip(keys, streams, strict=True):
-            client.put(key, s.next_payload())
+            z.put(key, s.next_payload(), congestion_control=zenoh.CongestionControl.BLOCK)
             sent += 1
         tick += 1
     elapsed = time.perf_counter() - start
@@ -296,21 +320,27 @@ def main() -> None:
             f"{ls['evaluate'][1] / ls['echo'][1]:.2f}x",
         )
         console.print(table)
-        st = streaming(client, 64, 1000.0, seconds)
         table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
-        columns = ("sent", "received", "lost", "envs reordered", "offered samples/s",
+        columns = ("", "sent", "received", "lost", "envs reordered", "offered samples/s",
                    "answered samples/s", "target samples/s")  # fmt: skip
         for col in columns:
             table.add_column(col, justify="right")
-        table.add_row(
-            f"{st['sent']:,}",
-            f"{st['received']:,}",
-            f"{st['lost']:,}",
-            str(st["reordered_envs"]),
-            f"{st['offered_hz']:,.0f}",
-            f"{st['answered_hz']:,.0f}",
-            "64,000",
-        )
+        z = session_to(echo_port)
+        for name, st in (
+            ("bare Zenoh relay", streaming(z, "echo", 64, 1000.0, seconds)),
+            ("cep-supervisor", streaming(client.z, "cep", 64, 1000.0, seconds)),
+        ):
+            table.add_row(
+                name,
+                f"{st['sent']:,}",
+                f"{st['received']:,}",
+                f"{st['lost']:,}",
+                str(st["reordered_envs"]),
+                f"{st['offered_hz']:,.0f}",
+                f"{st['answered_hz']:,.0f}",
+                "64,000",
+            )
+        z.close()
         console.print(table)
         n, count = 4096, 20 if args.quick else 60
         table = Table(title=f"batched: N = {n} environments per message")

@@ -269,7 +269,7 @@ class Daemon:
         return key[len(self.opts.prefix) + 1 :].rsplit("/", 1)[0]
 
     def _process(self, items: list[_Item]) -> None:
-        pending: list[tuple[_Item, P.StateSample]] = []
+        pending: list[tuple[_Item, object]] = []  # (item, its decoded map)
         for item in items:
             self._record(item.key, item.payload)
             if item.kind == "batch":
@@ -277,26 +277,30 @@ class Daemon:
                 pending = []
                 self._process_batch(item)
                 continue
-            env_key = self._env_of(item.key)
             try:
                 msg = P.unpack(item.payload, self.limits)
-                sample = P.parse_keyed_state(msg, env_key, self.limits)
-            except P.ProtocolError as err:
-                err.env = env_key if err.env is None else err.env
+            except P.ProtocolError as err:  # answered in turn: after the states before it
+                self._flush(pending)
+                pending = []
+                err.env = self._env_of(item.key)
                 self.counters["samples_in"] += 1
                 self.counters[f"rejected:{err.code}"] += 1
-                self._error(env_key, err, item)
+                self._error(err.env, err, item)
                 continue
-            pending.append((item, sample))
+            pending.append((item, msg))
         self._flush(pending)
 
-    def _flush(self, pending: list[tuple[_Item, P.StateSample]]) -> None:
+    def _flush(self, pending: list[tuple[_Item, object]]) -> None:
         if not pending:
             return
-        results = self.session.process([s for _, s in pending])
+        env_keys = [self._env_of(item.key) for item, _ in pending]
+        results = self.session.process_states(
+            [(env, msg) for env, (_, msg) in zip(env_keys, pending, strict=True)],
+            self.limits,
+            keep_samples=self._timeline is not None,
+        )
         p = self.opts.prefix
-        for (item, sample), result in zip(pending, results, strict=True):
-            env_key = str(sample.env)
+        for (item, _), env_key, result in zip(pending, env_keys, results, strict=True):
             for warning in result.warnings:
                 self._error(env_key, warning, None)
             if result.error is not None:
@@ -313,7 +317,7 @@ class Daemon:
             self._publish_events(env_key, result.events)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
             if self._timeline is not None:
-                self._timeline.submit(sample, result.feedback, result.events)
+                self._timeline.submit(result.sample, result.feedback, result.events)
 
     def _process_batch(self, item: _Item) -> None:
         group = item.key[len(self.opts.prefix) + len("/batch/") :].rsplit("/", 1)[0]

@@ -140,9 +140,9 @@ class Feedback:
         out.sort(key=lambda e: e.env)  # stable: keeps the level order within a row
         return out
 
-    def event_messages(self, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
-        """`events()` as the `events` messages of SPEC 5, each with its row's id from
-        `env_ids`: what the daemon publishes for a batch, without an Event per event."""
+    def _event_rows(self, env_ids, skip: tuple[str, ...]) -> tuple[list[int], list[dict]]:
+        """The `events` messages of SPEC 5 (each with its row's id from `env_ids`) and their
+        rows, in level order: one list comprehension per kind of event, not an Event each."""
         rows, out = [], []
         for kind, element, name, mask, (episode, step, t) in self._events:
             if kind in skip:
@@ -150,7 +150,7 @@ class Feedback:
             idx = np.flatnonzero(mask)
             if not len(idx):
                 continue
-            rows.append(idx)
+            rows += idx.tolist()
             columns = (
                 episode[idx].astype(np.int64).tolist(),
                 step[idx].astype(np.int64).tolist(),
@@ -162,10 +162,23 @@ class Feedback:
                  "step": st, "t": at, "env": env}
                 for ep, st, at, env in zip(*columns, strict=True)
             ]  # fmt: skip
+        return rows, out
+
+    def event_messages(self, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
+        """`events()` as the `events` messages of SPEC 5, each with its row's id from
+        `env_ids`: what the daemon publishes for a batch, without an Event per event."""
+        rows, out = self._event_rows(env_ids, skip)
         if not rows:
             return out
-        order = np.argsort(np.concatenate(rows), kind="stable")  # by row, like events()
+        order = np.argsort(np.array(rows), kind="stable")  # by row, like events()
         return [out[k] for k in order.tolist()]
+
+    def event_lists(self, env_ids, skip: tuple[str, ...] = ()) -> list[list[dict]]:
+        """`event_messages` split by row: row i's events, in the order `events()` gives."""
+        per_row: list[list[dict]] = [[] for _ in range(len(self))]
+        for row, message in zip(*self._event_rows(env_ids, skip), strict=True):
+            per_row[row].append(message)
+        return per_row
 
     def apply(self, action: np.ndarray, low, high) -> np.ndarray:
         """The action to execute: each corrected component replaced, clipped to the bounds."""
@@ -187,6 +200,32 @@ class Feedback:
             "fired": self.fired(i),
             "active": self.active(i),
         }
+
+    def messages(self, seq: list, env: list) -> list[dict]:
+        """`message(i, seq[i], env[i])` for every row, built from whole columns (the lists of
+        fired conditions and active intervals row by row for a few rows, where sharing them
+        between rows costs more than it saves)."""
+        n = len(self)
+        few = n < 16
+        columns = (
+            env,
+            self.episode.astype(np.int64).tolist(),
+            self.step.astype(np.int64).tolist(),
+            seq,
+            self.reward.astype(np.float64).tolist(),
+            self.has_reward.astype(bool).tolist(),
+            [TERMINATE_NAMES[code] for code in self.terminate.tolist()],
+            self.hint.astype(np.int64).tolist(),
+            self.correction.astype(np.float64).tolist(),
+            [self.fired(i) for i in range(n)] if few else self.fired_lists(),
+            [self.active(i) for i in range(n)] if few else self.active_lists(),
+        )
+        return [
+            {"v": 1, "env": e, "episode": ep, "step": st, "seq": s, "reward": r,
+             "has_reward": h, "terminate": term, "hint": hi, "correction": c, "fired": f,
+             "active": a}
+            for e, ep, st, s, r, h, term, hi, c, f, a in zip(*columns, strict=True)
+        ]  # fmt: skip
 
 
 def apply_correction(action, corrected, correction, low, high) -> np.ndarray:

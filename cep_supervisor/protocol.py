@@ -247,6 +247,113 @@ def parse_keyed_state(msg, key_env: str, limits: Limits | None = None) -> StateS
     return sample
 
 
+def plain_envelope(msg, key_env: str) -> tuple | None:
+    """(env, episode, step, seq, t, reset) of a state whose envelope has the plain form an
+    encoder writes (v = 1, whole numbers as ints, t a float or absent, reset a bool or absent,
+    no action or a flat list of floats), sent on the key of its own env; None for any other
+    state, which `parse_keyed_state` then checks in full (and accepts or rejects)."""
+    if type(msg) is not dict:
+        return None
+    v, env = msg.get("v"), msg.get("env")
+    if type(v) is not int or v != VERSION:
+        return None
+    if type(env) is str:
+        if env != key_env:
+            return None
+    elif type(env) is not int or str(env) != key_env:
+        return None
+    seq, episode, step = msg.get("seq"), msg.get("episode"), msg.get("step")
+    if type(seq) is not int or type(episode) is not int or type(step) is not int:
+        return None
+    if max(abs(seq), abs(episode), abs(step)) > MAX_WHOLE:
+        return None
+    t = msg.get("t")
+    if t is not None and (type(t) is not float or not math.isfinite(t)):
+        return None
+    reset = msg.get("reset")
+    if reset is None:
+        reset = False
+    elif type(reset) is not bool:
+        return None
+    action = msg.get("action")
+    if action is not None and (type(action) is not list or set(map(type, action)) - {float}):
+        return None
+    return env, episode, step, seq, t, reset
+
+
+class FieldLayout:
+    """The layout of a state's `fields` where every value is a number (a float) or the binary
+    array form: what `fits` compares later states against, so that the fields of many states
+    become batch columns (`columns`) without decoding each array on its own. A layout is made
+    from one state (`of`), whose fields `decode_array` checks in full."""
+
+    __slots__ = ("names", "binary", "floats", "shapes", "limits")
+
+    def __init__(self, names, binary: dict, floats: tuple, shapes: dict, limits: Limits):
+        self.names = names  # the fields' names (a keys view)
+        self.binary = binary  # name -> (dtype, shape as sent, number of bytes)
+        self.floats = floats  # names of the fields sent as numbers
+        self.shapes = shapes  # name -> the shape of one sample's array
+        self.limits = limits  # what the exemplar was checked against
+
+    @classmethod
+    def of(cls, msg: dict, limits: Limits) -> FieldLayout | None:
+        """The layout of a plain state's fields; None where a value has another form (nil, a
+        list, ...) or is not valid (then `parse_state` says why)."""
+        raw = msg.get("fields")
+        if type(raw) is not dict or len(raw) > limits.max_fields:
+            return None
+        binary, floats, shapes = {}, [], {}
+        for name, value in raw.items():
+            if type(name) is not str:
+                return None
+            if type(value) is float:
+                floats.append(name)
+                shapes[name] = ()
+                continue
+            if type(value) is not dict or type(value.get("data")) is not bytes:
+                return None
+            try:
+                arr = decode_array(value, name, limits)
+            except ProtocolError:
+                return None
+            binary[name] = (value["dtype"], value["shape"], len(value["data"]))
+            shapes[name] = arr.shape
+        return cls(set(raw), binary, tuple(floats), shapes, limits)
+
+    def fits(self, msg: dict) -> bool:
+        """Whether a plain state's fields have this layout (names, dtypes, shapes)."""
+        raw = msg.get("fields")
+        if type(raw) is not dict or raw.keys() != self.names:
+            return False
+        for name in self.floats:
+            if type(raw[name]) is not float:
+                return False
+        for name, (dtype, shape, size) in self.binary.items():
+            value = raw[name]
+            if (
+                type(value) is not dict
+                or value.get("dtype") != dtype
+                or value.get("shape") != shape
+                or type(value.get("data")) is not bytes
+                or len(value["data"]) != size
+            ):
+                return False
+        return True
+
+    def columns(self, msgs: list[dict]) -> dict[str, np.ndarray]:
+        """The fields of states that fit this layout, as float64 arrays of shape (k, ...)."""
+        k = len(msgs)
+        out = {}
+        for name in self.floats:
+            out[name] = np.array([m["fields"][name] for m in msgs], dtype=np.float64)
+        for name, (dtype, _, _) in self.binary.items():
+            data = b"".join([m["fields"][name]["data"] for m in msgs])
+            arr = np.frombuffer(data, dtype=DTYPES[dtype]).reshape((k, *self.shapes[name]))
+            out[name] = arr.astype(np.float64)
+        return out
+
+
 def unpack(payload: bytes, limits: Limits | None = None):
     """msgpack bytes -> object, or ProtocolError (not msgpack / too large)."""
     limits = limits or Limits()

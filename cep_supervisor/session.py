@@ -63,6 +63,11 @@ class Result:
     events: list = field(default_factory=list)
     error: P.ProtocolError | None = None
     warnings: list = field(default_factory=list)  # e.g. a seq gap; the sample is still accepted
+    env: object = None  # the environment as its sender named it (the sample's, if there is one)
+
+    def __post_init__(self):
+        if self.env is None and self.sample is not None:
+            self.env = self.sample.env
 
 
 class Session:
@@ -74,6 +79,7 @@ class Session:
         # batch group -> its last env list with every row valid, their slots, all distinct?
         self._group_rows: dict[str, tuple[list, np.ndarray, bool]] = {}
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
+        self._last_layout: P.FieldLayout | None = None  # of the last plain states
         self.counters: Counter = Counter()
 
     def _last_seq(self, slots: np.ndarray) -> np.ndarray:
@@ -151,6 +157,154 @@ class Session:
             envs.add(env)
         if batch:
             self._evaluate(batch)
+        return results
+
+    def process_states(
+        self, states: list[tuple[str, object]], limits: P.Limits | None = None,
+        keep_samples: bool = False,
+    ) -> list[Result]:  # fmt: skip
+        """Check and evaluate decoded state maps, each with the env of the key it came on, in
+        their order: one Result per state, the same as `parse_keyed_state` on each and then
+        `process`. Consecutive plain states (`P.plain_envelope`, one `P.FieldLayout`) of
+        distinct environments reach the engine as batch columns, without decoding each array
+        or making a StateSample (`keep_samples` makes their samples anyway, e.g. for a
+        timeline); every other state takes the full check."""
+        limits = limits or P.Limits()
+        out: list[Result] = []
+        plain: list[tuple[tuple, dict]] = []  # a run of plain states, distinct environments
+        envs: set[str] = set()
+        layout = None
+        parsed: list = []  # fully checked states (StateSample or ProtocolError), in order
+        for key_env, msg in states:
+            envelope = P.plain_envelope(msg, key_env)
+            if envelope is not None:
+                if plain and (key_env in envs or not layout.fits(msg)):
+                    out += self._evaluate_plain(plain, layout, keep_samples)
+                    plain, envs = [], set()
+                if not plain:
+                    layout = self._layout(msg, limits)
+                if layout is not None:
+                    if parsed:
+                        out += self._process_parsed(parsed)
+                        parsed = []
+                    plain.append((envelope, msg))
+                    envs.add(key_env)
+                    continue
+            if plain:
+                out += self._evaluate_plain(plain, layout, keep_samples)
+                plain, envs = [], set()
+            try:
+                parsed.append(P.parse_keyed_state(msg, key_env, limits))
+            except P.ProtocolError as err:
+                err.env = key_env if err.env is None else err.env
+                parsed.append(err)
+        if plain:
+            out += self._evaluate_plain(plain, layout, keep_samples)
+        if parsed:
+            out += self._process_parsed(parsed)
+        return out
+
+    def _layout(self, msg: dict, limits: P.Limits) -> P.FieldLayout | None:
+        """A plain state's field layout (the last one, if it fits), if its shapes are the
+        engine's field shapes (a field of another shape, nil among them, takes the full
+        check)."""
+        layout = self._last_layout
+        if layout is None or layout.limits is not limits or not layout.fits(msg):
+            layout = P.FieldLayout.of(msg, limits)
+            if layout is None:
+                return None
+        for name, shape in layout.shapes.items():
+            fixed = self.sup.field_shape(name)
+            if fixed is not None and fixed != shape:
+                return None
+        self._last_layout = layout
+        return layout
+
+    def _process_parsed(self, parsed: list) -> list[Result]:
+        """`process` for the samples among `parsed`; its errors become error Results."""
+        results = iter(self.process([s for s in parsed if isinstance(s, P.StateSample)]))
+        out = []
+        for s in parsed:
+            if isinstance(s, P.StateSample):
+                out.append(next(results))
+                continue
+            self.counters["samples_in"] += 1
+            self.counters[f"rejected:{s.code}"] += 1
+            out.append(Result(None, error=s, env=s.env))
+        return out
+
+    def _evaluate_plain(
+        self, plain: list[tuple[tuple, dict]], layout: P.FieldLayout, keep_samples: bool
+    ) -> list[Result]:
+        """Plain states of distinct environments: the checks of `_admit` and one engine tick,
+        over columns."""
+        k = len(plain)
+        msgs = [m for _, m in plain]
+        env_ids, episode, step, seq, t, reset = map(list, zip(*(e for e, _ in plain), strict=True))
+        slots = np.array([self.slot(e) for e in env_ids], dtype=np.int64)
+        seq_arr = np.array(seq, dtype=np.int64)
+        last = self._last_seq(slots)
+        known = last != _NO_SEQ
+        repeat = known & (seq_arr <= last)
+        gap = known & (seq_arr > last + 1)
+        actions = [m.get("action") for m in msgs]
+        n_act = self.sup.n_actions
+        bad_action = np.array([a is not None and len(a) != n_act for a in actions], dtype=bool)
+        results = [Result(None, env=e) for e in env_ids]
+        self.counters["samples_in"] += k
+        for j in np.flatnonzero(repeat | gap | bad_action).tolist():
+            r = results[j]
+            if repeat[j]:
+                r.error = _seq_problem(seq[j], int(last[j]), env_ids[j])
+            elif bad_action[j]:
+                why = self._shape_problem({}, np.array(actions[j], dtype=np.float64))
+                r.error = P.ProtocolError(P.BAD_SHAPE, why, seq[j], env_ids[j])
+            else:  # a gap: reported, and the sample is accepted
+                r.warnings.append(_seq_problem(seq[j], int(last[j]), env_ids[j]))
+                self.counters["gaps"] += 1
+                continue
+            self.counters[f"rejected:{r.error.code}"] += 1
+        accepted = ~(repeat | bad_action)
+        self._last[slots[accepted]] = seq_arr[accepted]
+        fields = layout.columns(msgs)
+
+        def sample(j: int) -> P.StateSample:
+            action = actions[j]
+            return P.StateSample(
+                env_ids[j], episode[j], step[j], seq[j], t[j],
+                {name: col[j] for name, col in fields.items()},
+                None if action is None else np.array(action, dtype=np.float64), reset[j],
+            )  # fmt: skip
+
+        if keep_samples:
+            for j, r in enumerate(results):
+                r.sample = sample(j)
+        idx = np.flatnonzero(accepted)
+        if not len(idx):
+            return results
+        rows = slice(None) if len(idx) == k else idx
+        try:
+            fb = self.sup.step(
+                {name: col[rows] for name, col in fields.items()},
+                step=np.array(step, dtype=np.float64)[rows],
+                episode=np.array(episode, dtype=np.int64)[rows],
+                t=np.array([np.nan if x is None else x for x in t])[rows],
+                reset=np.array(reset, dtype=bool)[rows],
+                env=slots[rows],
+            )
+        except (EvaluationError, ValueError):
+            for j in idx.tolist():  # as `_evaluate` does: each sample alone
+                r = results[j]
+                r.sample = r.sample or sample(j)
+                self._evaluate([r])
+            return results
+        ids = env_ids if len(idx) == k else [env_ids[j] for j in idx.tolist()]
+        messages = fb.messages(seq_arr[rows].tolist(), ids)
+        events = fb.event_lists(ids, self.skip_events)
+        for j, message, evs in zip(idx.tolist(), messages, events, strict=True):
+            results[j].feedback = message
+            results[j].events = evs
+        self.counters["feedback_out"] += len(idx)
         return results
 
     def _evaluate(self, batch: list[Result]) -> None:

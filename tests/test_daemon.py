@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from test_plain_states import binary
 from zenoh_helpers import client, daemon, free_port, serve_command
 
 from cep_supervisor import protocol as P
@@ -287,18 +288,35 @@ def malformed(valid: dict, rng: np.random.Generator, kind: int) -> tuple[bytes, 
         return P.pack({**m, "seq": 2**63}), P.BAD_TYPE
     if kind == 11:
         return P.pack({**m, "v": True}), P.BAD_VERSION
+    if kind in (12, 13):  # in the binary form: bytes short of the shape, an unknown dtype
+        tcp = P.encode_array(np.asarray(m["fields"]["tcp"], dtype=np.float64))
+        tcp = dict(tcp, data=tcp["data"][:-1]) if kind == 12 else dict(tcp, dtype="<c16")
+        return P.pack({**binary(m), "fields": {**binary(m)["fields"], "tcp": tcp}}), (
+            P.BAD_SHAPE if kind == 12 else P.BAD_TYPE
+        )
     return P.pack({**m, "fields": {**m["fields"], "keypoints": [[1.0] * 3] * 16}}), P.BAD_SHAPE
 
 
 def test_bad_input_never_hurts_good_input():
+    """Valid states of env 1 (fields as lists) and env 2 (the binary form, which the daemon
+    evaluates as batch columns) among 10,000 malformed ones of every kind."""
     rng = np.random.default_rng(0)
     valid = hri_episode("collaborative-left", env=1)
+    plain_states = hri_episode("cooperative-right", env=2)
+    plain = [binary(m) for m in plain_states]
+    n_plain_sent = 0
     n_bad = 10_000
-    kinds = rng.integers(0, 12, size=n_bad)
-    feedback, errors = [], []
+    kinds = rng.integers(0, 14, size=n_bad)
+    feedback, plain_feedback, errors = [], [], []
     with daemon("--max-message-bytes", "20000") as (proc, port), client(port) as c:
         c.z.declare_subscriber(
             "cep/1/feedback", lambda s: feedback.append(P.unpack(s.payload.to_bytes()))
+        )
+        c.z.declare_subscriber(
+            "cep/2/feedback", lambda s: plain_feedback.append(P.unpack(s.payload.to_bytes()))
+        )
+        c.z.declare_subscriber(
+            "cep/2/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
         )
         c.z.declare_subscriber(
             "cep/bad/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
@@ -315,22 +333,32 @@ def test_bad_input_never_hurts_good_input():
                 payload, code = malformed(template, rng, int(kind))
                 c.put("cep/bad/state", payload)
                 sent_codes.append(code)
+                if rng.random() < 0.01 and plain:
+                    c.put("cep/2/state", P.pack(plain.pop(0)))
+                    n_plain_sent += 1
             c.put("cep/1/state", P.pack(good))
         for kind in kinds[len(valid) * per_good :]:
             payload, code = malformed(dict(valid[0], env="bad"), rng, int(kind))
             c.put("cep/bad/state", payload)
             sent_codes.append(code)
+        n_plain = n_plain_sent + len(plain)
+        for m in plain:
+            c.put("cep/2/state", P.pack(m))
         deadline = time.monotonic() + 60
-        while (len(feedback) < len(valid) or len(errors) < n_bad) and time.monotonic() < deadline:
+        while (
+            len(feedback) < len(valid) or len(plain_feedback) < n_plain or len(errors) < n_bad
+        ) and time.monotonic() < deadline:
             time.sleep(0.1)
         (status,) = c.status()
         assert proc.poll() is None  # still up
     assert [f["seq"] for f in feedback] == [m["seq"] for m in valid]  # all, in order
+    assert [f["seq"] for f in plain_feedback] == list(range(n_plain))
+    assert plain_feedback == list(expected_feedback(plain_states).values())
     assert len(errors) == n_bad
     got = sorted(e["code"] for e in errors)
     assert got == sorted(sent_codes)
-    assert status["samples_in"] == n_bad + len(valid)
-    assert status["feedback_out"] == len(valid)
+    assert status["samples_in"] == n_bad + len(valid) + n_plain
+    assert status["feedback_out"] == len(valid) + n_plain
     assert sum(status["rejected"].values()) == n_bad
 
 

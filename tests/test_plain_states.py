@@ -1,0 +1,143 @@
+"""`Session.process_states`, which evaluates plain states as batch columns, answers every state
+exactly as the full check does (`parse_keyed_state`, then `process`, one state at a time):
+the same feedback bytes, errors, warnings, events and counters, whatever the mix of forms."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from cep_supervisor import Supervisor, load_model
+from cep_supervisor import protocol as P
+from cep_supervisor.scripted import SCENARIOS, hri_episode
+from cep_supervisor.session import Result, Session
+
+
+def binary(msg: dict) -> dict:
+    """A state with its fields in the binary array form (as the simulation sends them)."""
+    fields = {k: P.encode_array(np.asarray(v, dtype=np.float64)) for k, v in msg["fields"].items()}
+    return dict(msg, fields=fields)
+
+
+def session() -> Session:
+    return Session(Supervisor(load_model("hri_disassembly")))
+
+
+def described(result: Result) -> tuple:
+    def err(e):
+        return None if e is None else (e.code, e.detail, e.seq, e.env)
+
+    feedback = None if result.feedback is None else P.pack(result.feedback)
+    return feedback, err(result.error), [err(w) for w in result.warnings], P.pack(result.events)
+
+
+def reference(entries: list[tuple[str, object]]) -> tuple[list[tuple], Counter]:
+    """The full check of every state, one at a time."""
+    s = session()
+    out = []
+    for key_env, msg in entries:
+        try:
+            sample = P.parse_keyed_state(msg, key_env)
+        except P.ProtocolError as e:
+            e.env = key_env if e.env is None else e.env
+            s.counters["samples_in"] += 1
+            s.counters[f"rejected:{e.code}"] += 1
+            out.append(described(Result(None, error=e)))
+            continue
+        (result,) = s.process([sample])
+        out.append(described(result))
+    return out, s.counters
+
+
+def variant(msg: dict, rng: np.random.Generator) -> dict:
+    """The state, or one of the ways a state may leave the plain form or be wrong."""
+    kind = rng.integers(0, 60)  # a variant one time in four
+    fields = dict(msg["fields"])
+    if kind == 0:
+        return dict(msg, seq=msg["seq"] - 1)  # a repeat
+    if kind == 1:
+        return dict(msg, seq=msg["seq"] + 2)  # a gap (then the next one repeats)
+    if kind == 2:
+        return dict(msg, action=[0.0])  # an action of the wrong length
+    if kind == 3:
+        return dict(msg, t=int(msg["t"]))  # a whole-number t: the full check
+    if kind == 4:
+        fields["force"] = None  # nil: missing data
+        return dict(msg, fields=fields)
+    if kind == 5:
+        del fields["keypoints"]  # another set of fields
+        return dict(msg, fields=fields)
+    if kind == 6:
+        fields["tcp"] = P.encode_array(np.zeros(2))  # another shape
+        return dict(msg, fields=fields)
+    if kind == 7:
+        fields["tcp"] = dict(fields["tcp"], data=fields["tcp"]["data"][:-8])  # short data
+        return dict(msg, fields=fields)
+    if kind == 8:
+        return dict(msg, v=True)
+    if kind == 9:
+        return dict(msg, env=f"{msg['env']}x")  # not the key's environment
+    if kind == 10:
+        return dict(msg, seq=float(msg["seq"]))  # a whole float: accepted by the full check
+    if kind == 11:
+        return dict(msg, reset=True)
+    if kind == 12:
+        fields["progress"] = float(P.decode_native(fields["progress"]))  # a plain number
+        return dict(msg, fields=fields)
+    if kind == 13:
+        del msg["t"]
+        return msg
+    if kind == 14:
+        return dict(msg, fields={k: P.decode_native(v).tolist() for k, v in fields.items()})
+    return msg
+
+
+@pytest.mark.parametrize("seed, order", [(0, "random"), (1, "random"), (2, "round"), (3, "round")])
+def test_plain_states_are_answered_as_the_full_check_answers_them(seed, order, monkeypatch):
+    """order: "random" interleaves the environments at random (short runs of distinct
+    environments), "round" takes them in turn (runs of all of them, as a streaming fleet)."""
+    rng = np.random.default_rng(seed)
+    streams = []  # one environment each, ints and strings
+    for i, name in enumerate(list(SCENARIOS) * 5):
+        env = i if i % 2 else f"e{i}"
+        msgs = [binary(m) for m in hri_episode(name, env=env, wait=5 + i, episode=i % 3)]
+        streams.append([dict(m, action=[0.0, 0.0]) if i % 3 else m for m in msgs])
+    entries = []
+    while any(streams):  # interleaved, each environment in its order
+        live = [s for s in streams if s]
+        for stream in [live[rng.integers(len(live))]] if order == "random" else live:
+            for _ in range(rng.integers(1, 4) if order == "random" else 1):
+                if stream:
+                    m = stream.pop(0)
+                    entries.append((str(m["env"]), variant(dict(m), rng)))
+    expected, expected_counters = reference(entries)
+
+    full_checks = []
+    parse = P.parse_keyed_state
+    monkeypatch.setattr(P, "parse_keyed_state", lambda *a: full_checks.append(1) or parse(*a))
+    s, got, k = session(), [], 0
+    while k < len(entries):  # in micro-batches of any size, as the daemon's queue gives them
+        size = int(rng.integers(1, 80))
+        got += [described(r) for r in s.process_states(entries[k : k + size])]
+        k += size
+    assert got == expected
+    assert s.counters == expected_counters
+    assert len(full_checks) < len(entries) / 2  # most states took the columns
+    assert sum(fb is not None for fb, *_ in got) > len(entries) / 2
+
+
+def test_plain_states_of_one_environment_take_one_tick_each():
+    """Two states of one environment in a call are two ticks, in order; the second is not a
+    repeat of the first."""
+    msgs = [binary(m) for m in hri_episode("cooperative-left", env=3)[:4]]
+    results = session().process_states([("3", m) for m in msgs])
+    assert [r.feedback["seq"] for r in results] == [0, 1, 2, 3]
+    assert all(r.error is None and not r.warnings for r in results)
+
+
+def test_a_state_on_another_environment_key_is_rejected():
+    msg = binary(hri_episode("cooperative-left", env=3)[0])
+    (result,) = session().process_states([("4", msg)])
+    assert result.error.code == P.BAD_TYPE and "not the env '4' of the key" in result.error.detail
