@@ -53,7 +53,7 @@ def answer(sample):  # the transport floor of streaming: each state back on its 
     key = str(sample.key_expr)
     s.put(key[: -len("state")] + "feedback", sample.payload.to_bytes(),
           congestion_control=zenoh.CongestionControl.BLOCK)
-stream = s.declare_subscriber("echo/*/state", answer)
+stream = s.declare_subscriber("echo/stream/*/state", answer)
 print("ready", flush=True)
 sys.stdin.read()
 """
@@ -193,14 +193,12 @@ def streaming(z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds:
     """Offer `envs` environments' states at `rate_hz` each on `<prefix>/s<e>/state` (blocking
     when the receiver holds back), and count the answers on `<prefix>/s<e>/feedback`."""
     seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
-    lock = threading.Lock()
     last = [0.0]  # when the latest feedback arrived
 
-    def on_feedback(sample):
-        msg = P.unpack(sample.payload.to_bytes())
-        with lock:
-            seen[str(msg["env"])].append(msg["seq"])
-            last[0] = time.perf_counter()
+    def on_feedback(sample):  # as lean as it can be: the sender's own process runs it
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        seen[msg["env"]].append(msg["seq"])
+        last[0] = time.perf_counter()
 
     subs = [z.declare_subscriber(f"{prefix}/s{e}/feedback", on_feedback) for e in range(envs)]
     time.sleep(0.5)
@@ -304,7 +302,7 @@ def main() -> None:
     )
     echo.stdout.readline()
     daemon = start_daemon(port)
-    console = Console()
+    console = Console(width=max(Console().width, 120))  # the tables, untruncated in a log
     try:
         client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
         client.wait_for_supervisor(timeout=30)
@@ -327,7 +325,7 @@ def main() -> None:
             table.add_column(col, justify="right")
         z = session_to(echo_port)
         for name, st in (
-            ("bare Zenoh relay", streaming(z, "echo", 64, 1000.0, seconds)),
+            ("bare Zenoh relay", streaming(z, "echo/stream", 64, 1000.0, seconds)),
             ("cep-supervisor", streaming(client.z, "cep", 64, 1000.0, seconds)),
         ):
             table.add_row(

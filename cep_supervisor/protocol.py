@@ -141,7 +141,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
                 seq,
                 env,
             )
-        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64, copy=False)
     if value is None:
         return np.array(np.nan)
     if isinstance(value, bool) or not isinstance(value, int | float | list):
@@ -350,7 +350,7 @@ class FieldLayout:
         for name, (dtype, _, _) in self.binary.items():
             data = b"".join([m["fields"][name]["data"] for m in msgs])
             arr = np.frombuffer(data, dtype=DTYPES[dtype]).reshape((k, *self.shapes[name]))
-            out[name] = arr.astype(np.float64)
+            out[name] = arr.astype(np.float64, copy=False)
         return out
 
 
