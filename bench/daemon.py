@@ -2,6 +2,9 @@
 
 - lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
   echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
+- the daemon's own work per streamed sample in process (no Zenoh), for states in the plain form
+  (evaluated as batch columns) beside the same states with their fields as lists (the full
+  check of each);
 - sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback,
   beside a bare Zenoh relay that answers each state with its own payload;
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
@@ -156,6 +159,35 @@ def _without_counters(msg: dict) -> bytes:
     return bytes([0x80 | (len(rest) + 2)]) + packed[1:] + msgpack.packb("episode")
 
 
+def in_process(envs: int, ticks: int) -> dict[str, float]:
+    """The daemon's own work per streamed sample, without Zenoh: unpacking, checking,
+    evaluating `envs` environments' states per call and packing each feedback, for states in
+    the plain form (binary fields: batch columns) and the same states with their fields as
+    lists (the full check of each), the two alternating call by call. Median us per sample."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.session import Session
+
+    streams = [Restamped(f"s{e}", e) for e in range(envs)]
+    plain = [[s.next_payload() for s in streams] for _ in range(ticks)]
+    lists = []
+    for tick in plain:
+        msgs = [P.unpack(payload) for payload in tick]
+        for m in msgs:
+            m["fields"] = {k: P.decode_native(v).tolist() for k, v in m["fields"].items()}
+        lists.append([P.pack(m) for m in msgs])
+    keys = [f"s{e}" for e in range(envs)]
+    sessions = {name: Session(Supervisor(load_model("hri_disassembly"))) for name in ("p", "l")}
+    times: dict[str, list[float]] = {"p": [], "l": []}
+    for k in range(ticks):
+        for name, payloads in (("p", plain[k]), ("l", lists[k])):
+            t0 = time.perf_counter()
+            entries = [(env, P.unpack(b)) for env, b in zip(keys, payloads, strict=True)]
+            for result in sessions[name].process_states(entries):
+                P.pack(result.feedback)
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(ts[ticks // 5 :])) / envs * 1e6 for name, ts in times.items()}
+
+
 def percentiles(xs) -> tuple[float, float]:
     a = np.array(xs) * 1e3
     return float(np.median(a)), float(np.percentile(a, 99))
@@ -189,10 +221,14 @@ def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
     return {"echo": percentiles(echo[50:]), "evaluate": percentiles(sup[50:])}
 
 
-def streaming(z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds: float) -> dict:
+def streaming(
+    z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds: float, decode: bool = True
+) -> dict:
     """Offer `envs` environments' states at `rate_hz` each on `<prefix>/s<e>/state` (blocking
-    when the receiver holds back), and count the answers on `<prefix>/s<e>/feedback`."""
+    when the receiver holds back), and check the answers on `<prefix>/s<e>/feedback` (decode:
+    each one's env and seq, as an agent would read them; else only count them, by key)."""
     seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
+    counted = {f"{prefix}/s{e}/feedback": [0] for e in range(envs)}
     last = [0.0]  # when the latest feedback arrived
 
     def on_feedback(sample):  # as lean as it can be: the sender's own process runs it
@@ -200,7 +236,15 @@ def streaming(z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds:
         seen[msg["env"]].append(msg["seq"])
         last[0] = time.perf_counter()
 
-    subs = [z.declare_subscriber(f"{prefix}/s{e}/feedback", on_feedback) for e in range(envs)]
+    def count(sample):
+        sample.payload.to_bytes()
+        counted[str(sample.key_expr)][0] += 1
+        last[0] = time.perf_counter()
+
+    if not decode:
+        on_feedback = count  # noqa: F811 - the other receiver
+    # one subscriber for all: 64 of them cost the receiving process about a third of its rate
+    sub = z.declare_subscriber(f"{prefix}/*/feedback", on_feedback)
     time.sleep(0.5)
     streams = [Restamped(f"s{e}", e) for e in range(envs)]
     keys = [f"{prefix}/s{e}/state" for e in range(envs)]
@@ -218,12 +262,15 @@ def streaming(z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds:
         tick += 1
     elapsed = time.perf_counter() - start
     deadline = time.monotonic() + 30
-    while sum(map(len, seen.values())) < sent and time.monotonic() < deadline:
+
+    def received() -> int:
+        return sum(map(len, seen.values())) + sum(c[0] for c in counted.values())
+
+    while received() < sent and time.monotonic() < deadline:
         time.sleep(0.1)
-    for sub in subs:
-        sub.undeclare()
-    got = sum(map(len, seen.values()))
-    reordered = sum(int(np.any(np.diff(v) <= 0)) for v in seen.values())
+    sub.undeclare()
+    got = received()
+    reordered = sum(int(np.any(np.diff(v) <= 0)) for v in seen.values()) if decode else None
     return {
         "sent": sent,
         "received": got,
@@ -318,6 +365,14 @@ def main() -> None:
             f"{ls['evaluate'][1] / ls['echo'][1]:.2f}x",
         )
         console.print(table)
+        work = in_process(64, 100 if args.quick else 400)
+        table = Table(title="the daemon's work per streamed sample, in process, 64 environments")
+        for col in ("", "us per sample", "against the full check"):
+            table.add_column(col, justify="right")
+        table.add_row("full check (fields as lists)", f"{work['l']:.1f}", "1.00x")
+        table.add_row("plain (binary fields, columns)", f"{work['p']:.1f}",
+                      f"{work['p'] / work['l']:.2f}x")  # fmt: skip
+        console.print(table)
         table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
         columns = ("", "sent", "received", "lost", "envs reordered", "offered samples/s",
                    "answered samples/s", "target samples/s")  # fmt: skip
@@ -325,15 +380,17 @@ def main() -> None:
             table.add_column(col, justify="right")
         z = session_to(echo_port)
         for name, st in (
+            ("bare Zenoh relay, answers counted",
+             streaming(z, "echo/stream", 64, 1000.0, seconds, decode=False)),
             ("bare Zenoh relay", streaming(z, "echo/stream", 64, 1000.0, seconds)),
             ("cep-supervisor", streaming(client.z, "cep", 64, 1000.0, seconds)),
-        ):
+        ):  # fmt: skip
             table.add_row(
                 name,
                 f"{st['sent']:,}",
                 f"{st['received']:,}",
                 f"{st['lost']:,}",
-                str(st["reordered_envs"]),
+                "-" if st["reordered_envs"] is None else str(st["reordered_envs"]),
                 f"{st['offered_hz']:,.0f}",
                 f"{st['answered_hz']:,.0f}",
                 "64,000",

@@ -1,14 +1,16 @@
 """`cep-supervisor serve`: the supervisor as a Zenoh service (SPEC 5).
 
-Zenoh delivers state samples and queries on its own threads; they are queued in arrival order
-and one worker thread evaluates them (the engine is single-threaded), in micro-batches of
-whatever has arrived: samples of different environments share one vectorised tick, and the
-samples of one environment keep their order. Every accepted sample gets exactly one feedback;
-every rejected input one message on `errors`.
+Zenoh delivers state samples into a channel of its own (no Python, no GIL, per sample), from
+which an intake thread moves them to the input queue a burst at a time; batches and queries
+come through callbacks into the same queue. One worker thread evaluates what is queued (the
+engine is single-threaded), in micro-batches of whatever has arrived: samples of different
+environments share one vectorised tick, and the samples of one environment keep their order.
+Every accepted sample gets exactly one feedback; every rejected input one message on `errors`.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import queue
@@ -45,9 +47,13 @@ class DaemonOptions:
     events: str = "changes"  # all | changes (all but `update`) | none
     limits: P.Limits | None = None
     supervisor_id: str | None = None
-    # inputs held before the daemon stops taking more: then Zenoh's own queues fill and
-    # publishers that block (congestion control BLOCK, as SupervisorClient's) wait for it
+    # inputs held before the daemon stops taking more (and as many states again in Zenoh's
+    # channel): then Zenoh's own queues fill and publishers that block (congestion control
+    # BLOCK, as SupervisorClient's) wait for it
     max_queue: int = 65_536
+
+
+BURST = 4096  # the most inputs taken off a queue at once
 
 
 class _Item:
@@ -76,14 +82,14 @@ class Daemon:
         self.session = Session(Supervisor(model, n_envs=1), skip_events=skip)
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
-        if self.opts.max_queue < 1:  # (queue.Queue takes 0 for unbounded)
+        if self.opts.max_queue < 1:
             raise ValueError(f"max_queue must be at least 1, got {self.opts.max_queue}")
-        self._queue: queue.Queue = queue.Queue(maxsize=self.opts.max_queue)
+        self._queue: queue.Queue = queue.Queue()  # lists of inputs, bounded by _in_flight
         self._queue_peak = 0  # the most inputs held at once
         self._stop = threading.Event()
         self._busy = threading.Lock()  # held while the engine evaluates: one thing at a time
-        self._count_lock = threading.Lock()
-        self._in_flight = 0  # inputs queued and not yet answered
+        self._room = threading.Condition()  # guards _in_flight; notified as it falls
+        self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
         self._zconf = make_config(zenoh_options)
         self._recorder = Recorder(self.opts.record) if self.opts.record else None
         if self._recorder is not None:  # a recording says which model judged it
@@ -101,6 +107,7 @@ class Daemon:
         self.z: zenoh.Session | None = None
         self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
         self._worker: threading.Thread | None = None
+        self._intake: threading.Thread | None = None
         self._decl: list = []
 
     # ------------------------------------------------------------------------------ lifecycle
@@ -112,8 +119,11 @@ class Daemon:
             if self._recorder is not None:
                 self._recorder.close()
             raise
+        states = self.z.declare_subscriber(
+            f"{p}/{self.opts.envs}/state", zenoh.handlers.FifoChannel(self.opts.max_queue)
+        )
         self._decl = [
-            self.z.declare_subscriber(f"{p}/{self.opts.envs}/state", self._on_state),
+            states,
             self.z.declare_subscriber(f"{p}/batch/{self.opts.groups}/state", self._on_batch),
             self.z.declare_queryable(f"{p}/{self.opts.envs}/evaluate", self._on_evaluate),
             self.z.declare_queryable(f"{p}/@supervisor/{self.id}/status", self._on_status),
@@ -121,6 +131,10 @@ class Daemon:
         ]
         self._worker = threading.Thread(target=self._run, name="cep-worker", daemon=True)
         self._worker.start()
+        self._intake = threading.Thread(
+            target=self._take_states, args=(states.handler,), name="cep-intake", daemon=True
+        )
+        self._intake.start()
         log.info(
             json.dumps(
                 {
@@ -142,6 +156,8 @@ class Daemon:
                 d.undeclare()
             except Exception:  # noqa: BLE001 - already gone with its session
                 pass
+        if self._intake is not None:  # its channel is closed: it queues what it holds, and ends
+            self._intake.join(timeout=10)
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=10)
@@ -161,6 +177,12 @@ class Daemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: done.set())
         self.start()
+        # what exists now (the model, the engine, the libraries) lives as long as the process:
+        # the collector's full passes need not walk it. A burst of thousands of samples keeps
+        # hundreds of thousands of young objects alive, and the full passes over everything
+        # made unpacking a state take 25 us on average, 5 at the median (docs/performance.md).
+        gc.collect()
+        gc.freeze()
         try:
             while not done.wait(0.5):
                 pass
@@ -168,11 +190,24 @@ class Daemon:
             self.stop()
 
     # ------------------------------------------------------------------------------ zenoh side
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        self._enqueue(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
+    def _take_states(self, channel) -> None:
+        """Move states from Zenoh's channel to the queue, each burst in one go. A Python
+        callback per sample needs the GIL per sample, and each hand-off of it cost the worker
+        about 20 us a sample: more than checking and evaluating it."""
+        burst = min(BURST, self.opts.max_queue)
+        while True:
+            try:
+                samples = [channel.recv()]  # waits without the GIL
+            except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
+                return
+            while len(samples) < burst and (sample := channel.try_recv()) is not None:
+                samples.append(sample)
+            self._enqueue(
+                [_Item("state", str(s.key_expr), s.payload.to_bytes()) for s in samples]
+            )
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
-        self._enqueue(_Item("batch", str(sample.key_expr), sample.payload.to_bytes()))
+        self._enqueue([_Item("batch", str(sample.key_expr), sample.payload.to_bytes())])
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -186,15 +221,16 @@ class Daemon:
                     return
             finally:
                 self._busy.release()
-        self._enqueue(item)
+        self._enqueue([item])
 
-    def _enqueue(self, item: _Item) -> None:
-        with self._count_lock:
-            self._in_flight += 1
-        self._queue.put(item)  # blocks while the queue is full: back-pressure, not loss
-        held = self._queue.qsize()
-        if held > self._queue_peak:
-            self._queue_peak = held
+    def _enqueue(self, items: list[_Item]) -> None:
+        """Queue inputs, waiting while max_queue are held: back-pressure, not loss."""
+        limit = self.opts.max_queue
+        with self._room:
+            self._room.wait_for(lambda: self._in_flight + len(items) <= limit)
+            self._in_flight += len(items)
+            self._queue_peak = max(self._queue_peak, self._in_flight)
+        self._queue.put(items)
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, P.pack(self.status()))
@@ -221,7 +257,7 @@ class Daemon:
             "rejected": rejected,
             "seq_gaps": self.counters["gaps"],
             "environments": self.session.environments(),
-            "queue": self._queue.qsize(),
+            "queue": self._in_flight,
             "queue_peak": self._queue_peak,
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
@@ -234,21 +270,21 @@ class Daemon:
     def _run(self) -> None:
         while True:
             try:
-                first = self._queue.get(timeout=0.05)
+                items = self._queue.get(timeout=0.05)
             except queue.Empty:
                 if self._stop.is_set():
                     return
                 continue
-            items = [first]
-            while len(items) < 4096:
+            while len(items) < BURST:
                 try:
-                    items.append(self._queue.get_nowait())
+                    items = items + self._queue.get_nowait()
                 except queue.Empty:
                     break
             with self._busy:
                 self._process_guarded(items)
-                with self._count_lock:
+                with self._room:
                     self._in_flight -= len(items)
+                    self._room.notify_all()
 
     def _process_guarded(self, items: list[_Item]) -> None:
         try:
