@@ -202,9 +202,7 @@ class Daemon:
                 return
             while len(samples) < burst and (sample := channel.try_recv()) is not None:
                 samples.append(sample)
-            self._enqueue(
-                [_Item("state", str(s.key_expr), s.payload.to_bytes()) for s in samples]
-            )
+            self._enqueue([_Item("state", str(s.key_expr), s.payload.to_bytes()) for s in samples])
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         self._enqueue([_Item("batch", str(sample.key_expr), sample.payload.to_bytes())])
@@ -275,9 +273,9 @@ class Daemon:
                 if self._stop.is_set():
                     return
                 continue
-            while len(items) < BURST:
+            while len(items) < BURST:  # (the list is the worker's once taken off the queue)
                 try:
-                    items = items + self._queue.get_nowait()
+                    items.extend(self._queue.get_nowait())
                 except queue.Empty:
                     break
             with self._busy:

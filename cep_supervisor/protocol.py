@@ -290,7 +290,7 @@ class FieldLayout:
     __slots__ = ("names", "binary", "floats", "shapes", "limits")
 
     def __init__(self, names, binary: dict, floats: tuple, shapes: dict, limits: Limits):
-        self.names = names  # the fields' names (a keys view)
+        self.names = names  # the set of the fields' names
         self.binary = binary  # name -> (dtype, shape as sent, number of bytes)
         self.floats = floats  # names of the fields sent as numbers
         self.shapes = shapes  # name -> the shape of one sample's array
