@@ -200,9 +200,15 @@ class Daemon:
                 samples = [channel.recv()]  # waits without the GIL
             except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
                 return
-            while len(samples) < burst and (sample := channel.try_recv()) is not None:
-                samples.append(sample)
+            closed = False
+            try:
+                while len(samples) < burst and (sample := channel.try_recv()) is not None:
+                    samples.append(sample)
+            except zenoh.ZError:  # closed while it drained: what it holds is still answered
+                closed = True
             self._enqueue([_Item("state", str(s.key_expr), s.payload.to_bytes()) for s in samples])
+            if closed:
+                return
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         self._enqueue([_Item("batch", str(sample.key_expr), sample.payload.to_bytes())])

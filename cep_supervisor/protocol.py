@@ -82,6 +82,7 @@ def _is_int(value) -> bool:
 
 
 MAX_WHOLE = 2**53  # |episode|, |step|, |seq| up to this: exact as float64 and as int64
+MAX_DIMS = 32  # dimensions of an array in the binary form (numpy's own limit is 64)
 
 
 def _whole(msg: dict, key: str, seq, env) -> int:
@@ -115,7 +116,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
             dtype = DTYPES[value["dtype"]]
             shape = tuple(map(int, value["shape"]))
             data = value["data"]
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
             raise ProtocolError(
                 BAD_TYPE,
                 f"field {name!r}: an array map needs dtype (one of "
@@ -126,10 +127,11 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
         if not isinstance(data, bytes | bytearray) or min(shape, default=0) < 0:
             raise ProtocolError(BAD_TYPE, f"field {name!r}: data must be bytes", seq, env)
         count = math.prod(shape)
-        if count > limits.max_array_elements:
+        if count > limits.max_array_elements or len(shape) > MAX_DIMS:
             raise ProtocolError(
                 TOO_LARGE,
-                f"field {name!r}: {count} elements exceed the limit of {limits.max_array_elements}",
+                f"field {name!r}: {count} elements in {len(shape)} dimensions exceed the limit "
+                f"of {limits.max_array_elements} elements in {MAX_DIMS}",
                 seq,
                 env,
             )
@@ -141,7 +143,12 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
                 seq,
                 env,
             )
-        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64, copy=False)
+        try:  # (a dimension past what numpy indexes, beside a 0: no elements, yet no array)
+            return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+        except ValueError:
+            raise ProtocolError(
+                BAD_SHAPE, f"field {name!r}: shape {list(shape)} is not an array", seq, env
+            ) from None
     if value is None:
         return np.array(np.nan)
     if isinstance(value, bool) or not isinstance(value, int | float | list):
@@ -247,7 +254,7 @@ def parse_keyed_state(msg, key_env: str, limits: Limits | None = None) -> StateS
     return sample
 
 
-def plain_envelope(msg, key_env: str) -> tuple | None:
+def plain_envelope(msg, key_env: str, limits: Limits) -> tuple | None:
     """(env, episode, step, seq, t, reset) of a state whose envelope has the plain form an
     encoder writes (v = 1, whole numbers as ints, t a float or absent, reset a bool or absent,
     no action or a flat list of floats), sent on the key of its own env; None for any other
@@ -276,7 +283,11 @@ def plain_envelope(msg, key_env: str) -> tuple | None:
     elif type(reset) is not bool:
         return None
     action = msg.get("action")
-    if action is not None and (type(action) is not list or set(map(type, action)) - {float}):
+    if action is not None and (
+        type(action) is not list
+        or len(action) > limits.max_array_elements
+        or set(map(type, action)) - {float}
+    ):
         return None
     return env, episode, step, seq, t, reset
 
@@ -350,7 +361,7 @@ class FieldLayout:
         for name, (dtype, _, _) in self.binary.items():
             data = b"".join([m["fields"][name]["data"] for m in msgs])
             arr = np.frombuffer(data, dtype=DTYPES[dtype]).reshape((k, *self.shapes[name]))
-            out[name] = arr.astype(np.float64, copy=False)
+            out[name] = arr.astype(np.float64)  # a copy: writable, as decode_array's
         return out
 
 

@@ -176,17 +176,17 @@ class Session:
         layout = None
         parsed: list = []  # fully checked states (StateSample or ProtocolError), in order
         for key_env, msg in states:
-            envelope = P.plain_envelope(msg, key_env)
+            envelope = P.plain_envelope(msg, key_env, limits)
             if envelope is not None:
                 if plain and (key_env in envs or not layout.fits(msg)):
                     out += self._evaluate_plain(plain, layout, keep_samples)
                     plain, envs = [], set()
+                if parsed:  # first: they may fix the shape of a field the layout is checked on
+                    out += self._process_parsed(parsed)
+                    parsed = []
                 if not plain:
                     layout = self._layout(msg, limits)
                 if layout is not None:
-                    if parsed:
-                        out += self._process_parsed(parsed)
-                        parsed = []
                     plain.append((envelope, msg))
                     envs.add(key_env)
                     continue

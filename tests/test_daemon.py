@@ -596,3 +596,29 @@ def test_a_queue_of_no_room_is_refused():
         serve_command("--max-queue", "0"), capture_output=True, text=True, timeout=60
     )
     assert run.returncode == 2 and "--max-queue: must be at least 1" in run.stderr
+
+
+def test_stop_answers_every_state_it_took_in(monkeypatch):
+    """stop() closes the states' channel while the intake thread drains it: what it holds is
+    still queued and answered (by feedback or, for the repeated passes, an error)."""
+    import threading
+
+    from cep_supervisor import load_model
+    from cep_supervisor.daemon import Daemon, DaemonOptions
+
+    crashed = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: crashed.append(args))
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+        DaemonOptions(max_queue=64),
+    )
+    d.start()
+    msgs = [P.pack(binary(m)) for m in hri_episode("cooperative-left", env=1)]
+    for _ in range(20):
+        for m in msgs:
+            d.z.put("cep/1/state", m)
+    d.stop()
+    assert not crashed
+    assert d.counters["samples_in"] == 20 * len(msgs)
+    assert d.counters["feedback_out"] == len(msgs)

@@ -8,8 +8,9 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from conftest import HEADER, clock_model, condition
 
-from cep_supervisor import Supervisor, load_model
+from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor import protocol as P
 from cep_supervisor.scripted import SCENARIOS, hri_episode
 from cep_supervisor.session import Result, Session
@@ -33,13 +34,15 @@ def described(result: Result) -> tuple:
     return feedback, err(result.error), [err(w) for w in result.warnings], P.pack(result.events)
 
 
-def reference(entries: list[tuple[str, object]]) -> tuple[list[tuple], Counter]:
+def reference(
+    entries: list[tuple[str, object]], limits: P.Limits | None = None, s: Session | None = None
+) -> tuple[list[tuple], Counter]:
     """The full check of every state, one at a time."""
-    s = session()
+    s = s or session()
     out = []
     for key_env, msg in entries:
         try:
-            sample = P.parse_keyed_state(msg, key_env)
+            sample = P.parse_keyed_state(msg, key_env, limits)
         except P.ProtocolError as e:
             e.env = key_env if e.env is None else e.env
             s.counters["samples_in"] += 1
@@ -141,3 +144,76 @@ def test_a_state_on_another_environment_key_is_rejected():
     msg = binary(hri_episode("cooperative-left", env=3)[0])
     (result,) = session().process_states([("4", msg)])
     assert result.error.code == P.BAD_TYPE and "not the env '4' of the key" in result.error.detail
+
+
+def in_calls(entries, sizes, limits=None, s: Session | None = None):
+    """process_states over `entries` in calls of the given sizes."""
+    s = s or session()
+    got, k = [], 0
+    for size in sizes:
+        got += [described(r) for r in s.process_states(entries[k : k + size], limits)]
+        k += size
+    return got, s.counters
+
+
+def with_field(msg: dict, name: str, value, **changes) -> dict:
+    return dict(msg, fields={**msg["fields"], name: value}, **changes)
+
+
+def test_a_shape_fixed_earlier_in_the_same_call_holds_for_the_plain_states():
+    """A fully checked state fixes the shape of an undeclared field; a plain state after it in
+    the same call, with another shape, is bad_shape (no gap reported, its seq not taken), and
+    its resend with the right shape is accepted."""
+    a = [binary(m) for m in hri_episode("cooperative-left", env="a")]
+    b = [binary(m) for m in hri_episode("cooperative-right", env="b")]
+    entries = [
+        ("b", b[0]),
+        ("a", with_field(a[0], "extra", [1.0, 2.0])),  # lists: the full check, fixes (2,)
+        ("b", with_field(b[1], "extra", P.encode_array(np.ones(3)), seq=2)),
+        ("b", with_field(b[2], "extra", P.encode_array(np.ones(2)), seq=2)),
+    ]
+    expected, counters = reference(entries)
+    assert [e[1] and e[1][0] for e in expected] == [None, None, P.BAD_SHAPE, None]
+    assert in_calls(entries, [1, 2, 1]) == (expected, counters)
+
+
+@pytest.mark.parametrize(
+    "shape, code",
+    [([float("inf")], P.BAD_TYPE), ([1] * 65, P.TOO_LARGE), ([0, 10**18, 10**18], P.BAD_SHAPE)],
+)
+def test_a_malformed_binary_shape_is_an_error_that_costs_no_other_state(shape, code):
+    good = [binary(m) for m in hri_episode("cooperative-left", env=1)[:6]]
+    bad = binary(hri_episode("cooperative-left", env=2)[0])
+    bad = with_field(bad, "tcp", {"dtype": "<f8", "shape": shape, "data": b""})
+    entries = [("1", m) for m in good[:3]] + [("2", bad)] + [("1", m) for m in good[3:]]
+    expected, counters = reference(entries)
+    assert expected[3][1][0] == code and "fields.tcp" in expected[3][1][1]
+    assert in_calls(entries, [len(entries)]) == (expected, counters)
+    assert sum(fb is not None for fb, *_ in expected) == len(good)
+
+
+def test_an_action_past_the_element_limit_is_too_large_on_both_paths():
+    limits = P.Limits(max_array_elements=64)  # the keypoints, 17 x 3, fit
+    msg = dict(binary(hri_episode("cooperative-left", env=1)[0]), action=[0.0] * 65)
+    expected, counters = reference([("1", msg)], limits)
+    assert expected[0][1][0] == P.TOO_LARGE
+    assert in_calls([("1", msg)], [1], limits) == (expected, counters)
+
+
+def test_an_observer_may_write_into_its_field_on_both_paths():
+    model = compile_model(
+        HEADER
+        + clock_model(
+            '[observations.O]\nobserver = "inplace_observer:centred"',
+            condition("spread", "o.Spread > 1", reward=1, penalty=-1),
+        )
+    )
+    states = [
+        ("1", {"v": 1, "env": 1, "episode": 0, "step": 0, "seq": 0, "t": 0.0,
+               "fields": {"v": P.encode_array(np.array([0.0, 1.0, 5.0]))}}),
+        ("2", {"v": 1, "env": 2, "episode": 0, "step": 0, "seq": 0, "t": 0.0,
+               "fields": {"v": P.encode_array(np.array([0.0, 1.0, 5.0]))}}),
+    ]  # fmt: skip
+    expected, counters = reference(states, s=Session(Supervisor(model)))
+    assert all(fb is not None for fb, *_ in expected)
+    assert in_calls(states, [2], s=Session(Supervisor(model))) == (expected, counters)
