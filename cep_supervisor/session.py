@@ -181,11 +181,12 @@ class Session:
                 if plain and (key_env in envs or not layout.fits(msg)):
                     out += self._evaluate_plain(plain, layout, keep_samples)
                     plain, envs = [], set()
-                if parsed:  # first: they may fix the shape of a field the layout is checked on
-                    out += self._process_parsed(parsed)
-                    parsed = []
                 if not plain:
                     layout = self._layout(msg, limits)
+                    if layout is not None and parsed:  # they may fix a field's shape: first
+                        out += self._process_parsed(parsed)
+                        parsed = []
+                        layout = self._layout(msg, limits)  # against the shapes now fixed
                 if layout is not None:
                     plain.append((envelope, msg))
                     envs.add(key_env)

@@ -217,3 +217,19 @@ def test_an_observer_may_write_into_its_field_on_both_paths():
     expected, counters = reference(states, s=Session(Supervisor(model)))
     assert all(fb is not None for fb, *_ in expected)
     assert in_calls(states, [2], s=Session(Supervisor(model))) == (expected, counters)
+
+
+@pytest.mark.parametrize("form", ["plain", "lists"])
+def test_states_of_distinct_environments_share_one_tick_in_either_form(form, monkeypatch):
+    """The engine is vectorised over environments: 12 states of 12 environments in one call
+    are one tick, whether they take the columns or the full check."""
+    msgs = [hri_episode(name, env=i)[0] for i, name in enumerate(list(SCENARIOS) * 2)]
+    if form == "plain":
+        msgs = [binary(m) for m in msgs]
+    s = session()
+    ticks = []
+    step = s.sup.step
+    monkeypatch.setattr(s.sup, "step", lambda *a, **k: ticks.append(1) or step(*a, **k))
+    results = s.process_states([(str(m["env"]), m) for m in msgs])
+    assert all(r.feedback is not None for r in results)
+    assert len(ticks) == 1
