@@ -63,11 +63,6 @@ class Result:
     events: list = field(default_factory=list)
     error: P.ProtocolError | None = None
     warnings: list = field(default_factory=list)  # e.g. a seq gap; the sample is still accepted
-    env: object = None  # the environment as its sender named it (the sample's, if there is one)
-
-    def __post_init__(self):
-        if self.env is None and self.sample is not None:
-            self.env = self.sample.env
 
 
 class Session:
@@ -231,7 +226,7 @@ class Session:
                 continue
             self.counters["samples_in"] += 1
             self.counters[f"rejected:{s.code}"] += 1
-            out.append(Result(None, error=s, env=s.env))
+            out.append(Result(None, error=s))
         return out
 
     def _evaluate_plain(
@@ -251,7 +246,7 @@ class Session:
         actions = [m.get("action") for m in msgs]
         n_act = self.sup.n_actions
         bad_action = np.array([a is not None and len(a) != n_act for a in actions], dtype=bool)
-        results = [Result(None, env=e) for e in env_ids]
+        results = [Result(None) for _ in env_ids]
         self.counters["samples_in"] += k
         for j in np.flatnonzero(repeat | gap | bad_action).tolist():
             r = results[j]
