@@ -86,6 +86,13 @@ class Session:
             self._last = grown
         return np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
 
+    def _seq_order(self, slots: np.ndarray, seq: np.ndarray):
+        """(last accepted seq, repeat, gap) per row: a seq at or before its slot's last is a
+        repeat, one past the next a gap (a slot with none accepted yet has neither)."""
+        last = self._last_seq(slots)
+        known = last != _NO_SEQ
+        return last, known & (seq <= last), known & (seq > last + 1)
+
     def environments(self) -> int:
         """How many environments have had a sample accepted."""
         return int(np.count_nonzero(self._last != _NO_SEQ))
@@ -239,10 +246,7 @@ class Session:
         env_ids, episode, step, seq, t, reset = map(list, zip(*(e for e, _ in plain), strict=True))
         slots = np.array([self.slot(e) for e in env_ids], dtype=np.int64)
         seq_arr = np.array(seq, dtype=np.int64)
-        last = self._last_seq(slots)
-        known = last != _NO_SEQ
-        repeat = known & (seq_arr <= last)
-        gap = known & (seq_arr > last + 1)
+        last, repeat, gap = self._seq_order(slots, seq_arr)
         actions = [m.get("action") for m in msgs]
         n_act = self.sup.n_actions
         bad_action = np.array([a is not None and len(a) != n_act for a in actions], dtype=bool)
@@ -421,11 +425,9 @@ class Session:
             first = np.zeros(n, dtype=bool)
             first[np.unique(slots, return_index=True)[1]] = True
         seq = np.where(valid, batch.seq, 0).astype(np.int64)
-        last = self._last_seq(slots)
-        known = last != _NO_SEQ
+        last, repeat, gap = self._seq_order(slots, seq)
         twice = valid & ~first
-        repeat = valid & first & known & (seq <= last)
-        gap = valid & first & known & (seq > last + 1)
+        repeat, gap = valid & first & repeat, valid & first & gap
         for i in np.flatnonzero(twice | repeat | gap):
             env, s = batch.env[i], int(seq[i])
             if twice[i]:
