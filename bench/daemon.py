@@ -241,10 +241,8 @@ def streaming(
         counted[str(sample.key_expr)][0] += 1
         last[0] = time.perf_counter()
 
-    if not decode:
-        on_feedback = count  # noqa: F811 - the other receiver
     # one subscriber for all: 64 of them cost the receiving process about a third of its rate
-    sub = z.declare_subscriber(f"{prefix}/*/feedback", on_feedback)
+    sub = z.declare_subscriber(f"{prefix}/*/feedback", on_feedback if decode else count)
     time.sleep(0.5)
     streams = [Restamped(f"s{e}", e) for e in range(envs)]
     keys = [f"{prefix}/s{e}/state" for e in range(envs)]
