@@ -55,7 +55,14 @@ from rich.table import Table  # noqa: E402
 
 from cep_supervisor.policies.modes import MODES  # noqa: E402
 from cep_supervisor.policies.presets import ACTION_RANGES  # noqa: E402
-from cep_supervisor.policies.train import Run, agent_config, evaluate_episodes, load, train  # noqa: E402
+from cep_supervisor.policies.train import (  # noqa: E402
+    Run,
+    agent_config,
+    evaluate_episodes,
+    load,
+    parse_overrides,
+    train,
+)
 
 AGENTS = ("sac", "ddpg", "ppo")
 STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
@@ -119,7 +126,8 @@ def settings(run: Run) -> dict:
     agent's hyperparameters (so that changing a preset trains again)."""
     # the action range as resolved (in the config), not as asked for: `--action-range space`
     # for an agent whose preset says "space" is the same run
-    kept = {k: v for k, v in asdict(run).items() if k not in ("out", "action_range")}
+    kept = {k: v for k, v in asdict(run).items()
+            if k not in ("out", "action_range", "overrides")}  # fmt: skip
     kept["config"] = asdict(agent_config(run))
     return kept
 
@@ -174,6 +182,9 @@ def parse() -> argparse.Namespace:
     parser.add_argument("--envs", type=int, default=4)
     parser.add_argument("--action-range", choices=ACTION_RANGES,
                         help="every agent's (default: each agent's preset's)")  # fmt: skip
+    parser.add_argument("--set", action="append", metavar="AGENT.NAME=VALUE",
+                        help="a hyperparameter over an agent's preset, e.g. "
+                        "ppo.imitation_weight=5 (repeatable)")  # fmt: skip
     parser.add_argument("--eval-every", type=int, help="for every agent (default: EVAL_EVERY)")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
@@ -185,12 +196,33 @@ def parse() -> argparse.Namespace:
         args.agents, args.modes, args.seeds = ["sac", "ppo"], ["evaluative", "corrective"], 2
         args.steps, args.eval_every, args.eval_episodes, args.final_evals = 2048, 1024, 2, 2
         args.envs = 2
-    if args.out is None:  # a smoke test, or another range, never mixes into the real runs
-        name = "reproduce-quick" if args.quick else "reproduce"
+    try:
+        args.overrides = agent_overrides(args.set)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.out is None:  # a smoke test, another range or other hyperparameters never mix
+        name = "reproduce-quick" if args.quick else "reproduce"  # into the real runs
         if args.action_range is not None:
             name += f"-{args.action_range}"
+        name += "".join(f"-{item}" for item in sorted(args.set or ()))
         args.out = Path("runs") / name
     return args
+
+
+def agent_overrides(items) -> dict[str, dict]:
+    """`--set AGENT.NAME=VALUE` as {agent: {name: value}}, each checked against the agent's
+    preset (a name it has not is an error here, not in a worker an hour later)."""
+    flat = parse_overrides(items)
+    out = {agent: {} for agent in AGENTS}
+    for key, value in flat.items():
+        agent, dot, name = key.partition(".")
+        if not dot or agent not in AGENTS:
+            raise ValueError(f"--set {key}={value}: expected AGENT.NAME=VALUE, AGENT one of "
+                             f"{', '.join(AGENTS)}")  # fmt: skip
+        out[agent][name] = value
+    for agent, overrides in out.items():
+        agent_config(Run(agent=agent, overrides=overrides))
+    return out
 
 
 def run_all(jobs: list, pool, console: Console, title: str) -> list:
@@ -227,7 +259,8 @@ def main() -> None:
                 run = Run(agent=agent, feedback=mode, steps=steps, seed=seed, envs=args.envs,
                           out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
                           eval_episodes=args.eval_episodes,
-                          action_range=args.action_range)  # fmt: skip
+                          action_range=args.action_range,
+                          overrides=args.overrides[agent])  # fmt: skip
                 if finished(run):
                     continue
                 training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))

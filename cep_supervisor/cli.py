@@ -473,8 +473,12 @@ def cmd_train(args) -> int:
     """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
     checkpoints (best.pt, last.pt) in --out."""
     _need_torch()
-    from .policies.train import Run, train
+    from .policies.train import Run, agent_config, parse_overrides, train
 
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
     run = Run(
         agent=args.agent,
         feedback=args.feedback,
@@ -486,7 +490,12 @@ def cmd_train(args) -> int:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         action_range=args.action_range,
+        overrides=overrides,
     )
+    try:
+        agent_config(run)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
     console = Console(stderr=True)
     with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, not args.quiet) as bar:
         job = bar.add_task("train", total=run.steps, note="")
@@ -667,6 +676,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=ACTION_RANGES,
         help="what the agent's +-1 means: the action space's bounds or the controller's reach "
         "in one tick (default: the preset's; docs/policies.md)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="a hyperparameter over the preset's, e.g. --set imitation_weight=5 (repeatable; "
+        "the names: docs/policies.md)",
     )
     p.add_argument("--out", help="folder for the curve and checkpoints")
     p.add_argument("--eval-every", type=int, default=5000)

@@ -1,13 +1,19 @@
 """Proximal policy optimisation (Schulman et al. 2017), clipped objective, generalised
 advantage estimation, a Gaussian policy in [-1, 1] action units. With executed corrections the
-rollout stores the executed action and its log-probability under the behaviour policy, so the
-ratio is that of the action that was taken (paper 5.3).
+rollout stores the executed action (paper 5.3), and the ratio is taken over the components the
+agent chose: a component the supervisor replaced was not drawn from the policy (the supervisor
+set it), so it has no place in the importance ratio.
 
-Two details keep the ratio honest: the observation normaliser is frozen while a rollout is
+Three details keep the ratio honest: the observation normaliser is frozen while a rollout is
 collected and learnt from (the rollout's observations are folded into it after the update),
-so the update sees the inputs the behaviour policy saw; and a sampled action is returned
-unclamped (the training loop clamps what it executes), so its log-probability is that of the
-sample, not of the bound it would be clamped to."""
+so the update sees the inputs the behaviour policy saw; a sampled action is returned unclamped
+(the training loop clamps what it executes), so its log-probability is that of the sample, not
+of the bound it would be clamped to; and the log-probabilities are kept per component, so that
+the corrected ones can be left out. Taking a correction's log-probability under the behaviour
+policy instead (as before) put a sample many standard deviations into the tail: as the policy
+moved towards it its ratio grew by orders of magnitude, and where its advantage was negative
+the unclipped side of the objective pushed the policy away from the correction with a
+gradient that outweighed every other sample's."""
 
 from __future__ import annotations
 
@@ -52,10 +58,11 @@ class PPO:
 
     @torch.no_grad()
     def log_prob_and_value(self, obs: np.ndarray, action: np.ndarray):
-        """The behaviour policy's log-probability of the action executed, and V(s)."""
+        """The behaviour policy's log-probability of each component of the action executed
+        (K, n_act), and V(s)."""
         x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
         a = torch.as_tensor(action, dtype=torch.float32)
-        return self._dist(x).log_prob(a).sum(-1).numpy(), self.critic(x).squeeze(-1).numpy()
+        return self._dist(x).log_prob(a).numpy(), self.critic(x).squeeze(-1).numpy()
 
     @torch.no_grad()
     def value(self, obs: np.ndarray) -> np.ndarray:
@@ -69,10 +76,10 @@ class PPO:
     def update(
         self, rollout: dict, use_hints: bool = False, imitate: bool = False
     ) -> dict[str, float]:
-        """rollout: obs (T, K, n), action (executed), logp, value, reward, done (terminated),
-        reset (the episode ended: terminated or truncated), final_value, hint, corrected
-        (the components that were a correction executed), and last_value (K,) of the states
-        after the rollout."""
+        """rollout: obs (T, K, n), action (executed), logp (per component), value, reward,
+        done (terminated), reset (the episode ended: terminated or truncated), final_value,
+        hint, corrected (the components that were a correction executed), and last_value (K,)
+        of the states after the rollout."""
         c = self.config
         adv, ret = gae(rollout, c.gamma, c.gae_lambda)
         flat = {k: torch.as_tensor(v.reshape(-1, *v.shape[2:]), dtype=torch.float32)
@@ -85,11 +92,12 @@ class PPO:
             for idx in np.array_split(self.rng.permutation(n), max(1, n // c.minibatch)):
                 x = self.norm(flat["obs"][idx])
                 dist = self._dist(x)
-                logp = dist.log_prob(flat["action"][idx]).sum(-1)
-                # bounded before exp: an executed action far from the policy (clamped to the
-                # action bounds, or a supervisor's correction) has a very low behaviour
-                # log-probability, and exp of the difference overflows to inf, then NaN
-                ratio = torch.clamp(logp - flat["logp"][idx], -LOG_RATIO, LOG_RATIO).exp()
+                own = 1.0 - flat["corrected"][idx]  # the components the agent chose
+                log_ratio = (dist.log_prob(flat["action"][idx]) - flat["logp"][idx]) * own
+                # bounded before exp: for a sample the behaviour policy found improbable, a
+                # few epochs can move the log-probability far enough for exp to overflow to
+                # inf, then NaN
+                ratio = torch.clamp(log_ratio.sum(-1), -LOG_RATIO, LOG_RATIO).exp()
                 a = adv_t[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 policy_loss = -torch.min(

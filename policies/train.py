@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,7 @@ class Run:
     eval_every: int = 5_000
     eval_episodes: int = 40
     action_range: str | None = None  # "space" or "reach"; None: the preset's (presets.py)
+    overrides: dict = field(default_factory=dict)  # hyperparameter: value, over the preset's
 
 
 def agent_config(run: Run):
@@ -56,7 +57,40 @@ def agent_config(run: Run):
     config = PRESETS[run.preset][run.agent]
     if run.action_range is not None:
         config = replace(config, action_range=checked_range(run.action_range))
+    if run.overrides:
+        config = replace(config, **checked_overrides(config, run.overrides))
     return config
+
+
+def checked_overrides(config, overrides: dict) -> dict:
+    """Overrides as the config's own types; a name the agent has not, or a value of the
+    wrong kind, is a ValueError that names it."""
+    kinds = {f.name: type(getattr(config, f.name)) for f in fields(config)}
+    out = {}
+    for name, value in overrides.items():
+        if name not in kinds:
+            raise ValueError(
+                f"{type(config).__name__} has no hyperparameter {name!r}; one of {', '.join(kinds)}"
+            )
+        try:
+            out[name] = kinds[name](value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}={value!r}: {kinds[name].__name__} expected") from None
+    if "action_range" in out:
+        checked_range(out["action_range"])
+    return out
+
+
+def parse_overrides(items) -> dict:
+    """`NAME=VALUE` strings (the command line's --set) as a dict; the values stay strings
+    until `agent_config` gives them the config's types."""
+    out = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE, e.g. imitation_weight=5")
+        out[name.strip()] = value.strip()
+    return out
 
 
 def checked_range(action_range: str) -> str:

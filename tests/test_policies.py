@@ -204,7 +204,7 @@ def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     action = np.ones((256, N_ACT), np.float32)
     _, value = agent.log_prob_and_value(obs, action)
     rollout = {
-        "obs": obs[None], "action": action[None], "logp": np.full((1, 256), -1000.0),
+        "obs": obs[None], "action": action[None], "logp": np.full((1, 256, N_ACT), -500.0),
         "value": value[None], "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
         "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
         "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
@@ -215,6 +215,37 @@ def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     weights = [*state["actor"].values(), state["log_std"], *state["critic"].values()]
     assert all(torch.isfinite(w).all() for w in weights)
     assert np.isfinite(agent.act(obs, deterministic=True)).all()
+
+
+def test_ppo_takes_its_ratio_over_the_components_it_chose():
+    """A component the supervisor replaced was not drawn from the policy: it has no place in
+    the ratio. With every component corrected (and no imitation term) the surrogate has
+    nothing to say, so the actor stays as it was while the critic learns; the same rollout
+    with the agent's own actions moves the actor."""
+    changed = {}
+    for corrected in (1.0, 0.0):
+        agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], epochs=4, minibatch=64), seed=0)
+        obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+        agent.observe(obs)
+        action = np.tile(np.float32([0.9, -0.9]), (256, 1))  # far in the policy's tails
+        logp, value = agent.log_prob_and_value(obs, action)
+        rollout = {
+            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
+            "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
+            "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
+            "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
+            "corrected": np.full((1, 256, N_ACT), corrected), "last_value": np.zeros(256),
+        }  # fmt: skip
+        before = {k: v.clone() for k, v in agent.state_dict()["actor"].items()}
+        critic = {k: v.clone() for k, v in agent.state_dict()["critic"].items()}
+        agent.update(rollout)
+        state = agent.state_dict()
+        changed[corrected] = (
+            any(not torch.equal(before[k], v) for k, v in state["actor"].items()),
+            any(not torch.equal(critic[k], v) for k, v in state["critic"].items()),
+        )
+    assert changed[1.0] == (False, True)
+    assert changed[0.0] == (True, True)
 
 
 def test_ppo_hint_term_moves_its_mean_too():
@@ -367,6 +398,28 @@ def test_an_unknown_action_range_is_a_clear_error(tmp_path):
         train(Run(agent="sac", action_range="fast", steps=8, envs=2, out=str(tmp_path)))
 
 
+def test_hyperparameter_overrides_take_the_presets_types_and_stay_with_the_checkpoint(tmp_path):
+    from cep_supervisor.policies.train import agent_config, parse_overrides
+
+    overrides = parse_overrides(["imitation_weight=5", " epochs = 2 "])
+    assert overrides == {"imitation_weight": "5", "epochs": "2"}
+    config = agent_config(Run(agent="ppo", overrides=overrides))
+    assert (config.imitation_weight, config.epochs, config.minibatch) == (5.0, 2, 256)
+    assert type(config.epochs) is int
+    with pytest.raises(ValueError, match="PPOConfig has no hyperparameter 'ou_sigma'; one of"):
+        agent_config(Run(agent="ppo", overrides={"ou_sigma": "0.1"}))
+    with pytest.raises(ValueError, match="epochs='2.5': int expected"):
+        agent_config(Run(agent="ppo", overrides={"epochs": "2.5"}))
+    with pytest.raises(ValueError, match="expected NAME=VALUE"):
+        parse_overrides(["epochs"])
+    run = Run(agent="ppo", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
+              eval_every=512, eval_episodes=2, overrides={"epochs": "1", "lr": "1e-4"})  # fmt: skip
+    train(run)
+    agent, back, _ = load(tmp_path / "last.pt")
+    assert back.overrides == {"epochs": "1", "lr": "1e-4"}
+    assert (agent.config.epochs, agent.config.lr) == (1, 1e-4)
+
+
 def test_ppo_acts_within_the_controllers_reach(tmp_path, monkeypatch):
     """With `action_range = "reach"` every sampled action the environment is given is one the
     controller executes whole (+-2.5 mm a tick)."""
@@ -498,7 +551,9 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(
 ):
     reproduce = reproduce_script()
     for argv, out in ((["--action-range", "reach"], "runs/reproduce-reach"), ([], "runs/reproduce"),
-                      (["--quick"], "runs/reproduce-quick")):  # fmt: skip
+                      (["--quick"], "runs/reproduce-quick"),
+                      (["--set", "ppo.lr=1e-4", "--agents", "ppo"], "runs/reproduce-ppo.lr=1e-4"),
+                      ):  # fmt: skip
         monkeypatch.setattr("sys.argv", ["reproduce.py", *argv])
         assert str(reproduce.parse().out) == out  # another range never overwrites the runs
     run = Run(agent="sac", feedback="corrective", steps=3000, out=str(tmp_path), eval_every=1000)
@@ -514,6 +569,7 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(
     assert reproduce.settings(replace(run, action_range="reach"))["config"]["action_range"] == (
         "reach"
     )
+    assert not reproduce.finished(replace(run, overrides={"batch": "4096"}))  # --set sac.batch=
     other = reproduce.settings(run)
     other["config"]["batch"] = 4096  # trained with other hyperparameters
     (tmp_path / "result.json").write_text(json.dumps({"run": other}))
