@@ -6,12 +6,14 @@
   (evaluated as batch columns) beside the same states with their fields as lists (the full
   check of each);
 - sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback,
-  beside a bare Zenoh relay that answers each state with its own payload;
+  beside a bare Zenoh relay that answers each state with its own payload; with `--daemons K`
+  also through K daemons behind a Zenoh router, each serving a K-th of the environments by
+  key expression (how the daemon scales past one core: worth it where K + 2 cores are free);
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
   bare Zenoh relay of the same messages, with and without `"detail": false`, and lean from a
   daemon that publishes no events (`serve --events none`) (target 500,000).
 
-    python bench/daemon.py [--seconds 60] [--quick]
+    python bench/daemon.py [--seconds 60] [--quick] [--daemons K]
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from rich.table import Table
 from cep_supervisor import protocol as P
 from cep_supervisor.client import SupervisorClient
 from cep_supervisor.scripted import SCENARIOS, hri_episode
+from cep_supervisor.transport import ZenohOptions
 
 ECHO = """
 import sys, time, zenoh, json, msgpack
@@ -68,24 +71,67 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_daemon(port: int, *options: str) -> subprocess.Popen:
+ROUTER = """
+import sys, json, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("scouting/gossip/enabled", "false")
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+s = zenoh.open(c)
+print("ready", flush=True)
+sys.stdin.read()
+"""
+
+
+def start_daemon(port: int, *options: str, sid: str = "bench") -> subprocess.Popen:
+    """A daemon listening on `port` (port None: `options` say how it connects)."""
+    listen = [] if port is None else ["--listen", f"tcp/127.0.0.1:{port}"]
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cep_supervisor.cli",
-            "serve",
-            "--model",
-            "hri_disassembly",
-            "--listen",
-            f"tcp/127.0.0.1:{port}",
-            "--id",
-            "bench",
-            "--log-level",
-            "warning",
-            *options,
-        ]
-    )
+        [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
+         *listen, "--id", sid, "--log-level", "warning", *options]
+    )  # fmt: skip
+
+
+def start_python(script: str, *argv: str) -> subprocess.Popen:
+    """A helper process (the echo, the router) that says "ready" and runs until stdin closes."""
+    proc = subprocess.Popen([sys.executable, "-c", script, *argv], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    proc.stdout.readline()
+    return proc
+
+
+def end_python(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+def behind_a_router(daemons: int, seconds: float) -> dict:
+    """Streaming through `daemons` daemons, Zenoh clients of one router, daemon k serving the
+    environments `k<k>-<e>` (`--envs 'k<k>-$*'`), the sender a client of the router too."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = start_python(ROUTER, endpoint)
+    procs = [
+        start_daemon(None, "--mode", "client", "--connect", endpoint, "--envs", f"k{k}-$*",
+                     sid=f"bench-{k}")
+        for k in range(daemons)
+    ]  # fmt: skip
+    try:
+        client = SupervisorClient(options=ZenohOptions(mode="client", connect=[endpoint]))
+        deadline = time.monotonic() + 60
+        while len(client.supervisors()) < daemons:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{len(client.supervisors())} of {daemons} daemons came up")
+            time.sleep(0.2)
+        names = [f"k{e % daemons}-{e}" for e in range(64)]
+        result = streaming(client.z, "cep", names, 1000.0, seconds)
+        client.close()
+        return result
+    finally:
+        for proc in procs:
+            stop(proc)
+        end_python(router)
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -222,13 +268,14 @@ def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
 
 
 def streaming(
-    z: zenoh.Session, prefix: str, envs: int, rate_hz: float, seconds: float, decode: bool = True
-) -> dict:
-    """Offer `envs` environments' states at `rate_hz` each on `<prefix>/s<e>/state` (blocking
-    when the receiver holds back), and check the answers on `<prefix>/s<e>/feedback` (decode:
+    z: zenoh.Session, prefix: str, names: list[str], rate_hz: float, seconds: float,
+    decode: bool = True,
+) -> dict:  # fmt: skip
+    """Offer the environments' states at `rate_hz` each on `<prefix>/<name>/state` (blocking
+    when the receiver holds back), and check the answers on `<prefix>/<name>/feedback` (decode:
     each one's env and seq, as an agent would read them; else only count them, by key)."""
-    seen: dict[str, list[int]] = {f"s{e}": [] for e in range(envs)}
-    counted = {f"{prefix}/s{e}/feedback": [0] for e in range(envs)}
+    seen: dict[str, list[int]] = {name: [] for name in names}
+    counted = {f"{prefix}/{name}/feedback": [0] for name in names}
     last = [0.0]  # when the latest feedback arrived
 
     def on_feedback(sample):  # as lean as it can be: the sender's own process runs it
@@ -244,8 +291,8 @@ def streaming(
     # one subscriber for all: 64 of them cost the receiving process about a third of its rate
     sub = z.declare_subscriber(f"{prefix}/*/feedback", on_feedback if decode else count)
     time.sleep(0.5)
-    streams = [Restamped(f"s{e}", e) for e in range(envs)]
-    keys = [f"{prefix}/s{e}/state" for e in range(envs)]
+    streams = [Restamped(name, e) for e, name in enumerate(names)]
+    keys = [f"{prefix}/{name}/state" for name in names]
     sent = 0
     start = time.perf_counter()
     tick = 0
@@ -336,16 +383,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="streaming duration")
     parser.add_argument("--quick", action="store_true", help="5 s of streaming, fewer queries")
+    parser.add_argument("--daemons", type=int, default=1,
+                        help="also stream through this many daemons behind a router")  # fmt: skip
     args = parser.parse_args()
     seconds = 5.0 if args.quick else args.seconds
     port, echo_port = free_port(), free_port()
-    echo = subprocess.Popen(
-        [sys.executable, "-c", ECHO, f"tcp/127.0.0.1:{echo_port}", "4096"],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    echo.stdout.readline()
+    echo = start_python(ECHO, f"tcp/127.0.0.1:{echo_port}", "4096")
     daemon = start_daemon(port)
     console = Console(width=max(Console().width, 120))  # the tables, untruncated in a log
     try:
@@ -377,12 +420,17 @@ def main() -> None:
         for col in columns:
             table.add_column(col, justify="right")
         z = session_to(echo_port)
-        for name, st in (
+        names = [f"s{e}" for e in range(64)]
+        rows = [
             ("bare Zenoh relay, answers counted",
-             streaming(z, "echo/stream", 64, 1000.0, seconds, decode=False)),
-            ("bare Zenoh relay", streaming(z, "echo/stream", 64, 1000.0, seconds)),
-            ("cep-supervisor", streaming(client.z, "cep", 64, 1000.0, seconds)),
-        ):  # fmt: skip
+             streaming(z, "echo/stream", names, 1000.0, seconds, decode=False)),
+            ("bare Zenoh relay", streaming(z, "echo/stream", names, 1000.0, seconds)),
+            ("cep-supervisor", streaming(client.z, "cep", names, 1000.0, seconds)),
+        ]  # fmt: skip
+        if args.daemons > 1:
+            rows.append((f"cep-supervisor, {args.daemons} daemons behind a router",
+                         behind_a_router(args.daemons, seconds)))  # fmt: skip
+        for name, st in rows:
             table.add_row(
                 name,
                 f"{st['sent']:,}",
@@ -429,8 +477,7 @@ def main() -> None:
         console.print(table)
     finally:
         stop(daemon)
-        echo.terminate()
-        echo.wait(timeout=10)
+        end_python(echo)
 
 
 if __name__ == "__main__":
