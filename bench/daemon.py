@@ -112,12 +112,11 @@ def behind_a_router(daemons: int, seconds: float) -> dict:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = start_python(ROUTER, endpoint)
-    procs = [
-        start_daemon(None, "--mode", "client", "--connect", endpoint, "--envs", f"k{k}-$*",
-                     sid=f"bench-{k}")
-        for k in range(daemons)
-    ]  # fmt: skip
+    procs, client = [], None
     try:
+        for k in range(daemons):
+            procs.append(start_daemon(None, "--mode", "client", "--connect", endpoint,
+                                      "--envs", f"k{k}-$*", sid=f"bench-{k}"))  # fmt: skip
         client = SupervisorClient(options=ZenohOptions(mode="client", connect=[endpoint]))
         deadline = time.monotonic() + 60
         while len(client.supervisors()) < daemons:
@@ -125,10 +124,10 @@ def behind_a_router(daemons: int, seconds: float) -> dict:
                 raise RuntimeError(f"{len(client.supervisors())} of {daemons} daemons came up")
             time.sleep(0.2)
         names = [f"k{e % daemons}-{e}" for e in range(64)]
-        result = streaming(client.z, "cep", names, 1000.0, seconds)
-        client.close()
-        return result
+        return streaming(client.z, "cep", names, 1000.0, seconds)
     finally:
+        if client is not None:
+            client.close()
         for proc in procs:
             stop(proc)
         end_python(router)

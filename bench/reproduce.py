@@ -58,6 +58,7 @@ from cep_supervisor.policies.presets import ACTION_RANGES  # noqa: E402
 from cep_supervisor.policies.train import (  # noqa: E402
     Run,
     agent_config,
+    checked_overrides,
     evaluate_episodes,
     load,
     parse_overrides,
@@ -198,20 +199,25 @@ def parse() -> argparse.Namespace:
         args.envs = 2
     try:
         args.overrides = agent_overrides(args.set)
+        for agent in args.agents:  # --action-range against an action_range override
+            agent_config(Run(agent=agent, action_range=args.action_range,
+                             overrides=args.overrides[agent]))  # fmt: skip
     except ValueError as exc:
         parser.error(str(exc))
     if args.out is None:  # a smoke test, another range or other hyperparameters never mix
         name = "reproduce-quick" if args.quick else "reproduce"  # into the real runs
         if args.action_range is not None:
             name += f"-{args.action_range}"
-        name += "".join(f"-{item}" for item in sorted(args.set or ()))
+        name += "".join(f"-{agent}.{key}={value}" for agent, kept in args.overrides.items()
+                        for key, value in sorted(kept.items()))  # fmt: skip
         args.out = Path("runs") / name
     return args
 
 
 def agent_overrides(items) -> dict[str, dict]:
     """`--set AGENT.NAME=VALUE` as {agent: {name: value}}, each checked against the agent's
-    preset (a name it has not is an error here, not in a worker an hour later)."""
+    preset and given its type (a name it has not is an error here, not in a worker an hour
+    later; "1e-4" and "0.0001" are the same run)."""
     flat = parse_overrides(items)
     out = {agent: {} for agent in AGENTS}
     for key, value in flat.items():
@@ -220,9 +226,8 @@ def agent_overrides(items) -> dict[str, dict]:
             raise ValueError(f"--set {key}={value}: expected AGENT.NAME=VALUE, AGENT one of "
                              f"{', '.join(AGENTS)}")  # fmt: skip
         out[agent][name] = value
-    for agent, overrides in out.items():
-        agent_config(Run(agent=agent, overrides=overrides))
-    return out
+    return {agent: checked_overrides(agent_config(Run(agent=agent)), overrides)
+            for agent, overrides in out.items()}  # fmt: skip
 
 
 def run_all(jobs: list, pool, console: Console, title: str) -> list:

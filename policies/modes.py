@@ -3,8 +3,8 @@ loop where a reader sees them.
 
 - `evaluative`: the supervisor's reward only; the agent's own action is executed and stored.
 - `corrective`: the reward, and the supervisor's corrections executed (SPEC 4.2): each corrected
-  component of the agent's action is replaced; off-policy agents store the executed action, PPO
-  its log-probability under the behaviour policy (paper 5.3).
+  component of the agent's action is replaced; the agents store the executed action (paper
+  5.3), and PPO takes its ratio over the components the agent chose (ppo.py).
 - `hint-gradient`: the reward, and no executed corrections: the hints (-1/0/+1 per component)
   add a D-COACH-style term to the actor's loss that moves the policy's mean action towards
   `a + h * e` on hinted samples (the paper's future work: directional cues, not values).

@@ -92,8 +92,9 @@ class PPO:
             for idx in np.array_split(self.rng.permutation(n), max(1, n // c.minibatch)):
                 x = self.norm(flat["obs"][idx])
                 dist = self._dist(x)
-                own = 1.0 - flat["corrected"][idx]  # the components the agent chose
-                log_ratio = (dist.log_prob(flat["action"][idx]) - flat["logp"][idx]) * own
+                own = flat["corrected"][idx] == 0  # the components the agent chose
+                log_ratio = dist.log_prob(flat["action"][idx]) - flat["logp"][idx]
+                log_ratio = torch.where(own, log_ratio, 0.0)  # (not * own: inf * 0 is NaN)
                 # bounded before exp: for a sample the behaviour policy found improbable, a
                 # few epochs can move the log-probability far enough for exp to overflow to
                 # inf, then NaN

@@ -58,7 +58,14 @@ def agent_config(run: Run):
     if run.action_range is not None:
         config = replace(config, action_range=checked_range(run.action_range))
     if run.overrides:
-        config = replace(config, **checked_overrides(config, run.overrides))
+        overrides = checked_overrides(config, run.overrides)
+        asked = run.action_range
+        if asked is not None and overrides.get("action_range", asked) != asked:
+            raise ValueError(
+                f"action_range {asked!r} and the override action_range="
+                f"{overrides['action_range']!r} disagree; give one of them"
+            )
+        config = replace(config, **overrides)
     return config
 
 
@@ -75,7 +82,9 @@ def checked_overrides(config, overrides: dict) -> dict:
         try:
             out[name] = kinds[name](value)
         except (TypeError, ValueError):
-            raise ValueError(f"{name}={value!r}: {kinds[name].__name__} expected") from None
+            out[name] = None
+        if out[name] is None or (type(value) is not str and out[name] != value):
+            raise ValueError(f"{name}={value!r}: {kinds[name].__name__} expected")
     if "action_range" in out:
         checked_range(out["action_range"])
     return out

@@ -196,8 +196,9 @@ def test_the_training_loop_gives_ppo_its_unclamped_sample(tmp_path, monkeypatch)
 
 
 def test_ppo_stays_finite_when_an_executed_action_was_improbable():
-    """A correction (or an action clamped to the bounds) can be far from the policy: its
-    behaviour log-probability is tiny, and the update must not turn the weights into NaN."""
+    """An executed action of the agent's own can be far from the policy (a policy whose
+    standard deviation has shrunk): its behaviour log-probability is tiny, and the update must
+    not turn the weights into NaN."""
     agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], epochs=4, minibatch=64), seed=0)
     obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
     agent.observe(obs)
@@ -221,9 +222,10 @@ def test_ppo_takes_its_ratio_over_the_components_it_chose():
     """A component the supervisor replaced was not drawn from the policy: it has no place in
     the ratio. With every component corrected (and no imitation term) the surrogate has
     nothing to say, so the actor stays as it was while the critic learns; the same rollout
-    with the agent's own actions moves the actor."""
+    with the agent's own actions moves the actor; with only component 1 corrected, the actor's
+    output for component 1 (the last layer's row and bias) and its log std stay as they were."""
     changed = {}
-    for corrected in (1.0, 0.0):
+    for corrected in ([1.0, 1.0], [0.0, 0.0], [0.0, 1.0]):
         agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], epochs=4, minibatch=64), seed=0)
         obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
         agent.observe(obs)
@@ -234,18 +236,28 @@ def test_ppo_takes_its_ratio_over_the_components_it_chose():
             "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
             "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
             "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
-            "corrected": np.full((1, 256, N_ACT), corrected), "last_value": np.zeros(256),
+            "corrected": np.tile(np.float32(corrected), (1, 256, 1)), "last_value": np.zeros(256),
         }  # fmt: skip
         before = {k: v.clone() for k, v in agent.state_dict()["actor"].items()}
         critic = {k: v.clone() for k, v in agent.state_dict()["critic"].items()}
+        log_std = agent.log_std.detach().clone()
         agent.update(rollout)
         state = agent.state_dict()
-        changed[corrected] = (
-            any(not torch.equal(before[k], v) for k, v in state["actor"].items()),
-            any(not torch.equal(critic[k], v) for k, v in state["critic"].items()),
-        )
-    assert changed[1.0] == (False, True)
-    assert changed[0.0] == (True, True)
+        last = [k for k in before if k.endswith(".weight")][-1].rsplit(".", 1)[0]
+        w, b = f"{last}.weight", f"{last}.bias"  # the actor's output layer
+        after = state["actor"]
+        changed[tuple(corrected)] = {
+            "actor": any(not torch.equal(before[k], v) for k, v in after.items()),
+            "critic": any(not torch.equal(critic[k], v) for k, v in state["critic"].items()),
+            "row": [not (torch.equal(before[w][i], after[w][i])
+                         and torch.equal(before[b][i], after[b][i])) for i in range(N_ACT)],
+            "log_std": (state["log_std"] != log_std).tolist(),
+        }  # fmt: skip
+    assert changed[1.0, 1.0] == {"actor": False, "critic": True, "row": [False, False],
+                                 "log_std": [False, False]}  # fmt: skip
+    assert changed[0.0, 0.0]["actor"] and changed[0.0, 0.0]["row"] == [True, True]
+    assert changed[0.0, 1.0]["row"] == [True, False]
+    assert changed[0.0, 1.0]["log_std"] == [True, False]
 
 
 def test_ppo_hint_term_moves_its_mean_too():
@@ -412,6 +424,11 @@ def test_hyperparameter_overrides_take_the_presets_types_and_stay_with_the_check
         agent_config(Run(agent="ppo", overrides={"epochs": "2.5"}))
     with pytest.raises(ValueError, match="expected NAME=VALUE"):
         parse_overrides(["epochs"])
+    with pytest.raises(ValueError, match="epochs=2.7: int expected"):  # from code: not cut to 2
+        agent_config(Run(agent="ppo", overrides={"epochs": 2.7}))
+    assert agent_config(Run(agent="ppo", overrides={"epochs": 2})).epochs == 2
+    with pytest.raises(ValueError, match="disagree"):
+        agent_config(Run(agent="ppo", action_range="reach", overrides={"action_range": "space"}))
     run = Run(agent="ppo", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
               eval_every=512, eval_episodes=2, overrides={"epochs": "1", "lr": "1e-4"})  # fmt: skip
     train(run)
@@ -552,7 +569,7 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(
     reproduce = reproduce_script()
     for argv, out in ((["--action-range", "reach"], "runs/reproduce-reach"), ([], "runs/reproduce"),
                       (["--quick"], "runs/reproduce-quick"),
-                      (["--set", "ppo.lr=1e-4", "--agents", "ppo"], "runs/reproduce-ppo.lr=1e-4"),
+                      (["--set", "ppo.lr=1e-4", "--agents", "ppo"], "runs/reproduce-ppo.lr=0.0001"),
                       ):  # fmt: skip
         monkeypatch.setattr("sys.argv", ["reproduce.py", *argv])
         assert str(reproduce.parse().out) == out  # another range never overwrites the runs
