@@ -11,9 +11,9 @@ so the update sees the inputs the behaviour policy saw; a sampled action is retu
 of the bound it would be clamped to; and the log-probabilities are kept per component, so that
 the corrected ones can be left out. Taking a correction's log-probability under the behaviour
 policy instead (as before) put a sample many standard deviations into the tail: as the policy
-moved towards it its ratio grew by orders of magnitude, and where its advantage was negative
-the unclipped side of the objective pushed the policy away from the correction with a
-gradient that outweighed every other sample's."""
+moved towards it its ratio could grow by orders of magnitude, and where its advantage was
+negative the unclipped side of the objective pushed the policy away from the correction with a
+weight that grew with the ratio (docs/results.md has the runs before and after)."""
 
 from __future__ import annotations
 
