@@ -56,6 +56,7 @@ from rich.table import Table  # noqa: E402
 from cep_supervisor.policies.modes import MODES  # noqa: E402
 from cep_supervisor.policies.presets import ACTION_RANGES  # noqa: E402
 from cep_supervisor.policies.train import (  # noqa: E402
+    EVAL_SEEDS,
     Run,
     agent_config,
     checked_overrides,
@@ -129,6 +130,8 @@ def settings(run: Run) -> dict:
     # for an agent whose preset says "space" is the same run
     kept = {k: v for k, v in asdict(run).items()
             if k not in ("out", "action_range", "overrides")}  # fmt: skip
+    if run.eval_seeds == "by-step":  # the default, from before it could be chosen
+        del kept["eval_seeds"]
     kept["config"] = asdict(agent_config(run))
     return kept
 
@@ -188,6 +191,9 @@ def parse() -> argparse.Namespace:
                         "ppo.imitation_weight=5 (repeatable)")  # fmt: skip
     parser.add_argument("--eval-every", type=int, help="for every agent (default: EVAL_EVERY)")
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--eval-seeds", choices=EVAL_SEEDS, default="by-step",
+                        help="other episodes at every evaluation (by-step), or the same ones "
+                        "every time (fixed)")  # fmt: skip
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
     parser.add_argument("--out", type=Path, help="default runs/reproduce (--quick: -quick)")
@@ -208,6 +214,8 @@ def parse() -> argparse.Namespace:
         name = "reproduce-quick" if args.quick else "reproduce"  # into the real runs
         if args.action_range is not None:
             name += f"-{args.action_range}"
+        if args.eval_seeds != "by-step":
+            name += f"-{args.eval_seeds}-eval"
         name += "".join(f"-{agent}.{key}={value}" for agent, kept in args.overrides.items()
                         for key, value in sorted(kept.items()))  # fmt: skip
         args.out = Path("runs") / name
@@ -265,7 +273,8 @@ def main() -> None:
                           out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
                           eval_episodes=args.eval_episodes,
                           action_range=args.action_range,
-                          overrides=args.overrides[agent])  # fmt: skip
+                          overrides=args.overrides[agent],
+                          eval_seeds=args.eval_seeds)  # fmt: skip
                 if finished(run):
                     continue
                 training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))

@@ -491,6 +491,7 @@ def cmd_train(args) -> int:
         eval_episodes=args.eval_episodes,
         action_range=args.action_range,
         overrides=overrides,
+        eval_seeds=args.eval_seeds,
     )
     try:
         agent_config(run)
@@ -687,6 +688,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for the curve and checkpoints")
     p.add_argument("--eval-every", type=int, default=5000)
     p.add_argument("--eval-episodes", type=int, default=40)
+    p.add_argument(
+        "--eval-seeds",
+        choices=["by-step", "fixed"],
+        default="by-step",
+        help="the evaluations' episodes: others at every evaluation (by-step, seeds from "
+        "10,000 + step) or the same ones every time (fixed)",
+    )
     p.add_argument("--supervisor", choices=["in-process", "zenoh"], default="in-process")
     p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
     p.add_argument("--timeout", type=float, default=5.0)

@@ -48,6 +48,13 @@ class Run:
     eval_episodes: int = 40
     action_range: str | None = None  # "space" or "reach"; None: the preset's (presets.py)
     overrides: dict = field(default_factory=dict)  # hyperparameter: value, over the preset's
+    # the evaluations' episodes: "by-step" (seeds from 10,000 + step: other episodes at every
+    # evaluation) or "fixed" (the same episodes every time, seeds from 10,000: the curve then
+    # moves only where the policy does)
+    eval_seeds: str = "by-step"
+
+
+EVAL_SEEDS = ("by-step", "fixed")
 
 
 def agent_config(run: Run):
@@ -204,6 +211,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     with the CSV row at an evaluation (None otherwise)."""
     if run.feedback not in MODES:
         raise ValueError(f"unknown feedback mode {run.feedback!r}; one of {', '.join(MODES)}")
+    if run.eval_seeds not in EVAL_SEEDS:
+        raise ValueError(f"unknown eval_seeds {run.eval_seeds!r}; one of {', '.join(EVAL_SEEDS)}")
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(run.seed)
@@ -293,7 +302,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     agent,
                     scale,
                     run.eval_episodes,
-                    seed=10_000 + step,
+                    seed=10_000 + (step if run.eval_seeds == "by-step" else 0),
                     envs=min(8, run.eval_episodes),
                 )
                 row = {

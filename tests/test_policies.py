@@ -410,6 +410,28 @@ def test_an_unknown_action_range_is_a_clear_error(tmp_path):
         train(Run(agent="sac", action_range="fast", steps=8, envs=2, out=str(tmp_path)))
 
 
+@pytest.mark.parametrize("eval_seeds, expected", [("by-step", [10_256, 10_512]),
+                                                   ("fixed", [10_000, 10_000])])  # fmt: skip
+def test_the_evaluations_take_other_episodes_each_time_or_the_same(
+    tmp_path, monkeypatch, eval_seeds, expected
+):
+    import cep_supervisor.policies.train as train_module
+
+    seeds, original = [], train_module.evaluate
+
+    def spy(agent, scale, episodes, seed, envs):
+        seeds.append(seed)
+        return original(agent, scale, episodes, seed, envs)
+
+    monkeypatch.setattr(train_module, "evaluate", spy)
+    run = Run(agent="sac", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
+              eval_every=256, eval_episodes=2, eval_seeds=eval_seeds)  # fmt: skip
+    train(run)
+    assert seeds == expected
+    with pytest.raises(ValueError, match="unknown eval_seeds 'same'"):
+        train(Run(agent="sac", eval_seeds="same", steps=8, envs=2, out=str(tmp_path)))
+
+
 def test_hyperparameter_overrides_take_the_presets_types_and_stay_with_the_checkpoint(tmp_path):
     from cep_supervisor.policies.train import agent_config, parse_overrides
 
