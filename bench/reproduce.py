@@ -377,7 +377,8 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
     for k, agent in enumerate(args.agents):
         axes[0, k].set_title(agent.upper())
         axes[1, k].set_xlabel("environment steps")
-        for row in range(2):
+        for row in range(2):  # steps in thousands: a single agent's narrow plot stays legible
+            axes[row, k].xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
             axes[row, k].set_ylim(0, 102)
             axes[row, k].grid(alpha=0.3)
             axes[row, k].legend(fontsize=8)
