@@ -57,6 +57,26 @@ def test_off_policy_updates_improve_a_simple_objective(make):
     assert after > before + 0.1 and after > -0.1
 
 
+def one_step_rollout(agent, obs, action, reward=None, hint=None, corrected=None, logp=None):
+    """A PPO rollout of one step of len(obs) environments, each episode ending there (so no
+    bootstrap): log-probabilities and values from the agent unless `logp` is given; reward,
+    hint and corrected default to zeros (per-component ones may be given per row)."""
+    k = len(obs)
+    own_logp, value = agent.log_prob_and_value(obs, action)
+
+    def rows(x, shape):  # a value for every row (a writable copy: torch takes no read-only)
+        return np.array(np.broadcast_to(0.0 if x is None else x, shape), np.float32)[None]
+
+    return {
+        "obs": obs[None], "action": action[None],
+        "logp": own_logp[None] if logp is None else rows(logp, own_logp.shape),
+        "value": value[None], "reward": rows(reward, (k,)),
+        "done": np.ones((1, k), np.float32), "reset": np.ones((1, k), np.float32),
+        "final_value": np.zeros((1, k)), "hint": rows(hint, (k, N_ACT)),
+        "corrected": rows(corrected, (k, N_ACT)), "last_value": np.zeros(k),
+    }  # fmt: skip
+
+
 def test_ppo_updates_improve_a_simple_objective():
     agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], lr=3e-3, epochs=10, minibatch=64), seed=0)
     rng = np.random.default_rng(0)
@@ -66,15 +86,8 @@ def test_ppo_updates_improve_a_simple_objective():
         obs, _ = bandit(rng, 256)
         agent.observe(obs)
         action = agent.act(obs)
-        logp, value = agent.log_prob_and_value(obs, action)
-        rollout = {
-            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
-            "reward": bandit_reward(obs, action)[None].astype(np.float32),
-            "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
-            "final_value": np.zeros((1, 256), np.float32), "hint": np.zeros((1, 256, N_ACT)),
-            "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
-        }  # fmt: skip
-        agent.update(rollout)
+        reward = bandit_reward(obs, action).astype(np.float32)
+        agent.update(one_step_rollout(agent, obs, action, reward))
     after = bandit_reward(test_obs, agent.act(test_obs, deterministic=True)).mean()
     assert after > before + 0.1
 
@@ -117,14 +130,7 @@ def _imitation_batch(agent, on_policy: bool):
     action = np.tile(np.float32([0.5, -0.75]), (256, 1))
     corrected = np.tile(np.float32([0.0, 1.0]), (256, 1))
     if on_policy:
-        logp, value = agent.log_prob_and_value(obs, action)
-        batch = {
-            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
-            "reward": np.zeros((1, 256), np.float32), "done": np.ones((1, 256), np.float32),
-            "reset": np.ones((1, 256), np.float32), "final_value": np.zeros((1, 256)),
-            "hint": np.zeros((1, 256, N_ACT)), "corrected": corrected[None],
-            "last_value": np.zeros(256),
-        }  # fmt: skip
+        batch = one_step_rollout(agent, obs, action, corrected=corrected)
     else:
         batch = {
             "obs": torch.as_tensor(obs), "next_obs": torch.as_tensor(obs),
@@ -165,14 +171,7 @@ def test_ppo_learns_from_what_the_behaviour_policy_saw_and_sampled():
     assert torch.equal(agent.norm.mean, mean)  # not while the rollout is collected
     action = agent.act(obs)
     assert np.abs(action).max() > 1.0 and np.abs(agent.act(obs, deterministic=True)).max() <= 1
-    logp, value = agent.log_prob_and_value(obs, action)
-    rollout = {
-        "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
-        "reward": np.linspace(-1, 1, 256, dtype=np.float32)[None],
-        "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
-        "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
-        "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
-    }  # fmt: skip
+    rollout = one_step_rollout(agent, obs, action, np.linspace(-1, 1, 256, dtype=np.float32))
     stats = agent.update(rollout)
     assert stats["policy_loss"] == pytest.approx(0.0, abs=1e-6)
     assert not torch.equal(agent.norm.mean, mean)  # taken in after the update
@@ -203,15 +202,8 @@ def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
     agent.observe(obs)
     action = np.ones((256, N_ACT), np.float32)
-    _, value = agent.log_prob_and_value(obs, action)
-    rollout = {
-        "obs": obs[None], "action": action[None], "logp": np.full((1, 256, N_ACT), -500.0),
-        "value": value[None], "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
-        "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
-        "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
-        "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
-    }  # fmt: skip
-    agent.update(rollout)
+    reward = np.linspace(-50, 20, 256, dtype=np.float32)
+    agent.update(one_step_rollout(agent, obs, action, reward, logp=-500.0))
     state = agent.state_dict()
     weights = [*state["actor"].values(), state["log_std"], *state["critic"].values()]
     assert all(torch.isfinite(w).all() for w in weights)
@@ -230,14 +222,8 @@ def test_ppo_takes_its_ratio_over_the_components_it_chose():
         obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
         agent.observe(obs)
         action = np.tile(np.float32([0.9, -0.9]), (256, 1))  # far in the policy's tails
-        logp, value = agent.log_prob_and_value(obs, action)
-        rollout = {
-            "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
-            "reward": np.linspace(-50, 20, 256, dtype=np.float32)[None],
-            "done": np.ones((1, 256), np.float32), "reset": np.ones((1, 256), np.float32),
-            "final_value": np.zeros((1, 256)), "hint": np.zeros((1, 256, N_ACT)),
-            "corrected": np.tile(np.float32(corrected), (1, 256, 1)), "last_value": np.zeros(256),
-        }  # fmt: skip
+        reward = np.linspace(-50, 20, 256, dtype=np.float32)
+        rollout = one_step_rollout(agent, obs, action, reward, corrected=np.float32(corrected))
         before = {k: v.clone() for k, v in agent.state_dict()["actor"].items()}
         critic = {k: v.clone() for k, v in agent.state_dict()["critic"].items()}
         log_std = agent.log_std.detach().clone()
@@ -265,15 +251,7 @@ def test_ppo_hint_term_moves_its_mean_too():
     obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
     agent.observe(obs)
     action = np.zeros((256, N_ACT), np.float32)
-    logp, value = agent.log_prob_and_value(obs, action)
-    hint = np.zeros((1, 256, N_ACT))
-    hint[..., 1] = -1.0
-    rollout = {
-        "obs": obs[None], "action": action[None], "logp": logp[None], "value": value[None],
-        "reward": np.zeros((1, 256), np.float32), "done": np.ones((1, 256), np.float32),
-        "reset": np.ones((1, 256), np.float32), "final_value": np.zeros((1, 256)),
-        "hint": hint, "corrected": np.zeros((1, 256, N_ACT)), "last_value": np.zeros(256),
-    }  # fmt: skip
+    rollout = one_step_rollout(agent, obs, action, hint=np.float32([0.0, -1.0]))
     before = agent.act(obs, deterministic=True).mean(axis=0)
     agent.update(rollout, use_hints=True)
     after = agent.act(obs, deterministic=True).mean(axis=0)
