@@ -54,9 +54,8 @@ from rich.progress import (  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from cep_supervisor.policies.modes import MODES  # noqa: E402
-from cep_supervisor.policies.presets import ACTION_RANGES  # noqa: E402
+from cep_supervisor.policies.presets import ACTION_RANGES, EVAL_SEEDS  # noqa: E402
 from cep_supervisor.policies.train import (  # noqa: E402
-    EVAL_SEEDS,
     Run,
     agent_config,
     checked_overrides,

@@ -16,7 +16,7 @@ from rich.table import Table
 
 from .model import ModelError, builtin_models, load_model
 from .policies.modes import MODES as FEEDBACK_MODES  # numpy only: no torch at start
-from .policies.presets import ACTION_RANGES  # plain dataclasses: no torch either
+from .policies.presets import ACTION_RANGES, EVAL_SEEDS  # plain dataclasses: no torch either
 from .replay import mcap_state_count, print_error, replay
 from .transport import ZenohOptions
 
@@ -690,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=40)
     p.add_argument(
         "--eval-seeds",
-        choices=["by-step", "fixed"],
+        choices=EVAL_SEEDS,
         default="by-step",
         help="the evaluations' episodes: others at every evaluation (by-step, seeds from "
         "10,000 + step) or the same ones every time (fixed)",

@@ -22,6 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 ACTION_RANGES = ("space", "reach")
+# a run's evaluation episodes (train.Run.eval_seeds); here, beside the action ranges, so that
+# the command line offers both without importing PyTorch
+EVAL_SEEDS = ("by-step", "fixed")
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from .buffer import ReplayBuffer
 from .ddpg import DDPG
 from .modes import MODES, Feedback
 from .ppo import PPO
-from .presets import ACTION_RANGES, PRESETS
+from .presets import ACTION_RANGES, EVAL_SEEDS, PRESETS
 from .sac import SAC
 
 AGENTS = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
@@ -51,10 +51,7 @@ class Run:
     # the evaluations' episodes: "by-step" (seeds from 10,000 + step: other episodes at every
     # evaluation) or "fixed" (the same episodes every time, seeds from 10,000: the curve then
     # moves only where the policy does)
-    eval_seeds: str = "by-step"
-
-
-EVAL_SEEDS = ("by-step", "fixed")
+    eval_seeds: str = "by-step"  # one of presets.EVAL_SEEDS
 
 
 def agent_config(run: Run):
