@@ -504,13 +504,30 @@ def test_train_and_eval_commands(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train", "--agent", "ddpg", "--feedback", "decay", "--steps", "1100",
                  "--envs", "2", "--eval-every", "1000", "--eval-episodes", "2",
-                 "--out", str(out), "--action-range", "reach", "-q"]) == 0  # fmt: skip
+                 "--out", str(out), "--action-range", "reach", "--set", "lr=1e-4",
+                 "--eval-seeds", "fixed", "-q"]) == 0  # fmt: skip
     assert "final eval success" in capsys.readouterr().out
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
     agent, run, scale = load(out / "best.pt")  # trained in the reach, and loaded in it
     assert run.action_range == "reach" and agent.config.action_range == "reach"
     np.testing.assert_allclose(scale.half, 0.0025)
+    assert run.overrides == {"lr": "1e-4"} and agent.config.lr == 1e-4
+    assert run.eval_seeds == "fixed"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--set", "lr"], "--set 'lr': expected NAME=VALUE"),
+    (["--set", "ou_sigma=0.1"], "PPOConfig has no hyperparameter 'ou_sigma'"),
+    (["--set", "epochs=two"], "epochs='two': int expected"),
+    (["--action-range", "space", "--set", "action_range=reach"], "disagree"),
+])  # fmt: skip
+def test_train_command_rejects_a_bad_override_before_training(tmp_path, argv, message):
+    from cep_supervisor.cli import main
+
+    with pytest.raises(SystemExit, match=message):
+        main(["train", "--agent", "ppo", "--out", str(tmp_path / "run"), *argv])
+    assert not (tmp_path / "run").exists()  # nothing trained, nothing written
 
 
 def reproduce_script():
