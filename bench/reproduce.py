@@ -83,7 +83,8 @@ CURVES = ("eval_success", "train_success")  # the policy alone; training, correc
 
 def curve(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(steps, {curve name: values}) of a learning_curve.csv."""
-    rows = list(csv.DictReader(open(path)))
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
     steps = np.array([int(r["step"]) for r in rows])
     return steps, {k: np.array([float(r[k]) for r in rows]) for k in CURVES}
 

@@ -355,7 +355,8 @@ def test_smoke_training_run_of_every_agent_in_every_mode(tmp_path, agent, mode):
               out=str(tmp_path), eval_every=10_000, eval_episodes=2)  # fmt: skip
     result = train(run)
     assert result["steps"] >= run.steps
-    rows = list(csv.DictReader(open(tmp_path / "learning_curve.csv")))
+    with open(tmp_path / "learning_curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     assert rows and 0.0 <= float(rows[-1]["eval_success"]) <= 1.0
     restored, back, scale = load(tmp_path / "last.pt")
     assert back.agent == agent and back.feedback == mode
