@@ -427,7 +427,13 @@ class Session:
         seq = np.where(valid, batch.seq, 0).astype(np.int64)
         last, repeat, gap = self._seq_order(slots, seq)
         twice = valid & ~first
-        repeat, gap = valid & first & repeat, valid & first & gap
+        why = self._shape_problem(  # a batch's columns: one shape for every row
+            {k: v[0] for k, v in batch.fields.items()},
+            None if batch.action is None else batch.action[0],
+        )
+        # as `_admit`: a repeat before a bad shape, a gap only for a sample that stands (the
+        # gap of a rejected one is reported once, with the next sample that is accepted)
+        repeat, gap = valid & first & repeat, valid & first & gap & (why is None)
         for i in np.flatnonzero(twice | repeat | gap):
             env, s = batch.env[i], int(seq[i])
             if twice[i]:
@@ -438,10 +444,6 @@ class Session:
             errors.append(_seq_problem(s, int(last[i]), env))
             self.counters["gaps"] += int(gap[i])
         keep = np.flatnonzero(valid & first & ~repeat).tolist()
-        why = self._shape_problem(  # a batch's columns: one shape for every row
-            {k: v[0] for k, v in batch.fields.items()},
-            None if batch.action is None else batch.action[0],
-        )
         if why is not None:
             errors += [
                 P.ProtocolError(P.BAD_SHAPE, why, int(batch.seq[i]), batch.env[i]) for i in keep

@@ -211,3 +211,31 @@ def test_nil_alone_does_not_fix_a_field_shape():
     results = [session.process(parsed([m]))[0] for m in (first, second)]
     assert [r.error for r in results] == [None, None]
     assert results[1].feedback["reward"] == 1.0
+
+
+def test_a_batch_of_the_wrong_shape_reports_no_gap_and_the_next_batch_does():
+    """As for single states (`_admit`): a rejected sample's seq gap is not reported; the next
+    accepted sample reports it, once."""
+    from test_daemon import batch_message
+
+    episodes = [hri_episode("collaborative-left", env=i) for i in range(2)]
+
+    def batch(k: int, seq: int, tcp=None):
+        msg = batch_message([e[k] for e in episodes], [0, 1])
+        msg["seq"] = [seq, seq]
+        if tcp is not None:
+            msg["fields"]["tcp"] = {"dtype": "<f8", "shape": [2, 2], "data": tcp.tobytes()}
+        return P.parse_batch(P.unpack(P.pack(msg)), "g")
+
+    session = hri_session()
+    message, errors, _ = session.process_batch(batch(0, 0))
+    assert message["env"] == [0, 1] and not errors
+    message, errors, _ = session.process_batch(batch(1, 2, tcp=np.zeros((2, 2))))
+    assert message is None
+    assert [(e.code, e.seq) for e in errors] == [(P.BAD_SHAPE, 2)] * 2
+    assert session.counters["gaps"] == 0
+    message, errors, _ = session.process_batch(batch(1, 2))
+    assert message["env"] == [0, 1]
+    assert [(e.code, e.seq) for e in errors] == [(P.SEQ_GAP, 2)] * 2
+    assert session.counters["gaps"] == 2
+    assert session.counters[f"rejected:{P.BAD_SHAPE}"] == 2
