@@ -54,6 +54,15 @@ def _in_shape(name: str, value: np.ndarray, shape: tuple) -> np.ndarray:
     raise _OtherShape(f"field {name!r}: expected shape {list(shape)}, got {list(value.shape)}")
 
 
+def _parsed(key_env: str, msg, limits: P.Limits) -> P.StateSample | P.ProtocolError:
+    """The full check of one decoded state: its sample, or why it is rejected."""
+    try:
+        return P.parse_keyed_state(msg, key_env, limits)
+    except P.ProtocolError as err:
+        err.env = key_env if err.env is None else err.env
+        return err
+
+
 @dataclass
 class Result:
     """What one input produced: a feedback (with its events) or an error."""
@@ -170,8 +179,10 @@ class Session:
         `process`. Consecutive plain states (`P.plain_envelope`, one `P.FieldLayout`) of
         distinct environments reach the engine as batch columns, without decoding each array
         or making a StateSample (`keep_samples` makes their samples anyway, e.g. for a
-        timeline); every other state takes the full check."""
+        timeline); every other state, and a lone state, takes the full check."""
         limits = limits or P.Limits()
+        if len(states) == 1:  # a lone state (a lock-step query): columns of one cost more
+            return self._process_parsed([_parsed(*states[0], limits)])
         out: list[Result] = []
         plain: list[tuple[tuple, dict]] = []  # a run of plain states, distinct environments
         envs: set[str] = set()
@@ -196,11 +207,7 @@ class Session:
             if plain:
                 out += self._evaluate_plain(plain, layout, keep_samples)
                 plain, envs = [], set()
-            try:
-                parsed.append(P.parse_keyed_state(msg, key_env, limits))
-            except P.ProtocolError as err:
-                err.env = key_env if err.env is None else err.env
-                parsed.append(err)
+            parsed.append(_parsed(key_env, msg, limits))
         if plain:
             out += self._evaluate_plain(plain, layout, keep_samples)
         if parsed:
