@@ -8,7 +8,9 @@
   inside the callback than in a tight loop;
 - the daemon itself in this process, with timers around the parts of its answer (the whole
   callback, `process_states`, the engine's tick, `drop`), a lock-step client in another
-  process, and then the same states through `process_states` in a tight loop.
+  process;
+- the same states through `process_states` in one loop, back to back and after a pause of
+  0.5 ms before each (about what the daemon waits between queries), sleeping or busy.
 
     python bench/lockstep.py [--queries 2000]
 """
@@ -131,8 +133,8 @@ def timed(obj, name: str, into: list) -> None:
     setattr(obj, name, wrapper)
 
 
-def daemon_parts(n: int) -> tuple[dict[str, float], float]:
-    """Medians (us) of the parts of the daemon's answer, and of process_states in a loop."""
+def daemon_parts(n: int) -> dict[str, float]:
+    """Medians (us) of the parts of the daemon's answer to `n` lock-step queries."""
     model = cep_supervisor.load_model("hri_disassembly")
     port = free_port()
     d = Daemon(model, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
@@ -155,15 +157,29 @@ def daemon_parts(n: int) -> tuple[dict[str, float], float]:
     client = np.array(json.loads(out.stdout)[100:]) / 1e3
     medians = {k: float(np.median(np.array(v[100:]) / 1e3)) for k, v in parts.items()}
     medians["client round trip"] = float(np.median(client))
+    return medians
+
+
+def in_a_loop(n: int, pause_s: float = 0.0, busy: bool = False) -> float:
+    """The median time (us) of `process_states` on the lock-step states in one loop, each
+    after a pause of `pause_s` (sleeping, or a busy wait): the rhythm a lock-step daemon
+    sees, without Zenoh or threads."""
+    model = cep_supervisor.load_model("hri_disassembly")
     session = Session(cep_supervisor.Supervisor(model, n_envs=1), skip_events=("update",))
     stream = states("lock")
     payloads = [P.pack(next(stream)) for _ in range(n)]
-    loop = []
+    took = []
     for payload in payloads:
+        if busy:
+            end = time.perf_counter() + pause_s
+            while time.perf_counter() < end:
+                pass
+        elif pause_s:
+            time.sleep(pause_s)
         t = time.perf_counter_ns()
         session.process_states([("lock", P.unpack(payload))])
-        loop.append(time.perf_counter_ns() - t)
-    return medians, float(np.median(np.array(loop[100:]) / 1e3))
+        took.append(time.perf_counter_ns() - t)
+    return float(np.median(np.array(took[100:]) / 1e3))
 
 
 def main() -> None:
@@ -171,7 +187,14 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=2000)
     args = parser.parse_args()
     console = Console(width=max(Console().width, 100))
-    parts, loop = daemon_parts(args.queries)
+    parts = daemon_parts(args.queries)
+    loops = {  # interleaved, so that each kind of loop sees the machine's moods
+        name: [] for name in ("back to back", "after a 0.5 ms sleep", "after a 0.5 ms busy wait")
+    }
+    for _ in range(2):
+        loops["back to back"].append(in_a_loop(args.queries))
+        loops["after a 0.5 ms sleep"].append(in_a_loop(args.queries, 0.0005))
+        loops["after a 0.5 ms busy wait"].append(in_a_loop(args.queries, 0.0005, busy=True))
     syn = synthetic(args.queries, work_us=parts["process_states"])
     table = Table(title="a bare queryable with fixed numpy work in its callback (medians, us)")
     for col in ("", "round trip", "beyond the echo", "the work in the callback", "in a loop"):
@@ -186,10 +209,16 @@ def main() -> None:
     )
     console.print(table)
     table = Table(title=f"the daemon's lock-step answer, {args.queries} queries (medians, us)")
-    for col in ("part", "inside the Zenoh callback", "the same states in a loop"):
+    for col in ("part", "inside the Zenoh callback"):
         table.add_column(col, justify="right")
     for name in ("client round trip", "callback", "process_states", "engine tick", "drop"):
-        table.add_row(name, f"{parts[name]:.0f}", f"{loop:.0f}" if name == "process_states" else "")
+        table.add_row(name, f"{parts[name]:.0f}")
+    console.print(table)
+    table = Table(title="process_states on the same states in one loop, no Zenoh (medians, us)")
+    for col in ("", "run 1", "run 2"):
+        table.add_column(col, justify="right")
+    for name, values in loops.items():
+        table.add_row(name, *(f"{v:.0f}" for v in values))
     console.print(table)
     console.print(
         f"round trip / the synthetic's echo: {parts['client round trip'] / syn['echo']:.2f}x "
