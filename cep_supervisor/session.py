@@ -438,8 +438,8 @@ class Session:
             {k: v[0] for k, v in batch.fields.items()},
             None if batch.action is None else batch.action[0],
         )
-        # as `_admit`: a repeat before a bad shape, a gap only for a sample that stands (the
-        # gap of a rejected one is reported once, with the next sample that is accepted)
+        # as `_admit`: a repeat before a bad shape, and no gap for a batch of a bad shape (its
+        # seq is not taken: the gap is reported with the next batch that is admitted)
         repeat, gap = valid & first & repeat, valid & first & gap & (why is None)
         for i in np.flatnonzero(twice | repeat | gap):
             env, s = batch.env[i], int(seq[i])
@@ -465,6 +465,9 @@ class Session:
             rows, envs = slice(None), batch.env
         else:
             rows, envs = np.array(keep), [batch.env[i] for i in keep]
+        # the rows' seq is taken before the tick, as `_admit` takes a single state's: a row
+        # whose evaluation fails has its gap reported once, not again with the next batch
+        self._last[slots[rows]] = seq[rows]
         try:
             fb = self.sup.step(
                 {k: v[rows] for k, v in batch.fields.items()},
@@ -481,7 +484,6 @@ class Session:
             ]
             self.counters[f"rejected:{P.EVALUATION}"] += len(keep)
             return None, errors, []
-        self._last[slots[rows]] = seq[rows]
         self.counters["feedback_out"] += len(keep)
         message = {  # numeric columns in the binary array form of SPEC 5
             "v": P.VERSION,

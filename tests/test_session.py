@@ -239,3 +239,30 @@ def test_a_batch_of_the_wrong_shape_reports_no_gap_and_the_next_batch_does():
     assert [(e.code, e.seq) for e in errors] == [(P.SEQ_GAP, 2)] * 2
     assert session.counters["gaps"] == 2
     assert session.counters[f"rejected:{P.BAD_SHAPE}"] == 2
+
+
+def test_a_batch_that_fails_to_evaluate_reports_its_gap_once_as_single_states_do():
+    """A property that is a vector, compared as a number: every tick is an evaluation error.
+    A failed sample's seq is taken all the same (single states: at admission), so a gap in
+    seq is reported once, in the batch form as in the single one."""
+    model = compile_model(
+        HEADER
+        + clock_model(
+            '[observations.O.properties]\nZ = "tcp"', condition("Z", "o.Z > 0.5", reward=1)
+        )
+    )
+    states = [state(0, seq, [0.0, 0.0, 1.0]) for seq in (0, 2, 3)]
+    single = Session(Supervisor(model))
+    codes = [[r.error.code, [w.code for w in r.warnings]] for r in single.process(parsed(states))]
+    assert codes == [[P.EVALUATION, []], [P.EVALUATION, [P.SEQ_GAP]], [P.EVALUATION, []]]
+
+    from test_daemon import batch_message
+
+    batched = Session(Supervisor(model))
+    reported = []
+    for s in states:
+        msg = dict(batch_message([dict(s, t=None, reset=False)], [0]))
+        _, errors, _ = batched.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+        reported.append(sorted(e.code for e in errors))
+    assert reported == [[P.EVALUATION], [P.EVALUATION, P.SEQ_GAP], [P.EVALUATION]]
+    assert batched.counters["gaps"] == single.counters["gaps"] == 1
