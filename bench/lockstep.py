@@ -3,9 +3,9 @@
 `bench/daemon.py` measures the round trip; this script takes it apart:
 
 - a bare queryable that does a fixed amount of numpy work on 1-element arrays in its callback
-  (about as long as an engine tick at N = 1), against one that only echoes: what a long
-  callback costs the round trip beyond its own work, and whether the same work takes longer
-  inside the callback than in a tight loop;
+  (calibrated once at its start to the daemon's `process_states` median; the table shows what
+  it took), against one that only echoes: what a long callback costs the round trip beyond its
+  own work, and whether the same work takes longer inside the callback than in a loop;
 - the daemon itself in this process, with timers around the parts of its answer (the whole
   callback, `process_states`, the engine's tick, `drop`), a lock-step client in another
   process;
@@ -90,9 +90,9 @@ def round_trips(targets: list[tuple[zenoh.Session, str]], n: int) -> list[float]
     for _ in range(n):
         for (z, key), into in zip(targets, took, strict=True):
             t = time.perf_counter_ns()
-            for r in z.get(key, payload=payload, timeout=2.0):
-                assert r.ok is not None
+            replies = [r.ok for r in z.get(key, payload=payload, timeout=2.0)]
             into.append(time.perf_counter_ns() - t)
+            assert replies and replies[0] is not None, f"no answer from {key}"
     return [float(np.median(v[100:])) / 1e3 for v in took]
 
 
@@ -101,7 +101,11 @@ def synthetic(n: int, work_us: float) -> dict:
     that work's median inside the callback and in a loop (us)."""
     echo_port, work_port = free_port(), free_port()
     echo = start_python(ECHO, f"tcp/127.0.0.1:{echo_port}", "1")
-    work = start_python(WORK, str(work_port), str(work_us))
+    try:
+        work = start_python(WORK, str(work_port), str(work_us))
+    except BaseException:
+        end_python(echo)
+        raise
     try:
         to_echo, to_work = session_to(echo_port), session_to(work_port)
         time.sleep(0.5)
@@ -176,16 +180,20 @@ def in_a_loop(n: int, pause_s: float = 0.0, busy: bool = False) -> float:
                 pass
         elif pause_s:
             time.sleep(pause_s)
+        state = P.unpack(payload)
         t = time.perf_counter_ns()
-        session.process_states([("lock", P.unpack(payload))])
+        session.process_states([("lock", state)])
         took.append(time.perf_counter_ns() - t)
     return float(np.median(np.array(took[100:]) / 1e3))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--queries", type=int, default=2000)
+    parser.add_argument("--queries", type=int, default=2000,
+                        help="per measurement; the first 100 are left out as warm-up")  # fmt: skip
     args = parser.parse_args()
+    if args.queries <= 100:
+        parser.error("--queries must be more than 100 (the first 100 are warm-up)")
     console = Console(width=max(Console().width, 100))
     parts = daemon_parts(args.queries)
     loops = {  # interleaved, so that each kind of loop sees the machine's moods
@@ -196,7 +204,10 @@ def main() -> None:
         loops["after a 0.5 ms sleep"].append(in_a_loop(args.queries, 0.0005))
         loops["after a 0.5 ms busy wait"].append(in_a_loop(args.queries, 0.0005, busy=True))
     syn = synthetic(args.queries, work_us=parts["process_states"])
-    table = Table(title="a bare queryable with fixed numpy work in its callback (medians, us)")
+    table = Table(
+        title="a bare queryable with fixed numpy work in its callback, calibrated to "
+        f"{parts['process_states']:.0f} us (medians, us)"
+    )
     for col in ("", "round trip", "beyond the echo", "the work in the callback", "in a loop"):
         table.add_column(col, justify="right")
     table.add_row("bare echo", f"{syn['echo']:.0f}", "", "", "")
@@ -220,10 +231,6 @@ def main() -> None:
     for name, values in loops.items():
         table.add_row(name, *(f"{v:.0f}" for v in values))
     console.print(table)
-    console.print(
-        f"round trip / the synthetic's echo: {parts['client round trip'] / syn['echo']:.2f}x "
-        "(target 2x)"
-    )
 
 
 if __name__ == "__main__":
