@@ -226,10 +226,13 @@ def main() -> None:
         table.add_row(name, f"{parts[name]:.0f}")
     console.print(table)
     table = Table(title="process_states on the same states in one loop, no Zenoh (medians, us)")
-    for col in ("", "run 1", "run 2"):
+    for col in ("", "loop 1", "loop 2"):
         table.add_column(col, justify="right")
-    for name, values in loops.items():
-        table.add_row(name, *(f"{v:.0f}" for v in values))
+    base = loops["back to back"]
+    for name, values in loops.items():  # each beside the back-to-back loop of its pair
+        table.add_row(
+            name, *(f"{v:.0f} ({v / v0:.2f}x)" for v, v0 in zip(values, base, strict=True))
+        )
     console.print(table)
 
 
