@@ -84,11 +84,12 @@ def checked_overrides(config, overrides: dict) -> dict:
                 f"{type(config).__name__} has no hyperparameter {name!r}; one of {', '.join(kinds)}"
             )
         try:
-            out[name] = kinds[name](value)
+            typed = kinds[name](value)
         except (TypeError, ValueError):
-            out[name] = None
-        if out[name] is None or (type(value) is not str and out[name] != value):
+            typed = None
+        if typed is None or (type(value) is not str and typed != value):  # no silent cuts
             raise ValueError(f"{name}={value!r}: {kinds[name].__name__} expected")
+        out[name] = typed
     if "action_range" in out:
         checked_range(out["action_range"])
     return out
