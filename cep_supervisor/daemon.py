@@ -370,12 +370,12 @@ class Daemon:
             return
         events_key = f"{self.opts.prefix}/batch/{group}/events"
         message, errors, events = self.session.process_batch(
-            batch, events=self._events_wanted(events_key)
+            batch, events=self._events_wanted(events_key), packed=True
         )
         for err in errors:
             self._error(f"batch/{group}", err, None)
         if message is not None:
-            payload = P.pack(message)
+            payload = P.pack_map(message)
             key = f"{self.opts.prefix}/batch/{group}/feedback"
             self._put(key, payload)
             self._record(key, payload)

@@ -96,11 +96,16 @@ class Feedback:
     def fired_lists(self) -> list[list[dict]]:
         """`fired(i)` for every row: rows with the same conditions fired share one list (built
         once per distinct combination, whatever the number of rows)."""
+        return _expand(*self.fired_table())
+
+    def fired_table(self) -> tuple[list[list[dict]], np.ndarray]:
+        """(the distinct `fired` lists among the rows, each row's index into them): what
+        `fired_lists` expands, and what an encoder packs once per distinct list."""
         entries = [
             {"solution": sol, "condition": cond, "value": value}
             for sol, cond, value, _ in self._fired
         ]
-        return _per_row(
+        return _distinct(
             [mask for *_, mask in self._fired],
             entries,
             len(self),
@@ -110,6 +115,10 @@ class Feedback:
 
     def active_lists(self) -> list[dict[str, list[str]]]:
         """`active(i)` for every row, shared likewise between rows with the same intervals."""
+        return _expand(*self.active_table())
+
+    def active_table(self) -> tuple[list[dict[str, list[str]]], np.ndarray]:
+        """(the distinct `active` maps among the rows, each row's index into them)."""
         keys, state = self._active
 
         def build(chosen):
@@ -118,7 +127,7 @@ class Feedback:
                 "steps": [n for k, n in chosen if k == "step"],
             }
 
-        return _per_row(
+        return _distinct(
             [state[key] for *_, key in keys],
             [(k, n) for k, n, _ in keys],
             len(self),
@@ -235,11 +244,12 @@ def apply_correction(action, corrected, correction, low, high) -> np.ndarray:
     return np.clip(executed, low, high)
 
 
-def _per_row(masks: list[np.ndarray], items: list, n: int, build, empty) -> list:
-    """For each row, build(the items whose mask is set in that row), computed once per
-    distinct combination of masks (a row's combination: its mask bits, 62 to an int64)."""
+def _distinct(masks: list[np.ndarray], items: list, n: int, build, empty):
+    """(build(the items whose mask is set) for each distinct combination of masks among the
+    rows, each row's index into that list): built once per combination (a row's combination:
+    its mask bits, 62 to an int64), whatever the number of rows."""
     if not masks:
-        return [empty] * n
+        return [empty], np.zeros(n, dtype=np.intp)
     codes = np.zeros((n, (len(masks) + 61) // 62), dtype=np.int64)
     for bit, mask in enumerate(masks):
         codes[:, bit // 62] |= np.asarray(mask, dtype=np.int64) << (bit % 62)
@@ -252,4 +262,9 @@ def _per_row(masks: list[np.ndarray], items: list, n: int, build, empty) -> list
         build([item for bit, item in enumerate(items) if (int(combo[bit // 62]) >> (bit % 62)) & 1])
         for combo in combos
     ]
-    return [built[i] for i in inverse.ravel()]
+    return built, inverse.ravel()
+
+
+def _expand(distinct: list, index: np.ndarray) -> list:
+    """Row i's value, distinct[index[i]], for every row (the rows share the objects)."""
+    return [distinct[i] for i in index.tolist()]

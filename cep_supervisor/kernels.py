@@ -81,18 +81,29 @@ def _expand(a: np.ndarray, ndim: int) -> np.ndarray:
     return a.reshape(a.shape[:1] + (1,) * (ndim - a.ndim) + a.shape[1:])
 
 
-def _nearest_index(points: np.ndarray, p: np.ndarray):
-    """Row index of the point nearest to p (NaN rows skipped) and its squared distance."""
+def _nearest_index(points: np.ndarray, p: np.ndarray, name: str = "nearest"):
+    """(rows, the row index of the point nearest to p, its squared distance, the points):
+    NaN rows are skipped, and a field that is nil in every sample (a NaN column, before its
+    shape is known) is missing, with no point nearest."""
+    if p.ndim == 1 and np.isnan(p).all():
+        p = np.full((len(p), points.shape[2] if points.ndim == 3 else 1), NAN)
+    if points.ndim == 1 and np.isnan(points).all():
+        points = np.full((len(points), 1, p.shape[1] if p.ndim == 2 else 1), NAN)
+    if points.ndim != 3 or p.ndim != 2 or points.shape[2] != p.shape[1]:
+        raise EvaluationError(
+            f"{name}(points, p) needs points of shape [k, d] and p of shape [d] in each "
+            f"sample, got {list(points.shape[1:])} and {list(p.shape[1:])}"
+        )
     diff = points - p[:, None, :]
     d2 = np.einsum("nkd,nkd->nk", diff, diff)
     d2[np.isnan(d2)] = np.inf
     idx = np.argmin(d2, axis=1)
     rows = np.arange(len(idx))
-    return rows, idx, d2[rows, idx]
+    return rows, idx, d2[rows, idx], points
 
 
-def _nearest(points, found):
-    rows, idx, best = found
+def _nearest(found):
+    rows, idx, best, points = found
     row = points[rows, idx]
     row[np.isinf(best)] = NAN
     return row
@@ -304,10 +315,10 @@ class Compiler:
                 points, p = args
                 found = self._cache(
                     ("nearest",) + tuple(id(c) for c in node.children),
-                    lambda ctx: _nearest_index(points(ctx), p(ctx)),
+                    lambda ctx: _nearest_index(points(ctx), p(ctx), name),
                 )
                 if name == "nearest":
-                    return lambda ctx: _nearest(points(ctx), found(ctx))
+                    return lambda ctx: _nearest(found(ctx))
                 return lambda ctx: _min_distance(found(ctx))
             func = _FUNCS[name]
             if len(args) == 1:

@@ -114,9 +114,12 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
     if isinstance(value, dict):
         try:
             dtype = DTYPES[value["dtype"]]
-            shape = tuple(map(int, value["shape"]))
+            shape = value["shape"]
+            if type(shape) is not list or not all(map(_is_int, shape)):
+                raise TypeError("shape must be a list of integers")
+            shape = tuple(shape)
             data = value["data"]
-        except (KeyError, TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
+        except (KeyError, TypeError):
             raise ProtocolError(
                 BAD_TYPE,
                 f"field {name!r}: an array map needs dtype (one of "
@@ -166,6 +169,11 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
         raise ProtocolError(
             BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers", seq, env
         ) from None
+    if arr.ndim and not set(map(type, np.array(value, dtype=object).ravel())) <= _NUMBERS:
+        # numpy reads "0.5" and true as numbers; the protocol does not (a bool is no number)
+        raise ProtocolError(
+            BAD_TYPE, f"field {name!r}: an array's elements are numbers or nil", seq, env
+        )
     if arr.size > limits.max_array_elements:
         raise ProtocolError(
             TOO_LARGE, f"field {name!r}: {arr.size} elements exceed the limit", seq, env
@@ -183,8 +191,26 @@ def _check_version(msg: dict, seq=None, env=None) -> None:
         )
 
 
-def _decode_fields(msg: dict, limits: Limits, seq=None, env=None) -> dict[str, np.ndarray]:
-    """The `fields` map of a state or a batch, each value decoded to float64."""
+def _nil_rows(value, n: int):
+    """A batch field whose row is nil for some environments (missing data there) with those
+    rows as NaN of the other rows' shape; any other value as it is."""
+    if type(value) is not list or len(value) != n or None not in value:
+        return value
+    rows = [v for v in value if v is not None]
+    if not rows or type(rows[0]) is not list:
+        return value  # numbers and nil: read as they are, nil as NaN
+    try:
+        nan = np.full(np.shape(rows[0]), np.nan).tolist()
+    except ValueError:  # not rectangular: decode_array says so
+        return value
+    return [nan if v is None else v for v in value]
+
+
+def _decode_fields(
+    msg: dict, limits: Limits, seq=None, env=None, rows: int | None = None
+) -> dict[str, np.ndarray]:
+    """The `fields` map of a state or a batch (of `rows` environments), each value decoded to
+    float64."""
     raw = msg.get("fields")
     if not isinstance(raw, dict):
         raise ProtocolError(
@@ -201,6 +227,8 @@ def _decode_fields(msg: dict, limits: Limits, seq=None, env=None) -> dict[str, n
     for name, value in raw.items():
         if not isinstance(name, str):
             raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}", seq, env)
+        if rows is not None:
+            value = _nil_rows(value, rows)
         fields[name] = decode_array(value, f"fields.{name}", limits, seq, env)
     return fields
 
@@ -213,8 +241,12 @@ def parse_state(msg, limits: Limits | None = None) -> StateSample:
     seq = msg.get("seq")
     seq = seq if _is_int(seq) and abs(seq) <= MAX_WHOLE else None  # for the error messages
     env = msg.get("env")
-    if env is None or not isinstance(env, int | str) or isinstance(env, bool):
+    if env is None:
         raise ProtocolError(MISSING_FIELD, "missing field 'env' (an integer or a string)", seq)
+    if not isinstance(env, int | str) or isinstance(env, bool):
+        raise ProtocolError(
+            BAD_TYPE, f"field 'env' must be an integer or a string, got {type(env).__name__}", seq
+        )
     _check_version(msg, seq, env)
     seq = _whole(msg, "seq", None, env)
     episode = _whole(msg, "episode", seq, env)
@@ -383,6 +415,39 @@ def pack(obj) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
+class Packed:
+    """A value already in msgpack, which `pack_map` writes as it is. Not bytes: `pack` would
+    write bytes as a binary value, and fails on this instead."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+
+def packed_rows(distinct: list, index: np.ndarray) -> Packed:
+    """The msgpack array [distinct[i] for i in index], each distinct value packed once: a
+    batch's `fired` and `active` lists, thousands of rows of a few distinct values."""
+    parts = [pack(value) for value in distinct]
+    header = msgpack.Packer().pack_array_header(len(index))
+    return Packed(header + b"".join([parts[i] for i in index.tolist()]))
+
+
+def pack_map(message: dict) -> bytes:
+    """`pack(message)` for a map some of whose values are `Packed`: the same bytes as packing
+    the map of the values they stand for."""
+    packer = msgpack.Packer(use_bin_type=True)
+    parts = [packer.pack_map_header(len(message))]
+    for key, value in message.items():
+        parts += (packer.pack(key), value.data if type(value) is Packed else packer.pack(value))
+    return b"".join(parts)
+
+
+def unpacked(value):
+    """The value a `Packed` stands for; any other value as it is."""
+    return unpack(value.data) if type(value) is Packed else value
+
+
 @dataclass
 class BatchSample:
     """A decoded `cep/batch/<group>/state` message: one row per environment."""
@@ -477,7 +542,7 @@ def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
         raise ProtocolError(
             BAD_TYPE, "field 'detail' must be a boolean (false: no 'fired' and 'active' back)"
         )
-    fields = _decode_fields(msg, limits)
+    fields = _decode_fields(msg, limits, rows=n)
     for name, arr in fields.items():
         if arr.ndim == 0 or arr.shape[0] != n:
             raise ProtocolError(
@@ -560,7 +625,9 @@ def batch_rows(message: dict) -> list[dict]:
     `fired` and `active` where the batch asked for no detail)."""
     numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
     columns = {k: decode_native(message[k]).tolist() for k in numeric}
-    columns.update({k: message[k] for k in ("env", "terminate", "fired", "active") if k in message})
+    columns.update(
+        {k: unpacked(message[k]) for k in ("env", "terminate", "fired", "active") if k in message}
+    )
     order = (
         "env",
         "episode",

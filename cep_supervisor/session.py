@@ -8,6 +8,7 @@ vectorised tick). Bad samples become errors for that sample alone.
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -17,6 +18,8 @@ from . import protocol as P
 from .engine import Supervisor
 from .feedback import TERMINATE_NAMES
 from .kernels import EvaluationError
+
+log = logging.getLogger("cep_supervisor.session")
 
 _NO_SEQ = np.iinfo(np.int64).min  # no sample accepted yet
 _TERMINATE_NAMES = np.array(TERMINATE_NAMES, dtype=object)  # indexed by a whole column
@@ -33,6 +36,22 @@ def _seq_problem(seq: int, last: int, env) -> P.ProtocolError | None:
     return P.ProtocolError(
         P.SEQ_GAP, f"seq jumped from {last} to {seq}: {seq - last - 1} sample(s) missing", seq, env
     )
+
+
+_logged_kinds: set[type] = set()  # the unexpected exceptions already logged
+
+
+def _evaluation_problem(exc: Exception) -> str:
+    """Why a tick failed, for the error of the samples it held. The engine's own checks raise
+    EvaluationError or ValueError; anything else (a Python observer's KeyError, numpy's
+    IndexError on a field of another rank) is still those samples' problem and not the other
+    environments': it is named by its type, and its traceback logged once per type."""
+    if isinstance(exc, EvaluationError | ValueError):
+        return str(exc)
+    if type(exc) not in _logged_kinds:
+        _logged_kinds.add(type(exc))
+        log.warning("a sample's evaluation raised %s", type(exc).__name__, exc_info=exc)
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _missing(value: np.ndarray) -> bool:
@@ -299,7 +318,7 @@ class Session:
                 reset=np.array(reset, dtype=bool)[rows],
                 env=slots[rows],
             )
-        except (EvaluationError, ValueError):
+        except Exception:  # noqa: BLE001 - whatever it was, each sample alone finds whose
             for j in idx.tolist():  # as `_evaluate` does: each sample alone
                 r = results[j]
                 r.sample = r.sample or sample(j)
@@ -330,14 +349,14 @@ class Session:
                 reset=np.array([s.reset for s in samples], dtype=bool),
                 env=np.array([self.slot(s.env) for s in samples], dtype=np.int64),
             )
-        except (EvaluationError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - one sample's data, not the daemon's end
             if n > 1:
                 for r in batch:
                     self._evaluate([r])
                 return
             r = batch[0]
             code = P.BAD_SHAPE if isinstance(exc, _OtherShape) else P.EVALUATION
-            r.error = P.ProtocolError(code, str(exc), r.sample.seq, r.sample.env)
+            r.error = P.ProtocolError(code, _evaluation_problem(exc), r.sample.seq, r.sample.env)
             self.counters[f"rejected:{code}"] += 1
             return
         for i, r in enumerate(batch):
@@ -411,13 +430,15 @@ class Session:
             self._group_rows[batch.group] = (list(batch.env), slots, distinct)
         return slots, errors, distinct
 
-    def process_batch(self, batch: P.BatchSample, events: bool = True):
+    def process_batch(self, batch: P.BatchSample, events: bool = True, packed: bool = False):
         """Evaluate one batch message in one engine call.
 
         Returns (feedback map for the accepted rows or None, errors, events): the feedback is the
         `cep/batch/<group>/feedback` form, each key an array or list over the accepted rows,
         without `fired` and `active` when the batch said `"detail": false`; the events are not
-        made (an empty list) when `events` is False.
+        made (an empty list) when `events` is False. With `packed`, `fired` and `active` come
+        already in msgpack (`P.Packed`, each distinct row value packed once), and the map is
+        packed with `P.pack_map`: what the daemon sends, without a list per row.
         """
         errors = list(batch.errors.values())
         self.counters["samples_in"] += len(batch)
@@ -477,10 +498,10 @@ class Session:
                 reset=batch.reset[rows],
                 env=slots[rows],
             )
-        except (EvaluationError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - the batch's data, not the daemon's end
+            why = _evaluation_problem(exc)
             errors += [
-                P.ProtocolError(P.EVALUATION, str(exc), int(batch.seq[i]), batch.env[i])
-                for i in keep
+                P.ProtocolError(P.EVALUATION, why, int(batch.seq[i]), batch.env[i]) for i in keep
             ]
             self.counters[f"rejected:{P.EVALUATION}"] += len(keep)
             return None, errors, []
@@ -499,5 +520,9 @@ class Session:
             "correction": P.encode_array(fb.correction),
         }
         if batch.detail:  # per-row lists: the costly part of a large batch's answer
-            message["fired"], message["active"] = fb.fired_lists(), fb.active_lists()
+            if packed:  # each distinct row value packed once
+                message["fired"] = P.packed_rows(*fb.fired_table())
+                message["active"] = P.packed_rows(*fb.active_table())
+            else:
+                message["fired"], message["active"] = fb.fired_lists(), fb.active_lists()
         return message, errors, fb.event_messages(envs, self.skip_events) if events else []

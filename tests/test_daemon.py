@@ -20,7 +20,7 @@ from cep_supervisor import protocol as P
 from cep_supervisor.client import SupervisorClient, SupervisorError, SupervisorTimeout
 from cep_supervisor.protocol import batch_rows
 from cep_supervisor.recording import decoded
-from cep_supervisor.scripted import hri_episode
+from cep_supervisor.scripted import SCENARIOS, hri_episode
 from cep_supervisor.transport import ZenohOptions, make_config
 
 
@@ -575,6 +575,30 @@ def test_a_batch_without_detail_gets_the_same_numbers_without_the_lists():
     with pytest.raises(P.ProtocolError) as err:
         P.parse_batch(dict(batch_message([e[0] for e in episodes], [0, 1]), detail="no"), "g")
     assert err.value.code == P.BAD_TYPE and "detail" in err.value.detail
+
+
+@pytest.mark.parametrize("n", [3, 20])  # a fixarray and an array16 header
+def test_a_packed_batch_answer_is_the_bytes_of_the_list_answer(n):
+    """The daemon packs each distinct row of `fired` and `active` once (`packed=True`); what
+    goes on the wire must be exactly what packing the per-row lists gives."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.session import Session
+
+    names = sorted(SCENARIOS)
+    episodes = [hri_episode(names[i % len(names)], env=i, wait=5 + i) for i in range(n)]
+    lists, packed = (Session(Supervisor(load_model("hri_disassembly"))) for _ in range(2))
+    distinct = set()
+    for k in range(min(map(len, episodes))):
+        msg = batch_message([e[k] for e in episodes], list(range(n)))
+        a = lists.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))[0]
+        b = packed.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"), packed=True)[0]
+        assert isinstance(b["fired"], P.Packed) and isinstance(b["active"], P.Packed)
+        assert P.pack_map(b) == P.pack(a)
+        assert batch_rows(b) == batch_rows(a)
+        distinct.update(P.pack(row) for row in a["fired"])
+    assert len(distinct) > 3  # the rows fired many different conditions
+    with pytest.raises(TypeError):  # a Packed value is not bytes to pack again
+        P.pack(b)
 
 
 def test_an_endpoint_in_use_is_a_clear_error():

@@ -7,7 +7,7 @@ import pytest
 from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
-from cep_supervisor.feedback import _per_row
+from cep_supervisor.feedback import _distinct, _expand
 from cep_supervisor.scripted import hri_episode
 
 
@@ -15,8 +15,9 @@ from cep_supervisor.scripted import hri_episode
 def test_per_row_lists_match_a_row_by_row_build(k):
     rng = np.random.default_rng(k)
     masks = [rng.random(50) < 0.3 for _ in range(k)]
-    got = _per_row(masks, list(range(k)), 50, lambda chosen: chosen, [])
-    assert got == [[j for j in range(k) if masks[j][i]] for i in range(50)]
+    distinct, index = _distinct(masks, list(range(k)), 50, lambda chosen: chosen, [])
+    assert _expand(distinct, index) == [[j for j in range(k) if masks[j][i]] for i in range(50)]
+    assert len(distinct) == len({tuple(d) for d in distinct})  # each combination built once
 
 
 def test_batch_lists_equal_the_per_row_views():
@@ -32,6 +33,8 @@ def test_batch_lists_equal_the_per_row_views():
         )
         assert fb.fired_lists() == [fb.fired(i) for i in range(3)]
         assert fb.active_lists() == [fb.active(i) for i in range(3)]
+        for distinct, index in (fb.fired_table(), fb.active_table()):
+            assert index.shape == (3,) and 0 <= index.min() and index.max() < len(distinct)
         json.dumps(fb.message(0))  # plain Python types, ready for the wire
 
 

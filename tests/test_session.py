@@ -266,3 +266,117 @@ def test_a_batch_that_fails_to_evaluate_reports_its_gap_once_as_single_states_do
         reported.append(sorted(e.code for e in errors))
     assert reported == [[P.EVALUATION], [P.EVALUATION, P.SEQ_GAP], [P.EVALUATION]]
     assert batched.counters["gaps"] == single.counters["gaps"] == 1
+
+
+NEAREST_MODEL = HEADER + clock_model(
+    '[observations.O.properties]\nD = "min_distance(kp, p)"',
+    condition("Near", "o.D < 0.5", reward=1),
+)
+
+
+def test_an_exception_of_any_kind_in_one_sample_costs_the_others_nothing():
+    """A field of another rank (numpy's IndexError inside a kernel before this was checked)
+    and a Python observer's KeyError on a field it lacks: each is that sample's
+    evaluation_error, in every path (columns, samples, batches), and the others answered."""
+    kp = [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]
+
+    def st(env, p, seq=0):
+        return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq,
+                "fields": {"kp": kp, "p": p}}  # fmt: skip
+
+    session = Session(Supervisor(compile_model(NEAREST_MODEL)))
+    results = session.process_states([("1", st(1, 5.0)), ("0", st(0, [0.9, 0.9, 0.9]))])
+    assert results[0].error.code == P.EVALUATION and "min_distance" in results[0].error.detail
+    assert results[1].error is None and results[1].feedback["reward"] == 1.0
+    (lone,) = Session(Supervisor(compile_model(NEAREST_MODEL))).process_states([("2", st(2, 5.0))])
+    assert lone.error.code == P.EVALUATION and "min_distance" in lone.error.detail
+
+    observed = compile_model(
+        HEADER.replace('"test"', '"o"')
+        + clock_model(
+            '[observations.O]\nobserver = "inplace_observer:centred"',
+            condition("Spread", "o.Spread > 0", reward=1),
+        )
+    )
+    session = Session(Supervisor(observed))
+    good = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0, "fields": {"v": [1.0, 2.0]}}
+    bad = dict(good, env=1, fields={"w": [1.0, 2.0]})
+    results = session.process_states([("1", bad), ("2", dict(bad, env=2))])  # no v at all
+    assert [r.error.code for r in results] == [P.EVALUATION] * 2
+    assert "KeyError" in results[0].error.detail
+    (lone,) = session.process_states([("1", dict(bad, seq=1))])
+    assert lone.error.code == P.EVALUATION
+    (answered,) = session.process_states([("0", good)])
+    assert answered.error is None and answered.feedback["reward"] == 1.0
+
+    from test_daemon import batch_message
+
+    session = Session(Supervisor(observed))
+    msg = batch_message([dict(bad, t=None, reset=False)], [0])
+    message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    assert message is None and [e.code for e in errors] == [P.EVALUATION]
+
+
+def test_a_nil_field_before_its_shape_is_known_is_missing_for_nearest():
+    session = Session(Supervisor(compile_model(NEAREST_MODEL)))
+    msg = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0,
+           "fields": {"kp": None, "p": [0.0, 0.0, 0.0]}}  # fmt: skip
+    (result,) = session.process_states([("0", msg)])
+    assert result.error is None and result.feedback["fired"] == []  # unknown: neither
+
+
+@pytest.mark.parametrize(
+    "value, code",
+    [
+        (["0.65", "0", "0.1"], P.BAD_TYPE),  # numpy would read these strings as numbers
+        ([0.65, "0", 0.1], P.BAD_TYPE),
+        ([True, False, True], P.BAD_TYPE),
+        ([0.65, True, 0.1], P.BAD_TYPE),  # numpy would read true as 1.0
+        ({"dtype": "<f8", "shape": "3", "data": bytes(24)}, P.BAD_TYPE),
+        ({"dtype": "<f8", "shape": [3.0], "data": bytes(24)}, P.BAD_TYPE),
+        ({"dtype": "<f8", "shape": [True], "data": bytes(8)}, P.BAD_TYPE),
+    ],
+)
+def test_an_array_of_anything_but_numbers_is_rejected(value, code):
+    msg = state(0, 0, value)
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_state(msg)
+    assert err.value.code == code and "fields.tcp" in err.value.detail
+    # and the same through the session, which answers it on errors
+    (result,) = hri_session().process_states([("0", msg)])
+    assert result.error.code == code
+    P.parse_state(state(0, 0, [0.65, None, 1]))  # ints and nil (missing) are numbers
+
+
+@pytest.mark.parametrize("env", [0.0, True, [0]])
+def test_an_env_of_the_wrong_type_is_bad_type_not_missing(env):
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_state(state(env, 0, [0.0, 0.0, 0.0]))
+    assert err.value.code == P.BAD_TYPE and "'env'" in err.value.detail
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_state({k: v for k, v in state(0, 0, [0.0]).items() if k != "env"})
+    assert err.value.code == P.MISSING_FIELD
+
+
+def test_a_batch_row_whose_field_is_nil_is_missing_there_not_a_bad_batch():
+    """SPEC 5: nil is missing data, not an error, in a batch's row as in a single state."""
+    from test_daemon import batch_message
+
+    episodes = [hri_episode("collaborative-left", env=i) for i in range(3)]
+    rows = [e[5] for e in episodes]
+    msg = batch_message(rows, [0, 1, 2])
+    msg["fields"]["keypoints"] = [rows[0]["fields"]["keypoints"], None, None]
+    batch = P.parse_batch(P.unpack(P.pack(msg)), "g")
+    assert np.isnan(batch.fields["keypoints"][1:]).all()
+    assert not np.isnan(batch.fields["keypoints"][0]).all()
+    message, errors, _ = hri_session().process_batch(batch)
+    assert errors == [] and message["env"] == [0, 1, 2]
+    # the same rows as single states with keypoints nil answer the same
+    singles = hri_session().process(
+        parsed([rows[0]] + [dict(r, fields=dict(r["fields"], keypoints=None)) for r in rows[1:]])
+    )
+    assert [r.feedback["reward"] for r in singles] == P.decode_native(message["reward"]).tolist()
+    msg["fields"]["keypoints"] = [[[0.0, 1.0]], None, [1.0]]  # ragged: still not an array
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_batch(P.unpack(P.pack(msg)), "g")
+    assert err.value.code == P.BAD_SHAPE
