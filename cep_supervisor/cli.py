@@ -257,6 +257,10 @@ def cmd_serve(args) -> int:
     )
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
+    except OSError as exc:  # the recording's file
+        print(f"error: cannot open the recording: {exc}", file=sys.stderr)
+        return 2
+    try:
         daemon.serve_forever()
     except (zenoh.ZError, ValueError) as exc:  # e.g. the endpoint is taken, a bad config
         print(f"error: cannot start the Zenoh session: {exc}", file=sys.stderr)
@@ -270,7 +274,13 @@ def cmd_sim(args) -> int:
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
     from .adapters.sim.task import TaskConfig
+    from .adapters.sim.worker import SCENARIOS
 
+    if args.scenario is not None and args.scenario not in SCENARIOS:
+        print(
+            f"error: no scenario {args.scenario!r}; one of {', '.join(SCENARIOS)}", file=sys.stderr
+        )
+        return 2
     model = _load(args.model)
     console = Console(stderr=True)
     supervisor = _zenoh_supervisor(args, group=args.batch_group)
@@ -529,7 +539,11 @@ def cmd_eval(args) -> int:
     _need_torch()
     from .policies.train import evaluate, load
 
-    agent, run, scale = load(args.checkpoint)
+    try:
+        agent, run, scale = load(args.checkpoint)
+    except OSError as exc:
+        print(f"error: cannot read the checkpoint: {exc}", file=sys.stderr)
+        return 2
     success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
     print(
         f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
@@ -602,7 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
     p.add_argument("--policy", choices=["expert", "random"], default="expert")
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--envs", type=int, default=4, help="environments stepped together")
+    p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
     p.add_argument("--scenario", help="fix the scenario (e.g. switch-side); default: drawn")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--corrective", action="store_true", help="execute the supervisor's corrections")
@@ -670,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=int, default=50_000, help="environment steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--envs", type=int, default=4, help="environments stepped together")
+    p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     p.add_argument(
         "--action-range",
@@ -706,7 +720,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--envs", type=int, default=8)
+    p.add_argument("--envs", type=_at_least_one, default=8)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(

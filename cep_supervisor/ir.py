@@ -299,7 +299,7 @@ class Checker:
             if isinstance(n, S.Num) and n.unit in ("s", "ms"):
                 timed.append(n)
             if (isinstance(n, S.Call) and n.func == "Duration") or (
-                isinstance(n, S.Attr) and n.attr in ("Start", "End")
+                isinstance(n, S.Attr) and n.attr.lower() in ("start", "end")
             ):
                 has_time = True
             for value in vars(n).values():
@@ -370,7 +370,7 @@ class Checker:
         inst = t.target.name
         kind, target = self._instance(inst, t.target, scope)
         if kind in ("step", "situation"):
-            if t.attr not in ("Start", "End"):
+            if t.attr.lower() not in ("start", "end"):  # keywords: any case
                 raise TypeProblem(
                     f"{inst!r} is a {kind} interval: use {inst}.Start, {inst}.End or "
                     f"Duration({inst}), not .{t.attr}",

@@ -23,7 +23,7 @@ from .sourcemap import KeyPath, SourceMap, format_path
 MODES = ("every", "once")
 DEFAULT_EPSILON = 0.005  # metres
 _TYPE_NAMES = {
-    int: "number",
+    int: "whole number",
     float: "number",
     str: "string",
     dict: "table",
@@ -187,10 +187,15 @@ class _Compiler:
         line = col = None
         if pos is not None:
             line, col = pos
-            if inner is not None:
+            if inner is not None:  # a position in the string's text: where it is in the file
                 iline, icol = inner
+                opening = self.text.splitlines()[line - 1][col - 1 :]
+                quotes = 3 if opening.startswith(('"""', "'''")) else 1
+                if quotes == 3 and not opening[3:].strip():
+                    line += 1  # a newline right after the opening quotes is not the string's
+                    col = 1 - quotes  # ... and its first line starts a line of the file
                 if iline <= 1:
-                    col = col + 1 + (icol - 1)  # +1 for the opening quote
+                    col = col + quotes + (icol - 1)
                 else:
                     line, col = line + iline - 1, icol
         self.diags.append(Diagnostic(self.source, line, col, format_path(path), message))
@@ -207,7 +212,8 @@ class _Compiler:
         else:
             ok = isinstance(value, types)
         if not ok:
-            names = " or ".join(dict.fromkeys(_TYPE_NAMES.get(t, t.__name__) for t in types))
+            shown = [t for t in types if not (t is int and float in types)]  # a number, then
+            names = " or ".join(dict.fromkeys(_TYPE_NAMES.get(t, t.__name__) for t in shown))
             got = _TYPE_NAMES.get(type(value), type(value).__name__)
             self.error(path + (key,), f"{key!r} must be a {names}, got a {got}")
             return default
@@ -639,9 +645,10 @@ class _Compiler:
                     self.error(cpath, f"a hint is -1, 0 or +1, got {value!r}")
                     continue
                 if key == "magnitude" and not (
-                    isinstance(value, int | float) and value >= 0 and math.isfinite(value)
-                ):
-                    self.error(cpath, f"a magnitude is a finite number >= 0, got {value!r}")
+                    isinstance(value, int | float) and value > 0 and math.isfinite(value)
+                ):  # (0 would be a correction to 0, which SPEC 5's feedback, with no mask of
+                    # the corrected components, cannot tell from a hint without a magnitude)
+                    self.error(cpath, f"a magnitude is a finite number > 0, got {value!r}")
                     continue
                 target[action_names.index(comp)] = value
         if when is None:

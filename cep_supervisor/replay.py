@@ -60,13 +60,16 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
 STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
 
 
-def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
+def read_mcap(path: Path, prefix: str = "cep", log_times: list | None = None):
     """(message number, sample, batch or ProtocolError) for every state in a daemon
-    recording; the key's environment must be the payload's, as the daemon checks."""
-    for number, (topic, _t, payload) in enumerate(read_messages(path), start=1):
+    recording; the key's environment must be the payload's, as the daemon checks. With
+    `log_times`, each item's log time (ns) is appended to it as the item is yielded."""
+    for number, (topic, log_time, payload) in enumerate(read_messages(path), start=1):
         if topic_kind(topic) not in STATE_KINDS:
             continue
         inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
+        if log_times is not None:
+            log_times.append(log_time)
         try:
             msg = P.unpack(payload)
             if inner.startswith("batch/"):
@@ -75,6 +78,40 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object]]:
             yield number, P.parse_keyed_state(msg, inner)
         except P.ProtocolError as exc:
             yield number, exc
+
+
+class Pace:
+    """Holds each input back until it is due at the recorded pace (`--realtime`): by its log
+    time in an MCAP recording; in JSON Lines by the sample's own time `t` (or step x dt),
+    which restarts with every episode, so each environment's clock adds its episodes up (an
+    episode begins one tick after the last sample of the one before)."""
+
+    def __init__(self, dt: float):
+        self.dt = dt
+        self.started = time.perf_counter()
+        self.first: float | None = None
+        self.clocks: dict[str, tuple[int, float, float]] = {}  # env -> (episode, base, last t)
+
+    def due(self, item, log_time_ns: int | None) -> float:
+        """When `item` is due, in seconds of the recording."""
+        if log_time_ns is not None:
+            return log_time_ns / 1e9
+        t = item.t if item.t is not None else item.step * self.dt
+        env = str(item.env)
+        base = 0.0
+        if env in self.clocks:
+            episode, base, last = self.clocks[env]
+            if item.episode != episode or item.reset:
+                base += last + self.dt
+        self.clocks[env] = (item.episode, base, t)
+        return base + t
+
+    def wait(self, item, log_time_ns: int | None = None) -> None:
+        at = self.due(item, log_time_ns)
+        self.first = at if self.first is None else self.first
+        delay = (at - self.first) - (time.perf_counter() - self.started)
+        if delay > 0:
+            time.sleep(delay)
 
 
 def mcap_state_count(path: Path) -> int | None:
@@ -107,7 +144,7 @@ def replay(
         timeline = Timeline(model, path=rrd)
     stats = ReplayStats()
     started = time.perf_counter()
-    first_t = None
+    pace = Pace(model.dt) if realtime else None
 
     def flush(chunk: list[tuple[int, P.StateSample]]) -> None:
         results = session.process([s for _, s in chunk])
@@ -139,7 +176,12 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
-    items = read_mcap(source, prefix) if source.suffix.lower() == ".mcap" else read_jsonl(source)
+    log_times: list[int] | None = None  # of the MCAP messages read, the last one last
+    if source.suffix.lower() == ".mcap":
+        log_times = []
+        items = read_mcap(source, prefix, log_times)
+    else:
+        items = read_jsonl(source)
     for lineno, item in items:
         stats.lines += 1
         if progress:
@@ -149,6 +191,10 @@ def replay(
             if on_error:
                 on_error(lineno, item)
             continue
+        if pace is not None:  # what is held back goes out first, in its order
+            flush(chunk)
+            chunk = []
+            pace.wait(item, log_times[-1] if log_times else None)
         if isinstance(item, P.BatchSample):
             flush(chunk)
             chunk = []
@@ -164,14 +210,6 @@ def replay(
                 _emit(lineno, Result(sample, feedback=row, events=evs))
             continue
         stats.samples += 1
-        if realtime:
-            t = item.t if item.t is not None else item.step * model.dt
-            first_t = t if first_t is None else first_t
-            delay = (t - first_t) - (time.perf_counter() - started)
-            flush(chunk)
-            chunk = []
-            if delay > 0:
-                time.sleep(delay)
         chunk.append((lineno, item))
         if len(chunk) >= CHUNK:
             flush(chunk)

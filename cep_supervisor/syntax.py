@@ -179,8 +179,8 @@ def _cmp(tok: Token) -> str:
 class _Build(Transformer):
     def number(self, meta, children):
         tok = children[0]
-        unit = str(children[1]) if len(children) > 1 and children[1] is not None else None
-        return Num(tok.line, tok.column, float(tok), unit)
+        unit = str(children[1]).lower() if len(children) > 1 and children[1] is not None else None
+        return Num(tok.line, tok.column, float(tok), unit)  # (units are keywords: any case)
 
     def name(self, meta, children):
         tok = children[0]
@@ -189,7 +189,8 @@ class _Build(Transformer):
     def call(self, meta, children):
         tok = children[0]
         args = tuple(c for c in children[1:] if c is not None)
-        return Call(tok.line, tok.column, str(tok), args)
+        func = "Duration" if str(tok).lower() == "duration" else str(tok)  # a keyword: any case
+        return Call(tok.line, tok.column, func, args)
 
     def vector(self, meta, children):
         line, col = _pos(meta)

@@ -196,8 +196,11 @@ def test_correction_errors():
     messages = [d.message for d in diags]
     assert any("unknown action component 'v'" in m for m in messages)
     assert any("a hint is -1, 0 or +1" in m for m in messages)
-    assert any("a magnitude is a finite number >= 0" in m for m in messages)
+    assert any("a magnitude is a finite number > 0" in m for m in messages)
     assert all(d.line is not None for d in diags)
+    # a zero magnitude corrects to 0, which the wire could not tell from a hint alone
+    d = one(text.replace("hint = { v = 1, u = 2 }", "hint = { u = 1 }").replace("-1 }", "0 }"))
+    assert "a magnitude is a finite number > 0, got 0" in d.message
 
 
 def test_all_errors_are_reported_at_once():
@@ -259,3 +262,26 @@ instances = { o = "O" }
         GOOD + second.replace('step = "S2"', 'step = "Nowhere"').replace('"o.P >"', '"o.P > 2"')
     )
     assert d.line == text.splitlines().index('step = "S2"') + 1, str(d)
+
+
+@pytest.mark.parametrize(
+    "value, line, col",
+    [
+        ('"o.P >> 1"', 30, 22),
+        ('"""o.P >> 1"""', 30, 24),
+        ('"""\no.P >> 1"""', 31, 6),  # TOML drops a newline right after the opening quotes
+        ('"""\n  o.P > 0 AND\n  o.P >> 1"""', 32, 8),
+        ('"""o.P > 0 AND\n  o.P >> 1"""', 31, 8),
+        ("'''\no.P >> 1'''", 31, 6),
+    ],
+)
+def test_an_error_in_a_constraint_string_is_placed_in_the_file(value, line, col):
+    text = GOOD.replace('constraint = "o.P > 1"', f"constraint = {value}")
+    d = one(text)
+    assert (d.line, d.column) == (line, col), str(d)
+    assert text.splitlines()[d.line - 1][d.column - 2 : d.column] == ">>"  # at the second
+
+
+def test_a_whole_number_is_asked_for_by_that_name():
+    d = one(GOOD.replace('fuzzy = "pos"', 'fuzzy = "pos"\npending = 2.5'))
+    assert "'pending' must be a whole number, got a number" in d.message

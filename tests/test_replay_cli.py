@@ -211,3 +211,41 @@ def test_bundled_examples_are_the_scripted_episodes(tmp_path):
     fresh = {p.name: p.read_text() for p in write_examples(tmp_path)}
     shipped = {p.name: p.read_text() for p in example_streams()}
     assert fresh == shipped
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["sim", "--scenario", "nosuch", "--episodes", "1"], "no scenario 'nosuch'; one of"),
+        (["sim", "--envs", "0"], "--envs: must be at least 1, got 0"),
+        (["train", "--envs", "0"], "--envs: must be at least 1, got 0"),
+        (["eval", "nosuch.pt"], "cannot read the checkpoint"),
+        (["serve", "--model", "hri_disassembly", "--record", "/no/such/dir/x.mcap"],
+         "cannot open the recording"),
+    ],
+)  # fmt: skip
+def test_a_command_line_mistake_is_an_error_message_not_a_traceback(args, says, capsys):
+    try:
+        code = main(args)
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    assert code == 2
+    assert says in capsys.readouterr().err
+
+
+def test_realtime_replay_keeps_each_environments_clock_across_episodes():
+    """`--realtime` paces by the samples' own time, which restarts with every episode: the
+    second episode is due after the first, not at once (and an MCAP message by its log time)."""
+    from cep_supervisor.replay import Pace
+
+    pace = Pace(dt=0.01)
+    first = [P.parse_state(m) for m in hri_episode("cooperative-left", env=0)]
+    second = [P.parse_state(dict(m, episode=1)) for m in hri_episode("wrong-way", env=0)]
+    other = [P.parse_state(m) for m in hri_episode("switch-side", env=1)]
+    due = [pace.due(s, None) for s in first + second]
+    assert due == sorted(due) and len(set(due)) == len(due)  # strictly later, sample by sample
+    base = first[-1].t + 0.01  # the second episode's clock starts a tick after the first ends
+    assert due[len(first)] == pytest.approx(base + second[0].t)
+    assert due[-1] == pytest.approx(base + second[-1].t)
+    assert pace.due(other[3], None) == other[3].t  # a clock of its own
+    assert pace.due(other[4], 2_500_000_000) == 2.5

@@ -55,3 +55,16 @@ def test_finished_interval_keeps_its_end(driver):
     d = driver(TWO_STEPS + cond("was3", "Duration(x) == 3"))
     fired = [driver.names(d.tick(a=a, b=0.0)) for a in (1, 1, 1, 0, 0)]
     assert fired == [[], [], ["was3"], ["was3"], ["was3"]]
+
+
+def test_time_keywords_and_units_are_case_insensitive(driver):
+    """SPEC 4.1: keywords are case-insensitive: Duration, Start, End and the units too."""
+    d = driver(
+        TWO_STEPS
+        + cond("short", "duration(x) < 3 STEPS")
+        + cond("long", "DURATION(x) >= 250 MS")
+        + cond("handover", "x.end == y.START")
+    )
+    ticks = [(0.0, 1, 0), (0.1, 1, 0), (0.3, 1, 0), (0.35, 0, 1)]
+    fired = [driver.names(d.tick(t=t, a=a, b=b)) for t, a, b in ticks]
+    assert fired == [["short"], ["short"], ["long"], ["long", "handover"]]
