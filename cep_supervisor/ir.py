@@ -32,6 +32,14 @@ FUNCTIONS = (
 )
 
 
+def _as_value(b: Builder, node: Node) -> Node:
+    """isfinite(x) where a value is expected (SPEC 4.1 lists it among the value functions):
+    1 where x is finite, else 0; any other node as it is."""
+    if node.op != "isfinite":
+        return node
+    return b.node(("truth_value",), NUM, (), (node,))
+
+
 class TypeProblem(Exception):
     """A constraint is well-formed but means nothing; position is inside its string."""
 
@@ -145,7 +153,7 @@ class Checker:
         return out
 
     def number(self, tree: S.Node, scope: Scope) -> Node:
-        out = self._expr(tree, scope, seconds=False)
+        out = _as_value(self.b, self._expr(tree, scope, seconds=False))
         if out.type != NUM:
             raise TypeProblem("expected a value, got a constraint", tree.line, tree.column)
         return out
@@ -171,8 +179,8 @@ class Checker:
             return b.node(("not",), BOOL, None, (inner,))
         if isinstance(t, S.Compare):
             secs = self._comparison_unit(t)
-            left = self._expr(t.left, scope, secs)
-            right = self._expr(t.right, scope, secs)
+            left = _as_value(b, self._expr(t.left, scope, secs))
+            right = _as_value(b, self._expr(t.right, scope, secs))
             for side, sub in ((left, t.left), (right, t.right)):
                 if side.type != NUM:
                     raise TypeProblem(
@@ -234,15 +242,14 @@ class Checker:
             return b.const(t.value)
         if isinstance(t, S.Neg):
             inner = self._expr(t.operand, scope, seconds)
-            self._need_num(inner, t.operand)
+            inner = self._value(inner, t.operand)
             if inner.op == "const":
                 return b.const(-inner.key[1])
             return b.node(("neg",), NUM, inner.shape, (inner,))
         if isinstance(t, S.BinOp):
             left = self._expr(t.left, scope, seconds)
             right = self._expr(t.right, scope, seconds)
-            self._need_num(left, t.left)
-            self._need_num(right, t.right)
+            left, right = self._value(left, t.left), self._value(right, t.right)
             if left.op == "const" and right.op == "const":
                 x, y = left.key[1], right.key[1]
                 if t.op == "/" and y == 0:
@@ -251,15 +258,14 @@ class Checker:
             shape = _broadcast(left.shape, right.shape, t)
             return b.node(("arith", t.op), NUM, shape, (left, right))
         if isinstance(t, S.Vector):
-            items = [self._expr(i, scope, seconds) for i in t.items]
+            items = [self._value(self._expr(i, scope, seconds), i) for i in t.items]
             for node, sub in zip(items, t.items, strict=True):
-                self._need_num(node, sub)
                 if node.shape not in (None, ()):
                     raise TypeProblem("vector items must be scalars", sub.line, sub.column)
             return b.node(("vector",), NUM, (len(items),), tuple(items))
         if isinstance(t, S.Subscript):
             target = self._expr(t.target, scope, seconds)
-            self._need_num(target, t.target)
+            target = self._value(target, t.target)
             index = tuple((i.start, i.stop, i.step) if isinstance(i, slice) else i for i in t.index)
             shape = _index_shape(target.shape, t.index, t)
             return b.node(("index", index), NUM, shape, (target,))
@@ -272,10 +278,12 @@ class Checker:
         raise TypeProblem(f"unsupported expression {type(t).__name__}", t.line, t.column)
 
     # ----------------------------------------------------------------------------------- parts
-    @staticmethod
-    def _need_num(node: Node, tree: S.Node) -> None:
+    def _value(self, node: Node, tree: S.Node) -> Node:
+        """`node` where a value is needed (isfinite as 1 or 0), or a TypeProblem."""
+        node = _as_value(self.b, node)
         if node.type != NUM:
             raise TypeProblem("expected a value, got a constraint", tree.line, tree.column)
+        return node
 
     @staticmethod
     def _require_constraint(t: S.Node, scope: Scope) -> None:
@@ -447,12 +455,9 @@ class Checker:
                 raise TypeProblem(
                     "lag(x, k) takes a value and a whole number of ticks k >= 1", t.line, t.column
                 )
-            x = self._expr(t.args[0], scope, seconds)
-            self._need_num(x, t.args[0])
+            x = self._value(self._expr(t.args[0], scope, seconds), t.args[0])
             return b.node(("lag", int(t.args[1].value)), NUM, x.shape, (x,))
-        args = [self._expr(a, scope, seconds) for a in t.args]
-        for node, sub in zip(args, t.args, strict=True):
-            self._need_num(node, sub)
+        args = [self._value(self._expr(a, scope, seconds), a) for a in t.args]
         shapes = [a.shape for a in args]
         arity = {
             "abs": (1, 1),

@@ -286,6 +286,9 @@ class Compiler:
                     ) from None
 
             return subscript
+        if op == "truth_value":  # isfinite(x) as a value: 1 or 0
+            known = self.truth(node.children[0], "T")
+            return lambda ctx: known(ctx).astype(np.float64)
         if op == "fn":
             name = key[1]
             args = [self.num(c) for c in node.children]

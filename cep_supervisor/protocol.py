@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from itertools import chain
 
 import msgpack
 import numpy as np
@@ -169,8 +170,7 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
         raise ProtocolError(
             BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers", seq, env
         ) from None
-    if arr.ndim and not set(map(type, np.array(value, dtype=object).ravel())) <= _NUMBERS:
-        # numpy reads "0.5" and true as numbers; the protocol does not (a bool is no number)
+    if arr.ndim and not _numbers_only(value, arr.ndim):
         raise ProtocolError(
             BAD_TYPE, f"field {name!r}: an array's elements are numbers or nil", seq, env
         )
@@ -179,6 +179,16 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
             TOO_LARGE, f"field {name!r}: {arr.size} elements exceed the limit", seq, env
         )
     return arr
+
+
+def _numbers_only(value: list, ndim: int) -> bool:
+    """Whether a rectangular nested list (numpy read it as `ndim` dimensions of float64)
+    holds only numbers and nil: numpy reads "0.5" and true as numbers, the protocol does not
+    (a bool is no number)."""
+    leaves = value
+    for _ in range(ndim - 1):
+        leaves = chain.from_iterable(leaves)
+    return set(map(type, leaves)) <= _NUMBERS
 
 
 def _check_version(msg: dict, seq=None, env=None) -> None:
