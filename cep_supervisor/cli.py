@@ -257,13 +257,12 @@ def cmd_serve(args) -> int:
     )
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
-    except OSError as exc:  # the recording's file
-        print(f"error: cannot open the recording: {exc}", file=sys.stderr)
-        return 2
-    try:
         daemon.serve_forever()
     except (zenoh.ZError, ValueError) as exc:  # e.g. the endpoint is taken, a bad config
         print(f"error: cannot start the Zenoh session: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file it writes (--record, --rerun) or reads (--zenoh-config)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -429,6 +429,8 @@ class Supervisor:
             if shape is None:
                 if arr.ndim > 1 or not np.isnan(arr).all():  # nil alone fits any shape
                     new[name] = arr.shape[1:]
+            elif arr.ndim == 1 and shape and np.isnan(arr).all():
+                arr = np.full((n, *shape), NAN)  # nil in every sample: missing, any shape
             elif arr.shape[1:] != shape:
                 raise EvaluationError(
                     f"field {name!r}: expected shape {shape} per sample, got {arr.shape[1:]}"

@@ -153,10 +153,7 @@ class Checker:
         return out
 
     def number(self, tree: S.Node, scope: Scope) -> Node:
-        out = _as_value(self.b, self._expr(tree, scope, seconds=False))
-        if out.type != NUM:
-            raise TypeProblem("expected a value, got a constraint", tree.line, tree.column)
-        return out
+        return self._value(self._expr(tree, scope, seconds=False), tree)
 
     # ----------------------------------------------------------------------------------- walk
     def _expr(self, t: S.Node, scope: Scope, seconds: bool) -> Node:
@@ -178,7 +175,7 @@ class Checker:
                 raise TypeProblem("NOT needs a constraint, got a value", t.line, t.column)
             return b.node(("not",), BOOL, None, (inner,))
         if isinstance(t, S.Compare):
-            secs = self._comparison_unit(t)
+            secs = self._comparison_unit(t, scope)
             left = _as_value(b, self._expr(t.left, scope, secs))
             right = _as_value(b, self._expr(t.right, scope, secs))
             for side, sub in ((left, t.left), (right, t.right)):
@@ -296,7 +293,7 @@ class Checker:
             )
 
     @staticmethod
-    def _comparison_unit(t: S.Compare) -> bool:
+    def _comparison_unit(t: S.Compare, scope: Scope) -> bool:
         """True where the comparison is in seconds: one of its numbers carries `s` or `ms`,
         next to a time (Start, End or Duration)."""
         timed: list[S.Num] = []
@@ -307,7 +304,10 @@ class Checker:
             if isinstance(n, S.Num) and n.unit in ("s", "ms"):
                 timed.append(n)
             if (isinstance(n, S.Call) and n.func == "Duration") or (
-                isinstance(n, S.Attr) and n.attr.lower() in ("start", "end")
+                isinstance(n, S.Attr)
+                and n.attr.lower() in ("start", "end")
+                and isinstance(n.target, S.Name)  # an interval's, not a property so named
+                and scope.instances.get(n.target.name, ("",))[0] in ("step", "situation")
             ):
                 has_time = True
             for value in vars(n).values():

@@ -85,15 +85,20 @@ def _nearest_index(points: np.ndarray, p: np.ndarray, name: str = "nearest"):
     """(rows, the row index of the point nearest to p, its squared distance, the points):
     NaN rows are skipped, and a field that is nil in every sample (a NaN column, before its
     shape is known) is missing, with no point nearest."""
-    if p.ndim == 1 and np.isnan(p).all():
-        p = np.full((len(p), points.shape[2] if points.ndim == 3 else 1), NAN)
-    if points.ndim == 1 and np.isnan(points).all():
-        points = np.full((len(points), 1, p.shape[1] if p.ndim == 2 else 1), NAN)
+    n = len(p)
+    if (p.ndim == 1 and np.isnan(p).all()) or (points.ndim == 1 and np.isnan(points).all()):
+        if points.ndim != 3 and p.ndim != 2:  # both nil, no dimension known: no point
+            return np.arange(n), np.zeros(n, dtype=np.intp), np.full(n, np.inf), np.full(n, NAN)
+        d = points.shape[2] if points.ndim == 3 else p.shape[1]
+        p = np.full((n, d), NAN) if p.ndim == 1 else p
+        points = np.full((n, 1, d), NAN) if points.ndim == 1 else points
     if points.ndim != 3 or p.ndim != 2 or points.shape[2] != p.shape[1]:
         raise EvaluationError(
             f"{name}(points, p) needs points of shape [k, d] and p of shape [d] in each "
             f"sample, got {list(points.shape[1:])} and {list(p.shape[1:])}"
         )
+    if points.shape[1] == 0:  # no points: none nearest
+        points = np.full((n, 1, points.shape[2]), NAN)
     diff = points - p[:, None, :]
     d2 = np.einsum("nkd,nkd->nk", diff, diff)
     d2[np.isnan(d2)] = np.inf
@@ -104,6 +109,8 @@ def _nearest_index(points: np.ndarray, p: np.ndarray, name: str = "nearest"):
 
 def _nearest(found):
     rows, idx, best, points = found
+    if points.ndim == 1:  # no dimension known (both operands nil): missing
+        return points
     row = points[rows, idx]
     row[np.isinf(best)] = NAN
     return row
@@ -278,6 +285,8 @@ class Compiler:
 
             def subscript(ctx):
                 x = a(ctx)
+                if x.ndim == 1 and len(index) > 1 and np.isnan(x).all():
+                    return x  # nil in every sample, its shape not known yet: missing
                 try:
                     return x[index]
                 except (IndexError, TypeError) as exc:

@@ -189,9 +189,9 @@ class _Compiler:
             line, col = pos
             if inner is not None:  # a position in the string's text: where it is in the file
                 iline, icol = inner
-                opening = self.text.splitlines()[line - 1][col - 1 :]
+                opening = self.text.splitlines()[line - 1][col - 1 :]  # as SourceMap counts
                 quotes = 3 if opening.startswith(('"""', "'''")) else 1
-                if quotes == 3 and not opening[3:].strip():
+                if quotes == 3 and opening[3:] == "":
                     line += 1  # a newline right after the opening quotes is not the string's
                     col = 1 - quotes  # ... and its first line starts a line of the file
                 if iline <= 1:

@@ -166,7 +166,15 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
         raise ProtocolError(TOO_LARGE, f"field {name!r} is too large", seq, env)
     try:
         arr = np.array(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64 (JSON has them)
+        raise ProtocolError(
+            BAD_TYPE, f"field {name!r}: a number beyond float64", seq, env
+        ) from None
     except (ValueError, TypeError):
+        if not set(_leaf_types(value)) <= _NUMBERS:
+            raise ProtocolError(
+                BAD_TYPE, f"field {name!r}: an array's elements are numbers or nil", seq, env
+            ) from None
         raise ProtocolError(
             BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers", seq, env
         ) from None
@@ -189,6 +197,15 @@ def _numbers_only(value: list, ndim: int) -> bool:
     for _ in range(ndim - 1):
         leaves = chain.from_iterable(leaves)
     return set(map(type, leaves)) <= _NUMBERS
+
+
+def _leaf_types(value):
+    """The types of a nested list's elements that are not lists (any nesting)."""
+    for v in value if type(value) is list else (value,):
+        if type(v) is list:
+            yield from _leaf_types(v)
+        else:
+            yield type(v)
 
 
 def _check_version(msg: dict, seq=None, env=None) -> None:

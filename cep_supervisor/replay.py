@@ -60,16 +60,16 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
 STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
 
 
-def read_mcap(path: Path, prefix: str = "cep", log_times: list | None = None):
+def read_mcap(path: Path, prefix: str = "cep", log_time: list | None = None):
     """(message number, sample, batch or ProtocolError) for every state in a daemon
     recording; the key's environment must be the payload's, as the daemon checks. With
-    `log_times`, each item's log time (ns) is appended to it as the item is yielded."""
-    for number, (topic, log_time, payload) in enumerate(read_messages(path), start=1):
+    `log_time` (a list of one), the log time (ns) of the item yielded last is kept in it."""
+    for number, (topic, message_time, payload) in enumerate(read_messages(path), start=1):
         if topic_kind(topic) not in STATE_KINDS:
             continue
         inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
-        if log_times is not None:
-            log_times.append(log_time)
+        if log_time is not None:
+            log_time[0] = message_time
         try:
             msg = P.unpack(payload)
             if inner.startswith("batch/"):
@@ -83,8 +83,8 @@ def read_mcap(path: Path, prefix: str = "cep", log_times: list | None = None):
 class Pace:
     """Holds each input back until it is due at the recorded pace (`--realtime`): by its log
     time in an MCAP recording; in JSON Lines by the sample's own time `t` (or step x dt),
-    which restarts with every episode, so each environment's clock adds its episodes up (an
-    episode begins one tick after the last sample of the one before)."""
+    on a clock per environment. Where `t` goes back at a new episode or a reset (it restarts
+    with each episode), the clock goes on from one tick after the sample before."""
 
     def __init__(self, dt: float):
         self.dt = dt
@@ -101,8 +101,8 @@ class Pace:
         base = 0.0
         if env in self.clocks:
             episode, base, last = self.clocks[env]
-            if item.episode != episode or item.reset:
-                base += last + self.dt
+            if (item.episode != episode or item.reset) and t <= last:
+                base += last + self.dt - t
         self.clocks[env] = (item.episode, base, t)
         return base + t
 
@@ -176,10 +176,9 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
-    log_times: list[int] | None = None  # of the MCAP messages read, the last one last
+    log_time: list[int | None] = [None]  # the MCAP log time of the item read last
     if source.suffix.lower() == ".mcap":
-        log_times = []
-        items = read_mcap(source, prefix, log_times)
+        items = read_mcap(source, prefix, log_time if realtime else None)
     else:
         items = read_jsonl(source)
     for lineno, item in items:
@@ -194,7 +193,7 @@ def replay(
         if pace is not None:  # what is held back goes out first, in its order
             flush(chunk)
             chunk = []
-            pace.wait(item, log_times[-1] if log_times else None)
+            pace.wait(item, log_time[0])
         if isinstance(item, P.BatchSample):
             flush(chunk)
             chunk = []

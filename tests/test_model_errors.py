@@ -273,6 +273,7 @@ instances = { o = "O" }
         ('"""\n  o.P > 0 AND\n  o.P >> 1"""', 32, 8),
         ('"""o.P > 0 AND\n  o.P >> 1"""', 31, 8),
         ("'''\no.P >> 1'''", 31, 6),
+        ('"""  \no.P >> 1"""', 31, 6),  # spaces before the newline: the string keeps both
     ],
 )
 def test_an_error_in_a_constraint_string_is_placed_in_the_file(value, line, col):

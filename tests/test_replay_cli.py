@@ -221,7 +221,9 @@ def test_bundled_examples_are_the_scripted_episodes(tmp_path):
         (["train", "--envs", "0"], "--envs: must be at least 1, got 0"),
         (["eval", "nosuch.pt"], "cannot read the checkpoint"),
         (["serve", "--model", "hri_disassembly", "--record", "/no/such/dir/x.mcap"],
-         "cannot open the recording"),
+         "No such file or directory"),
+        (["serve", "--model", "hri_disassembly", "--cfg", "nonsense"],
+         "cannot start the Zenoh session"),
     ],
 )  # fmt: skip
 def test_a_command_line_mistake_is_an_error_message_not_a_traceback(args, says, capsys):
@@ -248,4 +250,35 @@ def test_realtime_replay_keeps_each_environments_clock_across_episodes():
     assert due[len(first)] == pytest.approx(base + second[0].t)
     assert due[-1] == pytest.approx(base + second[-1].t)
     assert pace.due(other[3], None) == other[3].t  # a clock of its own
-    assert pace.due(other[4], 2_500_000_000) == 2.5
+    # a t that goes on counting across episodes (or a reset) is the clock itself
+    raw = hri_episode("cooperative-left", env=0)[0]
+    pace = Pace(dt=0.1)
+    going_on = [(0, 0.0, False), (0, 0.1, False), (1, 0.2, True), (1, 0.3, False), (2, 0.4, True)]
+    assert [pace.due(P.parse_state(dict(raw, episode=e, t=t, reset=r)), None)
+            for e, t, r in going_on] == [0.0, 0.1, 0.2, 0.3, 0.4]  # fmt: skip
+    pace = Pace(dt=0.1)  # episodes that begin at a negative t
+    starts = [(0, -0.1), (0, 0.0), (1, -0.1), (1, 0.0)]
+    due = [pace.due(P.parse_state(dict(raw, episode=e, t=t)), None) for e, t in starts]
+    assert due == pytest.approx([-0.1, 0.0, 0.1, 0.2])
+
+
+def test_realtime_replay_waits_for_each_sample_in_turn(tmp_path, monkeypatch):
+    """replay(realtime=True) end to end on a clock of the test's own: it sleeps until each
+    sample is due (the recording's span in all), and answers exactly as a fast replay."""
+    import io
+
+    from cep_supervisor import load_model
+    from cep_supervisor import replay as R
+
+    now = [0.0]
+    monkeypatch.setattr(R.time, "perf_counter", lambda: now[0])
+    monkeypatch.setattr(R.time, "sleep", lambda s: now.__setitem__(0, now[0] + s))
+    episodes = [hri_episode("cooperative-left", env=0),
+                [dict(m, episode=1) for m in hri_episode("wrong-way", env=0)]]  # fmt: skip
+    path = write_jsonl(tmp_path / "two.jsonl", episodes[0] + episodes[1])
+    paced, fast = io.StringIO(), io.StringIO()
+    R.replay(load_model("hri_disassembly"), path, paced, realtime=True)
+    span = episodes[0][-1]["t"] + 0.01 + episodes[1][-1]["t"]
+    assert now[0] == pytest.approx(span)
+    R.replay(load_model("hri_disassembly"), path, fast)
+    assert paced.getvalue() == fast.getvalue()

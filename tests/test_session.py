@@ -317,11 +317,25 @@ def test_an_exception_of_any_kind_in_one_sample_costs_the_others_nothing():
     assert message is None and [e.code for e in errors] == [P.EVALUATION]
 
 
-def test_a_nil_field_before_its_shape_is_known_is_missing_for_nearest():
-    session = Session(Supervisor(compile_model(NEAREST_MODEL)))
-    msg = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0,
-           "fields": {"kp": None, "p": [0.0, 0.0, 0.0]}}  # fmt: skip
-    (result,) = session.process_states([("0", msg)])
+@pytest.mark.parametrize(
+    "prop, fields",
+    [
+        ("min_distance(kp, p)", {"kp": None, "p": [0.0, 0.0, 0.0]}),
+        ("min_distance(kp, p)", {"kp": [[0.0, 0.0, 0.0]], "p": None}),
+        ("min_distance(kp, p)", {"kp": None, "p": None}),
+        ("nearest(kp, p)[2]", {"kp": None, "p": None}),
+        ("nearest(kp, p)[2]", {"kp": None, "p": [0.0, 0.0, 0.0]}),
+        ("kp[0, 2]", {"kp": None}),  # indexing a field whose shape is not known yet
+        ("min_distance(kp, p)", {"kp": P.encode_array(np.zeros((0, 3))), "p": [0.0, 0.0, 0.0]}),
+    ],
+)
+def test_a_nil_field_before_its_shape_is_known_is_missing_not_an_error(prop, fields):
+    model = compile_model(
+        HEADER + clock_model(f'[observations.O.properties]\nD = "{prop}"',
+                             condition("Near", "o.D < 0.5", reward=1))
+    )  # fmt: skip
+    msg = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0, "fields": fields}
+    (result,) = Session(Supervisor(model)).process_states([("0", msg)])
     assert result.error is None and result.feedback["fired"] == []  # unknown: neither
 
 
@@ -335,6 +349,10 @@ def test_a_nil_field_before_its_shape_is_known_is_missing_for_nearest():
         ({"dtype": "<f8", "shape": "3", "data": bytes(24)}, P.BAD_TYPE),
         ({"dtype": "<f8", "shape": [3.0], "data": bytes(24)}, P.BAD_TYPE),
         ({"dtype": "<f8", "shape": [True], "data": bytes(8)}, P.BAD_TYPE),
+        (["a", 0.0, 0.1], P.BAD_TYPE),  # strings numpy cannot read: the same code
+        ([[1.0, "x"], [0.0, 0.0]], P.BAD_TYPE),
+        ([10**400, 0.0, 0.0], P.BAD_TYPE),  # beyond float64 (JSON has such integers)
+        ([[1.0, 2.0], [3.0]], P.BAD_SHAPE),  # numbers, but not an array
     ],
 )
 def test_an_array_of_anything_but_numbers_is_rejected(value, code):
@@ -376,6 +394,13 @@ def test_a_batch_row_whose_field_is_nil_is_missing_there_not_a_bad_batch():
         parsed([rows[0]] + [dict(r, fields=dict(r["fields"], keypoints=None)) for r in rows[1:]])
     )
     assert [r.feedback["reward"] for r in singles] == P.decode_native(message["reward"]).tolist()
+    # a whole column of nil, after a batch fixed the field's shape: missing in every row
+    msg = batch_message([e[6] for e in episodes], [0, 1, 2])
+    msg["fields"]["keypoints"] = [None, None, None]
+    session = hri_session()
+    session.process_batch(P.parse_batch(P.unpack(P.pack(batch_message(rows, [0, 1, 2]))), "g"))
+    message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    assert errors == [] and message["env"] == [0, 1, 2]
     msg["fields"]["keypoints"] = [[[0.0, 1.0]], None, [1.0]]  # ragged: still not an array
     with pytest.raises(P.ProtocolError) as err:
         P.parse_batch(P.unpack(P.pack(msg)), "g")

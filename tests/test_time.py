@@ -68,3 +68,18 @@ def test_time_keywords_and_units_are_case_insensitive(driver):
     ticks = [(0.0, 1, 0), (0.1, 1, 0), (0.3, 1, 0), (0.35, 0, 1)]
     fired = [driver.names(d.tick(t=t, a=a, b=b)) for t, a, b in ticks]
     assert fired == [["short"], ["short"], ["long"], ["long", "handover"]]
+
+
+def test_a_property_called_start_is_no_time():
+    """Only an interval's Start and End (any case) make a comparison one in seconds."""
+    import pytest
+    from conftest import HEADER, clock_model
+
+    from cep_supervisor import ModelError, compile_model
+
+    text = HEADER + clock_model(
+        '[observations.O.properties]\nstart = "a"', cond("c", "o.start > 1 s")
+    )
+    with pytest.raises(ModelError) as err:
+        compile_model(text)
+    assert "a number in s needs a time" in str(err.value)
