@@ -30,6 +30,7 @@ FUNCTIONS = (
     "min_distance",
     "Duration",
 )
+_CANONICAL = {name.lower(): name for name in FUNCTIONS}  # keywords: written in any case
 
 
 def _as_value(b: Builder, node: Node) -> Node:
@@ -303,7 +304,7 @@ class Checker:
             nonlocal has_time
             if isinstance(n, S.Num) and n.unit in ("s", "ms"):
                 timed.append(n)
-            if (isinstance(n, S.Call) and n.func == "Duration") or (
+            if (isinstance(n, S.Call) and n.func.lower() == "duration") or (
                 isinstance(n, S.Attr)
                 and n.attr.lower() in ("start", "end")
                 and isinstance(n.target, S.Name)  # an interval's, not a property so named
@@ -418,7 +419,7 @@ class Checker:
 
     def _call(self, t: S.Call, scope: Scope, seconds: bool) -> Node:
         b = self.b
-        name = t.func
+        name = _CANONICAL.get(t.func.lower(), t.func)
         if name == "Duration":
             if scope.kind != "constraint":
                 self._require_constraint(t, scope)

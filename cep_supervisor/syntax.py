@@ -189,8 +189,7 @@ class _Build(Transformer):
     def call(self, meta, children):
         tok = children[0]
         args = tuple(c for c in children[1:] if c is not None)
-        func = "Duration" if str(tok).lower() == "duration" else str(tok)  # a keyword: any case
-        return Call(tok.line, tok.column, func, args)
+        return Call(tok.line, tok.column, str(tok), args)
 
     def vector(self, meta, children):
         line, col = _pos(meta)

@@ -59,6 +59,7 @@ PTS = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, np.nan, np.nan], [0.0, 2.0, 0.
         ("isfinite(a)", {"a": math.nan}, 0.0),
         ("isfinite(tcp) * 2 + 1", {"tcp": [1.0, math.nan, 3.0]}, 1.0),  # all components
         ("max(isfinite(a), 0.5)", {"a": 1.0}, 1.0),
+        ("ABS(a) + Sqrt(b) + IsFinite(a)", {"a": -2.0, "b": 9.0}, 6.0),  # names: any case
     ],
 )
 def test_property_values(driver, expr, fields, expected):
