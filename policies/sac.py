@@ -57,8 +57,9 @@ class SAC:
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         x = self.norm(torch.as_tensor(obs, dtype=torch.float32))
-        action, _, mean = self.actor.sample(x)
-        return (mean if deterministic else action).numpy()
+        if deterministic:  # no draw: evaluations leave the random stream of training alone
+            return torch.tanh(self.actor(x)[0]).numpy()
+        return self.actor.sample(x)[0].numpy()
 
     def observe(self, obs: np.ndarray) -> None:
         self.norm.update(torch.as_tensor(obs, dtype=torch.float32))

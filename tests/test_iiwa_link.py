@@ -52,6 +52,19 @@ def test_every_frame_round_trips(frame):
         np.testing.assert_allclose(getattr(back, name), getattr(frame, name), rtol=1e-6)
 
 
+@pytest.mark.parametrize("frame", FRAMES, ids=lambda f: type(f).__name__)
+def test_every_frame_has_a_can_fd_length_and_survives_socketcan_framing(frame):
+    """CAN FD carries only some lengths; SocketCAN pads any other (15 bytes to 16, 33 to 48),
+    so a frame must be sent at one and read back padded. python-can's own SocketCAN frame
+    code runs here without a device."""
+    from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
+
+    msg = F.encode(frame)
+    assert len(msg.data) in can.util.CAN_FD_DLC
+    _, _, _, data = dissect_can_frame(build_can_frame(msg))
+    assert type(F.decode(_raw(msg.arbitration_id, data))) is type(frame)
+
+
 @given(
     seq=st.integers(0, 0xFFFF),
     xyz=st.tuples(*[st.floats(-2, 2, width=32)] * 3),
@@ -75,7 +88,8 @@ def _raw(ident, data, extended=False):
         (_raw(F.SETPOINT_ID, bytes([2]) + bytes(14)), "version 2, expected 1"),
         (_raw(F.SETPOINT_ID, F.encode(F.Setpoint(1, (np.nan, 0, 0))).data), "not finite"),
         (_raw(F.RESET_ID, bytes([1]) + bytes(6)), "without its magic"),
-        (_raw(F.STATE_ID, bytes(F.encode(FRAMES[4]).data[:-2]) + bytes([9, 0])), "status 9"),
+        (_raw(F.STATE_ID, bytes(F.encode(FRAMES[4]).data[:31]) + bytes([9, 0])), "status 9"),
+        (_raw(F.SETPOINT_ID, bytes(F.encode(FRAMES[0]).data[:15]) + bytes([1])), "padding"),
         (_raw(F.REFUSED_ID, bytes([1, 0, 0, 7])), "reason 7"),
     ],
 )
@@ -282,10 +296,29 @@ def test_the_policy_drives_the_robot_through_the_link_with_the_supervisor_watchi
     assert robot.counters["stops"] == 0 and robot.counters["refused"] == 0
     # every frame sent (a reset per episode, then the setpoints) was answered by a state
     assert link.counters["states"] == link.counters["sent"]
-    # the robot's own controller bounds a step: the agents' range is the whole action space
-    low, high = env.action_reach
-    np.testing.assert_allclose(high, env.action_space.high)
-    np.testing.assert_allclose(low, env.action_space.low)
+    # this side moves the setpoint as the simulation's controller does: the same reach
+    np.testing.assert_allclose(env.action_reach, HriDisassemblyEnv().action_reach)
+
+
+def test_the_setpoint_does_not_run_ahead_of_the_robot(buses):
+    """Full-scale actions (0.02 m a tick, eight times what the robot moves): the setpoint
+    moves as the simulation's controller moves it, so the robot refuses none of them and
+    follows. Before, the setpoint ran 2 cm a tick ahead, and from the third tick on every
+    setpoint was refused as a jump, the robot holding where it was."""
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    link = RobotLink(controller_bus)
+    physics = LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step)
+    env = HriDisassemblyEnv(physics=physics)
+    env.reset(seed=1, options={"scenario": "cooperative-right"})
+    start = physics.tcp[0, 1]
+    for _ in range(40):
+        env.step(np.array([0.0, 0.02], dtype=np.float32))  # out along the slot, full scale
+        lead = physics.setpoint[0] - (physics.tcp[0, :2] - physics.start[0, :2])
+        assert np.all(np.abs(lead) <= physics.config.controller.max_lead + 1e-9)
+    assert robot.counters["refused"] == 0 and link.counters["refused"] == 0
+    assert physics.tcp[0, 1] > start + 0.05  # it followed: 40 ticks of up to 2.5 mm
+    assert np.abs(physics.executed[0]).max() <= physics.config.max_step + 1e-12
 
 
 def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_path):

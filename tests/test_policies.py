@@ -609,3 +609,23 @@ def test_the_reproduction_keeps_a_finished_run_only_for_the_settings_asked_for(
     other["config"]["batch"] = 4096  # trained with other hyperparameters
     (tmp_path / "result.json").write_text(json.dumps({"run": other}))
     assert not reproduce.finished(run)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: SAC(N_OBS, N_ACT, CPU["sac"], seed=0),
+        lambda: DDPG(N_OBS, N_ACT, CPU["ddpg"], seed=0),
+        lambda: PPO(N_OBS, N_ACT, CPU["ppo"], seed=0),
+    ],
+    ids=["sac", "ddpg", "ppo"],
+)
+def test_a_deterministic_action_draws_nothing_from_the_random_stream(make):
+    """Evaluations act deterministically: they must not move the stream training draws
+    from, or a run's result would depend on how often it is evaluated, not on its seed."""
+    agent = make()
+    obs = np.random.default_rng(0).uniform(-1, 1, (8, N_OBS)).astype(np.float32)
+    state = torch.get_rng_state()
+    first = agent.act(obs, deterministic=True)
+    assert torch.equal(state, torch.get_rng_state())
+    np.testing.assert_array_equal(first, agent.act(obs, deterministic=True))

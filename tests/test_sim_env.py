@@ -313,3 +313,16 @@ def test_bad_command_line_settings_are_clear_errors(args, message):
     )  # fmt: skip
     assert out.returncode == 2
     assert message in out.stderr
+
+
+def test_the_vector_env_keeps_the_scenario_of_its_reset_for_its_autoresets():
+    env = HriDisassemblyVectorEnv(2)
+    env.reset(seed=3, options={"scenario": "collaborative-right"})
+    rng = np.random.default_rng(0)
+    episodes = 0
+    while episodes < 4:  # random actions: short episodes, failures mostly
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-0.02, 0.02, (2, 2)))
+        episodes += int((terminated | truncated).sum())
+        np.testing.assert_array_equal(env.task.worker.mode, [1.0, 1.0])  # collaborative
+        np.testing.assert_array_equal(env.task.worker.side, [-1, -1])  # right
+    env.close()

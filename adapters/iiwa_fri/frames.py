@@ -1,19 +1,22 @@
 """The CAN FD frames between the controller (the policy's side) and the robot (an LBR iiwa
 under a compliance controller, or the simulated robot), little-endian, 11-bit identifiers.
 
-- 0x100 SETPOINT, controller -> robot, 15 bytes: u8 version, u16 seq, 3 x f32 Cartesian TCP
-  setpoint (m, robot frame);
+- 0x100 SETPOINT, controller -> robot, 15 bytes (16 on the bus): u8 version, u16 seq, 3 x f32
+  Cartesian TCP setpoint (m, robot frame);
 - 0x101 RESET, controller -> robot, 7 bytes: u8 version, u16 seq, u32 magic 0x52534554 ("RSET");
 - 0x110 HEARTBEAT, controller -> robot, 5 bytes: u8 version, u32 counter (echoed on 0x210);
-- 0x200 STATE, robot -> controller, 33 bytes: u8 version, u16 seq (the last setpoint applied),
-  u32 tick, 3 x f32 TCP (m), 3 x f32 external force (N), u8 status, u8 safety;
+- 0x200 STATE, robot -> controller, 33 bytes (48 on the bus): u8 version, u16 seq (the last
+  setpoint applied), u32 tick, 3 x f32 TCP (m), 3 x f32 external force (N), u8 status, u8 safety;
 - 0x201 REFUSED, robot -> controller, 4 bytes: u8 version, u16 seq (the setpoint), u8 reason;
 - 0x210 HEARTBEAT, robot -> controller, 5 bytes: u8 version, u32 counter.
 
 `status`: 0 following setpoints, 1 holding (watchdog: setpoints stopped), 2 stopped (safety).
 `safety`: 0 ok, 1 force above the threshold (latched until RESET).
 `reason`: 1 outside the workspace, 2 step too large, 3 stopped (RESET first).
-A frame with an unknown id, a wrong length or version, or a non-finite number raises FrameError.
+CAN FD carries 0-8, 12, 16, 20, 24, 32, 48 or 64 bytes: a frame is sent padded with zeros to the
+next of those lengths (a SocketCAN driver would pad it anyway), and read at its own length or
+padded. A frame with an unknown id, a wrong length, padding that is not zero, a wrong version
+or a non-finite number raises FrameError.
 """
 
 from __future__ import annotations
@@ -82,8 +85,14 @@ _FORMATS = {
 }
 
 
+def _on_the_bus(size: int) -> int:
+    """The CAN FD data length that holds `size` bytes (0-8, 12, 16, 20, 24, 32, 48, 64)."""
+    return can.util.dlc2len(can.util.len2dlc(size))
+
+
 def _message(arbitration_id: int, *values) -> can.Message:
     data = _FORMATS[arbitration_id].pack(VERSION, *values)
+    data += bytes(_on_the_bus(len(data)) - len(data))
     return can.Message(arbitration_id=arbitration_id, data=data, is_fd=True, is_extended_id=False)
 
 
@@ -115,11 +124,15 @@ def decode(msg: can.Message):
     fmt = _FORMATS.get(msg.arbitration_id)
     if fmt is None or msg.is_extended_id:
         raise FrameError(f"unknown frame id 0x{msg.arbitration_id:x}")
-    if len(msg.data) != fmt.size:
+    data = bytes(msg.data)
+    if len(data) not in (fmt.size, _on_the_bus(fmt.size)):
         raise FrameError(
-            f"frame 0x{msg.arbitration_id:x}: {len(msg.data)} bytes, expected {fmt.size}"
+            f"frame 0x{msg.arbitration_id:x}: {len(data)} bytes, expected {fmt.size}"
+            f" (or {_on_the_bus(fmt.size)} padded)"
         )
-    version, *values = fmt.unpack(bytes(msg.data))
+    if any(data[fmt.size :]):
+        raise FrameError(f"frame 0x{msg.arbitration_id:x}: its padding is not zero")
+    version, *values = fmt.unpack(data[: fmt.size])
     if version != VERSION:
         raise FrameError(f"frame 0x{msg.arbitration_id:x}: version {version}, expected {VERSION}")
     floats = [v for v in values if isinstance(v, float)]

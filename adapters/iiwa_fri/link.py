@@ -15,6 +15,7 @@ import can
 import numpy as np
 
 from cep_supervisor.adapters.sim import scene
+from cep_supervisor.adapters.sim.physics import WORKSPACE_HIGH, WORKSPACE_LOW, PhysicsConfig
 
 from . import frames as F
 
@@ -87,17 +88,22 @@ class RobotLink:
 class LinkedPhysics:
     """The `Physics` interface of one environment (`adapters/sim/physics.py`), over the link.
 
-    `step(action)` sends the setpoint moved by the action and takes the robot's next state;
-    `pump` advances the robot when it runs in this process on its own clock (the simulated
-    robot stepped lock-step; None for a robot that runs by itself)."""
+    `step(action)` sends the setpoint moved by the action and takes the robot's next state.
+    The setpoint moves as the simulation's controller moves it (`Physics.step`): at most
+    `max_step` a tick per component, inside the workspace and within `max_lead` of the
+    measured TCP, so that it never runs ahead of the robot into a refusal (a setpoint more than
+    the robot's `max_jump` from its own). `pump` advances the robot when it runs in this
+    process on its own clock (the simulated robot stepped lock-step; None for a robot that
+    runs by itself)."""
 
-    def __init__(self, link: RobotLink, reset_robot=None, pump=None, owns=()):
+    def __init__(self, link: RobotLink, reset_robot=None, pump=None, owns=(), config=None):
         self.link = link
+        self.config = config or PhysicsConfig()
         self._owns = list(owns)  # buses to shut down with it
         self.reset_robot = reset_robot  # friction -> None: put a new part in (simulated robot)
         self.pump = pump
         self.n = 1
-        self.reach = None  # the robot's own controller bounds a step; this side cannot tell
+        self.reach = self.config.max_step  # what one tick moves the setpoint at most
         self.start = np.zeros((1, 3))
         self.tcp = np.zeros((1, 3))
         self.tcp_true = self.tcp
@@ -121,11 +127,16 @@ class LinkedPhysics:
         self._take(state)
 
     def step(self, action: np.ndarray) -> None:
-        delta = np.asarray(action, dtype=np.float64).reshape(2)  # within the model's bounds
-        self.setpoint[0] += delta
-        target = self.start[0] + np.array([*self.setpoint[0], 0.0])
-        self.link.send_setpoint(target)
-        self.executed[0] = delta
+        c = self.config
+        delta = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -c.max_step, c.max_step)
+        delta[np.abs(delta) < c.deadband] = 0.0
+        start, current = self.start[0, :2], self.tcp[0, :2] - self.start[0, :2]
+        low = np.maximum(WORKSPACE_LOW - start, current - c.controller.max_lead)
+        high = np.minimum(WORKSPACE_HIGH - start, current + c.controller.max_lead)
+        moved = np.clip(self.setpoint[0] + delta, low, high)
+        self.executed[0] = moved - self.setpoint[0]
+        self.setpoint[0] = moved
+        self.link.send_setpoint(self.start[0] + np.array([*moved, 0.0]))
         self._take(self._next_state())
 
     def _next_state(self) -> F.State:

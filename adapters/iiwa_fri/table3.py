@@ -71,7 +71,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--attempts", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("docs/iiwa-table3.md"))
+    parser.add_argument("--out", type=Path, default=None, help="also write the table here")
     parser.add_argument(
         "--misidentify",
         type=float,
@@ -103,7 +103,9 @@ def main() -> None:
     lines.append(f"| all | | | {won}/{total} ({won / total:.1%}) | | | | |")
     text = "\n".join(lines) + "\n"
     print(text)
-    args.out.write_text(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
 
 
 if __name__ == "__main__":

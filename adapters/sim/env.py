@@ -197,6 +197,7 @@ class HriDisassemblyEnv(gym.Env):
 
         physics = self.task.physics
         physics.place_worker(self.task.worker.position, self.task.worker.yaw)
+        mujoco.mj_kinematics(physics.models[0], physics.datas[0])  # draw it where it is now
         if self._renderer is None:
             self._renderer = mujoco.Renderer(physics.models[0], 480, 640)
         self._renderer.update_scene(physics.datas[0])
@@ -226,6 +227,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
         self.core = Supervised(num_envs, **options)
         self.num_envs = num_envs
         self.scenario = scenario
+        self._scenario = scenario  # the last reset's, which the autoresets keep
         self.single_observation_space, self.single_action_space = _spaces(self.core.model)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -243,8 +245,9 @@ class HriDisassemblyVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
-        scenario = (options or {}).get("scenario", self.scenario)
-        fb = self.core.reset(np.arange(self.num_envs), self.np_random, scenario)
+        # a scenario given here holds for the episodes that follow too (the autoresets)
+        self._scenario = (options or {}).get("scenario", self.scenario)
+        fb = self.core.reset(np.arange(self.num_envs), self.np_random, self._scenario)
         return self.task.observation(), self._infos(fb, np.zeros((self.num_envs, 2)), None)
 
     def step(self, actions):
@@ -267,7 +270,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
             final_info["fired"] = fired
             infos["final_obs"], infos["_final_obs"] = final_obs, mask
             infos["final_info"], infos["_final_info"] = final_info, mask.copy()
-            self.core.reset(done, self.np_random, self.scenario)
+            self.core.reset(done, self.np_random, self._scenario)
             obs = self.task.observation()
             # the corrective feedback for the next action is the new episode's
             for key, value in (("hint", self.core.hint), ("correction", self.core.correction)):
