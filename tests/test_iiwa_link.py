@@ -342,21 +342,3 @@ def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_p
     feedback = [fb for _, fb in decoded(record, "feedback")]
     assert sum(fb["terminate"] == "success" for fb in feedback) == 2
     assert len([s for _, s in decoded(record, "evaluate")]) == len(feedback)
-
-
-def test_a_safety_stop_ends_the_episode(buses):
-    """Pushing into the slot's wall at full scale trips the robot's force limit: a stopped
-    robot takes no setpoint until a reset, so the episode is truncated there, not run on to
-    the supervisor's On time, and the next episode's reset clears the stop."""
-    robot_bus, controller_bus = buses
-    robot = SimulatedRobot(robot_bus)
-    link = RobotLink(controller_bus)
-    env = HriDisassemblyEnv(physics=LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step))
-    env.reset(seed=1, options={"scenario": "cooperative-right"})
-    ticks, terminated, truncated = 0, False, False
-    while not (terminated or truncated) and ticks < 200:
-        _, _, terminated, truncated, _ = env.step(np.array([0.02, 0.0], dtype=np.float32))
-        ticks += 1
-    assert truncated and not terminated and ticks < 100 and robot.counters["stops"] == 1
-    env.reset(seed=2)
-    assert not env.task.physics.stopped[0]

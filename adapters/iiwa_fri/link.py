@@ -112,7 +112,6 @@ class LinkedPhysics:
         self.setpoint = np.zeros((1, 2))  # relative to the start
         self.executed = np.zeros((1, 2))
         self.progress = np.zeros(1)
-        self.stopped = np.zeros(1, dtype=bool)  # the robot's safety stopped it (until a reset)
         self.state: F.State | None = None
 
     def reset(self, rows, friction: np.ndarray) -> None:
@@ -148,7 +147,6 @@ class LinkedPhysics:
         return self.state
 
     def _take(self, state: F.State) -> None:
-        self.stopped[0] = state.status == F.STOPPED
         self.tcp[0] = state.tcp
         self.force[0] = state.force
         self.progress[0] = min(abs(state.tcp[1] - scene.BASE_CENTRE[1]) / scene.EXTRACTION, 1.0)

@@ -100,13 +100,7 @@ class Supervised:
         return np.maximum(self.low, -reach), np.minimum(self.high, reach)
 
     def truncated(self, terminated: np.ndarray) -> np.ndarray:
-        """Out of time, or a robot whose safety stopped it (over the link: `stopped`), which
-        takes no setpoint until the next episode's reset."""
-        out = self.task.step_count >= self.task.config.max_steps
-        stopped = getattr(self.task.physics, "stopped", None)
-        if stopped is not None:
-            out = out | stopped
-        return out & ~terminated
+        return (self.task.step_count >= self.task.config.max_steps) & ~terminated
 
     def close(self) -> None:
         self.supervisor.close()
