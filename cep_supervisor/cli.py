@@ -354,6 +354,7 @@ def _linked_robot(args):
         reset_robot=robot.reset,
         pump=robot.step,
         owns=(robot_bus, controller_bus),
+        config=robot.physics.config,  # the same limits on both ends
     )
 
 

@@ -89,7 +89,6 @@ def _raw(ident, data, extended=False):
         (_raw(F.SETPOINT_ID, F.encode(F.Setpoint(1, (np.nan, 0, 0))).data), "not finite"),
         (_raw(F.RESET_ID, bytes([1]) + bytes(6)), "without its magic"),
         (_raw(F.STATE_ID, bytes(F.encode(FRAMES[4]).data[:31]) + bytes([9, 0])), "status 9"),
-        (_raw(F.SETPOINT_ID, bytes(F.encode(FRAMES[0]).data[:15]) + bytes([1])), "padding"),
         (_raw(F.REFUSED_ID, bytes([1, 0, 0, 7])), "reason 7"),
     ],
 )
@@ -342,3 +341,19 @@ def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_p
     feedback = [fb for _, fb in decoded(record, "feedback")]
     assert sum(fb["terminate"] == "success" for fb in feedback) == 2
     assert len([s for _, s in decoded(record, "evaluate")]) == len(feedback)
+
+
+def test_a_setpoint_at_the_workspace_edge_is_not_refused(buses):
+    """The setpoint is clamped a hair inside the workspace: it travels as f32, and the edges
+    0.35 and +-0.4 rounded to f32 fall outside the robot's bounds (every setpoint at the edge
+    was refused)."""
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    link = RobotLink(controller_bus)
+    physics = LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step)
+    env = HriDisassemblyEnv(physics=physics)
+    env.reset(seed=1, options={"scenario": "cooperative-right"})
+    for _ in range(220):  # out along the slot to the workspace's edge at y = -0.4, and on
+        env.step(np.array([0.0, -0.02], dtype=np.float32))
+    assert robot.counters["refused"] == 0
+    assert physics.tcp[0, 1] < -0.39

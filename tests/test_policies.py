@@ -625,7 +625,15 @@ def test_a_deterministic_action_draws_nothing_from_the_random_stream(make):
     from, or a run's result would depend on how often it is evaluated, not on its seed."""
     agent = make()
     obs = np.random.default_rng(0).uniform(-1, 1, (8, N_OBS)).astype(np.float32)
-    state = torch.get_rng_state()
+    noise = getattr(agent, "noise", None)  # DDPG's exploration draws from a numpy generator
+
+    def streams():
+        return torch.get_rng_state(), noise and (noise.rng.bit_generator.state, noise.state.copy())
+
+    before = streams()
     first = agent.act(obs, deterministic=True)
-    assert torch.equal(state, torch.get_rng_state())
+    after = streams()
+    assert torch.equal(before[0], after[0])
+    if noise is not None:
+        assert before[1][0] == after[1][0] and np.array_equal(before[1][1], after[1][1])
     np.testing.assert_array_equal(first, agent.act(obs, deterministic=True))

@@ -15,8 +15,9 @@ under a compliance controller, or the simulated robot), little-endian, 11-bit id
 `reason`: 1 outside the workspace, 2 step too large, 3 stopped (RESET first).
 CAN FD carries 0-8, 12, 16, 20, 24, 32, 48 or 64 bytes: a frame is sent padded with zeros to the
 next of those lengths (a SocketCAN driver would pad it anyway), and read at its own length or
-padded. A frame with an unknown id, a wrong length, padding that is not zero, a wrong version
-or a non-finite number raises FrameError.
+padded, whatever the padding bytes (CAN FD does not fix them: stacks pad with 0x00, 0xCC or
+0x55). A frame with an unknown id, a wrong length, a wrong version or a non-finite number raises
+FrameError.
 """
 
 from __future__ import annotations
@@ -130,8 +131,6 @@ def decode(msg: can.Message):
             f"frame 0x{msg.arbitration_id:x}: {len(data)} bytes, expected {fmt.size}"
             f" (or {_on_the_bus(fmt.size)} padded)"
         )
-    if any(data[fmt.size :]):
-        raise FrameError(f"frame 0x{msg.arbitration_id:x}: its padding is not zero")
     version, *values = fmt.unpack(data[: fmt.size])
     if version != VERSION:
         raise FrameError(f"frame 0x{msg.arbitration_id:x}: version {version}, expected {VERSION}")

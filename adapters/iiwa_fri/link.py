@@ -85,6 +85,11 @@ class RobotLink:
                 return frame
 
 
+# the workspace a hair inside its edges: a setpoint travels as f32, and 0.35 or 0.4 rounded to
+# f32 falls outside the robot's bounds (a refusal)
+_INSIDE_LOW, _INSIDE_HIGH = WORKSPACE_LOW + 1e-6, WORKSPACE_HIGH - 1e-6
+
+
 class LinkedPhysics:
     """The `Physics` interface of one environment (`adapters/sim/physics.py`), over the link.
 
@@ -131,8 +136,8 @@ class LinkedPhysics:
         delta = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -c.max_step, c.max_step)
         delta[np.abs(delta) < c.deadband] = 0.0
         start, current = self.start[0, :2], self.tcp[0, :2] - self.start[0, :2]
-        low = np.maximum(WORKSPACE_LOW - start, current - c.controller.max_lead)
-        high = np.minimum(WORKSPACE_HIGH - start, current + c.controller.max_lead)
+        low = np.maximum(_INSIDE_LOW - start, current - c.controller.max_lead)
+        high = np.minimum(_INSIDE_HIGH - start, current + c.controller.max_lead)
         moved = np.clip(self.setpoint[0] + delta, low, high)
         self.executed[0] = moved - self.setpoint[0]
         self.setpoint[0] = moved

@@ -40,7 +40,9 @@ def attempt_all(
         robot = SimulatedRobot(robot_bus, Physics(1, PhysicsConfig(tolerance=tolerance)))
         link = RobotLink(controller_bus)
         env = HriDisassemblyEnv(
-            physics=LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step),
+            physics=LinkedPhysics(
+                link, reset_robot=robot.reset, pump=robot.step, config=robot.physics.config
+            ),
             config=TaskConfig(skeleton=skeleton),
         )
         out = {"success": 0, "failure": 0, "no verdict": 0, "safety stops": 0, "max force": 0.0}

@@ -92,8 +92,8 @@ class Supervised:
 
     def action_reach(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high): the part of the action space the controller executes in one tick, the
-        action bounds clipped to the physics' `reach` (all of it where the physics cannot
-        tell, None: over a robot link)."""
+        action bounds clipped to the physics' `reach` (all of it for a physics whose reach is
+        None: one that cannot tell)."""
         reach = self.task.physics.reach
         if reach is None:
             return self.low.copy(), self.high.copy()
