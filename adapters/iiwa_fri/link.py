@@ -15,7 +15,12 @@ import can
 import numpy as np
 
 from cep_supervisor.adapters.sim import scene
-from cep_supervisor.adapters.sim.physics import WORKSPACE_HIGH, WORKSPACE_LOW, PhysicsConfig
+from cep_supervisor.adapters.sim.physics import (
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    PhysicsConfig,
+    moved_setpoint,
+)
 
 from . import frames as F
 
@@ -132,16 +137,13 @@ class LinkedPhysics:
         self._take(state)
 
     def step(self, action: np.ndarray) -> None:
-        c = self.config
-        delta = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -c.max_step, c.max_step)
-        delta[np.abs(delta) < c.deadband] = 0.0
-        start, current = self.start[0, :2], self.tcp[0, :2] - self.start[0, :2]
-        low = np.maximum(_INSIDE_LOW - start, current - c.controller.max_lead)
-        high = np.minimum(_INSIDE_HIGH - start, current + c.controller.max_lead)
-        moved = np.clip(self.setpoint[0] + delta, low, high)
-        self.executed[0] = moved - self.setpoint[0]
-        self.setpoint[0] = moved
-        self.link.send_setpoint(self.start[0] + np.array([*moved, 0.0]))
+        start = self.start[:, :2]
+        action = np.asarray(action, dtype=np.float64).reshape(1, 2)
+        moved = moved_setpoint(self.setpoint, action, self.tcp[:, :2] - start,
+                               _INSIDE_LOW - start, _INSIDE_HIGH - start, self.config)  # fmt: skip
+        self.executed[:] = moved - self.setpoint
+        self.setpoint[:] = moved
+        self.link.send_setpoint(self.start[0] + np.array([*moved[0], 0.0]))
         self._take(self._next_state())
 
     def _next_state(self) -> F.State:

@@ -51,6 +51,19 @@ class PhysicsConfig:
     report_deadband: float = 5e-5  # m
 
 
+def moved_setpoint(setpoint, action, current, low, high, config: PhysicsConfig) -> np.ndarray:
+    """The setpoints (N, 2, relative to the start) after one tick of `action` (N, 2): each
+    component clipped to `max_step`, dropped below `deadband`, and the setpoint kept inside
+    [low, high] (the workspace) and within `max_lead` of the TCP at `current`. The robot link's
+    controller end moves its setpoint by the same rule (adapters/iiwa_fri/link.py)."""
+    delta = np.minimum(np.maximum(action, -config.max_step), config.max_step)
+    delta[np.abs(delta) < config.deadband] = 0.0
+    lead = config.controller.max_lead
+    low = np.maximum(low, current - lead)
+    high = np.minimum(high, current + lead)
+    return np.minimum(np.maximum(setpoint + delta, low), high)
+
+
 class Physics:
     """N MuJoCo scenes. Arrays are (N, ...) and always describe the end of the last tick."""
 
@@ -111,14 +124,9 @@ class Physics:
     def step(self, action: np.ndarray) -> None:
         """One control tick for every environment: move the setpoints by `action` (N, 2)."""
         c = self.config
-        delta = np.minimum(np.maximum(action, -c.max_step), c.max_step)
-        delta[np.abs(delta) < c.deadband] = 0.0
         offset = self.setpoint
         current = self.tcp_true[:, :2] - self.start[:, :2]
-        lead = c.controller.max_lead
-        low = np.maximum(self._low, current - lead)
-        high = np.minimum(self._high, current + lead)
-        target = np.minimum(np.maximum(offset + delta, low), high)
+        target = moved_setpoint(offset, action, current, self._low, self._high, c)
         delta = target - offset
         velocity = delta / CONTROL_DT
         ramp = offset[:, None, :] + self._ramp * delta[:, None, :]  # (N, substeps, 2)
