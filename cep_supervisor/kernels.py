@@ -285,11 +285,11 @@ class Compiler:
 
             def subscript(ctx):
                 x = a(ctx)
-                if x.ndim == 1 and len(index) > 1 and np.isnan(x).all():
-                    return x  # nil in every sample, its shape not known yet: missing
                 try:
                     return x[index]
                 except (IndexError, TypeError) as exc:
+                    if x.ndim == 1 and np.isnan(x).all():
+                        return x  # nil in every sample, its shape not known yet: missing
                     raise EvaluationError(
                         f"cannot index a value of shape {np.shape(x)[1:]} with {key[1]}: {exc}"
                     ) from None
