@@ -37,8 +37,8 @@ class ReplayStats:
     terminations: dict = field(default_factory=dict)
 
 
-def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
-    """(line number, sample or ProtocolError) for every non-blank line."""
+def read_jsonl(path: Path) -> Iterator[tuple[int, object, None]]:
+    """(line number, sample or ProtocolError, no log time) for every non-blank line."""
     with open(path, encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
@@ -49,35 +49,33 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, object]]:
                 yield (
                     lineno,
                     P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column {exc.colno}"),
+                    None,
                 )
                 continue
             try:
-                yield lineno, P.parse_state(msg)
+                yield lineno, P.parse_state(msg), None
             except P.ProtocolError as exc:
-                yield lineno, exc
+                yield lineno, exc, None
 
 
 STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
 
 
-def read_mcap(path: Path, prefix: str = "cep", log_time: list | None = None):
-    """(message number, sample, batch or ProtocolError) for every state in a daemon
-    recording; the key's environment must be the payload's, as the daemon checks. With
-    `log_time` (a list of one), the log time (ns) of the item yielded last is kept in it."""
-    for number, (topic, message_time, payload) in enumerate(read_messages(path), start=1):
+def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object, int]]:
+    """(message number, sample, batch or ProtocolError, log time in ns) for every state in a
+    daemon recording; the key's environment must be the payload's, as the daemon checks."""
+    for number, (topic, log_time, payload) in enumerate(read_messages(path), start=1):
         if topic_kind(topic) not in STATE_KINDS:
             continue
         inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
-        if log_time is not None:
-            log_time[0] = message_time
         try:
             msg = P.unpack(payload)
             if inner.startswith("batch/"):
-                yield number, P.parse_batch(msg, inner[len("batch/") :])
+                yield number, P.parse_batch(msg, inner[len("batch/") :]), log_time
                 continue
-            yield number, P.parse_keyed_state(msg, inner)
+            yield number, P.parse_keyed_state(msg, inner), log_time
         except P.ProtocolError as exc:
-            yield number, exc
+            yield number, exc, log_time
 
 
 class Pace:
@@ -176,12 +174,8 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
-    log_time: list[int | None] = [None]  # the MCAP log time of the item read last
-    if source.suffix.lower() == ".mcap":
-        items = read_mcap(source, prefix, log_time if realtime else None)
-    else:
-        items = read_jsonl(source)
-    for lineno, item in items:
+    items = read_mcap(source, prefix) if source.suffix.lower() == ".mcap" else read_jsonl(source)
+    for lineno, item, log_time in items:
         stats.lines += 1
         if progress:
             progress(stats.lines)
@@ -193,7 +187,7 @@ def replay(
         if pace is not None:  # what is held back goes out first, in its order
             flush(chunk)
             chunk = []
-            pace.wait(item, log_time[0])
+            pace.wait(item, log_time)
         if isinstance(item, P.BatchSample):
             flush(chunk)
             chunk = []
