@@ -299,17 +299,24 @@ def test_the_policy_drives_the_robot_through_the_link_with_the_supervisor_watchi
     np.testing.assert_allclose(env.action_reach, HriDisassemblyEnv().action_reach)
 
 
-def test_the_setpoint_does_not_run_ahead_of_the_robot(buses):
-    """Full-scale actions (0.02 m a tick, eight times what the robot moves): the setpoint
-    moves as the simulation's controller moves it, so the robot refuses none of them and
-    follows. Before, the setpoint ran 2 cm a tick ahead, and from the third tick on every
-    setpoint was refused as a jump, the robot holding where it was."""
+def linked_episode(buses):
+    """(robot, link, physics, env): the simulated robot and the environment over the link,
+    a cooperative-right episode begun."""
     robot_bus, controller_bus = buses
     robot = SimulatedRobot(robot_bus)
     link = RobotLink(controller_bus)
     physics = LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step)
     env = HriDisassemblyEnv(physics=physics)
     env.reset(seed=1, options={"scenario": "cooperative-right"})
+    return robot, link, physics, env
+
+
+def test_the_setpoint_does_not_run_ahead_of_the_robot(buses):
+    """Full-scale actions (0.02 m a tick, eight times what the robot moves): the setpoint
+    moves as the simulation's controller moves it, so the robot refuses none of them and
+    follows. Before, the setpoint ran 2 cm a tick ahead, and from the third tick on every
+    setpoint was refused as a jump, the robot holding where it was."""
+    robot, link, physics, env = linked_episode(buses)
     start = physics.tcp[0, 1]
     for _ in range(40):
         env.step(np.array([0.0, 0.02], dtype=np.float32))  # out along the slot, full scale
@@ -347,12 +354,7 @@ def test_a_setpoint_at_the_workspace_edge_is_not_refused(buses):
     """The setpoint is clamped a hair inside the workspace: it travels as f32, and the edges
     0.35 and +-0.4 rounded to f32 fall outside the robot's bounds (every setpoint at the edge
     was refused)."""
-    robot_bus, controller_bus = buses
-    robot = SimulatedRobot(robot_bus)
-    link = RobotLink(controller_bus)
-    physics = LinkedPhysics(link, reset_robot=robot.reset, pump=robot.step)
-    env = HriDisassemblyEnv(physics=physics)
-    env.reset(seed=1, options={"scenario": "cooperative-right"})
+    robot, link, physics, env = linked_episode(buses)
     for _ in range(220):  # out along the slot to the workspace's edge at y = -0.4, and on
         env.step(np.array([0.0, -0.02], dtype=np.float32))
     assert robot.counters["refused"] == 0
