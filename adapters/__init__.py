@@ -1,1 +1,2 @@
-"""Adapters: the programs on the agent side of the wire protocol (SPEC 2)."""
+"""Adapters: the programs on the agent side of the wire protocol, and the reference task's
+specifics (docs/architecture.md)."""

@@ -33,10 +33,10 @@ import zenoh
 from rich.console import Console
 from rich.table import Table
 
-from cep_supervisor import protocol as P
-from cep_supervisor.client import SupervisorClient
-from cep_supervisor.scripted import SCENARIOS, hri_episode
-from cep_supervisor.transport import ZenohOptions
+from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.client import SupervisorClient
+from cep_supervisor.service.transport import ZenohOptions
 
 ECHO = """
 import sys, time, zenoh, json, msgpack
@@ -210,7 +210,7 @@ def in_process(envs: int, ticks: int) -> dict[str, float]:
     the plain form (binary fields: batch columns) and the same states with their fields as
     lists (the full check of each), the two alternating call by call. Median us per sample."""
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.session import Session
 
     streams = [Restamped(f"s{e}", e) for e in range(envs)]
     plain = [[s.next_payload() for s in streams] for _ in range(ticks)]

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from hri_floor import HriFloor  # noqa: E402
 
 from cep_supervisor import Supervisor, load_model  # noqa: E402
-from cep_supervisor.scripted import SCENARIOS, hri_episode  # noqa: E402
+from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode  # noqa: E402
 
 FIELDS = ("tcp", "tcp_prev", "force", "keypoints", "target", "hri_mode", "progress", "t_ep")
 
@@ -118,7 +118,7 @@ def rtamt_inputs(fields, step):
 def model_without_approach():
     """The HRI model less its two trajectory (Approach) conditions: the issue-2 workload."""
     from cep_supervisor import compile_model
-    from cep_supervisor.model import resolve_model_path
+    from cep_supervisor.lang import resolve_model_path
 
     text = resolve_model_path("hri_disassembly").read_text()
     kept = [

@@ -4,14 +4,14 @@ against (bench/engine.py), and an independent check of its results.
 It implements exactly what `hri_disassembly.toml` says with none of the engine's generality:
 no parser, no events, no per-condition bookkeeping. The geometry of the Approach conditions
 (plane and circle fit, memberships) is the same numpy code the engine uses,
-`cep_supervisor.trajectory`: the floor measures the cost of everything around it.
+`cep_supervisor.engine.trajectory`: the floor measures the cost of everything around it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from cep_supervisor import trajectory as paths
+from cep_supervisor.engine import trajectory as paths
 
 NAN = np.nan
 DT = 0.01

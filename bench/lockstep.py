@@ -34,10 +34,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from daemon import ECHO, end_python, free_port, session_to, start_python, states  # noqa: E402
 
 import cep_supervisor  # noqa: E402
-from cep_supervisor import protocol as P  # noqa: E402
-from cep_supervisor.daemon import Daemon, DaemonOptions  # noqa: E402
-from cep_supervisor.session import Session  # noqa: E402
-from cep_supervisor.transport import ZenohOptions  # noqa: E402
+from cep_supervisor.service import protocol as P  # noqa: E402
+from cep_supervisor.service.daemon import Daemon, DaemonOptions  # noqa: E402
+from cep_supervisor.service.session import Session  # noqa: E402
+from cep_supervisor.service.transport import ZenohOptions  # noqa: E402
 
 WORK = """
 import json, sys, time, zenoh, numpy as np
@@ -70,7 +70,7 @@ CLIENT = """
 import json, sys, time
 sys.path.insert(0, sys.argv[3])
 from daemon import states
-from cep_supervisor.client import SupervisorClient
+from cep_supervisor.service.client import SupervisorClient
 c = SupervisorClient(connect=[f"tcp/127.0.0.1:{sys.argv[1]}"])
 c.wait_for_supervisor(timeout=30)
 stream = states("lock")

@@ -1,4 +1,10 @@
-"""The `cep-supervisor` command line: check a model, replay a recording, run the demo."""
+"""cep-supervisor: an automated supervisor that watches RL agents' state streams, recognises
+the steps and situations of a procedural task written as constraints in a model file, and
+answers every sample with a reward or penalty and corrective hints (docs/language.md).
+
+The core (check, replay, serve) needs nothing beyond the package's own dependencies; the other
+commands name the extra they need when it is missing (`pip install 'cep-supervisor[sim]'`).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ import json
 import sys
 from collections import Counter, defaultdict
 from importlib import resources
+from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
@@ -14,11 +21,33 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from .model import ModelError, builtin_models, load_model
-from .policies.modes import MODES as FEEDBACK_MODES  # numpy only: no torch at start
-from .policies.presets import ACTION_RANGES, EVAL_SEEDS  # plain dataclasses: no torch either
-from .replay import mcap_state_count, print_error, replay
-from .transport import ZenohOptions
+from .lang import ModelError, builtin_models, load_model
+from .service.replay import mcap_state_count, print_error, replay
+from .service.transport import ZenohOptions
+
+#: What each extra brings, by the module a command imports (pyproject.toml's extras).
+EXTRAS = {
+    "sim": ("mujoco", "gymnasium"),
+    "robot": ("can",),
+    "viz": ("rerun",),
+    "train": ("torch",),
+}
+
+
+def require(command: str, *extras: str) -> None:
+    """Exit with a message naming the extras to install, if a module of one is missing."""
+    missing = [x for x in extras if any(find_spec(m) is None for m in EXTRAS[x])]
+    if missing:
+        wanted = ",".join(missing)
+        hint = ""
+        if "train" in missing:
+            hint = " (on a CPU-only machine first: pip install torch==2.13.0)"
+        print(
+            f"error: `cep-supervisor {command}` needs the {wanted} extra: "
+            f"pip install 'cep-supervisor[{wanted}]'{hint}",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
 
 
 def _load(name: str):
@@ -80,8 +109,8 @@ def _line_count(path: Path) -> int | None:
 
 def _recorded_model(source: Path):
     """The model a daemon recording was judged by (its MCAP metadata), or None."""
-    from .model import compile_model
-    from .recording import MODEL_METADATA, read_metadata
+    from .lang import compile_model
+    from .service.recording import MODEL_METADATA, read_metadata
 
     recorded = read_metadata(source).get(MODEL_METADATA)
     if not recorded or not recorded.get("text"):
@@ -105,6 +134,8 @@ def cmd_replay(args) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.rrd:
+        require("replay --rrd", "viz")
     if args.model is not None:
         model = _load(args.model)
     else:
@@ -135,6 +166,7 @@ def cmd_replay(args) -> int:
                 progress=lambda n: bar.update(task, completed=n) if n % 256 == 0 else None,
                 rrd=Path(args.rrd) if args.rrd else None,
                 prefix=args.prefix,
+                view=args.view,
             )
     finally:
         for fh in (out, events):
@@ -160,9 +192,10 @@ def cmd_demo(args) -> int:
     """The main job, on the embedded default: a supervisor daemon on a loopback Zenoh peer, the
     MuJoCo simulation with the scripted expert as its agent for a few episodes of every
     scenario, an MCAP recording and a Rerun timeline, and a summary of what was judged."""
+    require("demo", "sim", "viz")
     from .adapters.sim.agent import local_daemon, run_through_daemon
     from .adapters.sim.worker import SCENARIOS
-    from .recording import decoded
+    from .service.recording import decoded
 
     model = _load(args.model)
     folder = Path(args.out)
@@ -234,14 +267,15 @@ def cmd_serve(args) -> int:
 
     import zenoh
 
-    from . import protocol as P
-    from .daemon import Daemon, DaemonOptions
-    from .transport import ZenohOptions
+    from .service import protocol as P
+    from .service.daemon import Daemon, DaemonOptions
 
     logging.basicConfig(
         level=getattr(logging, args.log_level.upper()),
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
     )
+    if args.rerun or args.rerun_url:
+        require("serve --rerun", "viz")
     model = _load(args.model)
     options = DaemonOptions(
         prefix=args.prefix,
@@ -250,6 +284,7 @@ def cmd_serve(args) -> int:
         record=args.record,
         rerun=args.rerun,
         rerun_url=args.rerun_url,
+        view=args.view,
         events=args.events,
         supervisor_id=args.id,
         limits=P.Limits(max_message_bytes=args.max_message_bytes),
@@ -269,6 +304,7 @@ def cmd_serve(args) -> int:
 
 def cmd_sim(args) -> int:
     """Run the MuJoCo simulation with a reference controller and count the verdicts."""
+    require("sim", "sim", *(("robot",) if args.link else ()))
     from .adapters.camera_skeleton.relay import ZenohSkeleton
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
@@ -399,7 +435,7 @@ def cmd_skeleton(args) -> int:
         SkeletonRelay,
         publish_recording,
     )
-    from .transport import make_config
+    from .service.transport import make_config
 
     config = _fault_config(args)
     options = ZenohOptions.from_args(args)
@@ -444,26 +480,14 @@ def cmd_skeleton(args) -> int:
         session.close()
 
 
-def _need_torch():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        print(
-            "error: training needs PyTorch: pip install 'cep-supervisor[train]' "
-            "(on a CPU-only machine, first: pip install torch==2.13.0)",
-            file=sys.stderr,
-        )
-        raise SystemExit(2) from None
-
-
 def _zenoh_supervisor(args, group: str | None = None):
     """With `--supervisor zenoh`, a daemon over Zenoh as the environments' judge (else None);
     an error exit when none answers."""
     if args.supervisor != "zenoh":
         return None
     from .adapters.sim.supervision import ZenohSupervisor
-    from .client import SupervisorClient, SupervisorTimeout
-    from .transport import DEFAULT_LISTEN
+    from .service.client import SupervisorClient, SupervisorTimeout
+    from .service.transport import DEFAULT_LISTEN
 
     options = ZenohOptions.from_args(args)
     if not options.connect and not options.config_file:
@@ -482,7 +506,7 @@ def _zenoh_supervisor(args, group: str | None = None):
 def cmd_train(args) -> int:
     """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
     checkpoints (best.pt, last.pt) in --out."""
-    _need_torch()
+    require("train", "train", "sim")
     from .policies.train import Run, agent_config, parse_overrides, train
 
     try:
@@ -536,7 +560,7 @@ def cmd_train(args) -> int:
 
 def cmd_eval(args) -> int:
     """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
-    _need_torch()
+    require("eval", "train", "sim")
     from .policies.train import evaluate, load
 
     try:
@@ -553,7 +577,15 @@ def cmd_eval(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cep-supervisor", description=__doc__)
+    # the agents' modes and presets: plain constants (numpy and dataclasses, no torch)
+    from .policies.modes import MODES as FEEDBACK_MODES
+    from .policies.presets import ACTION_RANGES, EVAL_SEEDS
+
+    parser = argparse.ArgumentParser(
+        prog="cep-supervisor",
+        description=__doc__.split("\n\n")[0].replace("\n", " "),
+        epilog="docs/language.md: the model language; docs/protocol.md: the wire protocol.",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("check", help="compile a model and print its errors or a summary")
@@ -578,6 +610,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--prefix", default="cep", help="key-expression prefix of an MCAP recording (default cep)"
     )
     p.add_argument("--rrd", help="write a Rerun recording of what was judged here (.rrd)")
+    p.add_argument(
+        "--view",
+        help="how the timeline draws the task's world: an installed view or module:callable "
+        "(default: the model's [model] view, else its 3-D fields)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
     p.set_defaults(func=cmd_replay)
 
@@ -594,6 +631,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", help="write the Rerun timeline of what is judged to this .rrd file")
     p.add_argument(
         "--rerun-url", help="or stream it to a running Rerun viewer (rerun+http://HOST:9876/proxy)"
+    )
+    p.add_argument(
+        "--view",
+        help="how the timeline draws the task's world: an installed view or module:callable "
+        "(default: the model's [model] view, else its 3-D fields)",
     )
     p.add_argument(
         "--events",

@@ -15,11 +15,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from cep_supervisor.adapters.camera_skeleton.coco import BONES  # noqa: E402
 from cep_supervisor.adapters.sim import scene  # noqa: E402
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert  # noqa: E402
 from cep_supervisor.adapters.sim.env import HriDisassemblyEnv  # noqa: E402
 from cep_supervisor.adapters.sim.worker import SCENARIOS  # noqa: E402
-from cep_supervisor.coco import BONES  # noqa: E402
 
 OUT = Path(__file__).with_name("sim-episodes.png")
 ARMS = {5, 6, 7, 8, 9, 10}  # shoulders, elbows, wrists

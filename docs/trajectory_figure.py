@@ -14,8 +14,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cep_supervisor import trajectory as T  # noqa: E402
-from cep_supervisor.scripted import hri_episode  # noqa: E402
+from cep_supervisor.adapters.sim.scripted import hri_episode  # noqa: E402
+from cep_supervisor.engine import trajectory as T  # noqa: E402
 
 OUT = Path(__file__).with_name("trajectory-constraints.png")
 

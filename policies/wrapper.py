@@ -21,8 +21,8 @@ import gymnasium as gym
 import numpy as np
 
 from cep_supervisor.engine import Supervisor
-from cep_supervisor.feedback import TERMINATE_NAMES, apply_correction
-from cep_supervisor.model import Model, load_model
+from cep_supervisor.engine.feedback import TERMINATE_NAMES, apply_correction
+from cep_supervisor.lang import Model, load_model
 
 
 class SupervisorWrapper(gym.Wrapper):

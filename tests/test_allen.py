@@ -3,7 +3,7 @@
 import pytest
 from conftest import TWO_STEPS
 
-from cep_supervisor.syntax import RELATIONS
+from cep_supervisor.lang.syntax import RELATIONS
 
 BODY = TWO_STEPS + "".join(
     f"""

@@ -5,7 +5,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cep_supervisor import Supervisor, load_model
-from cep_supervisor.scripted import TARGET_LEFT_WORKER, TCP_START, skeleton
+from cep_supervisor.adapters.sim.scripted import TARGET_LEFT_WORKER, TCP_START, skeleton
+from cep_supervisor.service import protocol as P
 
 MODEL = load_model("hri_disassembly")
 
@@ -50,7 +51,7 @@ def random_streams(seed: int, n: int, ticks: int):
 
 
 def digest(fb, i):
-    msg = fb.message(i)
+    msg = P.feedback_message(fb, i)
     del msg["env"]
     return msg
 
@@ -115,7 +116,7 @@ def test_subsets_in_any_order_equal_single_runs(seed, n, ticks, order):
 @given(seed=st.integers(0, 2**31), n=st.integers(2, 5))
 def test_scripted_episodes_batched_equal_single_runs(seed, n):
     """Whole scripted episodes (trajectory constraints included), staggered in one batch."""
-    from cep_supervisor.scripted import SCENARIOS, hri_episode
+    from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
 
     rng = np.random.default_rng(seed)
     names = list(SCENARIOS)
@@ -149,7 +150,7 @@ def test_scripted_episodes_batched_equal_single_runs(seed, n):
 
 def test_full_batches_and_partial_batches_mixed():
     """Ticks of all environments and ticks of some of them, alternating, change nothing."""
-    from cep_supervisor.scripted import hri_episode
+    from cep_supervisor.adapters.sim.scripted import hri_episode
 
     names = ["cooperative-left", "collaborative-right", "switch-side", "wrong-way"]
     streams = [
@@ -213,7 +214,7 @@ def test_a_feedback_keeps_what_it_says_after_later_ticks():
     def said(fb):
         return (
             fb.active_lists(),
-            [fb.message(i) for i in (0, 1)],
+            [P.feedback_message(fb, i) for i in (0, 1)],
             [events_of(fb, i) for i in (0, 1)],
         )
 
@@ -243,5 +244,5 @@ def test_batch_event_messages_are_the_events_as_messages(seed, n):
         fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
         fb = sup.step(fields, step=[r[1] for r in rows], episode=[r[2] for r in rows])
         for skip in ((), ("update",)):
-            want = [dict(e.to_message(), env=ids[e.env]) for e in fb.events(skip)]
-            assert fb.event_messages(ids, skip) == want, (k, skip)
+            want = [P.event_message(e, ids[e.env]) for e in fb.events(skip)]
+            assert P.event_messages(fb, ids, skip) == want, (k, skip)

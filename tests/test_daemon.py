@@ -16,18 +16,18 @@ import zenoh
 from test_plain_states import binary
 from zenoh_helpers import client, daemon, free_port, serve_command
 
-from cep_supervisor import protocol as P
-from cep_supervisor.client import SupervisorClient, SupervisorError, SupervisorTimeout
-from cep_supervisor.protocol import batch_rows
-from cep_supervisor.recording import decoded
-from cep_supervisor.scripted import SCENARIOS, hri_episode
-from cep_supervisor.transport import ZenohOptions, make_config
+from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.client import SupervisorClient, SupervisorError, SupervisorTimeout
+from cep_supervisor.service.protocol import batch_rows
+from cep_supervisor.service.recording import decoded
+from cep_supervisor.service.transport import ZenohOptions, make_config
 
 
 def expected_feedback(messages):
     """What the conformance interface (replay) answers for these states, per (env, seq)."""
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.session import Session
 
     session = Session(Supervisor(load_model("hri_disassembly")))
     results = session.process([P.parse_state(m) for m in messages])
@@ -201,8 +201,8 @@ def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
     a subscriber of its events key is known (Zenoh's matching status), and always when it
     records; the session makes none when told not to."""
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.daemon import Daemon, DaemonOptions
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+    from cep_supervisor.service.session import Session
 
     def until(check):
         deadline = time.monotonic() + 10
@@ -527,7 +527,7 @@ def test_bad_batches_are_answered_row_by_row():
 def test_a_group_sending_the_same_environments_keeps_every_check():
     """The session remembers a group's env list; the checks a row needs still run."""
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.session import Session
 
     session = Session(Supervisor(load_model("hri_disassembly")))
     episodes = [hri_episode("collaborative-left", env=i) for i in range(3)]
@@ -556,7 +556,7 @@ def test_a_group_sending_the_same_environments_keeps_every_check():
 
 def test_a_batch_without_detail_gets_the_same_numbers_without_the_lists():
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.session import Session
 
     episodes = [hri_episode(name, env=i) for i, name in enumerate(["switch-side", "wrong-way"])]
     full, lean = (Session(Supervisor(load_model("hri_disassembly"))) for _ in range(2))
@@ -582,7 +582,7 @@ def test_a_packed_batch_answer_is_the_bytes_of_the_list_answer(n):
     """The daemon packs each distinct row of `fired` and `active` once (`packed=True`); what
     goes on the wire must be exactly what packing the per-row lists gives."""
     from cep_supervisor import Supervisor, load_model
-    from cep_supervisor.session import Session
+    from cep_supervisor.service.session import Session
 
     names = sorted(SCENARIOS)
     episodes = [hri_episode(names[i % len(names)], env=i, wait=5 + i) for i in range(n)]
@@ -628,7 +628,7 @@ def test_stop_answers_every_state_it_took_in(monkeypatch):
     import threading
 
     from cep_supervisor import load_model
-    from cep_supervisor.daemon import Daemon, DaemonOptions
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
 
     crashed = []
     monkeypatch.setattr(threading, "excepthook", lambda args: crashed.append(args))

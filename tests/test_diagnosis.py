@@ -146,6 +146,27 @@ def test_hint_without_magnitude_does_not_change_the_action(driver):
     assert fb.apply(np.array([[0.3, 0.9]]), -1, 1).tolist() == [[0.3, 0.9]]
 
 
+def test_a_correction_to_zero_replaces_the_action_and_says_so(driver):
+    """magnitude = 0 corrects the component to 0: `corrected` tells it from a hint without a
+    magnitude (the action kept), in the engine and on the wire, and a client over the wire
+    executes it the same."""
+    from cep_supervisor.service import protocol as P
+
+    d = driver(solution(corrections=CORR.replace("for = 3", "for = 1").replace("0.5", "0")))
+    fb = d.tick(p=1, g=1)
+    assert fb.hint[0].tolist() == [0, -1] and fb.correction[0].tolist() == [0.0, 0.0]
+    assert fb.corrected[0].tolist() == [False, True]
+    assert fb.apply(np.array([[0.3, 0.9]]), -1, 1).tolist() == [[0.3, 0.0]]
+    message = P.unpack(P.pack(P.feedback_message(fb, 0, seq=0)))
+    assert message["corrected"] == [False, True]
+    assert str(message["correction"][1]) == "0.0"  # not -0.0
+    wire = P.FeedbackColumns(messages=[message])
+    assert wire.corrected.tolist() == [[False, True]]
+    batch = P.unpack(P.pack_map(P.batch_feedback([(fb, [7], [0])], "g", True, True)))
+    assert P.FeedbackColumns(batch=batch).corrected.tolist() == [[False, True]]
+    assert P.batch_rows(batch)[0]["corrected"] == [False, True]
+
+
 def test_executed_action_is_clipped(driver):
     d = driver(solution(corrections=CORR.replace("for = 3", "for = 1").replace("0.5", "3.0")))
     fb = d.tick(p=1, g=1)
@@ -325,3 +346,91 @@ def test_pending_zero_ends_at_once(driver):
     d = driver(HUMAN.replace("pending = 2", "pending = 0"))
     got = lifecycle(d, [0.5, 0.5, None, 0.5])
     assert [g[0] for g in got] == [["new"], ["update"], ["end"], ["new"]]
+
+
+# ------------------------------------------------------------------------------ graded feedback
+def test_a_graded_reward_and_penalty_give_their_value_where_they_fire(driver):
+    """reward/penalty as expressions over the instances' properties, evaluated on the ticks
+    they fire: a reward of 10 * P where P > 1 holds, a penalty of -P where it does not; an
+    unknown or non-finite value fires nothing."""
+    d = driver(solution(cond("graded", "o.P > 1", reward="10 * o.P", penalty="-o.P / o.G")))
+    out = []
+    for p, g in ((2, 1), (3, 1), (0.5, 1), (1e308, 1)):
+        with np.errstate(over="ignore"):  # (10 * 1e308 overflows: numpy would say so)
+            fb = d.tick(p=p, g=g)
+        out.append((float(fb.reward[0]), bool(fb.has_reward[0]), fb.fired(0)))
+    assert out[0] == (20.0, True, [{"solution": "Go/S", "condition": "graded", "value": 20.0}])
+    assert out[1][:2] == (30.0, True)
+    assert out[2][:2] == (-0.5, True)  # the penalty, -P / G
+    assert out[3] == (0.0, False, [])  # 10 * 1e308 is infinite: fires nothing
+
+
+def test_graded_values_are_consolidated_like_numbers(driver):
+    """The largest |v| wins whatever its form, a tie between +x and -x gives -x, and a
+    constant expression is its number."""
+    d = driver(
+        solution(
+            cond("graded", "o.P >= 0", reward="o.P")
+            + cond("fixed", "o.P >= 0", penalty=-3, reward="2 + 1")
+            + cond("neg", "o.P < 100", penalty="-o.P")  # fires from P = 100 on
+        )
+    )
+    rewards = [float(d.tick(p=p, g=1).reward[0]) for p in (1, 5, 3)]
+    assert rewards == [3.0, 5.0, 3.0]
+    tie = driver(solution(cond("a", "o.P >= 0", reward="o.P") + cond("b", "o.P >= 0", reward=-4)))
+    assert float(tie.tick(p=4, g=1).reward[0]) == -4.0
+    assert d.model.solutions[0].conditions[1].reward == 3.0  # "2 + 1": a number
+
+
+def test_a_graded_once_and_terminate_count_only_where_it_fired(driver):
+    """mode once: given on the first tick its value is known, not the first tick the
+    constraint held; terminate likewise."""
+    d = driver(
+        solution(
+            cond("goal", "o.P > 1", reward="o.P - 5 + o.G * 0", mode="once", terminate="success")
+        )  # fmt: skip
+    )
+    seen = []
+    for p, g in ((2, None), (2, 1), (2, 1)):
+        fb = d.tick(p=p, g=g)
+        seen.append((float(fb.reward[0]), fb.terminate_name(0)))
+    # tick 0: G unknown (the situation does not start either); tick 1 fires; tick 2: once
+    assert seen == [(0.0, None), (-3.0, "success"), (0.0, None)]
+
+
+def test_graded_values_reach_the_wire_row_by_row():
+    from conftest import Driver
+
+    from cep_supervisor.service import protocol as P
+
+    d = Driver(solution(cond("graded", "o.P > 1", reward="10 * o.P")), n_envs=20)
+    fb = d.sup.step({"p": np.arange(20.0), "g": np.ones(20)}, step=np.zeros(20))
+    messages = P.feedback_messages(fb, list(range(20)), list(range(20)))
+    assert [m["reward"] for m in messages] == [0.0, 0.0] + [10.0 * p for p in range(2, 20)]
+    assert messages[5]["fired"][0]["value"] == 50.0
+    batch = P.unpack(
+        P.pack_map(P.batch_feedback([(fb, list(range(20)), range(20))], "g", True, True))
+    )
+    assert [row["fired"] for row in P.batch_rows(batch)] == [m["fired"] for m in messages]
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ('"10 * o.Q"', "unknown property 'Q'"),
+        ('"o.P > 1"', "expected a value, got a constraint"),
+        ('"step"', "unknown name 'step'"),
+    ],
+)
+def test_a_graded_value_that_means_nothing_is_a_model_error(value, message):
+    from conftest import HEADER
+
+    from cep_supervisor import ModelError, compile_model
+
+    text = HEADER + solution(cond("c", "o.P > 1", penalty=-1)).replace(
+        "penalty = -1", f"reward = {value}\n  penalty = -1"
+    )
+    with pytest.raises(ModelError) as err:
+        compile_model(text)
+    (diag,) = err.value.diagnostics
+    assert message in diag.message and diag.line is not None and "reward" in diag.path

@@ -1,4 +1,4 @@
-"""Property expressions: fields, indexing, vectors and the functions of SPEC 4."""
+"""Property expressions: fields, indexing, vectors and the functions (docs/language.md)."""
 
 import math
 
@@ -16,14 +16,14 @@ def prop(driver, expr, **fields):
     d = driver(BODY.replace("{expr}", expr))
     captured = {}
     node = d.model.observations["O"].properties["V"]
-    kernel = d.sup._kc.num(node)
-    original = d.sup._diagnose
+    kernel = d.sup.executor.kernels.num(node)
+    original = d.sup.executor.diagnose
 
     def spy(ctx, *args):
         captured["v"] = kernel(ctx)
         return original(ctx, *args)
 
-    d.sup._diagnose = spy
+    d.sup.executor.diagnose = spy
     d.sup.step({k: np.array([v], dtype=float) for k, v in fields.items()}, step=[0])
     return captured["v"][0]
 

@@ -7,8 +7,9 @@ import pytest
 from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
-from cep_supervisor.feedback import _distinct, _expand
-from cep_supervisor.scripted import hri_episode
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.engine.feedback import _distinct, _expand
+from cep_supervisor.service import protocol as P
 
 
 @pytest.mark.parametrize("k", [1, 5, 62, 63, 130])
@@ -35,7 +36,10 @@ def test_batch_lists_equal_the_per_row_views():
         assert fb.active_lists() == [fb.active(i) for i in range(3)]
         for distinct, index in (fb.fired_table(), fb.active_table()):
             assert index.shape == (3,) and 0 <= index.min() and index.max() < len(distinct)
-        json.dumps(fb.message(0))  # plain Python types, ready for the wire
+        json.dumps(P.feedback_message(fb, 0))  # plain Python types, ready for the wire
+        assert P.feedback_messages(fb, [None] * 3, [0, 1, 2]) == [
+            P.feedback_message(fb, i) for i in range(3)
+        ]
 
 
 def test_reset_forgets_an_environment():
@@ -83,7 +87,7 @@ def test_a_missing_observer_is_a_model_error():
 
 def test_replay_realtime_keeps_the_recorded_pace(tmp_path, monkeypatch):
     """With --realtime each sample waits for its recorded time (on a fake clock)."""
-    import cep_supervisor.replay as replay_module
+    import cep_supervisor.service.replay as replay_module
 
     msgs = hri_episode("collaborative-left")[:21]  # t from 0.0 to 0.2 s
     src = tmp_path / "in.jsonl"

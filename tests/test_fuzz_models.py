@@ -4,7 +4,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cep_supervisor import ModelError, compile_model
-from cep_supervisor.model import resolve_model_path
+from cep_supervisor.lang import resolve_model_path
 
 REFERENCE = resolve_model_path("hri_disassembly").read_text()
 TOKENS = [

@@ -3,9 +3,9 @@
 import pytest
 
 from cep_supervisor import Supervisor, load_model
-from cep_supervisor import protocol as P
-from cep_supervisor.scripted import hri_episode
-from cep_supervisor.session import Session
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.session import Session
 
 BEHIND = "HumanBehindRobot/Wait:Static:+1"
 

@@ -333,7 +333,7 @@ def test_the_bridge_publishes_its_samples_to_the_daemon_which_records_them(tmp_p
 
     from zenoh_helpers import daemon
 
-    from cep_supervisor.recording import decoded
+    from cep_supervisor.service.recording import decoded
 
     record = tmp_path / "deploy.mcap"
     with daemon(record=record) as (_, port):

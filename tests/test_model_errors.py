@@ -4,7 +4,7 @@ import pytest
 from conftest import condition
 
 from cep_supervisor import ModelError, compile_model
-from cep_supervisor.model import load_model
+from cep_supervisor.lang import load_model
 
 GOOD = """[model]
 name = "m"
@@ -196,11 +196,14 @@ def test_correction_errors():
     messages = [d.message for d in diags]
     assert any("unknown action component 'v'" in m for m in messages)
     assert any("a hint is -1, 0 or +1" in m for m in messages)
-    assert any("a magnitude is a finite number > 0" in m for m in messages)
+    assert any("a magnitude is a finite number >= 0" in m for m in messages)
     assert all(d.line is not None for d in diags)
-    # a zero magnitude corrects to 0, which the wire could not tell from a hint alone
-    d = one(text.replace("hint = { v = 1, u = 2 }", "hint = { u = 1 }").replace("-1 }", "0 }"))
-    assert "a magnitude is a finite number > 0, got 0" in d.message
+    # a zero magnitude is a correction to 0 (the feedback's `corrected` tells it from none);
+    # a boolean is no magnitude
+    fixed = text.replace("hint = { v = 1, u = 2 }", "hint = { u = 1 }")
+    compile_model(fixed.replace("-1 }", "0 }"))
+    d = one(fixed.replace("-1 }", "true }"))
+    assert "a magnitude is a finite number >= 0, got True" in d.message
 
 
 def test_all_errors_are_reported_at_once():

@@ -11,9 +11,9 @@ import pytest
 from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
-from cep_supervisor import protocol as P
-from cep_supervisor.scripted import SCENARIOS, hri_episode
-from cep_supervisor.session import Result, Session
+from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.session import Result, Session
 
 
 def binary(msg: dict) -> dict:

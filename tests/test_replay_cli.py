@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from cep_supervisor import protocol as P
+from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.cli import example_streams, main
-from cep_supervisor.scripted import hri_episode
+from cep_supervisor.service import protocol as P
 
 
 def write_jsonl(path, messages, extra_lines=()):
@@ -48,6 +48,7 @@ def test_replay_writes_one_feedback_per_sample(tmp_path):
         "terminate",
         "hint",
         "correction",
+        "corrected",  # an extension of the feedback map: which components a correction sets
         "fired",
         "active",
     }
@@ -139,7 +140,7 @@ def test_replay_events_file(tmp_path):
 
 
 def test_replay_accepts_a_model_path(tmp_path):
-    from cep_supervisor.model import resolve_model_path
+    from cep_supervisor.lang import resolve_model_path
 
     src = write_jsonl(tmp_path / "in.jsonl", hri_episode("wrong-way"))
     path = str(resolve_model_path("hri_disassembly"))
@@ -205,8 +206,9 @@ def test_binary_array_form_decodes():
 
 
 def test_bundled_examples_are_the_scripted_episodes(tmp_path):
-    """The shipped example streams are what `python -m cep_supervisor.scripted` writes."""
-    from cep_supervisor.scripted import write_examples
+    """The shipped example streams are what `python -m cep_supervisor.adapters.sim.scripted`
+    writes."""
+    from cep_supervisor.adapters.sim.scripted import write_examples
 
     fresh = {p.name: p.read_text() for p in write_examples(tmp_path)}
     shipped = {p.name: p.read_text() for p in example_streams()}
@@ -238,7 +240,7 @@ def test_a_command_line_mistake_is_an_error_message_not_a_traceback(args, says, 
 def test_realtime_replay_keeps_each_environments_clock_across_episodes():
     """`--realtime` paces by the samples' own time, which restarts with every episode: the
     second episode is due after the first, not at once (and an MCAP message by its log time)."""
-    from cep_supervisor.replay import Pace
+    from cep_supervisor.service.replay import Pace
 
     pace = Pace(dt=0.01)
     first = [P.parse_state(m) for m in hri_episode("cooperative-left", env=0)]
@@ -268,7 +270,7 @@ def test_realtime_replay_waits_for_each_sample_in_turn(tmp_path, monkeypatch):
     import io
 
     from cep_supervisor import load_model
-    from cep_supervisor import replay as R
+    from cep_supervisor.service import replay as R
 
     now = [0.0]
     monkeypatch.setattr(R.time, "perf_counter", lambda: now[0])

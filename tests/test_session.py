@@ -8,10 +8,10 @@ import pytest
 from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
-from cep_supervisor import protocol as P
-from cep_supervisor.client import SupervisorError, SupervisorTimeout, _reply_error
-from cep_supervisor.scripted import hri_episode
-from cep_supervisor.session import Session
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.client import SupervisorError, SupervisorTimeout, _reply_error
+from cep_supervisor.service.session import Session
 
 
 def hri_session() -> Session:
@@ -123,7 +123,9 @@ def test_a_failed_tick_leaves_the_engine_as_it_was(monkeypatch):
             fields = {n: np.asarray(v, dtype=float)[None] for n, v in m["fields"].items()}
             if k == fail_at:
                 with monkeypatch.context() as patch:
-                    patch.setattr(sup, "_diagnose", lambda *a: (_ for _ in ()).throw(ValueError))
+                    patch.setattr(
+                        sup.executor, "diagnose", lambda *a: (_ for _ in ()).throw(ValueError)
+                    )
                     with pytest.raises(ValueError):
                         sup.step(fields, step=[m["step"]])
             fb = sup.step(fields, step=[m["step"]])
@@ -134,8 +136,9 @@ def test_a_failed_tick_leaves_the_engine_as_it_was(monkeypatch):
     assert any(f["condition"] == "Approach" for _, fired in plain[place:] for f in fired)
     retried, retried_state = run(place)
     assert retried == plain
-    for key, value in plain_state.items():
-        np.testing.assert_array_equal(retried_state[key], value, err_msg=key)
+    layout = Supervisor(load_model("hri_disassembly")).plan.layout
+    for spec, value, retried_value in zip(layout.specs, plain_state, retried_state, strict=True):
+        np.testing.assert_array_equal(retried_value, value, err_msg=str(spec.key))
 
 
 def test_an_error_reply_that_zenoh_sent_is_a_timeout_or_a_transport_error():

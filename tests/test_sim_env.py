@@ -13,7 +13,6 @@ from zenoh_helpers import client, daemon
 
 import cep_supervisor.adapters.sim  # noqa: F401  (registers the environment)
 from cep_supervisor import Supervisor, load_model
-from cep_supervisor import protocol as P
 from cep_supervisor.adapters.sim import ENV_ID
 from cep_supervisor.adapters.sim.agent import run_episodes
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert
@@ -21,6 +20,7 @@ from cep_supervisor.adapters.sim.env import HriDisassemblyEnv, HriDisassemblyVec
 from cep_supervisor.adapters.sim.supervision import ZenohSupervisor, state_message
 from cep_supervisor.adapters.sim.task import OBS
 from cep_supervisor.adapters.sim.worker import SCENARIOS
+from cep_supervisor.service import protocol as P
 
 MODEL = load_model("hri_disassembly")
 

@@ -13,7 +13,6 @@ import pytest
 import zenoh
 from zenoh_helpers import free_port
 
-from cep_supervisor import protocol as P
 from cep_supervisor.adapters.camera_skeleton.feed import CameraSkeleton, FaultConfig, robot_links
 from cep_supervisor.adapters.camera_skeleton.recorded import (
     RecordedFeed,
@@ -26,7 +25,8 @@ from cep_supervisor.adapters.camera_skeleton.relay import ZenohSkeleton, frame_m
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert
 from cep_supervisor.adapters.sim.env import Supervised
 from cep_supervisor.adapters.sim.task import TaskConfig
-from cep_supervisor.transport import ZenohOptions, make_config
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.transport import ZenohOptions, make_config
 
 DT = 0.01
 

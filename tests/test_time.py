@@ -1,4 +1,5 @@
-"""Punctual and quantitative temporal constraints, in steps and in seconds (SPEC 4.2, Time)."""
+"""Punctual and quantitative temporal constraints, in steps and in seconds (docs/language.md,
+"Time")."""
 
 from conftest import TWO_STEPS, condition
 
@@ -83,3 +84,41 @@ def test_a_property_called_start_is_no_time():
     with pytest.raises(ModelError) as err:
         compile_model(text)
     assert "a number in s needs a time" in str(err.value)
+
+
+PREVIOUS_TICK = """
+[observations.O.properties]
+A = "a"
+
+[steps.W]
+instances = { o = "O" }
+general = "o.A == 1"
+
+[steps.Clock]
+
+[situations.Always]
+
+[situations.Late]
+instances = { w = "STEPS::W" }
+general = "{general}"
+
+[[solutions]]
+situation = "Always"
+step = "W"
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+"""
+
+
+def test_level_two_reads_an_ongoing_interval_as_of_the_previous_tick(driver):
+    """In start/general/end, an interval still going on at the end of the previous tick is
+    judged as of then: its End is the previous tick + 1 (its timestamp: the previous
+    sample's), so Duration(w) there is w's duration as of the previous tick. W starts at tick
+    4: Duration(w) > 3 holds from tick 8 (4 ticks as of tick 7), not 7."""
+    for general, first in (("Duration(w) > 3", 8), ("Duration(w) > 0.35 s", 9)):
+        d = driver(PREVIOUS_TICK.replace("{general}", general))
+        late = ["Late" in d.tick(a=float(k >= 4)).active(0)["situations"] for k in range(12)]
+        assert late.index(True) == first, general
+        assert all(late[first:]), general

@@ -15,10 +15,11 @@ import rerun.chunk as rrc
 from zenoh_helpers import client, free_port, serve_command
 
 from cep_supervisor import load_model
-from cep_supervisor import protocol as P
 from cep_supervisor.adapters.sim.recordings import RECORDINGS
+from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.cli import main
-from cep_supervisor.recording import (
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.recording import (
     MODEL_METADATA,
     Recorder,
     decoded,
@@ -26,9 +27,8 @@ from cep_supervisor.recording import (
     read_messages,
     read_metadata,
 )
-from cep_supervisor.replay import mcap_state_count, read_mcap, replay
-from cep_supervisor.scripted import hri_episode
-from cep_supervisor.timeline import BackgroundTimeline, Timeline
+from cep_supervisor.service.replay import mcap_state_count, read_mcap, replay
+from cep_supervisor.service.timeline import BackgroundTimeline, Timeline
 
 RECORDINGS_DIR = Path(__file__).parent.parent / "recordings"
 MODEL = load_model("hri_disassembly")

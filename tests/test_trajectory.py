@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from cep_supervisor import ModelError, Supervisor, compile_model, load_model
-from cep_supervisor import protocol as P
-from cep_supervisor import trajectory as T
-from cep_supervisor.scripted import hri_episode
-from cep_supervisor.session import Session
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.engine import trajectory as T
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.session import Session
 
 
 def plane_basis(normal):

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from contextlib import contextmanager
 
-from cep_supervisor.client import SupervisorClient
+from cep_supervisor.service.client import SupervisorClient
 
 
 def free_port() -> int:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cep_supervisor.kernels import count_nonzero as _count
+from cep_supervisor.engine.kernels import count_nonzero as _count
 
 ROBOT_SHOULDER = np.array([0.0, 0.0, 0.36])  # an LBR iiwa's second joint, robot frame (m)
 ELBOW_LIFT = 0.25  # m: the elbow above the middle of shoulder and TCP

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from cep_supervisor import protocol as P
+from cep_supervisor.service import protocol as P
 
 from .feed import CameraSkeleton, FaultConfig
 from .recorded import read_keypoints
@@ -146,7 +146,7 @@ class ZenohSkeleton:
     @classmethod
     def connect(cls, endpoint: str = DEFAULT_SKELETON_LISTEN, **kw) -> ZenohSkeleton:
         """A feed on a session of its own, connected to the relay at `endpoint`."""
-        from cep_supervisor.transport import ZenohOptions, make_config
+        from cep_supervisor.service.transport import ZenohOptions, make_config
 
         options = ZenohOptions(connect=[endpoint])
         feed = cls(zenoh.open(make_config(options, default_listen=False)), **kw)

@@ -127,9 +127,9 @@ def run_episodes(
 def local_daemon(model, *, record=None, rerun=None, port: int | None = None):
     """A supervisor daemon in this process on loopback (a free port unless given), and a
     client connected to it: yields (daemon, client)."""
-    from cep_supervisor.client import SupervisorClient
-    from cep_supervisor.daemon import Daemon, DaemonOptions
-    from cep_supervisor.transport import ZenohOptions
+    from cep_supervisor.service.client import SupervisorClient
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+    from cep_supervisor.service.transport import ZenohOptions
 
     port = port or _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

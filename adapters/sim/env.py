@@ -23,8 +23,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from cep_supervisor.feedback import TERMINATE_NAMES, apply_correction
-from cep_supervisor.model import Model, load_model
+from cep_supervisor.engine.feedback import TERMINATE_NAMES, apply_correction
+from cep_supervisor.lang import Model, load_model
 
 from .supervision import InProcessSupervisor
 from .task import OBS, OBSERVATION_SIZE, HriTask, SkeletonFeed, TaskConfig

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from cep_supervisor.kernels import count_nonzero as _count
+from cep_supervisor.engine.kernels import count_nonzero as _count
 
 from . import scene
 

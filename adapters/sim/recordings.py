@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cep_supervisor.model import load_model
+from cep_supervisor.lang import load_model
 
 from .agent import EpisodeResult, ending, local_daemon, terminal_conditions
 from .controllers import ScriptedExpert

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cep_supervisor.coco import STANDING, WALKING
-from cep_supervisor.kernels import count_nonzero as _count
+from cep_supervisor.adapters.camera_skeleton.coco import STANDING, WALKING
+from cep_supervisor.engine.kernels import count_nonzero as _count
 
 from . import scene
 

@@ -1,5 +1,5 @@
 """The supervisor's view as a Rerun recording: what a person debugging a task model wants to see
-per environment, on the `step` and `time` timelines (SPEC 6).
+per environment, on the `step` and `time` timelines (docs/timeline.md).
 
 Entities, with `E` = `env<env>/ep<episode>` (an episode's steps restart at 0, so each episode
 has its own):
@@ -10,8 +10,11 @@ has its own):
   `fired/E/<situation>/<step>/<condition>`: each fired condition's value;
   `hint/E/<action>`, `correction/E/<action>`: the corrective feedback;
 - `events/E`: the interval and observation events as a text log (not the per-tick `update`);
-- `world/E/tcp`, `world/E/path`, `world/E/keypoints` (COCO-17, with its skeleton),
-  `world/E/target` in 3-D, robot frame.
+- `world/E/...`: the task's world in 3-D, drawn by a view: by default (`FieldsView`) each
+  FUZZY observation's field as a point and its path, and each field declared `[K, 3]` as K
+  points; a task can bring its own (a `View`: the reference task's draws the worker's COCO-17
+  skeleton and the place target), named by the model's `[model] view` or `--view`, and found
+  among the installed views (entry points `cep_supervisor.views`) or as `module:callable`.
 
 Each kind has a subtree of its own so that the default layout (`BLUEPRINT`) can give it a view.
 
@@ -31,8 +34,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .coco import BONES, NAMES
-from .model import Model
+from ..lang import Model
 
 log = logging.getLogger("cep_supervisor.timeline")
 
@@ -91,8 +93,10 @@ class Timeline:
         path: str | Path | None = None,
         url: str | None = None,
         flush_every: int = 500,
+        view=None,
     ):
         self.model = model
+        self.view = view if view is not None else FieldsView(model)
         self.rec = rr.RecordingStream("cep-supervisor")
         if path is not None:
             self.rec.save(str(path))
@@ -106,24 +110,11 @@ class Timeline:
         self._pending = 0
         self._rows: dict[str, _Rows] = {}
         self._styled: set[str] = set()
-        self._paths: dict[str, list] = {}
-        self.rec.log(
-            "/",
-            rr.AnnotationContext(
-                [
-                    rr.ClassDescription(
-                        info=rr.AnnotationInfo(id=0, label="worker"),
-                        keypoint_annotations=[
-                            rr.AnnotationInfo(id=i, label=name) for i, name in enumerate(NAMES)
-                        ],
-                        keypoint_connections=list(BONES),
-                    )
-                ]
-            ),
-            static=True,
-        )
+        self.view.setup(self)
 
-    def _add(self, path: str, kind: str, step: int, t: float, value) -> None:
+    def add(self, path: str, kind: str, step: int, t: float, value) -> None:
+        """Buffer one row of an entity: kind "scalar", "text", "state", "points" ((positions,
+        keypoint ids or None)), "strip" (a line strip) or "box" (a centre)."""
         rows = self._rows.get(path)
         if rows is None:
             rows = self._rows[path] = _Rows(kind)
@@ -131,7 +122,7 @@ class Timeline:
         rows.times.append(t)
         rows.values.append(value)
 
-    def _style(self, path: str, archetype) -> None:
+    def style(self, path: str, archetype) -> None:
         """Static properties of an entity (colours, sizes, lane labels), logged once."""
         if path not in self._styled:
             self._styled.add(path)
@@ -146,17 +137,17 @@ class Timeline:
         for ev in events:
             self._event(base, step, t, ev)
         if feedback.get("has_reward"):
-            self._add(f"reward/{base}", "scalar", step, t, float(feedback["reward"]))
+            self.add(f"reward/{base}", "scalar", step, t, float(feedback["reward"]))
         for f in feedback.get("fired", ()):
             path = f"fired/{base}/{_name(f['solution'])}/{_name(f['condition'])}"
-            self._add(path, "scalar", step, t, float(f["value"]))
+            self.add(path, "scalar", step, t, float(f["value"]))
         names = self.model.action_names
         for kind in ("hint", "correction"):
             values = feedback.get(kind) or ()
             if any(values):
                 for name, value in zip(names, values, strict=False):
-                    self._add(f"{kind}/{base}/{name}", "scalar", step, t, float(value))
-        self._world(base, step, t, sample.fields)
+                    self.add(f"{kind}/{base}/{name}", "scalar", step, t, float(value))
+        self.view.log(self, base, step, t, sample.fields)
         self._pending += 1
         if self._pending >= self.flush_every:
             self.flush()
@@ -165,11 +156,11 @@ class Timeline:
         kind, element, name = ev["kind"], ev["element"], ev["name"]
         if kind == "update":
             return  # every tick of a present observation: no news
-        self._add(f"events/{base}", "text", step, t, f"{kind} {element} {name}")
+        self.add(f"events/{base}", "text", step, t, f"{kind} {element} {name}")
         if element not in LANE_COLOURS or kind not in ("start", "end"):
             return
         lane = f"intervals/{base}/{element}/{_name(name)}"
-        self._style(
+        self.style(
             lane,
             rr.StateConfiguration(
                 values=[ACTIVE, INACTIVE],
@@ -178,39 +169,7 @@ class Timeline:
                 visible=[True, False],
             ),
         )
-        self._add(lane, "state", step, t, ACTIVE if kind == "start" else INACTIVE)
-
-    def _world(self, base: str, step: int, t: float, fields: dict) -> None:
-        tcp = fields.get("tcp")
-        if tcp is not None and np.shape(tcp) == (3,):
-            tcp = np.asarray(tcp, dtype=np.float64)
-            self._style(
-                f"world/{base}/tcp", rr.Points3D.from_fields(radii=0.006, colors=0xFFA726FF)
-            )
-            self._add(f"world/{base}/tcp", "points", step, t, (tcp[None], None))
-            path = self._paths.setdefault(base, [])
-            if step == 0:
-                path.clear()
-            path.append(tcp)
-            if len(path) > 1 and step % PATH_EVERY == 0:
-                self._add(f"world/{base}/path", "strip", step, t, np.array(path))
-        keypoints = fields.get("keypoints")
-        if keypoints is not None and np.shape(keypoints) == (17, 3):
-            kp = np.asarray(keypoints, dtype=np.float64)
-            seen = np.isfinite(kp).all(axis=1)
-            self._style(f"world/{base}/keypoints", rr.Points3D.from_fields(radii=0.01, class_ids=0))
-            self._add(
-                f"world/{base}/keypoints", "points", step, t, (kp[seen], np.flatnonzero(seen))
-            )
-        target = fields.get("target")
-        if target is not None and np.shape(target) == (2,) and np.isfinite(target).all():
-            self._style(
-                f"world/{base}/target",
-                rr.Boxes3D.from_fields(half_sizes=[[0.02, 0.02, 0.02]], colors=0xE53935FF),
-            )
-            self._add(
-                f"world/{base}/target", "box", step, t, [float(target[0]), float(target[1]), 0.02]
-            )
+        self.add(lane, "state", step, t, ACTIVE if kind == "start" else INACTIVE)
 
     # --------------------------------------------------------------------------------- flush
     def flush(self) -> None:
@@ -286,3 +245,99 @@ class BackgroundTimeline:
         self.timeline.close()
         if self.dropped:
             log.warning("%d samples were not logged to Rerun (the queue was full)", self.dropped)
+
+
+class View:
+    """How a task's world is drawn in 3-D: `setup` once (static entities, annotation
+    contexts), `log` for every judged sample (its entities under `world/<base>/`, through
+    `timeline.add` and `timeline.style`)."""
+
+    def setup(self, timeline: Timeline) -> None:
+        pass
+
+    def log(self, timeline: Timeline, base: str, step: int, t: float, fields: dict) -> None:
+        pass
+
+
+class PathView(View):
+    """Draws 3-D points of named fields, and keeps the path of some of them per episode."""
+
+    PATH_EVERY = PATH_EVERY
+
+    def __init__(self) -> None:
+        self._paths: dict[tuple[str, str], list] = {}
+
+    def point(self, timeline, base, step, t, name, value, colour, path=None, radius=0.006):
+        """A 3-D field as a point at `world/<base>/<name>`, and with `path` (an entity name)
+        its path in this episode as a line strip, updated every PATH_EVERY ticks."""
+        if value is None or np.shape(value) != (3,):
+            return
+        point = np.asarray(value, dtype=np.float64)
+        entity = f"world/{base}/{name}"
+        timeline.style(entity, rr.Points3D.from_fields(radii=radius, colors=colour))
+        timeline.add(entity, "points", step, t, (point[None], None))
+        if path is None:
+            return
+        kept = self._paths.setdefault((base, name), [])
+        if step == 0:
+            kept.clear()
+        kept.append(point)
+        if len(kept) > 1 and step % self.PATH_EVERY == 0:
+            timeline.add(f"world/{base}/{path}", "strip", step, t, np.array(kept))
+
+
+class FieldsView(PathView):
+    """The default view, from the model alone: each FUZZY observation's field as a point with
+    its path, and each field the model declares `[K, 3]` as K points."""
+
+    COLOURS = (0xFFA726FF, 0x26C6DAFF, 0xAB47BCFF, 0x9CCC65FF)
+
+    def __init__(self, model: Model) -> None:
+        super().__init__()
+        self.paths = sorted({o.fuzzy_field for o in model.observations.values() if o.fuzzy_field})
+        self.clouds = sorted(
+            name
+            for name, shape in (model.fields or {}).items()
+            if len(shape) == 2 and shape[1] == 3 and name not in self.paths
+        )
+
+    def log(self, timeline: Timeline, base: str, step: int, t: float, fields: dict) -> None:
+        for k, name in enumerate(self.paths):
+            colour = self.COLOURS[k % len(self.COLOURS)]
+            self.point(timeline, base, step, t, name, fields.get(name), colour, f"{name}_path")
+        for name in self.clouds:
+            value = fields.get(name)
+            if value is None or np.ndim(value) != 2 or np.shape(value)[1] != 3:
+                continue
+            points = np.asarray(value, dtype=np.float64)
+            points = points[np.isfinite(points).all(axis=1)]
+            entity = f"world/{base}/{name}"
+            timeline.style(entity, rr.Points3D.from_fields(radii=0.01))
+            timeline.add(entity, "points", step, t, (points, None))
+
+
+VIEW_ENTRY_POINTS = "cep_supervisor.views"
+
+
+def load_view(name: str | None, model: Model) -> View:
+    """The view called `name` (an installed view, or `module:callable`), made for the model;
+    None: the model's own `[model] view`, else `FieldsView`."""
+    name = name or model.view
+    if not name:
+        return FieldsView(model)
+    from importlib import import_module
+    from importlib.metadata import entry_points
+
+    found = [ep for ep in entry_points(group=VIEW_ENTRY_POINTS) if ep.name == name]
+    if found:
+        factory = found[0].load()
+    elif ":" in name:
+        module, _, attr = name.partition(":")
+        factory = getattr(import_module(module), attr)
+    else:
+        known = sorted(ep.name for ep in entry_points(group=VIEW_ENTRY_POINTS))
+        raise ValueError(
+            f"no timeline view {name!r}; installed: {', '.join(known) or 'none'}, or give "
+            "module:callable"
+        )
+    return factory(model)

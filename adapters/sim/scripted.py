@@ -4,7 +4,7 @@ No physics: the TCP follows a scripted path and the worker's COCO-17 skeleton is
 scripted spot. These streams are the bundled examples of the demo, the fixtures of the HRI model
 tests and the input of the engine benchmark; the MuJoCo simulation produces the real thing.
 
-    python -m cep_supervisor.scripted OUTDIR   # writes one JSONL file per scenario
+    python -m cep_supervisor.adapters.sim.scripted OUTDIR   # writes one JSONL file per scenario
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .coco import STANDING
+from cep_supervisor.adapters.camera_skeleton.coco import STANDING
 
 DT = 0.01
 TCP_START = np.array([0.65, 0.0, 0.10])

@@ -1,4 +1,4 @@
-"""Replay a recorded stream of state samples through the engine (SPEC 6).
+"""Replay a recorded stream of state samples through the engine (docs/protocol.md, "Replay").
 
 Input: an MCAP recording of the daemon (its state channels), or JSON Lines: one
 `cep/<env>/state` map per line, arrays as lists, null for missing data.
@@ -16,9 +16,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..engine import Supervisor
+from ..lang import Model
 from . import protocol as P
-from .engine import Supervisor
-from .model import Model
 from .recording import message_counts, read_messages, topic_kind
 from .session import Result, Session
 
@@ -131,15 +131,16 @@ def replay(
     progress=None,
     rrd: Path | None = None,
     prefix: str = "cep",
+    view: str | None = None,
 ) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
     and with `rrd` the Rerun timeline of what was judged (timeline.py)."""
     session = Session(Supervisor(model, n_envs=1))
     timeline = None
     if rrd is not None:
-        from .timeline import Timeline  # Rerun only when asked for
+        from .timeline import Timeline, load_view  # Rerun only when asked for
 
-        timeline = Timeline(model, path=rrd)
+        timeline = Timeline(model, path=rrd, view=load_view(view, model))
     stats = ReplayStats()
     started = time.perf_counter()
     pace = Pace(model.dt) if realtime else None

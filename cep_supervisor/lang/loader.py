@@ -1,4 +1,4 @@
-"""Load a TOML model file (SPEC 4) and compile it into a checked, typed `Model`.
+"""Load a TOML model file and compile it into a checked, typed `Model` (docs/language.md).
 
 Every problem is collected as a `Diagnostic` with the file, line, column and key path; loading
 raises one `ModelError` that carries them all, so `cep-supervisor check` can list every mistake
@@ -12,12 +12,14 @@ import importlib
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from . import checker as C
 from . import ir
 from . import syntax as S
+from .model import Condition, Correction, Element, Model, Observation, Solution
 from .sourcemap import KeyPath, SourceMap, format_path
 
 MODES = ("every", "once")
@@ -57,89 +59,6 @@ class ModelError(Exception):
         super().__init__("\n".join(str(d) for d in diagnostics))
 
 
-@dataclass
-class Observation:
-    name: str
-    properties: dict[str, ir.Node]
-    present: ir.Node | None = None
-    pending: int = 0
-    fuzzy_field: str | None = None  # FUZZY:: observations: the field whose trajectory is kept
-    observer: object | None = None  # a registered Python observer, called with the fields
-    epsilon: float = 0.005  # FUZZY: a shorter movement leaves trajectory constraints unknown
-
-
-@dataclass
-class Element:
-    """A step or a situation: an interval defined by start/general/end constraints."""
-
-    kind: str  # "step" | "situation"
-    name: str
-    start: ir.Node | None
-    general: ir.Node | None
-    end: ir.Node | None
-
-
-@dataclass
-class Condition:
-    name: str
-    constraint: ir.Node
-    reward: float | None
-    penalty: float | None
-    mode: str = "every"
-    terminate: str | None = None
-
-
-@dataclass
-class Correction:
-    name: str
-    when: ir.Node
-    for_ticks: int
-    hint: dict[int, int]  # action component index -> -1 / +1
-    magnitude: dict[int, float]
-
-
-@dataclass
-class Solution:
-    situation: str
-    step: str
-    conditions: list[Condition]
-    corrections: list[Correction]
-
-    @property
-    def name(self) -> str:
-        return f"{self.situation}/{self.step}"
-
-
-@dataclass
-class Model:
-    """A compiled model: what the engine evaluates."""
-
-    name: str
-    dt: float
-    action_names: list[str]
-    action_low: list[float]
-    action_high: list[float]
-    fields: dict[str, tuple] | None
-    observations: dict[str, Observation]
-    steps: dict[str, Element]
-    situations: dict[str, Element]
-    solutions: list[Solution]
-    source: str = "<string>"
-    sha256: str = ""
-    text: str = ""  # the model file, as compiled (recordings carry it)
-    warnings: list[str] = field(default_factory=list)
-
-    def summary(self) -> dict[str, int]:
-        return {
-            "observations": len(self.observations),
-            "steps": len(self.steps),
-            "situations": len(self.situations),
-            "solutions": len(self.solutions),
-            "conditions": sum(len(s.conditions) for s in self.solutions),
-            "corrections": sum(len(s.corrections) for s in self.solutions),
-        }
-
-
 def builtin_models() -> list[str]:
     folder = resources.files("cep_supervisor").joinpath("models")
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
@@ -169,11 +88,13 @@ def load_model(name_or_path: str | Path) -> Model:
 
 def compile_model(text: str, source: str = "<string>") -> Model:
     """Compile model text; raises ModelError listing every problem."""
-    return _Compiler(text, source).run()
+    return ModelLoader(text, source).run()
 
 
-# ------------------------------------------------------------------------------------ compiler
-class _Compiler:
+# ------------------------------------------------------------------------------------ loader
+class ModelLoader:
+    """One pass over a model file: every table checked, every expression type-checked."""
+
     def __init__(self, text: str, source: str):
         self.text = text
         self.source = source
@@ -222,7 +143,7 @@ class _Compiler:
     def unknown_keys(self, table: dict, allowed: tuple, path: KeyPath) -> None:
         for key in table:
             if key not in allowed:
-                hint = ir._suggest(key, allowed)
+                hint = C.suggest(key, allowed)
                 self.error(
                     path + (key,), f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}"
                 )
@@ -237,11 +158,13 @@ class _Compiler:
             self.error(path, f"syntax error: {exc.message}", (exc.line, exc.column))
             return None
 
-    def check(self, text, path: KeyPath, scope: ir.Scope, want: str) -> ir.Node | None:
+    def check(
+        self, text, path: KeyPath, scope: C.Scope, want: str, what: str = "a property"
+    ) -> ir.Node | None:
         tree = self.parse(text, path, "constraint" if want == ir.BOOL else "expression")
         if tree is None:
             return None
-        checker = ir.Checker(self.builder, self.dt)
+        checker = C.Checker(self.builder, self.dt)
         try:
             if want == ir.BOOL:
                 return checker.boolean(tree, scope)
@@ -249,12 +172,12 @@ class _Compiler:
             if node.shape not in (None, ()):
                 self.error(
                     path,
-                    f"a property is a scalar; this expression has shape {node.shape}",
+                    f"{what} is a scalar; this expression has shape {node.shape}",
                     (tree.line, tree.column),
                 )
                 return None
             return node
-        except ir.TypeProblem as exc:
+        except C.TypeProblem as exc:
             if exc.message:  # an empty message: a consequence of an error reported already
                 self.error(path, exc.message, (exc.line, exc.column))
             return None
@@ -276,8 +199,9 @@ class _Compiler:
             (),
         )
         model_t = self.expect(doc, "model", (dict,), (), required=True, default={})
-        self.unknown_keys(model_t, ("name", "dt", "description"), ("model",))
+        self.unknown_keys(model_t, ("name", "dt", "description", "view"), ("model",))
         name = self.expect(model_t, "name", (str,), ("model",), required=True, default="?")
+        view = self.expect(model_t, "view", (str,), ("model",))
         dt = self.expect(model_t, "dt", (int, float), ("model",), default=0.01)
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             self.error(("model", "dt"), f"dt must be a positive number of seconds, got {dt!r}")
@@ -324,6 +248,7 @@ class _Compiler:
             source=self.source,
             sha256=hashlib.sha256(self.text.encode()).hexdigest(),
             text=self.text,
+            view=view,
         )
         used_steps = {s.step for s in solutions}
         for step in steps:
@@ -386,7 +311,7 @@ class _Compiler:
             self.unknown_keys(
                 spec, ("present", "pending", "properties", "fuzzy", "epsilon", "observer"), path
             )
-            scope = ir.Scope("property", fields=fields)
+            scope = C.Scope("property", fields=fields)
             pending = self.expect(spec, "pending", (int,), path, default=0)
             if isinstance(pending, int) and pending < 0:
                 self.error(path + ("pending",), "pending must be >= 0 ticks")
@@ -396,9 +321,7 @@ class _Compiler:
                 present = self.check(spec["present"], path + ("present",), scope, ir.BOOL)
             fuzzy = self.expect(spec, "fuzzy", (str,), path)
             if fuzzy is not None and fields is not None and fuzzy not in fields:
-                self.error(
-                    path + ("fuzzy",), f"unknown field {fuzzy!r}{ir._suggest(fuzzy, fields)}"
-                )
+                self.error(path + ("fuzzy",), f"unknown field {fuzzy!r}{C.suggest(fuzzy, fields)}")
             elif fuzzy is not None and fields is not None and fields[fuzzy] != (3,):
                 self.error(
                     path + ("fuzzy",),
@@ -424,7 +347,8 @@ class _Compiler:
             if observer is not None:
                 for pname in getattr(observer, "properties", ()):
                     props.setdefault(
-                        pname, self.builder.node(("observer", name, pname), ir.NUM, ())
+                        pname,
+                        self.builder.make(ir.ObserverProp, shape=(), observation=name, prop=pname),
                     )
             out[name] = Observation(name, props, present, pending, fuzzy, observer, float(epsilon))
         return out
@@ -482,14 +406,14 @@ class _Compiler:
                     "fuzzy": "FUZZY observation",
                     "observation": "observation",
                 }[kinds]
-                self.error(ipath, f"unknown {what} {target!r}{ir._suggest(target, known)}")
+                self.error(ipath, f"unknown {what} {target!r}{C.suggest(target, known)}")
                 out[inst] = ("invalid", target)
                 continue
             out[inst] = (kinds, target)
         return out
 
-    def _scope(self, instances: dict, prev: bool, step: str | None = None) -> ir.Scope:
-        return ir.Scope(
+    def _scope(self, instances: dict, prev: bool, step: str | None = None) -> C.Scope:
+        return C.Scope(
             "constraint",
             instances=instances,
             prev_intervals=prev,
@@ -533,13 +457,13 @@ class _Compiler:
             if sit is not None and sit not in self.situation_names:
                 self.error(
                     path + ("situation",),
-                    f"unknown situation {sit!r}{ir._suggest(sit, self.situation_names)}",
+                    f"unknown situation {sit!r}{C.suggest(sit, self.situation_names)}",
                 )
             if step is not None and step not in self.step_names:
                 self.error(
                     path + ("step",),
                     f"step {step!r} is used in a solution but not defined"
-                    f"{ir._suggest(step, self.step_names)}",
+                    f"{C.suggest(step, self.step_names)}",
                 )
             if (sit, step) in seen:
                 self.error(path, f"solution {sit}/{step} is defined twice")
@@ -559,6 +483,14 @@ class _Compiler:
             corrections = [c for c in corrections if c is not None]
             out.append(Solution(sit or "?", step or "?", conditions, corrections))
         return out
+
+    def _feedback_value(self, spec, key, path, scope: C.Scope):
+        """A reward or penalty: a number, or an expression over the instances' properties
+        (graded feedback; a constant expression is its number)."""
+        if isinstance(spec.get(key), str):
+            node = self.check(spec[key], path + (key,), scope, ir.NUM, f"a {key}")
+            return node.value if isinstance(node, ir.Const) else node
+        return self._number(spec, key, path)
 
     def _number(self, spec, key, path):
         value = self.expect(spec, key, (int, float), path)
@@ -592,8 +524,8 @@ class _Compiler:
             self.error(path, "missing required key 'constraint'")
         else:
             node = self.check(spec["constraint"], path + ("constraint",), scope, ir.BOOL)
-        reward = self._number(spec, "reward", path)
-        penalty = self._number(spec, "penalty", path)
+        reward = self._feedback_value(spec, "reward", path, scope)
+        penalty = self._feedback_value(spec, "penalty", path, scope)
         if reward is None and penalty is None and "reward" not in spec and "penalty" not in spec:
             self.error(path, "a condition needs a reward, a penalty or both")
         mode = self.expect(spec, "mode", (str,), path, default="every")
@@ -637,18 +569,19 @@ class _Compiler:
                     self.error(
                         cpath,
                         f"unknown action component {comp!r}"
-                        f"{ir._suggest(comp, action_names)}; actions: "
+                        f"{C.suggest(comp, action_names)}; actions: "
                         f"{', '.join(action_names)}",
                     )
                     continue
-                if key == "hint" and value not in (-1, 0, 1) or isinstance(value, bool):
+                if key == "hint" and (isinstance(value, bool) or value not in (-1, 0, 1)):
                     self.error(cpath, f"a hint is -1, 0 or +1, got {value!r}")
                     continue
-                if key == "magnitude" and not (
-                    isinstance(value, int | float) and value > 0 and math.isfinite(value)
-                ):  # (0 would be a correction to 0, which SPEC 5's feedback, with no mask of
-                    # the corrected components, cannot tell from a hint without a magnitude)
-                    self.error(cpath, f"a magnitude is a finite number > 0, got {value!r}")
+                if key == "magnitude" and (
+                    isinstance(value, bool)
+                    or not isinstance(value, int | float)
+                    or not (value >= 0 and math.isfinite(value))
+                ):  # (0 is a correction to 0: the feedback's `corrected` tells it from none)
+                    self.error(cpath, f"a magnitude is a finite number >= 0, got {value!r}")
                     continue
                 target[action_names.index(comp)] = value
         if when is None:

@@ -1,4 +1,4 @@
-"""`cep-supervisor serve`: the supervisor as a Zenoh service (SPEC 5).
+"""`cep-supervisor serve`: the supervisor as a Zenoh service (docs/protocol.md).
 
 Zenoh delivers state samples into a channel of its own (no Python, no GIL, per sample), from
 which an intake thread moves them to the input queue a burst at a time; batches and queries
@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from ..engine import Supervisor
+from ..lang import Model
 from . import protocol as P
-from .engine import Supervisor
-from .model import Model
 from .recording import MODEL_METADATA, Recorder
 from .session import Session
 from .transport import ZenohOptions, make_config
@@ -44,6 +44,7 @@ class DaemonOptions:
     record: str | None = None  # MCAP file
     rerun: str | None = None  # .rrd file of the timeline (timeline.py)
     rerun_url: str | None = None  # or a running Rerun viewer
+    view: str | None = None  # the timeline's view of the world (default: the model's)
     events: str = "changes"  # all | changes (all but `update`) | none
     limits: P.Limits | None = None
     supervisor_id: str | None = None
@@ -98,10 +99,11 @@ class Daemon:
             )
         self._timeline = None
         if self.opts.rerun or self.opts.rerun_url:
-            from .timeline import BackgroundTimeline, Timeline  # Rerun only when asked for
+            from .timeline import BackgroundTimeline, Timeline, load_view  # Rerun: if asked for
 
+            view = load_view(self.opts.view, model)
             self._timeline = BackgroundTimeline(
-                Timeline(model, path=self.opts.rerun, url=self.opts.rerun_url)
+                Timeline(model, path=self.opts.rerun, url=self.opts.rerun_url, view=view)
             )
         self._started = time.time()
         self.z: zenoh.Session | None = None

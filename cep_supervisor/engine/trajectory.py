@@ -1,4 +1,4 @@
-"""Trajectory constraints (SPEC 4.2): the Arc and Fuzzy features of a path, for a batch.
+"""Trajectory constraints: the Arc and Fuzzy features of a path, for a batch (docs/language.md).
 
 A FUZZY:: observation keeps, per environment, the path of a 3-D field during the interval of
 the step being diagnosed. It keeps it as running sums (count, first point, moments up to the
@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 import skfuzzy
 
-#: The direction classes of SPEC 4.2, 1-based in the spec, 0-based here.
+#: The 26 direction classes (docs/language.md, "Fuzzy"): 1-based there, 0-based here.
 CLASSES = np.array(
     [
         (1, 0, 0),
@@ -202,8 +202,9 @@ CLOSED_FORM_GAP = 1e-3  # beyond: rows whose middle eigenvalue is below this of 
 def _plane(m2: np.ndarray, last: np.ndarray):
     """The least-squares plane of each path from its scatter matrix `m2` (n, 3, 3): the
     singular vector of the centred points with the smallest singular value, i.e. the
-    eigenvector of `m2` with the smallest eigenvalue. Returns the normal (oriented as SPEC 4.2
-    says) and the in-plane axes (n, 2, 3): u (towards the last point) and v = normal x u."""
+    eigenvector of `m2` with the smallest eigenvalue. Returns the normal (oriented as
+    docs/language.md says) and the in-plane axes (n, 2, 3): u (towards the last point) and
+    v = normal x u."""
     if len(m2) <= EIGH_ROWS:  # few rows: one batched LAPACK call has the least overhead
         normal = np.linalg.eigh(m2)[1][:, :, 0]  # eigenvalues ascending
     else:

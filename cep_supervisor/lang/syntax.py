@@ -278,7 +278,7 @@ class _Build(Transformer):
 
 @lru_cache(maxsize=1)
 def _parser() -> Lark:
-    grammar = resources.files("cep_supervisor").joinpath("grammar.lark").read_text("utf-8")
+    grammar = resources.files("cep_supervisor.lang").joinpath("grammar.lark").read_text("utf-8")
     return Lark(
         grammar,
         start=["constraint", "expression"],

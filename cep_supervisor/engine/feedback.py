@@ -1,9 +1,10 @@
 """What one tick of the engine answers: feedback arrays for the batch, and the events.
 
-The arrays are what an RL loop consumes (reward, has_reward, terminate, hint, correction); the
-per-environment details (which conditions fired, which intervals are active, the lifecycle
-events) are kept as masks and turned into Python lists only when asked for, so the hot path does
-not pay for what nobody reads.
+The arrays are what an RL loop consumes (reward, has_reward, terminate, hint, correction,
+corrected); the per-environment details (which conditions fired, which intervals are active,
+the life-cycle events) are kept as masks and turned into Python lists only when asked for, so
+the hot path does not pay for what nobody reads. The wire messages made of them are the
+service's (`cep_supervisor.service.protocol`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ TERMINATE_NAMES = (None, "success", "failure")
 
 @dataclass(frozen=True)
 class Event:
-    """An interval or observation lifecycle event (SPEC 5, `cep/<env>/events`)."""
+    """An interval or observation life-cycle event."""
 
     env: int  # batch row
     kind: str  # start, end, new, update, pending, continue, cancel
@@ -26,17 +27,6 @@ class Event:
     episode: int
     step: int
     t: float
-
-    def to_message(self) -> dict:
-        return {
-            "v": 1,
-            "kind": self.kind,
-            "element": self.element,
-            "name": self.name,
-            "episode": self.episode,
-            "step": self.step,
-            "t": self.t,
-        }
 
 
 class Feedback:
@@ -78,9 +68,9 @@ class Feedback:
         return TERMINATE_NAMES[int(self.terminate[i])]
 
     def fired(self, i: int) -> list[dict]:
-        """The conditions that fired for row i, in model order."""
+        """The conditions that fired for row i, in model order, with the value each gave."""
         return [
-            {"solution": sol, "condition": cond, "value": value}
+            {"solution": sol, "condition": cond, "value": _at(value, i)}
             for sol, cond, value, mask in self._fired
             if mask[i]
         ]
@@ -101,6 +91,9 @@ class Feedback:
     def fired_table(self) -> tuple[list[list[dict]], np.ndarray]:
         """(the distinct `fired` lists among the rows, each row's index into them): what
         `fired_lists` expands, and what an encoder packs once per distinct list."""
+        if any(isinstance(value, np.ndarray) for _, _, value, _ in self._fired):
+            n = len(self)  # graded values differ from row to row: a list each
+            return [self.fired(i) for i in range(n)], np.arange(n)
         entries = [
             {"solution": sol, "condition": cond, "value": value}
             for sol, cond, value, _ in self._fired
@@ -149,97 +142,39 @@ class Feedback:
         out.sort(key=lambda e: e.env)  # stable: keeps the level order within a row
         return out
 
-    def _event_rows(self, env_ids, skip: tuple[str, ...]) -> tuple[list[int], list[dict]]:
-        """The `events` messages of SPEC 5 (each with its row's id from `env_ids`) and their
-        rows, in level order: one list comprehension per kind of event, not an Event each."""
-        rows, out = [], []
+    def event_columns(self, skip: tuple[str, ...] = ()):
+        """The events as columns, in level order (not grouped by row): (row, kind, element,
+        name, episode, step, t) lists, one entry per event, built a kind at a time."""
+        rows, kinds, elements, names, episodes, steps, times = [], [], [], [], [], [], []
         for kind, element, name, mask, (episode, step, t) in self._events:
             if kind in skip:
                 continue
             idx = np.flatnonzero(mask)
             if not len(idx):
                 continue
+            k = len(idx)
             rows += idx.tolist()
-            columns = (
-                episode[idx].astype(np.int64).tolist(),
-                step[idx].astype(np.int64).tolist(),
-                t[idx].astype(np.float64).tolist(),
-                map(env_ids.__getitem__, idx.tolist()),
-            )
-            out += [
-                {"v": 1, "kind": kind, "element": element, "name": name, "episode": ep,
-                 "step": st, "t": at, "env": env}
-                for ep, st, at, env in zip(*columns, strict=True)
-            ]  # fmt: skip
-        return rows, out
-
-    def event_messages(self, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
-        """`events()` as the `events` messages of SPEC 5, each with its row's id from
-        `env_ids`: what the daemon publishes for a batch, without an Event per event."""
-        rows, out = self._event_rows(env_ids, skip)
-        if not rows:
-            return out
-        order = np.argsort(np.array(rows), kind="stable")  # by row, like events()
-        return [out[k] for k in order.tolist()]
-
-    def event_lists(self, env_ids, skip: tuple[str, ...] = ()) -> list[list[dict]]:
-        """`event_messages` split by row: row i's events, in the order `events()` gives."""
-        per_row: list[list[dict]] = [[] for _ in range(len(self))]
-        for row, message in zip(*self._event_rows(env_ids, skip), strict=True):
-            per_row[row].append(message)
-        return per_row
+            kinds += [kind] * k
+            elements += [element] * k
+            names += [name] * k
+            episodes += episode[idx].astype(np.int64).tolist()
+            steps += step[idx].astype(np.int64).tolist()
+            times += t[idx].astype(np.float64).tolist()
+        return rows, kinds, elements, names, episodes, steps, times
 
     def apply(self, action: np.ndarray, low, high) -> np.ndarray:
         """The action to execute: each corrected component replaced, clipped to the bounds."""
         return apply_correction(action, self.corrected, self.correction, low, high)
 
-    def message(self, i: int, seq=None, env=None) -> dict:
-        """Row i as the `cep/<env>/feedback` map of SPEC 5 (also the replay JSONL line)."""
-        return {
-            "v": 1,
-            "env": int(self.env[i]) if env is None else env,
-            "episode": int(self.episode[i]),
-            "step": int(self.step[i]),
-            "seq": seq,
-            "reward": float(self.reward[i]),
-            "has_reward": bool(self.has_reward[i]),
-            "terminate": self.terminate_name(i),
-            "hint": [int(h) for h in self.hint[i]],
-            "correction": [float(c) for c in self.correction[i]],
-            "fired": self.fired(i),
-            "active": self.active(i),
-        }
 
-    def messages(self, seq: list, env: list) -> list[dict]:
-        """`message(i, seq[i], env[i])` for every row, built from whole columns (the lists of
-        fired conditions and active intervals row by row for a few rows, where sharing them
-        between rows costs more than it saves)."""
-        n = len(self)
-        few = n < 16
-        columns = (
-            env,
-            self.episode.astype(np.int64).tolist(),
-            self.step.astype(np.int64).tolist(),
-            seq,
-            self.reward.astype(np.float64).tolist(),
-            self.has_reward.astype(bool).tolist(),
-            [TERMINATE_NAMES[code] for code in self.terminate.tolist()],
-            self.hint.astype(np.int64).tolist(),
-            self.correction.astype(np.float64).tolist(),
-            [self.fired(i) for i in range(n)] if few else self.fired_lists(),
-            [self.active(i) for i in range(n)] if few else self.active_lists(),
-        )
-        return [
-            {"v": 1, "env": e, "episode": ep, "step": st, "seq": s, "reward": r,
-             "has_reward": h, "terminate": term, "hint": hi, "correction": c, "fired": f,
-             "active": a}
-            for e, ep, st, s, r, h, term, hi, c, f, a in zip(*columns, strict=True)
-        ]  # fmt: skip
+def _at(value, i: int) -> float:
+    """A fired value of row i: a number, or a graded value's entry."""
+    return float(value[i]) if isinstance(value, np.ndarray) else value
 
 
 def apply_correction(action, corrected, correction, low, high) -> np.ndarray:
-    """SPEC 4.2: the agent's action with each corrected component replaced by its correction,
-    clipped to the action bounds."""
+    """The agent's action with each corrected component replaced by its correction, clipped to
+    the action bounds (docs/language.md, "Corrections")."""
     executed = np.where(corrected, correction, np.asarray(action, dtype=np.float64))
     return np.clip(executed, low, high)
 

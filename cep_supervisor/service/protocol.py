@@ -1,7 +1,12 @@
-"""The wire protocol of SPEC 5: decoding and checking state messages, encoding feedback.
+"""The wire protocol (docs/protocol.md): every message the supervisor and its peers exchange,
+parsed and built here alone.
 
-Shared by the replay path and the daemon, so that both accept and reject exactly the same input
-(the JSONL replay is the conformance interface for what the daemon sends). Every rejection is a
+States in (`parse_state`, `parse_batch`, and the plain-form fast check `plain_envelope` with
+`FieldLayout`), feedback, events and errors out (`feedback_messages`, `batch_feedback`,
+`event_messages`, `ProtocolError.message`), and the other direction for agents and adapters
+(`state_message`, `batch_state_message`, `FeedbackColumns`). Shared by the daemon, replay, the
+client and the adapters, so that all accept, reject and write exactly the same messages (the
+JSONL replay is the conformance interface for what the daemon sends). Every rejection is a
 `ProtocolError` with a stable `code` and a `detail` that names the offending field.
 """
 
@@ -14,9 +19,11 @@ from itertools import chain
 import msgpack
 import numpy as np
 
+from ..engine.feedback import TERMINATE_NAMES
+
 VERSION = 1
 
-# rejection codes (SPEC 5: "rejected with a clear code")
+# rejection codes (docs/protocol.md, "Errors")
 NOT_MSGPACK = "not_msgpack"
 NOT_JSON = "not_json"
 NOT_A_MAP = "not_a_map"
@@ -650,8 +657,8 @@ def decode_native(value) -> np.ndarray:
 def batch_rows(message: dict) -> list[dict]:
     """A batched feedback map as the per-environment feedback maps it stands for (without
     `fired` and `active` where the batch asked for no detail)."""
-    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction")
-    columns = {k: decode_native(message[k]).tolist() for k in numeric}
+    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction", "corrected")
+    columns = {k: decode_native(message[k]).tolist() for k in numeric if k in message}
     columns.update(
         {k: unpacked(message[k]) for k in ("env", "terminate", "fired", "active") if k in message}
     )
@@ -665,6 +672,7 @@ def batch_rows(message: dict) -> list[dict]:
         "terminate",
         "hint",
         "correction",
+        "corrected",
         "fired",
         "active",
     )
@@ -672,3 +680,230 @@ def batch_rows(message: dict) -> list[dict]:
     return [
         {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
     ]
+
+
+# ----------------------------------------------------------------------- feedback, events out
+_TERMINATE_BY_CODE = np.array(TERMINATE_NAMES, dtype=object)
+
+
+def feedback_messages(fb, seq: list, env: list) -> list[dict]:
+    """The `<prefix>/<env>/feedback` map of every row of an engine `Feedback` (also the replay
+    JSONL lines), row i answering the state of `env[i]` with `seq[i]`; built from whole
+    columns (the lists of fired conditions and active intervals row by row for a few rows,
+    where sharing them between rows costs more than it saves)."""
+    n = len(fb)
+    few = n < 16
+    columns = (
+        env,
+        fb.episode.astype(np.int64).tolist(),
+        fb.step.astype(np.int64).tolist(),
+        seq,
+        fb.reward.astype(np.float64).tolist(),
+        fb.has_reward.astype(bool).tolist(),
+        _TERMINATE_BY_CODE[fb.terminate].tolist(),
+        fb.hint.astype(np.int64).tolist(),
+        fb.correction.astype(np.float64).tolist(),
+        fb.corrected.astype(bool).tolist(),
+        [fb.fired(i) for i in range(n)] if few else fb.fired_lists(),
+        [fb.active(i) for i in range(n)] if few else fb.active_lists(),
+    )
+    return [
+        {"v": VERSION, "env": e, "episode": ep, "step": st, "seq": s, "reward": r,
+         "has_reward": h, "terminate": term, "hint": hi, "correction": c, "corrected": k,
+         "fired": f, "active": a}
+        for e, ep, st, s, r, h, term, hi, c, k, f, a in zip(*columns, strict=True)
+    ]  # fmt: skip
+
+
+def feedback_message(fb, i: int, seq=None, env=None) -> dict:
+    """Row i of a `Feedback` as its feedback map (`env`: the row's engine index if not
+    given)."""
+    return {
+        "v": VERSION,
+        "env": int(fb.env[i]) if env is None else env,
+        "episode": int(fb.episode[i]),
+        "step": int(fb.step[i]),
+        "seq": seq,
+        "reward": float(fb.reward[i]),
+        "has_reward": bool(fb.has_reward[i]),
+        "terminate": fb.terminate_name(i),
+        "hint": fb.hint[i].astype(np.int64).tolist(),
+        "correction": fb.correction[i].astype(np.float64).tolist(),
+        "corrected": fb.corrected[i].astype(bool).tolist(),
+        "fired": fb.fired(i),
+        "active": fb.active(i),
+    }
+
+
+def event_message(event, env=None) -> dict:
+    """An engine `Event` as its `<prefix>/<env>/events` message (`env`: its row, if not
+    given)."""
+    return {
+        "v": VERSION,
+        "kind": event.kind,
+        "element": event.element,
+        "name": event.name,
+        "episode": event.episode,
+        "step": event.step,
+        "t": event.t,
+        "env": event.env if env is None else env,
+    }
+
+
+def batch_feedback(parts: list, group: str, detail: bool, packed: bool) -> dict:
+    """The `<prefix>/batch/<group>/feedback` map of a batch's accepted rows, from the engine's
+    `Feedback` of each tick that answered some of them: `parts` is [(feedback, env ids, seq)]
+    in row order (one, unless a tick failed and was tried again on parts of the batch).
+    Numeric columns in the binary array form; `fired` and `active` per row unless the batch
+    asked for no detail, already in msgpack with `packed` (`Packed`, each distinct row value
+    packed once: send the map with `pack_map`)."""
+
+    def column(get, dtype=None):
+        arrays = [get(fb) for fb, _, _ in parts]
+        out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+        return out if dtype is None else out.astype(dtype)
+
+    message = {
+        "v": VERSION,
+        "group": group,
+        "env": parts[0][1] if len(parts) == 1 else [e for _, env, _ in parts for e in env],
+        "episode": encode_array(column(lambda fb: fb.episode)),
+        "step": encode_array(column(lambda fb: fb.step, np.int64)),
+        "seq": encode_array(np.concatenate([np.asarray(s, dtype=np.int64) for *_, s in parts])),
+        "reward": encode_array(column(lambda fb: fb.reward)),
+        "has_reward": encode_array(column(lambda fb: fb.has_reward)),
+        "terminate": _TERMINATE_BY_CODE[column(lambda fb: fb.terminate)].tolist(),
+        "hint": encode_array(column(lambda fb: fb.hint, np.int64)),
+        "correction": encode_array(column(lambda fb: fb.correction)),
+        "corrected": encode_array(column(lambda fb: fb.corrected)),
+    }
+    if detail:  # per-row lists: the costly part of a large batch's answer
+        for key, table in (("fired", "fired_table"), ("active", "active_table")):
+            distinct, index = _joined([getattr(fb, table)() for fb, _, _ in parts])
+            message[key] = (
+                packed_rows(distinct, index) if packed else [distinct[i] for i in index.tolist()]
+            )
+    return message
+
+
+def _joined(tables: list[tuple[list, np.ndarray]]) -> tuple[list, np.ndarray]:
+    """(distinct values, each row's index) of tables one after the other."""
+    if len(tables) == 1:
+        return tables[0]
+    distinct, index, offset = [], [], 0
+    for values, rows in tables:
+        distinct += values
+        index.append(rows + offset)
+        offset += len(values)
+    return distinct, np.concatenate(index)
+
+
+def _events(fb, env_ids, skip) -> tuple[list[int], list[dict]]:
+    rows, kinds, elements, names, episodes, steps, times = fb.event_columns(skip)
+    out = [
+        {"v": VERSION, "kind": kind, "element": element, "name": name, "episode": ep,
+         "step": st, "t": at, "env": env_ids[row]}
+        for row, kind, element, name, ep, st, at in zip(
+            rows, kinds, elements, names, episodes, steps, times, strict=True
+        )
+    ]  # fmt: skip
+    return rows, out
+
+
+def event_messages(fb, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
+    """The `<prefix>/<env>/events` messages of a tick (but those of the kinds in `skip`), each
+    with its row's id from `env_ids`, grouped by row in the order the levels made them."""
+    rows, out = _events(fb, env_ids, skip)
+    if not rows:
+        return out
+    order = np.argsort(np.array(rows), kind="stable")
+    return [out[k] for k in order.tolist()]
+
+
+def event_lists(fb, env_ids, skip: tuple[str, ...] = ()) -> list[list[dict]]:
+    """`event_messages` split by row: row i's events, in level order."""
+    per_row: list[list[dict]] = [[] for _ in range(len(fb))]
+    for row, message in zip(*_events(fb, env_ids, skip), strict=True):
+        per_row[row].append(message)
+    return per_row
+
+
+# --------------------------------------------------------------------- states out, feedback in
+def state_message(env, episode: int, step: int, seq: int, fields: dict, *, t=None, action=None,
+                  reset: bool = False) -> dict:  # fmt: skip
+    """A `<prefix>/<env>/state` map in the plain form the daemon checks fastest: whole numbers
+    as ints, `t` a float, numeric fields in the binary array form (NaN is missing data, as nil
+    is), the action a list of floats."""
+    msg = {"v": VERSION, "env": env, "episode": int(episode), "step": int(step), "seq": int(seq)}
+    if t is not None:
+        msg["t"] = float(t)
+    msg["reset"] = bool(reset)
+    if action is not None:
+        msg["action"] = np.asarray(action, dtype=np.float64).tolist()
+    msg["fields"] = {k: encode_array(np.asarray(v, dtype=np.float64)) for k, v in fields.items()}
+    return msg
+
+
+def batch_state_message(env: list, episode, step, seq, fields: dict, *, t=None, action=None,
+                        reset=None, detail: bool = True) -> dict:  # fmt: skip
+    """A `<prefix>/batch/<group>/state` map: one row per environment, columns in the binary
+    array form."""
+    n = len(env)
+    msg = {
+        "v": VERSION,
+        "env": list(env),
+        "episode": encode_array(np.asarray(episode, dtype=np.int64)),
+        "step": encode_array(np.asarray(step, dtype=np.int64)),
+        "seq": encode_array(np.asarray(seq, dtype=np.int64)),
+    }
+    if t is not None:
+        msg["t"] = encode_array(np.asarray(t, dtype=np.float64))
+    msg["reset"] = [False] * n if reset is None else [bool(r) for r in np.broadcast_to(reset, n)]
+    if action is not None:
+        msg["action"] = encode_array(np.asarray(action, dtype=np.float64))
+    if not detail:
+        msg["detail"] = False
+    msg["fields"] = {k: encode_array(np.asarray(v, dtype=np.float64)) for k, v in fields.items()}
+    return msg
+
+
+class FeedbackColumns:
+    """Feedback messages received (one per environment, or a batch's), as the arrays the
+    engine's `Feedback` holds: what an agent over the wire executes and learns from."""
+
+    def __init__(self, messages: list[dict] | None = None, batch: dict | None = None):
+        if batch is not None:
+            self.reward = decode_native(batch["reward"]).astype(np.float64)
+            self.has_reward = decode_native(batch["has_reward"]).astype(bool)
+            self.hint = decode_native(batch["hint"]).astype(np.int8)
+            self.correction = decode_native(batch["correction"]).astype(np.float64)
+            corrected = decode_native(batch["corrected"]) if "corrected" in batch else None
+            terminate = batch["terminate"]
+            self._fired = unpacked(batch["fired"]) if "fired" in batch else None
+        else:
+            messages = messages or []
+            self.reward = np.array([m["reward"] for m in messages], dtype=np.float64)
+            self.has_reward = np.array([m["has_reward"] for m in messages], dtype=bool)
+            self.hint = np.array([m["hint"] for m in messages], dtype=np.int8).reshape(
+                len(messages), -1
+            )
+            self.correction = np.array([m["correction"] for m in messages], dtype=np.float64)
+            self.correction = self.correction.reshape(self.hint.shape)
+            corrected = None
+            if messages and all("corrected" in m for m in messages):
+                corrected = np.array([m["corrected"] for m in messages], dtype=bool)
+            terminate = [m["terminate"] for m in messages]
+            self._fired = [m["fired"] for m in messages]
+        self.terminate = np.array([_TERMINATE_CODES[t] for t in terminate], dtype=np.int8)
+        if corrected is None:  # a supervisor from before `corrected`: a correction to 0 reads
+            corrected = (self.hint != 0) & (self.correction != 0)  # as none
+        self.corrected = np.asarray(corrected, dtype=bool).reshape(self.hint.shape)
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    def fired(self, i: int) -> list[dict]:
+        return [] if self._fired is None else self._fired[i]
+
+
+_TERMINATE_CODES = {name: code for code, name in enumerate(TERMINATE_NAMES)}

@@ -1,5 +1,5 @@
 """MCAP recordings of what passes through the daemon: one channel per key expression, the
-msgpack payloads as they were on the wire, with their log times (SPEC 6)."""
+msgpack payloads as they were on the wire, with their log times (docs/protocol.md)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,113 @@
+"""The engine's per-environment state: one column (a numpy array with a leading environment
+dimension) per slot, addressed by integer slots that the plan hands out for typed keys.
+
+A tick works on its batch's rows of every column (`gather`), and writes them back at its end
+(`scatter`): a tick that fails changes nothing. Slots are allocated once, when a model is
+planned; a history whose shape is known only from the data (`lag` of an undeclared field) gets
+its column on first use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+
+class StateKey(NamedTuple):
+    """What a column holds: `owner` (env, observation, step, situation, history, path,
+    solution), the name of the thing it belongs to, and which of its values."""
+
+    owner: str
+    name: str
+    attr: str
+
+
+@dataclass(frozen=True)
+class SlotSpec:
+    key: StateKey
+    fill: object  # the value of a fresh environment (and after an episode boundary)
+    dtype: type
+    shape: tuple | None  # per environment; None: known on first use
+    owned: bool  # never handed out (to a Feedback, the caller): reset in place
+
+
+class StateLayout:
+    """The slots of one model's state, in allocation order."""
+
+    def __init__(self) -> None:
+        self.specs: list[SlotSpec] = []
+        self.index: dict[StateKey, int] = {}
+
+    def add(self, key: StateKey, fill, dtype, shape: tuple | None = (), owned=False) -> int:
+        if key in self.index:
+            raise ValueError(f"state slot {key} allocated twice")
+        self.index[key] = len(self.specs)
+        self.specs.append(SlotSpec(key, fill, dtype, shape, owned))
+        return self.index[key]
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def bytes_per_env(self, shapes: dict[int, tuple] | None = None) -> int:
+        """The state's size per environment (histories of unknown shape: as far as known)."""
+        total = 0
+        for i, spec in enumerate(self.specs):
+            shape = spec.shape if spec.shape is not None else (shapes or {}).get(i)
+            if shape is not None:
+                total += int(np.prod(shape, dtype=np.int64)) * np.dtype(spec.dtype).itemsize
+        return total
+
+
+class State:
+    """The columns of a layout for `capacity` environments, grown on demand."""
+
+    def __init__(self, layout: StateLayout, capacity: int):
+        self.layout = layout
+        self.capacity = capacity
+        self.arrays: list[np.ndarray | None] = [
+            None if s.shape is None else np.full((capacity, *s.shape), s.fill, dtype=s.dtype)
+            for s in layout.specs
+        ]
+
+    def allocate(self, slot: int, shape: tuple) -> np.ndarray:
+        """The column of a slot whose shape is known from the data, (re)made for `shape`."""
+        spec = self.layout.specs[slot]
+        arr = self.arrays[slot] = np.full((self.capacity, *shape), spec.fill, dtype=spec.dtype)
+        return arr
+
+    def grow(self, capacity: int) -> None:
+        if capacity <= self.capacity:
+            return
+        for i, arr in enumerate(self.arrays):
+            if arr is None:
+                continue
+            spec = self.layout.specs[i]
+            bigger = np.full((capacity, *arr.shape[1:]), spec.fill, dtype=arr.dtype)
+            bigger[: self.capacity] = arr
+            self.arrays[i] = bigger
+        self.capacity = capacity
+
+    def gather(self, rows) -> list:
+        """The rows' columns: the state's own for all rows (None), else copies."""
+        if rows is None:
+            return list(self.arrays)
+        return [None if a is None else take(a, rows) for a in self.arrays]
+
+    def scatter(self, rows, local: list) -> None:
+        if rows is None:
+            self.arrays[:] = local
+            return
+        arrays = self.arrays
+        for i, value in enumerate(local):
+            if value is not None:
+                arrays[i][rows] = value
+
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.arrays if a is not None)
+
+
+def take(arr: np.ndarray, rows) -> np.ndarray:
+    """A copy of the rows (a slice or indices) of a state column."""
+    return arr[rows].copy() if type(rows) is slice else arr[rows]

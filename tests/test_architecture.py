@@ -1,0 +1,85 @@
+"""The wings import only downwards (docs/architecture.md): lang <- engine <- service, and the
+adapters and policies on top; the core imports none of the extras at module level."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = {  # source folder -> its installed package
+    ROOT / "cep_supervisor": "cep_supervisor",
+    ROOT / "adapters": "cep_supervisor.adapters",
+    ROOT / "policies": "cep_supervisor.policies",
+}
+ALLOWED = {
+    "cep_supervisor.lang": {"cep_supervisor.lang"},
+    "cep_supervisor.engine": {"cep_supervisor.lang", "cep_supervisor.engine"},
+    "cep_supervisor.service": {
+        "cep_supervisor.lang",
+        "cep_supervisor.engine",
+        "cep_supervisor.service",
+    },
+}
+EXTRAS = {"mujoco", "gymnasium", "torch", "rerun", "can"}
+
+
+def modules():
+    for folder, package in PACKAGES.items():
+        for path in sorted(folder.rglob("*.py")):
+            parts = path.relative_to(folder).with_suffix("").parts
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            yield path, ".".join((package, *parts)), path.name == "__init__.py"
+
+
+def imports(path: Path, name: str, is_package: bool, top_level_only: bool):
+    """(imported module, line) of every import; relative ones resolved."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    here = name if is_package else name.rpartition(".")[0]
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = here.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module
+            yield target, node.lineno
+            for alias in node.names:  # `from . import protocol`: a module too
+                yield f"{target}.{alias.name}", node.lineno
+
+
+def wing(module: str) -> str | None:
+    for key in ALLOWED:
+        if module == key or module.startswith(key + "."):
+            return key
+    return None
+
+
+@pytest.mark.parametrize("path, name, is_package", list(modules()), ids=lambda v: str(v))
+def test_each_wing_imports_only_the_wings_below_it(path, name, is_package):
+    mine = wing(name)
+    if mine is None:
+        return
+    for target, line in imports(path, name, is_package, top_level_only=False):
+        if not target.startswith("cep_supervisor"):
+            continue
+        theirs = wing(target) or target  # the top package, the adapters, the policies: no
+        assert theirs in ALLOWED[mine], f"{path.relative_to(ROOT)}:{line} imports {target}"
+
+
+@pytest.mark.parametrize("path, name, is_package", list(modules()), ids=lambda v: str(v))
+def test_the_core_imports_no_extra_at_module_level(path, name, is_package):
+    if wing(name) is None and name not in ("cep_supervisor", "cep_supervisor.cli"):
+        return
+    if name == "cep_supervisor.service.timeline":
+        return  # the timeline is the viz extra; the core imports it only when asked for
+    for target, line in imports(path, name, is_package, top_level_only=True):
+        assert target.split(".")[0] not in EXTRAS, f"{path.relative_to(ROOT)}:{line}: {target}"
