@@ -1,4 +1,4 @@
-"""The Rerun timeline, the shipped recordings and the demo (issue 7)."""
+"""The Rerun timeline, its views of a task's world, the shipped recordings and the demo."""
 
 from __future__ import annotations
 
@@ -206,3 +206,49 @@ def test_the_demo_runs_the_daemon_the_simulation_and_writes_both_files(tmp_path,
     rows = rrd_rows(rrd)
     assert any(e.endswith("/situation/CooperativeHumanRight") for e in rows)
     assert np.all([len(v) > 0 for v in rows.values()])
+
+
+def test_a_model_without_a_view_is_drawn_from_its_fields(tmp_path):
+    """The default view, from the model alone: a FUZZY observation's field as a point and its
+    path, a field declared [K, 3] as K points (NaN rows left out); an unknown view is a clear
+    error; the reference model's view is found by the name it gives."""
+    from cep_supervisor import compile_model
+    from cep_supervisor.adapters.sim.world_view import HriView
+    from cep_supervisor.service.timeline import FieldsView, load_view
+
+    model = compile_model(
+        """
+[model]
+name = "arm"
+[action]
+names = ["u"]
+[fields]
+hand = [3]
+cloud = [4, 3]
+[observations.Hand]
+fuzzy = "hand"
+[steps.Move]
+[situations.Always]
+[[solutions]]
+situation = "Always"
+step = "Move"
+"""
+    )
+    assert isinstance(load_view(None, model), FieldsView)
+    assert isinstance(load_view(None, MODEL), HriView)  # [model] view = "hri-disassembly"
+    with pytest.raises(ValueError, match="no timeline view 'nope'"):
+        load_view("nope", model)
+    rrd = tmp_path / "arm.rrd"
+    timeline = Timeline(model, path=rrd)
+    cloud = np.arange(12.0).reshape(4, 3)
+    cloud[2] = np.nan
+    for step in range(11):
+        state = {"v": 1, "env": 0, "episode": 0, "step": step, "seq": step,
+                 "fields": {"hand": [0.1 * step, 0.0, 0.5], "cloud": cloud.tolist()}}  # fmt: skip
+        sample = P.parse_state(P.unpack(P.pack(state)))
+        timeline.log(sample, {"has_reward": False, "fired": [], "hint": [0], "correction": [0]}, [])
+    timeline.close()
+    rows = rrd_rows(rrd)
+    assert len(rows["/world/env0/ep0/hand"]) == 11
+    assert [r["step"] for r in rows["/world/env0/ep0/hand_path"]] == [5, 10]
+    assert len(rows["/world/env0/ep0/cloud"][0]["Points3D:positions"]) == 3
