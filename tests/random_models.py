@@ -80,7 +80,7 @@ def _constraint(rng, props, intervals: list[str], depth: int = 0, seconds=True) 
 
 
 def random_model(
-    rng: np.random.Generator, *, trajectories=True, previous=True, zero_magnitude=True
+    rng: np.random.Generator, *, trajectories=True, previous=True, zero_magnitude=True, graded=True
 ) -> str:
     """The text of a random, valid model (`previous`: steps and situations may read
     intervals, as of the previous tick)."""
@@ -129,7 +129,7 @@ def random_model(
             lines.append("")
     pairs = [(x, s) for x in situations for s in steps]
     rng.shuffle(pairs)
-    values = [1.0, -1.0, 2.0, -2.0, 5.0, -5.0, 0.5]
+    values = [1.0, 2.0, 5.0, 0.5]
     for x, s in pairs[: int(rng.integers(1, len(pairs) + 1))]:
         lines += ["[[solutions]]", f'situation = "{x}"', f'step = "{s}"']
         inst = {"o": "O", "e": f"STEPS::{s}", "y": f"SITUATIONS::{x}", "tr": "FUZZY::T"}
@@ -146,10 +146,14 @@ def random_model(
                 constraint = _constraint(rng, props, ["e", "y"], seconds=True)
             lines.append(f'  constraint = "{constraint}"')
             kinds = rng.integers(3)
-            if kinds in (0, 2):
-                lines.append(f"  reward = {values[rng.integers(len(values))]}")
-            if kinds in (1, 2):
-                lines.append(f"  penalty = {-abs(values[rng.integers(len(values))])}")
+            for key, wanted, sign in (("reward", (0, 2), 1), ("penalty", (1, 2), -1)):
+                if kinds not in wanted:
+                    continue
+                if graded and rng.random() < 0.25:  # an expression: graded feedback
+                    prop = props[rng.integers(len(props))]
+                    lines.append(f'  {key} = "{sign} * (abs(o.{prop}) + 0.5)"')
+                else:
+                    lines.append(f"  {key} = {sign * abs(values[rng.integers(len(values))])}")
             if rng.random() < 0.3:
                 lines.append('  mode = "once"')
             if rng.random() < 0.15:

@@ -57,9 +57,27 @@ class Feedback:
         self.hint = hint  # (N, A) int8 in {-1, 0, +1}, for the agent's next action
         self.correction = correction  # (N, A) float: hint * magnitude, 0 elsewhere
         self.corrected = corrected  # (N, A) bool: components the correction replaces
-        self._fired = fired  # [(solution, condition, value, mask)]
-        self._active = active  # ([("situation"|"step", name, state key)], the tick's state)
-        self._events = events  # [(kind, element, name, mask, (episode, step, t))]
+        # each a list, or a function that makes it when first asked for (a compiled tick's
+        # answers are masks of every condition and event: most ticks never need the list)
+        self._fired_source = fired  # [(solution, condition, value, mask)]
+        self._active = active  # ([("situation"|"step", name, column)], the columns by it)
+        self._events_source = events  # [(kind, element, name, mask, (episode, step, t))]
+
+    @property
+    def _fired(self) -> list:
+        if callable(self._fired_source):
+            self._fired_source = self._fired_source()
+        return self._fired_source
+
+    @property
+    def _events(self) -> list:
+        if callable(self._events_source):
+            self._events_source = self._events_source()
+        return self._events_source
+
+    @_events.setter
+    def _events(self, events) -> None:
+        self._events_source = events
 
     def __len__(self) -> int:
         return len(self.reward)

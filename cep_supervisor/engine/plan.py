@@ -142,6 +142,7 @@ class Plan:
     graded: bool  # some output's value is an expression: consolidated by value, not rank
     reads_previous_intervals: bool  # level II refers to STEPS::/SITUATIONS::
     roots: tuple[ir.Node, ...]  # every constraint the levels evaluate, and graded values
+    fields_read: tuple[str, ...]  # the sample fields the model reads (paths included)
 
     @property
     def elements(self) -> tuple[ElementPlan, ...]:
@@ -250,6 +251,12 @@ class _Planner:
             graded=bool(graded),
             reads_previous_intervals=any(isinstance(n, ir.Point) and n.previous for n in nodes),
             roots=tuple(roots),
+            fields_read=tuple(
+                sorted(
+                    {n.name for n in nodes if isinstance(n, ir.Field)}
+                    | {m.observations[obs].fuzzy_field for obs, _ in trajectories}
+                )
+            ),
         )
 
     def observation(self, o) -> ObservationPlan:

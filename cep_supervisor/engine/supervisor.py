@@ -1,15 +1,19 @@
 """The supervisor engine: the three levels over a batch of environments (docs/architecture.md).
 
 `Supervisor.step` takes one sample per environment of the batch and returns one `Feedback`.
-It checks and normalises the inputs, gathers the batch's rows of the state, lets the executor
-run the tick (the numpy executor: `executor.py`) and writes the rows back. All per-environment
-state lives in numpy columns with a leading environment dimension (`state.py`), laid out by the
-plan the model compiles to (`plan.py`).
+It checks and normalises the inputs and lets an executor run the tick: the numpy executor
+(`executor.py`: the batch's rows of the state gathered, the levels as numpy operations, the
+rows written back) or the compiled one (`compiled/`: the plan as one native loop, in place on
+the packed state). All per-environment state lives in columns with a leading environment
+dimension (`state.py`), laid out by the plan the model compiles to (`plan.py`); either
+executor can run any tick, the state going from one form to the other when they take turns.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
+from importlib.util import find_spec
 
 import numpy as np
 
@@ -22,6 +26,8 @@ from .plan import build_plan
 from .state import State
 
 NAN = np.nan
+BACKENDS = ("auto", "numpy", "compiled")
+log = logging.getLogger("cep_supervisor.engine")
 
 
 class Supervisor:
@@ -32,9 +38,17 @@ class Supervisor:
     >>> fb.reward, fb.hint, fb.fired(0), fb.events()          # doctest: +SKIP
     """
 
-    def __init__(self, model: Model | str, n_envs: int = 1):
+    def __init__(
+        self, model: Model | str, n_envs: int = 1, backend: str = "auto", progress=None
+    ):
+        """backend: "numpy", "compiled" (numba; a model it cannot take is a ValueError that
+        says why), or "auto" (compiled where numba is installed and the model compiles, else
+        numpy, with the reason in `backend_reason`). progress: called with a message before a
+        compilation that is not cached yet (it takes seconds)."""
         if not isinstance(model, Model):
             model = load_model(model)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.model = model
         self.n_actions = len(model.action_names)
         self.action_low = np.asarray(model.action_low)
@@ -44,10 +58,78 @@ class Supervisor:
         self.executor = NumpyExecutor(self.plan)
         self._state = State(self.plan.layout, max(1, int(n_envs)))
         self._full_rows = np.arange(self._state.capacity)
+        self._no_reset: np.ndarray | None = None
+        self._compiled = None  # the compiled executor of the current field shapes
+        self._packed = None  # the state packed for it, when it ran last
+        self._progress = progress
+        self.backend_asked = backend
+        self.backend, self.backend_reason = "numpy", "asked for"
+        if backend != "numpy":
+            self._choose_compiled(self._shapes, wait=True)
+
+    # ------------------------------------------------------------------------------- backend
+    def _choose_compiled(self, shapes: dict, wait: bool = False) -> bool:
+        """Make (or load) the compiled executor for these field shapes; False (and the reason
+        in `backend_reason`) where it cannot be had. With `wait`, fields whose shape is not
+        known yet wait for the first tick (the kernel is specialised to the shapes)."""
+        if find_spec("numba") is None:
+            return self._cannot_compile("numba is not installed (pip install numba)")
+        wanted = {name: shapes.get(name) for name in self.plan.fields_read}
+        known = {k: tuple(v) for k, v in wanted.items() if v is not None}
+        if self._compiled is not None and self._compiled.field_shapes == known:
+            return True
+        if wait and len(known) < len(wanted):
+            self.backend, self.backend_reason = "compiled", "waits for the fields' shapes"
+            return True
+        from .compiled.executor import CompiledExecutor, Unsupported
+
+        try:
+            compiled = CompiledExecutor(self.plan, wanted, progress=self._progress)
+        except Unsupported as exc:
+            return self._cannot_compile(str(exc))
+        if self._packed is not None and self._compiled is not None:  # another layout: unpack
+            self._packed.to_columns(self._state)
+            self._packed = None
+        self._compiled = compiled
+        self.backend, self.backend_reason = "compiled", (
+            "loaded from the cache" if compiled.cached else
+            f"compiled in {compiled.compile_seconds:.1f} s"
+        )  # fmt: skip
+        return True
+
+    def _cannot_compile(self, reason: str) -> bool:
+        if self.backend_asked == "compiled":
+            raise ValueError(f"the compiled executor cannot take model {self.model.name!r}: {reason}")
+        if self.backend != "numpy" or self.backend_reason != reason:
+            log.warning("model %r runs on the numpy executor: %s", self.model.name, reason)
+        self.backend, self.backend_reason = "numpy", reason
+        return False
+
+    def use(self, backend: str) -> None:
+        """Run the next ticks on another executor ("numpy" or "compiled"); the state goes
+        with them."""
+        if backend == "numpy":
+            self.backend, self.backend_reason = "numpy", "asked for"
+        elif backend == "compiled":
+            self.backend_asked = "compiled"
+            self._choose_compiled(self._shapes)
+        else:
+            raise ValueError(f"backend must be numpy or compiled, got {backend!r}")
+
+    def _columns(self) -> State:
+        """The state as the numpy executor's columns (unpacked if the compiled one ran last)."""
+        if self._packed is not None:
+            self._packed.to_columns(self._state)
+            self._packed = None
+        return self._state
+
+    def state_bytes(self) -> int:
+        """The memory the per-environment state takes now."""
+        return self._packed.nbytes() if self._packed is not None else self._state.nbytes()
 
     @property
     def n_envs(self) -> int:
-        return self._state.capacity
+        return self._state.capacity if self._packed is None else self._packed.capacity
 
     # ------------------------------------------------------------------------------- inputs
     def _fields(self, fields: Mapping, n: int) -> tuple[dict[str, np.ndarray], dict]:
@@ -100,11 +182,12 @@ class Supervisor:
 
     def reset(self, env=None) -> None:
         """Forget the given environments (all by default): their next sample starts afresh."""
-        seen = self._state.arrays[self.plan.env.seen]
-        if env is None:
-            seen[:] = False
-        else:
-            seen[np.asarray(env)] = False
+        rows = slice(None) if env is None else np.asarray(env)
+        if self._packed is not None:
+            matrix, start, _ = self._compiled.layout.columns[self.plan.env.seen]
+            self._packed.B[rows, start] = False
+            return
+        self._state.arrays[self.plan.env.seen][rows] = False
 
     # ------------------------------------------------------------------------------- the tick
     def step(self, fields: Mapping, step, episode=None, t=None, reset=None, env=None) -> Feedback:
@@ -116,7 +199,7 @@ class Supervisor:
         """
         step = np.asarray(step, dtype=np.float64).reshape(-1)
         n = len(step)
-        st = self._state
+        st = self._state if self._packed is None else self._packed
         # the batch's state rows: None (all of them, in order: no gather and scatter), a
         # slice (an ascending run: contiguous copies), or the indices themselves
         if env is None:
@@ -160,6 +243,15 @@ class Supervisor:
             raise ValueError("step, episode, t and reset must have the same length")
 
         field_arrays, new_shapes = self._fields(fields, n)
+        if self.backend == "compiled" and (
+            (self._compiled is not None and not new_shapes)  # the common case, checked first
+            or self._choose_compiled({**self._shapes, **new_shapes})
+        ):
+            fb = self._step_compiled(field_arrays, step, t, episode, reset, env)
+            if new_shapes:
+                self._shapes.update(new_shapes)
+            return fb
+        st = self._columns()
         L = st.gather(rows)
         e = self.plan.env
         fresh = (episode != L[e.episode]) | ~L[e.seen]  # a new episode: close the old one
@@ -175,7 +267,22 @@ class Supervisor:
         st.scatter(rows, L)
         return fb
 
+    def _step_compiled(self, fields, step, t, episode, reset, env) -> Feedback:
+        compiled = self._compiled
+        if self._packed is None:  # the numpy executor ran last, or none did: pack its state
+            from .compiled.executor import PackedState
+
+            self._packed = PackedState.of_columns(self.plan, compiled.layout, self._state)
+        n = len(step)
+        if reset is None:
+            if self._no_reset is None or len(self._no_reset) != n:
+                self._no_reset = np.zeros(n, dtype=bool)
+            reset = self._no_reset
+        return compiled.run(self._packed, env, env, fields, step, t, episode, reset)
+
     def _grow(self, capacity: int) -> None:
-        capacity = max(capacity, 2 * self._state.capacity)
+        capacity = max(capacity, 2 * self.n_envs)
         self._state.grow(capacity)
+        if self._packed is not None:
+            self._packed.grow(capacity)
         self._full_rows = np.arange(capacity)
