@@ -64,19 +64,7 @@ DOCS = ROOT / "docs"
 PAGES = ("language.md", "protocol.md")
 
 #: Examples of behaviour that is being built, by "page:title", and why they fail today.
-XFAIL = {
-    "language.md:previous.jsonl": (
-        "start/general/end still judge an interval going on at the previous tick as of now "
-        "(End = current tick + 1), not as of then"
-    ),
-    "language.md:zero.toml": "a correction with magnitude = 0 is still rejected at load",
-    "language.md:zero.jsonl": (
-        "magnitude = 0 is rejected at load, and feedback has no `corrected` key yet"
-    ),
-    "language.md:graded.toml": "a reward or penalty cannot be an expression yet",
-    "language.md:graded.jsonl": "a reward or penalty cannot be an expression yet",
-    "protocol.md:slider.jsonl": "feedback has no `corrected` key yet",
-}
+XFAIL: dict[str, str] = {}
 
 CHECKED = ("toml", "jsonl", "json", "python", "console")
 _FENCE = re.compile(r"^```(\S*)\s*(.*)$")
