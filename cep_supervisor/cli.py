@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections import Counter, defaultdict
 from importlib import resources
@@ -72,10 +73,30 @@ def cmd_check(args) -> int:
     )
     for warning in model.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
+    console.print(f"executor: {_executor_line(model, args.compile)}")
     if args.verbose:
         for sol in model.solutions:
             console.print(f"  {sol.name}: " + ", ".join(c.name for c in sol.conditions))
     return 0
+
+
+def _executor_line(model, compile_now: bool) -> str:
+    """Which executor runs the model, and why (compiling it now with `compile_now`)."""
+    from .engine import Supervisor, build_plan
+    from .engine.compiled.executor import kernel_status
+
+    backend = os.environ.get("CEP_SUPERVISOR_BACKEND", "auto")
+    if backend == "numpy":
+        return "numpy (asked for)"
+    plan = build_plan(model)
+    ok, reason = kernel_status(plan, dict(model.fields or {}))
+    if not ok:
+        return f"numpy: the compiled executor cannot take it: {reason}"
+    if not compile_now or "first tick" in reason:
+        return f"compiled; {reason}"
+    with Console(stderr=True).status("compiling the model (cached after the first time)"):
+        sup = Supervisor(model, backend="compiled")
+    return f"compiled; {sup.backend_reason}"
 
 
 def cmd_models(args) -> int:
@@ -591,6 +612,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="compile a model and print its errors or a summary")
     p.add_argument("model", help="a model file, or the name of a built-in model")
     p.add_argument("-v", "--verbose", action="store_true", help="list the conditions too")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile the model for the compiled executor now (cached for later starts)",
+    )
+    _add_backend(p)
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("models", help="list the built-in models")
@@ -616,6 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the model's [model] view, else its 3-D fields)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
+    _add_backend(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("serve", help="run the supervisor daemon over Zenoh")
@@ -653,6 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     ZenohOptions.add_arguments(p)
+    _add_backend(p)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
@@ -697,6 +726,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-channel", default="cep-iiwa", help="python-can channel")
     _add_fault_arguments(p)
     ZenohOptions.add_arguments(p)
+    _add_backend(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser(
@@ -756,6 +786,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=5.0)
     p.add_argument("-q", "--quiet", action="store_true")
     ZenohOptions.add_arguments(p)
+    _add_backend(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="the success rate of a trained agent's checkpoint")
@@ -763,6 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--envs", type=_at_least_one, default=8)
+    _add_backend(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
@@ -772,12 +804,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=2, help="episodes per scenario (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="cep-demo", help="folder for demo.mcap and demo.rrd")
+    _add_backend(p)
     p.set_defaults(func=cmd_demo)
     return parser
 
 
+def _add_backend(parser) -> None:
+    parser.add_argument(
+        "--backend",
+        choices=["auto", "numpy", "compiled"],
+        help="the engine's executor: compiled (numba, a native loop per model), numpy, or "
+        "auto: compiled where it can be, else numpy (default: $CEP_SUPERVISOR_BACKEND, else "
+        "auto)",
+    )
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "backend", None):  # every Supervisor the command makes takes it
+        os.environ["CEP_SUPERVISOR_BACKEND"] = args.backend
     return args.func(args)
 
 

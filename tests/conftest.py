@@ -1,11 +1,21 @@
-"""Shared helpers: build small models and drive the engine tick by tick."""
+"""Shared helpers: build small models and drive the engine tick by tick.
+
+The engine's executor is the numpy one unless a test asks for another: the `driver` fixture
+runs each engine test on both executors (each small model compiles in a few seconds, once per
+machine: kernels are cached by their hash).
+"""
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
 
 from cep_supervisor import Supervisor, compile_model
+
+# every Supervisor a test (or a daemon it starts) makes, unless it names its executor
+os.environ.setdefault("CEP_SUPERVISOR_BACKEND", "numpy")
 
 HEADER = """
 [model]
@@ -100,9 +110,11 @@ general = "o.G == 1"
 class Driver:
     """Feeds one environment scalar fields tick by tick and keeps every feedback."""
 
+    backend = "numpy"
+
     def __init__(self, body: str, n_envs: int = 1):
         self.model = compile_model(HEADER + body)
-        self.sup = Supervisor(self.model, n_envs=n_envs)
+        self.sup = Supervisor(self.model, n_envs=n_envs, backend=self.backend)
         self.step_no = 0
         self.episode = 0
         self.log = []
@@ -128,6 +140,11 @@ class Driver:
         return [f["condition"] for f in fb.fired(0)]
 
 
-@pytest.fixture
-def driver():
-    return Driver
+class CompiledDriver(Driver):
+    backend = "compiled"
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def driver(request):
+    """The Driver class, on each executor."""
+    return Driver if request.param == "numpy" else CompiledDriver

@@ -48,9 +48,8 @@ _RELATIONS = ["before", "meets", "overlaps", "starts", "during", "finishes", "eq
 def _comparison(rng, props: list[str]) -> str:
     prop = props[rng.integers(len(props))]
     op = _OPS[rng.integers(len(_OPS))]
-    if op in ("==", "!="):
-        return f"o.{prop} {op} {float(rng.integers(-1, 2))}"
-    return f"o.{prop} {op} {rng.normal(0, 0.6):.2f}"
+    # thresholds on the grid the fields' values take half the time: equality is common
+    return f"o.{prop} {op} {float(rng.integers(-4, 5)) / 2}"
 
 
 def _constraint(rng, props, intervals: list[str], depth: int = 0, seconds=True) -> str:
@@ -202,10 +201,13 @@ def random_stream(rng: np.random.Generator, n_envs: int, ticks: int):
         a[rows] += rng.normal(0, 0.3, k)
         v[rows] += rng.normal(0, 0.05, (k, 3)) + 0.02
         clock[rows] += rng.uniform(0.05, 0.15, k)
+        on_grid = rng.random(k) < 0.5  # values on the thresholds' grid of 0.5 (ties)
         fields = {
-            "a": np.where(rng.random(k) < 0.08, np.nan, a[rows]),
-            "b": rng.normal(0, 1, k),
-            "c": np.round(rng.normal(0, 1, k), 1),
+            "a": np.where(
+                rng.random(k) < 0.08, np.nan, np.where(on_grid, np.round(2 * a[rows]) / 2, a[rows])
+            ),
+            "b": np.where(on_grid, rng.integers(-4, 5, k) / 2, rng.normal(0, 1, k)),
+            "c": np.round(rng.normal(0, 1, k) * 2) / 2,
             "d": np.where(rng.random(k) < 0.1, -1.0, rng.uniform(0, 2, k)),
             "v": np.where(rng.random((k, 1)) < 0.05, np.nan, v[rows]),
             "pts": np.where(rng.random((k, 4, 1)) < 0.1, np.nan, pts[rows]),

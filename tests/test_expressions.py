@@ -7,25 +7,18 @@ import pytest
 from conftest import clock_model, condition
 
 BODY = clock_model(
-    '[observations.O.properties]\nV = "{expr}"', condition("c", "o.V > -1e300", reward=1)
+    '[observations.O.properties]\nV = "{expr}"',
+    condition("c", "o.V > -1e300", reward="o.V"),  # graded: the property's value, where known
 )
 
 
 def prop(driver, expr, **fields):
-    """Evaluate a property directly with the compiled kernel on a one-row tick."""
+    """A property's value on a one-row tick, read back as the graded reward it gives (NaN:
+    unknown, where nothing fires)."""
     d = driver(BODY.replace("{expr}", expr))
-    captured = {}
-    node = d.model.observations["O"].properties["V"]
-    kernel = d.sup.executor.kernels.num(node)
-    original = d.sup.executor.diagnose
-
-    def spy(ctx, *args):
-        captured["v"] = kernel(ctx)
-        return original(ctx, *args)
-
-    d.sup.executor.diagnose = spy
-    d.sup.step({k: np.array([v], dtype=float) for k, v in fields.items()}, step=[0])
-    return captured["v"][0]
+    fb = d.sup.step({k: np.array([v], dtype=float) for k, v in fields.items()}, step=[0])
+    fired = fb.fired(0)
+    return fired[0]["value"] if fired else math.nan
 
 
 PTS = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, np.nan, np.nan], [0.0, 2.0, 0.0]]
@@ -92,4 +85,4 @@ def test_constant_expressions_broadcast_over_the_batch(driver):
         n_envs=3,
     )
     fb = d.sup.step({}, step=[0, 0, 0])
-    assert fb.reward.tolist() == [1, 1, 1]
+    assert fb.reward.tolist() == [4, 4, 4]  # the graded reward o.V, in every row

@@ -124,7 +124,7 @@ def run_episodes(
 
 # ------------------------------------------------------------------ through a local daemon
 @contextmanager
-def local_daemon(model, *, record=None, rerun=None, port: int | None = None):
+def local_daemon(model, *, record=None, rerun=None, port: int | None = None, backend=None):
     """A supervisor daemon in this process on loopback (a free port unless given), and a
     client connected to it: yields (daemon, client)."""
     from cep_supervisor.service.client import SupervisorClient
@@ -136,7 +136,11 @@ def local_daemon(model, *, record=None, rerun=None, port: int | None = None):
     daemon = Daemon(
         model,
         ZenohOptions(listen=[endpoint]),
-        DaemonOptions(record=str(record) if record else None, rerun=str(rerun) if rerun else None),
+        DaemonOptions(
+            record=str(record) if record else None,
+            rerun=str(rerun) if rerun else None,
+            backend=backend,
+        ),
     )
     daemon.start()
     client = SupervisorClient(connect=[endpoint])

@@ -44,10 +44,12 @@ class Supervised:
         config: TaskConfig | None = None,
         skeleton_feed: SkeletonFeed | None = None,
         physics=None,
+        backend: str | None = None,
     ):
+        """backend: the in-process engine's executor (auto | numpy | compiled)."""
         self.model = load_model(model) if isinstance(model, str) else model
         self.task = HriTask(n_envs, config, skeleton_feed, physics)
-        self.supervisor = supervisor or InProcessSupervisor(self.model, n_envs)
+        self.supervisor = supervisor or InProcessSupervisor(self.model, n_envs, backend)
         self.corrective = corrective
         self.low = np.asarray(self.model.action_low, dtype=np.float64)
         self.high = np.asarray(self.model.action_high, dtype=np.float64)

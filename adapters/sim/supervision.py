@@ -25,9 +25,9 @@ class InProcessSupervisor:
 
     name = "in-process"
 
-    def __init__(self, model: Model, n_envs: int):
+    def __init__(self, model: Model, n_envs: int, backend: str | None = None):
         self.model = model
-        self.engine = Supervisor(model, n_envs)
+        self.engine = Supervisor(model, n_envs, backend=backend)
 
     def judge(self, task: HriTask, rows: np.ndarray | None, reset: bool) -> Feedback:
         fields = task.fields()

@@ -5,8 +5,9 @@ A condition is evaluated while its solution's situation and step are both active
 more on the tick on which either ends; its reward fires where its constraint is known true, its
 penalty where known false (a graded one only where its value is known and finite). Of the
 values that fired, the one of largest magnitude wins (a tie between +x and -x: -x): for a model
-of numbers only, through each number's rank, else value by value. A correction counts the consecutive active ticks on which its `when`
-held, and hints from its `for`-th on; the solution listed first wins a component.
+of numbers only, through each number's rank, else value by value. A correction counts the
+consecutive active ticks on which its `when` held, and hints from its `for`-th on; the solution
+listed first wins a component.
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ executor can run any tick, the state going from one form to the other when they 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping
 from importlib.util import find_spec
 
@@ -39,14 +40,16 @@ class Supervisor:
     """
 
     def __init__(
-        self, model: Model | str, n_envs: int = 1, backend: str = "auto", progress=None
+        self, model: Model | str, n_envs: int = 1, backend: str | None = None, progress=None
     ):
         """backend: "numpy", "compiled" (numba; a model it cannot take is a ValueError that
         says why), or "auto" (compiled where numba is installed and the model compiles, else
-        numpy, with the reason in `backend_reason`). progress: called with a message before a
-        compilation that is not cached yet (it takes seconds)."""
+        numpy, with the reason in `backend_reason`); None: $CEP_SUPERVISOR_BACKEND, else
+        "auto". progress: called with a message before a compilation that is not cached yet
+        (it takes seconds)."""
         if not isinstance(model, Model):
             model = load_model(model)
+        backend = backend or os.environ.get("CEP_SUPERVISOR_BACKEND") or "auto"
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.model = model
@@ -99,7 +102,9 @@ class Supervisor:
 
     def _cannot_compile(self, reason: str) -> bool:
         if self.backend_asked == "compiled":
-            raise ValueError(f"the compiled executor cannot take model {self.model.name!r}: {reason}")
+            raise ValueError(
+                f"the compiled executor cannot take model {self.model.name!r}: {reason}"
+            )
         if self.backend != "numpy" or self.backend_reason != reason:
             log.warning("model %r runs on the numpy executor: %s", self.model.name, reason)
         self.backend, self.backend_reason = "numpy", reason

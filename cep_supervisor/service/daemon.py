@@ -52,6 +52,7 @@ class DaemonOptions:
     # channel): then Zenoh's own queues fill and publishers that block (congestion control
     # BLOCK, as SupervisorClient's) wait for it
     max_queue: int = 65_536
+    backend: str | None = None  # the engine's executor: auto | numpy | compiled (Supervisor)
 
 
 BURST = 4096  # the most inputs taken off a queue at once
@@ -80,7 +81,9 @@ class Daemon:
         self.limits = self.opts.limits or P.Limits()
         self.id = self.opts.supervisor_id or uuid.uuid4().hex[:8]
         skip = {"all": (), "changes": ("update",), "none": EVENT_KINDS}[self.opts.events]
-        self.session = Session(Supervisor(model, n_envs=1), skip_events=skip)
+        progress = lambda message: log.info(json.dumps({"event": "compiling", "detail": message}))  # noqa: E731
+        supervisor = Supervisor(model, n_envs=1, backend=self.opts.backend, progress=progress)
+        self.session = Session(supervisor, skip_events=skip)
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
         if self.opts.max_queue < 1:
@@ -145,6 +148,8 @@ class Daemon:
                     "model": self.model.name,
                     "prefix": p,
                     "envs": self.opts.envs,
+                    "executor": self.session.sup.backend,
+                    "executor_reason": self.session.sup.backend_reason,
                 }
             )
         )
@@ -258,6 +263,10 @@ class Daemon:
             "id": self.id,
             "model": self.model.name,
             "model_sha256": self.model.sha256,
+            "executor": {
+                "name": self.session.sup.backend,
+                "reason": self.session.sup.backend_reason,
+            },
             "samples_in": self.counters["samples_in"],
             "feedback_out": self.counters["feedback_out"],
             "rejected": rejected,

@@ -132,10 +132,11 @@ def replay(
     rrd: Path | None = None,
     prefix: str = "cep",
     view: str | None = None,
+    backend: str | None = None,
 ) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
     and with `rrd` the Rerun timeline of what was judged (timeline.py)."""
-    session = Session(Supervisor(model, n_envs=1))
+    session = Session(Supervisor(model, n_envs=1, backend=backend))
     timeline = None
     if rrd is not None:
         from .timeline import Timeline, load_view  # Rerun only when asked for

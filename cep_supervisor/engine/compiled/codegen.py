@@ -12,7 +12,8 @@ executor's, which the tests hold it to.
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager, nullcontext as _nothing
+from contextlib import contextmanager
+from contextlib import nullcontext as _nothing
 from dataclasses import dataclass, field
 from itertools import product
 
@@ -173,12 +174,14 @@ class Generator:
         self.guarded: dict[tuple, str] = {}  # nodes computed once a row, behind a flag
         self.refs = _references(plan)
         self.fields = sorted(  # the fields the tick reads, of a known shape: its arguments
-            {n.name for n in _nodes(plan) if isinstance(n, ir.Field)} | {p.field for p in plan.paths}
+            {n.name for n in _nodes(plan) if isinstance(n, ir.Field)}
+            | {p.field for p in plan.paths}
         )
         self.fields = [n for n in self.fields if field_shapes.get(n) is not None]
         self.intervals = {(el.kind, el.name): el.slots for el in plan.elements}
         self.paths = {(p.observation, p.step): p for p in plan.paths}
         self.history_slot = {id(h.node): h.slot for h in plan.histories}
+        self.always_present = {o.name: o.present is None for o in plan.observations}
         self.packed = self._packed_layout()
         self.previous: dict = {}  # (kind, name, attr) -> the local holding its previous value
         self.row_init: list[str] = []  # what every row starts with (the guards' flags)
@@ -343,8 +346,8 @@ class Generator:
         if found is not None:
             return found
         value = self._num_table[type(node)](node)
-        if value.shape == () and not value.absent:  # a scalar: once, in a variable
-            value = Value.scalar(self.assign(value.at()))
+        if value.shape == () and not value.absent and not _simple(value.at()):
+            value = Value.scalar(self.assign(value.at()))  # a scalar: once, in a variable
         return self._remember(key, value)
 
     def hoist(self, roots) -> None:
@@ -372,6 +375,10 @@ class Generator:
         if shape is None:
             return NAN_VALUE
         arg = f"f_{_ident(node.name)}"
+        if not shape:  # a scalar: read once (infinities are missing data: inf * NaN)
+            x = self.assign(f"{arg}[i]", "x")
+            self.emit(f"{x} = {x} * (({x} - {x}) + 1.0)")
+            return Value.scalar(x)
 
         def at(index):
             return f"fin({arg}[{', '.join(['i', *map(str, index)])}])"
@@ -386,8 +393,10 @@ class Generator:
                 f"property {node.observation}.{node.prop} has shape {list(value.shape)} for "
                 "these fields, not a scalar"
             )
-        present = self._present(node.observation)
-        return Value.scalar(f"({value.at()} if {present} else NAN)")
+        if self.always_present[node.observation]:
+            return value
+        # + NaN where the observation is not present this tick, + 0 where it is (as numpy's)
+        return Value.scalar(f"({value.at()} + unknown_{_ident(node.observation)})")
 
     def _present(self, observation: str) -> str:
         return f"present_{_ident(observation)}"
@@ -430,7 +439,7 @@ class Generator:
             x = a.at(_source_index(a.shape, out, index))
             y = b.at(_source_index(b.shape, out, index))
             if node.op == "/" and not safe:
-                return f"divide({x}, {y})"
+                return f"({x} / {y} if {y} != 0.0 else NAN)" if _simple(y) else f"divide({x}, {y})"
             return f"({x} {node.op} {y})"
 
         return Value(out, at)
@@ -500,7 +509,9 @@ class Generator:
                 names = [self.assign(f"F[r, {start + k}]") for k in range(size)]
                 for j in range(h.node.k - 1):
                     for k in range(size):
-                        self.emit(f"F[r, {start + j * size + k}] = F[r, {start + (j + 1) * size + k}]")
+                        self.emit(
+                            f"F[r, {start + j * size + k}] = F[r, {start + (j + 1) * size + k}]"
+                        )
                 for k, index in enumerate(indices):
                     self.emit(f"F[r, {start + (h.node.k - 1) * size + k}] = {x.at(index)}")
             order = {index: k for k, index in enumerate(indices)}
@@ -525,7 +536,10 @@ class Generator:
             last = x.shape[-1]
 
             def norm(index):
-                terms = [f"{x.at(tuple(index) + (j,))} * {x.at(tuple(index) + (j,))}" for j in range(last)]
+                terms = [
+                    f"{x.at(tuple(index) + (j,))} * {x.at(tuple(index) + (j,))}"
+                    for j in range(last)
+                ]
                 return f"math.sqrt({' + '.join(terms)})" if terms else "0.0"
 
             return Value(x.shape[:-1], norm)
@@ -676,9 +690,7 @@ class Generator:
         known, angle, radius, length, dx, dy, dz = names
         base = self.packed.columns[path.stats[0][1]][1]
         with self.block(f"if not {flag}:"):
-            self.emit(
-                f"{', '.join(names)} = path_features(F, r, {base}, {float(path.epsilon)!r})"
-            )
+            self.emit(f"{', '.join(names)} = path_features(F, r, {base}, {float(path.epsilon)!r})")
             self.emit(f"{flag} = True")
         checks = []
         if node.arc is not None:
@@ -725,9 +737,7 @@ class Generator:
         e = plan.env
         ev = {key: out.b_events + k for k, key in enumerate(out.events)}
         # -- the episode boundary: the old episode's intervals and observations end
-        self.emit(
-            f"fresh = reset[i] or not {col(e.seen)} or ep != {col(e.episode)}"
-        )
+        self.emit(f"fresh = reset[i] or not {col(e.seen)} or ep != {col(e.episode)}")
         with self.block("if fresh:"):
             with self.block(f"if {col(e.seen)}:"):
                 for el in (*plan.steps, *plan.situations):
@@ -763,11 +773,15 @@ class Generator:
         self.emit(f"last_t = {col(e.last_t)}")
         self.histories()
         self._observe(ev)
-        for el in plan.elements:  # as they were at the end of the previous tick
-            for attr in ("active", "start", "end", "start_t", "end_t"):
-                slot = getattr(el.slots, attr)
-                self.previous[(el.kind, el.name, attr)] = self.assign(col(slot), "prev")
-        self.hoist([n for el in plan.elements for n in (el.start, el.general, el.end) if n])
+        level2 = [n for el in plan.elements for n in (el.start, el.general, el.end) if n]
+        for node in _reachable(level2, plan.properties):  # as at the end of the previous tick
+            if isinstance(node, ir.Point) and node.previous:
+                el = self.intervals[(node.kind, node.element)]
+                for attr in ("active", "start", "end", "start_t", "end_t"):
+                    key = (node.kind, node.element, attr)
+                    if key not in self.previous:
+                        self.previous[key] = self.assign(col(getattr(el, attr)), "prev")
+        self.hoist(level2)
         for elements in (plan.situations, plan.steps):
             for el in elements:
                 self._interpret(el, ev)
@@ -799,6 +813,9 @@ class Generator:
                 continue
             p, _ = self.truth(o.present, need_f=False)
             self.emit(f"{present} = {p}")
+            self.emit(f"unknown_{_ident(o.name)} = 0.0")  # (see _prop)
+            with self.block(f"if not {present}:"):
+                self.emit(f"unknown_{_ident(o.name)} = NAN")
             pend = self.assign(col(o.pend), "pend")
             just_new = self.assign(col(o.just_new), "just_new")
             new = self.assign(f"{present} and not {exists}", "new")
@@ -970,6 +987,11 @@ class Generator:
                 self.emit("failure = True")
             elif o.terminate == TERM_SUCCESS:
                 self.emit("success = True")
+
+
+def _simple(expr: str) -> bool:
+    """A literal or a variable: nothing to compute."""
+    return expr.replace(".", "").replace("_", "").replace("-", "").isalnum()
 
 
 def _literal(value, dtype) -> str:

@@ -115,6 +115,30 @@ class PackedState:
         return self.F.nbytes + self.I.nbytes + self.B.nbytes
 
 
+def kernel_status(plan: Plan, field_shapes: dict) -> tuple[bool, str]:
+    """(whether the compiled executor can take the model, a line saying so: cached or not,
+    or why not), without compiling anything."""
+    from importlib.util import find_spec
+
+    if find_spec("numba") is None:
+        return False, "numba is not installed (pip install numba)"
+    wanted = {name: field_shapes.get(name) for name in plan.fields_read}
+    unknown = sorted(k for k, v in wanted.items() if v is None)
+    if unknown:
+        return True, (
+            f"compiled at the first tick: the shapes of {', '.join(unknown)} are not declared "
+            "in [fields]"
+        )
+    try:
+        source = Generator(plan, wanted).generate()
+    except Unsupported as exc:
+        return False, str(exc)
+    key = hashlib.sha256((source + _versions()).encode()).hexdigest()[:24]
+    if any((cache_dir() / "kernels" / "__pycache__").glob(f"tick_{key}*.nbi")):
+        return True, f"compiled and cached in {cache_dir()}"
+    return True, "not compiled yet: the first start compiles it, or check --compile now"
+
+
 class CompiledExecutor:
     """One model's compiled tick, for one set of field shapes."""
 
@@ -129,16 +153,18 @@ class CompiledExecutor:
         self.fields = generator.fields
         self.field_shapes = {k: tuple(field_shapes[k]) for k in self.fields}
         self.key = hashlib.sha256((self.source + _versions()).encode()).hexdigest()[:24]
-        self.compile_seconds, self.cached = self._load(progress)
         out = self.out
-        self._names = [
-            (sol.name, o.condition, o.value, o.rank == 0)
-            for sol in plan.solutions
-            for o in sol.outputs
+        outputs = [(sol, o) for sol in plan.solutions for o in sol.outputs]
+        self._names = [  # per output: its names, value, and a graded value's column
+            (sol.name, o.condition, o.value, out.f_graded(k) if o.rank == 0 else None)
+            for k, (sol, o) in enumerate(outputs)
         ]
         self._intervals = [(kind, name, k) for k, (kind, name) in enumerate(out.intervals)]
         self._nan_fields: dict = {}
-        self._rows: dict[int, np.ndarray] = {}
+        self._widths = (out.f_width, out.i_width, out.b_width)
+        self._b_fired, self._b_events, self._b_active = out.b_fired, out.b_events, out.b_active
+        self._f_closed = out.f_closed
+        self.compile_seconds, self.cached = self._load(progress)
 
     def _load(self, progress) -> tuple[float, bool]:
         folder = cache_dir() / "kernels"
@@ -167,56 +193,31 @@ class CompiledExecutor:
 
     def _call(self, rows, packed, fields, step, t, episode, reset):
         n = len(rows)
-        out = self.out
-        of = np.zeros((n, out.f_width))
-        oi = np.zeros((n, out.i_width), dtype=np.int8)
-        ob = np.zeros((n, out.b_width), dtype=bool)
-        args = []
-        for name in self.fields:
-            value = fields.get(name)
+        of = np.zeros((n, self._widths[0]))
+        oi = np.zeros((n, self._widths[1]), dtype=np.int8)
+        ob = np.zeros((n, self._widths[2]), dtype=bool)
+        args = [fields.get(name) for name in self.fields]
+        for k, value in enumerate(args):
             if value is None:  # missing from these samples: missing data
-                key = (name, n)
-                value = self._nan_fields.get(key) if n else None
-                if value is None:
-                    value = np.full((n, *self.field_shapes[name]), np.nan)
-                    if n:
-                        self._nan_fields[key] = value
+                args[k] = self._missing(self.fields[k], n)
             elif not value.flags.c_contiguous:
-                value = np.ascontiguousarray(value)
-            args.append(value)
+                args[k] = np.ascontiguousarray(value)
         self.kernel(rows, packed.F, packed.I, packed.B, *args, step, t, episode, reset, of, oi, ob)
         return of, oi, ob
 
+    def _missing(self, name: str, n: int) -> np.ndarray:
+        """NaN in every sample (read only, so kept for the next tick that lacks the field)."""
+        value = self._nan_fields.get((name, n))
+        if value is None:
+            value = self._nan_fields[(name, n)] = np.full((n, *self.field_shapes[name]), np.nan)
+        return value
+
     def run(self, packed: PackedState, rows, env, fields, step, t, episode, reset) -> Feedback:
         """One tick over the engine rows `rows` (an int64 array); inputs as the numpy
-        executor's, float64 and int64 arrays of the batch."""
+        executor's, float64 and int64 arrays of the batch. The conditions that fired and the
+        events are made into lists only if asked for."""
         of, oi, ob = self._call(rows, packed, fields, step, t, episode, reset)
-        out, A = self.out, self.plan.n_actions
-        tick_info = (episode, step, t)
-        closed_info = (of[:, out.f_closed], of[:, out.f_closed + 1], of[:, out.f_closed + 2])
-        fired_masks = ob[:, out.b_fired : out.b_events]
-        event_masks = ob[:, out.b_events : out.b_active]
-        names, graded = self._names, out.graded
-
-        def fired():
-            entries = []
-            for k in np.flatnonzero(fired_masks.any(axis=0)).tolist():
-                sol, condition, value, is_graded = names[k]
-                if is_graded:
-                    value = of[:, out.f_graded(k)]
-                entries.append((sol, condition, value, fired_masks[:, k]))
-            return entries
-
-        def events():
-            table = out.events
-            entries = []
-            for k in np.flatnonzero(event_masks.any(axis=0)).tolist():
-                kind, element, name, closing = table[k]
-                info = closed_info if closing else tick_info
-                entries.append((kind, element, name, event_masks[:, k], info))
-            return entries
-
-        del graded
+        A = self.plan.n_actions
         return Feedback(
             env=env,
             episode=episode,
@@ -227,7 +228,41 @@ class CompiledExecutor:
             hint=oi[:, 1 : 1 + A],
             correction=of[:, 1 : 1 + A],
             corrected=ob[:, 1 : 1 + A],
-            fired=fired,
-            active=(self._intervals, ob[:, out.b_active :].T),
-            events=events,
+            fired=lambda: self._fired(of, ob),
+            active=(self._intervals, _Columns(ob, self._b_active)),
+            events=lambda: self._events(of, ob, (episode, step, t)),
         )
+
+    def _fired(self, of, ob) -> list:
+        masks = ob[:, self._b_fired : self._b_events]
+        entries = []
+        for k in np.flatnonzero(masks.any(axis=0)).tolist():
+            sol, condition, value, column = self._names[k]
+            if column is not None:  # graded: each row's value
+                value = of[:, column]
+            entries.append((sol, condition, value, masks[:, k]))
+        return entries
+
+    def _events(self, of, ob, tick_info) -> list:
+        masks = ob[:, self._b_events : self._b_active]
+        c = self._f_closed
+        closed_info = (of[:, c], of[:, c + 1], of[:, c + 2])  # the closed episode's
+        entries = []
+        for k in np.flatnonzero(masks.any(axis=0)).tolist():
+            kind, element, name, closing = self.out.events[k]
+            entries.append(
+                (kind, element, name, masks[:, k], closed_info if closing else tick_info)
+            )
+        return entries
+
+
+class _Columns:
+    """Column `offset + k` of a matrix as item k: each interval's active mask, for Feedback."""
+
+    __slots__ = ("matrix", "offset")
+
+    def __init__(self, matrix: np.ndarray, offset: int):
+        self.matrix, self.offset = matrix, offset
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self.matrix[:, self.offset + k]
