@@ -1,21 +1,24 @@
-"""Engine throughput on the HRI model: env-ticks per second for N = 1, 64 and 4096.
+"""Engine throughput on the HRI model: env-ticks per second for N = 1, 64 and 4096, on both
+executors (numpy, compiled).
 
-Beside it, in the same run and on the same samples:
+Beside them, in the same run and on the same samples:
 - floor: the same reward rules written by hand in vectorised numpy (bench/hri_floor.py), whose
-  rewards, terminations and hints must equal the engine's;
+  rewards, terminations and hints must equal each executor's;
 - rtamt: RTAMT discrete-time online monitors, one per environment, evaluating the HRI property
   constraints (what a user would otherwise reach for; N = 1 and 64 only).
 
-Targets (issue 2): N = 4096 at least 1,000,000 env-ticks/s and within 3x of the floor; N = 1
-a median tick under 100 us. Timings are medians over the ticks of a run, the best of several
-runs (the machine's noise only adds time); engine and floor alternate tick by tick.
+Targets (docs/performance.md): the compiled executor's median tick at most 10 us at N = 1 and at
+least 5x RTAMT's env-ticks/s; at N = 4096 at least 5x the floor's, the Approach (trajectory)
+conditions on. Timings are medians over the ticks of a run, the best of several runs (the
+machine's noise only adds time); the executors and the floor take turns tick by tick.
 
-    python bench/engine.py [--ticks 300] [--repeats 3]
+    python bench/engine.py [--ticks 300] [--repeats 5] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -116,7 +119,7 @@ def rtamt_inputs(fields, step):
 
 
 def model_without_approach():
-    """The HRI model less its two trajectory (Approach) conditions: the issue-2 workload."""
+    """The HRI model less its two trajectory (Approach) conditions."""
     from cep_supervisor import compile_model
     from cep_supervisor.lang import resolve_model_path
 
@@ -129,37 +132,49 @@ def model_without_approach():
     return compile_model("\n  [[solutions.conditions]]\n".join(kept))
 
 
+BACKENDS = ("numpy", "compiled")
+
+
 def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool, model=None) -> dict:
+    """Median tick times (s) of each executor and the floor, whether they agree, the state's
+    bytes per environment, and RTAMT's tick."""
     full = model is None
     model = model or load_model("hri_disassembly")
     work = Workload(n, eps)
     inputs = [work.tick(k) for k in range(ticks)]
-    medians = {"engine": [], "floor": []}
-    agree = True
+    names = (*BACKENDS, "floor")
+    medians = {k: [] for k in names}
+    agree = dict.fromkeys(BACKENDS, True)
+    state = {}
     for _ in range(repeats):
-        times = {"engine": [], "floor": []}
-        sup, floor = Supervisor(model, n_envs=n), HriFloor(n)
-        floor = floor if full else None
+        times = {k: [] for k in names}
+        sups = {b: Supervisor(model, n_envs=n, backend=b) for b in BACKENDS}
+        floor = HriFloor(n) if full else None
         for fields, step, episode in inputs:
-            t0 = time.perf_counter()
-            fb = sup.step(fields, step=step, episode=episode)
-            t1 = time.perf_counter()
+            answers = {}
+            for b, sup in sups.items():
+                t0 = time.perf_counter()
+                answers[b] = sup.step(fields, step=step, episode=episode)
+                times[b].append(time.perf_counter() - t0)
             if floor is not None:
+                t0 = time.perf_counter()
                 reward, has, term, hint = floor.step(fields, step, episode)
-            t2 = time.perf_counter()
-            times["engine"].append(t1 - t0)
-            times["floor"].append(t2 - t1)
-            agree &= floor is None or bool(
-                np.array_equal(fb.reward, reward)
-                and np.array_equal(fb.has_reward, has)
-                and np.array_equal(fb.terminate, term)
-                and np.array_equal(fb.hint, hint)
-            )
+                times["floor"].append(time.perf_counter() - t0)
+                for b, fb in answers.items():
+                    agree[b] &= bool(
+                        np.array_equal(fb.reward, reward)
+                        and np.array_equal(fb.has_reward, has)
+                        and np.array_equal(fb.terminate, term)
+                        and np.array_equal(fb.hint, hint)
+                    )
         for k, v in times.items():
-            medians[k].append(float(np.median(v)))
+            if v:
+                medians[k].append(float(np.median(v)))
+        state = {b: sup.state_bytes() / n for b, sup in sups.items()}
     # the best of the repeats' medians: the machine's noise only ever adds time
-    out = {k: min(v) for k, v in medians.items()}
-    out["agree"] = agree
+    out = {k: min(v) for k, v in medians.items() if v}
+    out["agree"] = agree if full else None
+    out["state_bytes_per_env"] = state
     if with_rtamt:
         monitors = rtamt_monitors(n)
         signals = [rtamt_inputs(f, s) for f, s, _ in inputs[: min(ticks, 100)]]
@@ -173,48 +188,76 @@ def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool, model=None)
     return out
 
 
+def rate(n: int, seconds: float | None) -> float | None:
+    return None if seconds is None else n / seconds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 4096])
+    parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
     args = parser.parse_args()
     eps = episodes()
-    table = Table(title="HRI model, env-ticks/s (median tick; higher is better)")
-    for col in (
-        "N",
-        "engine",
-        "tick (us)",
-        "floor (numpy)",
-        "engine/floor time",
-        "rtamt",
-        "floor agrees",
-    ):
-        table.add_column(col, justify="right")
     lean = model_without_approach()
-    rows_lean = []
+    rows = []
     for n in args.sizes:
         ticks = args.ticks if n < 4096 else max(60, args.ticks // 3)
         r = measure(n, ticks, args.repeats, eps, with_rtamt=n <= 64)
         r2 = measure(n, ticks, args.repeats, eps, with_rtamt=False, model=lean)
-        rows_lean.append((n, r2["engine"]))
-        rt = f"{n / r['rtamt']:,.0f}" if "rtamt" in r else "-"
+        rows.append(
+            {
+                "n": n,
+                "engine_numpy": rate(n, r["numpy"]),
+                "engine_compiled": rate(n, r["compiled"]),
+                "floor": rate(n, r["floor"]),
+                "rtamt": rate(n, r.get("rtamt")),
+                "tick_us_numpy": r["numpy"] * 1e6,
+                "tick_us_compiled": r["compiled"] * 1e6,
+                "tick_us_floor": r["floor"] * 1e6,
+                "tick_us_rtamt": None if "rtamt" not in r else r["rtamt"] * 1e6,
+                "agree_with_floor": r["agree"],
+                "state_bytes_per_env": r["state_bytes_per_env"],
+                "without_approach": {
+                    "engine_numpy": rate(n, r2["numpy"]),
+                    "engine_compiled": rate(n, r2["compiled"]),
+                },
+            }
+        )
+    if args.json:
+        print(json.dumps({"rows": rows}, indent=1))
+        return
+    table = Table(title="HRI model, env-ticks/s (median tick; higher is better)")
+    for col in ("N", "compiled", "tick (us)", "numpy", "tick (us) ", "floor (numpy)",
+                "compiled/floor", "rtamt", "compiled/rtamt", "agree", "state B/env"):  # fmt: skip
+        table.add_column(col, justify="right")
+    for row in rows:
+        n, rt = row["n"], row["rtamt"]
         table.add_row(
             str(n),
-            f"{n / r['engine']:,.0f}",
-            f"{r['engine'] * 1e6:,.1f}",
-            f"{n / r['floor']:,.0f}",
-            f"{r['engine'] / r['floor']:.2f}x",
-            rt,
-            "yes" if r["agree"] else "NO",
+            f"{row['engine_compiled']:,.0f}",
+            f"{row['tick_us_compiled']:,.1f}",
+            f"{row['engine_numpy']:,.0f}",
+            f"{row['tick_us_numpy']:,.1f}",
+            f"{row['floor']:,.0f}",
+            f"{row['engine_compiled'] / row['floor']:.2f}x",
+            "-" if rt is None else f"{rt:,.0f}",
+            "-" if rt is None else f"{row['engine_compiled'] / rt:.1f}x",
+            "yes" if all(row["agree_with_floor"].values()) else "NO",
+            f"{row['state_bytes_per_env']['numpy']:,.0f}",
         )
-    Console().print(table)
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    console.print(table)
     lean_table = Table(title="the same without the two Approach (trajectory) conditions")
-    for col in ("N", "engine env-ticks/s", "tick (us)"):
+    for col in ("N", "compiled env-ticks/s", "numpy env-ticks/s"):
         lean_table.add_column(col, justify="right")
-    for n, t in rows_lean:
-        lean_table.add_row(str(n), f"{n / t:,.0f}", f"{t * 1e6:,.1f}")
-    Console().print(lean_table)
+    for row in rows:
+        w = row["without_approach"]
+        lean_table.add_row(
+            str(row["n"]), f"{w['engine_compiled']:,.0f}", f"{w['engine_numpy']:,.0f}"
+        )
+    console.print(lean_table)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,16 @@ from .state import State
 
 NAN = np.nan
 BACKENDS = ("auto", "numpy", "compiled")
+_F8, _I8, _B1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(bool)
+
+
+def _vector(x, dtype) -> np.ndarray:
+    """x as a flat array of dtype: itself where it is one already (the common case, cheap)."""
+    if type(x) is np.ndarray and x.dtype is dtype and x.ndim == 1:
+        return x
+    return np.asarray(x, dtype=dtype).reshape(-1)
+
+
 log = logging.getLogger("cep_supervisor.engine")
 
 
@@ -140,8 +150,20 @@ class Supervisor:
     def _fields(self, fields: Mapping, n: int) -> tuple[dict[str, np.ndarray], dict]:
         """The fields as float64 batch arrays, checked against the field shapes; and the shapes
         of fields seen for the first time (fixed once the tick succeeds)."""
-        out, new = {}, {}
         shapes = self._shapes
+        for name, value in fields.items():  # the common case: every field as it should be
+            shape = shapes.get(name)
+            if (
+                type(value) is not np.ndarray
+                or value.dtype is not _F8
+                or shape is None
+                or value.shape[1:] != shape
+                or len(value) != n
+            ):
+                break
+        else:
+            return fields, {}
+        out, new = {}, {}
         for name, value in fields.items():
             arr = (
                 value
@@ -202,7 +224,7 @@ class Supervisor:
         step, episode, t, reset: arrays of length N (t defaults to step * dt; episode to 0).
         env: the environment index of each row (default 0..N-1); indices must be distinct.
         """
-        step = np.asarray(step, dtype=np.float64).reshape(-1)
+        step = _vector(step, _F8)
         n = len(step)
         st = self._state if self._packed is None else self._packed
         # the batch's state rows: None (all of them, in order: no gather and scatter), a
@@ -213,7 +235,7 @@ class Supervisor:
             env = self._full_rows[:n]
             rows = None if n == st.capacity else slice(0, n)
         else:
-            env = np.asarray(env, dtype=np.int64).reshape(-1)
+            env = _vector(env, _I8)
             if len(env) != n:
                 raise ValueError(f"env has {len(env)} entries for a batch of {n}")
             if n and (env.min() < 0):
@@ -229,21 +251,17 @@ class Supervisor:
                 )
             else:
                 rows = env
-        episode = (
-            np.zeros(n, dtype=np.int64)
-            if episode is None
-            else np.asarray(episode, dtype=np.int64).reshape(-1)
-        )
+        episode = np.zeros(n, dtype=np.int64) if episode is None else _vector(episode, _I8)
         dt = self.model.dt
         if t is None:
             t = step * dt
         else:
-            t = np.asarray(t, dtype=np.float64).reshape(-1)
+            t = _vector(t, _F8)
             missing = np.isnan(t)
             if missing.any():
                 t = np.where(missing, step * dt, t)
         if reset is not None:
-            reset = np.asarray(reset, dtype=bool).reshape(-1)
+            reset = _vector(reset, _B1)
         if not (len(episode) == len(t) == n and (reset is None or len(reset) == n)):
             raise ValueError("step, episode, t and reset must have the same length")
 

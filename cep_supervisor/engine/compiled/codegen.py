@@ -699,7 +699,9 @@ class Generator:
         if node.fuzzy is not None:
             for op, columns, values in T._membership_bounds(node.fuzzy):
                 for k, v in zip(columns.tolist(), values.tolist(), strict=True):
-                    checks.append(f"(membership({dx}, {dy}, {dz}, {k}) {op} {float(v)!r})")
+                    ux, uy, uz = (repr(float(c)) for c in T.UNIT_CLASSES[k])
+                    degree = f"membership({dx}, {dy}, {dz}, {ux}, {uy}, {uz})"
+                    checks.append(f"({degree} {op} {float(v)!r})")
         ok = self.assign(" and ".join(checks) or "True", "t")
         return f"({known} and {ok})", f"({known} and not {ok})"
 

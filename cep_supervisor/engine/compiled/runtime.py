@@ -15,7 +15,6 @@ from .. import trajectory as T
 NAN = math.nan
 INF = math.inf
 STRAIGHT = T.STRAIGHT
-UNIT_CLASSES = T.UNIT_CLASSES.copy()  # (26, 3): each direction class's unit vector
 TO_DEGREES = 180.0 / math.pi
 PATH_WIDTH = 49  # count 1, first 3, last 3, s1 3, s2 9, s3 27, cross 3 (trajectory.STAT_SHAPES)
 
@@ -248,14 +247,15 @@ def path_features(F, r, base, epsilon):
 
 
 @njit(**_OPTS)
-def membership(dx, dy, dz, k):
-    """The degree 0..100 of direction (dx, dy, dz) in direction class k (0-based): 100 at 0
-    degrees from the class vector, falling linearly to 0 at 45 (skfuzzy.trimf 0, 0, 45)."""
+def membership(dx, dy, dz, ux, uy, uz):
+    """The degree 0..100 of direction (dx, dy, dz) in the direction class of unit vector
+    (ux, uy, uz): 100 at 0 degrees from it, falling linearly to 0 at 45 (skfuzzy.trimf 0, 0,
+    45)."""
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
     if not norm > 0.0:
         norm = 1.0
-    cos = (dx / norm) * UNIT_CLASSES[k, 0] + (dy / norm) * UNIT_CLASSES[k, 1]
-    cos = cos + (dz / norm) * UNIT_CLASSES[k, 2]
+    cos = (dx / norm) * ux + (dy / norm) * uy
+    cos = cos + (dz / norm) * uz
     cos = min(max(cos, -1.0), 1.0)
     angle = math.acos(cos) * TO_DEGREES
     if angle == 0.0:
