@@ -32,6 +32,7 @@ EXTRAS = {
     "robot": ("can",),
     "viz": ("rerun",),
     "train": ("torch",),
+    "secure": ("cryptography",),
 }
 
 
@@ -128,8 +129,14 @@ def _line_count(path: Path) -> int | None:
         return None
 
 
-def _recorded_model(source: Path):
-    """The model a daemon recording was judged by (its MCAP metadata), or None."""
+#: `replay`'s exit statuses (docs/protocol.md, "Replay"): every input accepted, some rejected,
+#: a recording damaged (what was readable replayed, what was skipped said on stderr)
+REPLAYED, REJECTED, DAMAGED = 0, 3, 4
+
+
+def _recorded_model(source: Path, trust: bool):
+    """The model a daemon recording was judged by (its MCAP metadata), or None. The
+    recording is untrusted: a Python observer it names is refused unless `trust`."""
     from .lang import compile_model
     from .service.recording import MODEL_METADATA, read_metadata
 
@@ -137,14 +144,26 @@ def _recorded_model(source: Path):
     if not recorded or not recorded.get("text"):
         return None
     try:
-        return compile_model(recorded["text"], source=f"{source} (recorded model)")
+        return compile_model(
+            recorded["text"], source=f"{source} (recorded model)", allow_observers=trust
+        )
     except ModelError as exc:
         for diag in exc.diagnostics:
             print(diag, file=sys.stderr)
+        if not trust and any("observer" in d.message and "refused" in d.message
+                             for d in exc.diagnostics):  # fmt: skip
+            print(
+                "error: a recording runs no code of its own: give the model with --model, or "
+                "--trust-observers if you trust where the recording comes from",
+                file=sys.stderr,
+            )
+            raise SystemExit(2) from None
         raise SystemExit(1) from None
 
 
 def cmd_replay(args) -> int:
+    from .service.recording import RecordingError
+
     source = Path(args.input)
     if not source.exists():
         print(f"error: no such file {source}", file=sys.stderr)
@@ -157,10 +176,20 @@ def cmd_replay(args) -> int:
         return 2
     if args.rrd:
         require("replay --rrd", "viz")
+    try:
+        return _replay(args, source)
+    except RecordingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _replay(args, source: Path) -> int:
+    trusted = True
     if args.model is not None:
         model = _load(args.model)
     else:
-        model = _recorded_model(source) if source.suffix.lower() == ".mcap" else None
+        trusted = args.trust_observers
+        model = _recorded_model(source, trusted) if source.suffix.lower() == ".mcap" else None
         if model is None:
             print(
                 f"error: {source} does not say which model judged it: give --model",
@@ -188,7 +217,11 @@ def cmd_replay(args) -> int:
                 rrd=Path(args.rrd) if args.rrd else None,
                 prefix=args.prefix,
                 view=args.view,
+                trust_model=trusted,
             )
+    except ValueError as exc:  # e.g. a recorded model's view that is not installed
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     finally:
         for fh in (out, events):
             if fh is not None:
@@ -201,7 +234,65 @@ def cmd_replay(args) -> int:
     )
     if args.rrd:
         print(f"Rerun recording: {args.rrd} (open it with: rerun {args.rrd})", file=sys.stderr)
-    return 0 if stats.rejected == 0 else 3
+    if stats.damage:
+        print(f"warning: {source} is damaged: {stats.damage.summary()}", file=sys.stderr)
+        if not args.quiet:
+            for problem in stats.damage.problems:
+                print(f"  {problem}", file=sys.stderr)
+        print(
+            f"  (all {stats.lines} readable messages of it were replayed; "
+            f"`cep-supervisor recover {source} FIXED.mcap` writes them to a sound file)",
+            file=sys.stderr,
+        )
+        return DAMAGED
+    return REPLAYED if stats.rejected == 0 else REJECTED
+
+
+def cmd_recover(args) -> int:
+    """Copy every readable message of a recording cut short or damaged to a sound one."""
+    from .service.recording import RecordingError, recover
+
+    try:
+        written, damage = recover(args.input, args.output)
+    except RecordingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.output}: {written} messages recovered from {args.input}; {damage.summary()}")
+    for problem in damage.problems:
+        print(f"  {problem}")
+    return 0
+
+
+def cmd_deploy(args) -> int:
+    """Certificates and Zenoh configs for a secure test deployment (docs/deployment.md)."""
+    require("deploy", "secure")
+    from .service.secure import make_deployment, parse_agent
+
+    try:
+        agents = [parse_agent(a) for a in args.agent] or [parse_agent("agent1")]
+        dep = make_deployment(
+            args.folder, agents, args.host, port=args.port, prefix=args.prefix, days=args.days
+        )
+    except (ValueError, TypeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"the supervisor listens on {dep.endpoint}:")
+    print(f"  cep-supervisor serve --model MODEL --zenoh-config {dep.supervisor_config}")
+    for name, path in dep.agent_configs.items():
+        spec = next(a for a in agents if a.name == name)
+        share = f"environments {','.join(spec.envs)}" + (
+            f", batch groups {','.join(spec.groups)}" if spec.groups else ", no batch groups"
+        )
+        print(f"agent {name} ({share}): --zenoh-config {path}")
+    print(f"a further supervisor session: --zenoh-config {dep.supervisor_connect_config}")
+    print(f"keep {dep.ca_key} off the deployment: whoever holds it can make identities")
+    return 0
 
 
 def example_streams() -> list[Path]:
@@ -310,16 +401,24 @@ def cmd_serve(args) -> int:
         supervisor_id=args.id,
         limits=P.Limits(max_message_bytes=args.max_message_bytes),
         max_queue=args.max_queue,
+        max_queue_bytes=args.max_queue_bytes,
+        max_envs=args.max_envs or None,
+        env_idle_timeout=args.env_idle_timeout or None,
+        stop_timeout=args.stop_timeout,
+        record_flush=args.record_flush,
     )
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
-        daemon.serve_forever()
+        unanswered = daemon.serve_forever()
     except (zenoh.ZError, ValueError) as exc:  # e.g. the endpoint is taken, a bad config
         print(f"error: cannot start the Zenoh session: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a file it writes (--record, --rerun) or reads (--zenoh-config)
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if unanswered:
+        print(f"error: stopped with {unanswered} inputs not answered", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -643,8 +742,41 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the model's [model] view, else its 3-D fields)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
+    p.add_argument(
+        "--trust-observers",
+        action="store_true",
+        help="run the model a recording names with its Python observers and view (a "
+        "recording is untrusted input: without this, they are refused)",
+    )
     _add_backend(p)
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser(
+        "recover", help="copy every readable message of a damaged recording to a sound one"
+    )
+    p.add_argument("input", help="the MCAP recording, e.g. one cut short by a crash")
+    p.add_argument("output", help="the MCAP file to write")
+    p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser(
+        "deploy",
+        help="make the certificates and Zenoh configs of a secure deployment (TLS, access control)",
+    )
+    p.add_argument("folder", help="where to write them (made if need be)")
+    p.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="NAME[:ENVS[:GROUPS]]",
+        help="an agent identity (repeatable; default agent1): NAME (every environment and "
+        "batch group), NAME:0,1 (environments 0 and 1, no batch groups), NAME:*:left (every "
+        "environment, batch group left)",
+    )
+    p.add_argument("--host", default="localhost", help="the host the agents connect to")
+    p.add_argument("--port", type=int, default=7447, help="the supervisor's TLS port (7447)")
+    p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
+    p.add_argument("--days", type=int, default=365, help="how long the identities are valid")
+    p.set_defaults(func=cmd_deploy)
 
     p = sub.add_parser("serve", help="run the supervisor daemon over Zenoh")
     p.add_argument("--model", required=True, help="a model file or a built-in model name")
@@ -672,12 +804,51 @@ def build_parser() -> argparse.ArgumentParser:
         help="events to publish: all, all but 'update' (default), none",
     )
     p.add_argument("--id", help="this supervisor's id (default: random)")
-    p.add_argument("--max-message-bytes", type=int, default=16 * 1024 * 1024)
+    p.add_argument(
+        "--max-message-bytes",
+        type=_at_least_one,
+        default=16 * 1024 * 1024,
+        help="the largest message taken; larger ones are too_large (default 16777216: 16 MiB)",
+    )
     p.add_argument(
         "--max-queue",
         type=_at_least_one,
         default=65_536,
         help="inputs held before the daemon stops reading (back-pressure; default 65536)",
+    )
+    p.add_argument(
+        "--max-queue-bytes",
+        type=_at_least_one,
+        default=256 * 1024 * 1024,
+        help="bytes of inputs held before the daemon stops reading (default 268435456: 256 "
+        "MiB; Zenoh's channel before the queue holds as many of the largest messages as fit)",
+    )
+    p.add_argument(
+        "--max-envs",
+        type=int,
+        default=1 << 20,
+        help="environments served at once; a new one past it is refused with too_many_envs "
+        "(default 1048576; 0: no limit)",
+    )
+    p.add_argument(
+        "--env-idle-timeout",
+        type=float,
+        default=600.0,
+        help="seconds after which an environment that sent nothing is forgotten (default "
+        "600; 0: never)",
+    )
+    p.add_argument(
+        "--stop-timeout",
+        type=float,
+        help="seconds a stop (SIGTERM, SIGINT) may take to answer what is queued; past it, "
+        "or at a second signal, the rest is left and the exit status is 3 (default: no limit)",
+    )
+    p.add_argument(
+        "--record-flush",
+        type=float,
+        default=1.0,
+        help="seconds between the recording's flushes to the file: what a crash may lose "
+        "(default 1)",
     )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     ZenohOptions.add_arguments(p)

@@ -23,7 +23,7 @@ ALLOWED = {
         "cep_supervisor.service",
     },
 }
-EXTRAS = {"mujoco", "gymnasium", "torch", "rerun", "can"}
+EXTRAS = {"mujoco", "gymnasium", "torch", "rerun", "can", "cryptography"}
 
 
 def modules():
@@ -79,7 +79,7 @@ def test_each_wing_imports_only_the_wings_below_it(path, name, is_package):
 def test_the_core_imports_no_extra_at_module_level(path, name, is_package):
     if wing(name) is None and name not in ("cep_supervisor", "cep_supervisor.cli"):
         return
-    if name == "cep_supervisor.service.timeline":
-        return  # the timeline is the viz extra; the core imports it only when asked for
+    if name in ("cep_supervisor.service.timeline", "cep_supervisor.service.secure"):
+        return  # the viz and the secure extras; the core imports them only when asked for
     for target, line in imports(path, name, is_package, top_level_only=True):
         assert target.split(".")[0] not in EXTRAS, f"{path.relative_to(ROOT)}:{line}: {target}"

@@ -89,6 +89,23 @@ class State:
             self.arrays[i] = bigger
         self.capacity = capacity
 
+    def drop_columns(self) -> None:
+        """Free the columns while another form of the state (the compiled executor's packed
+        one) is the live one; `PackedState.to_columns` makes them again."""
+        self.arrays = [None] * len(self.arrays)
+
+    def compact(self, keep: np.ndarray, capacity: int) -> None:
+        """Keep only the rows `keep` (row i becomes old row keep[i]) in columns of `capacity`
+        rows: new arrays, so that the old ones' memory goes back."""
+        for i, arr in enumerate(self.arrays):
+            if arr is None:
+                continue
+            spec = self.layout.specs[i]
+            smaller = np.full((capacity, *arr.shape[1:]), spec.fill, dtype=arr.dtype)
+            smaller[: len(keep)] = arr[keep]
+            self.arrays[i] = smaller
+        self.capacity = capacity
+
     def gather(self, rows) -> list:
         """The rows' columns: the state's own for all rows (None), else copies."""
         if rows is None:

@@ -216,6 +216,27 @@ class Supervisor:
             return
         self._state.arrays[self.plan.env.seen][rows] = False
 
+    def compact(self, keep, capacity: int | None = None) -> None:
+        """Keep the state of the environments `keep` only (distinct indices), renumbered: row
+        i is then what row keep[i] was, and every other environment is forgotten. The state
+        shrinks to `capacity` rows (default: as many as are kept) and the memory of the rest
+        goes back: what a service does when many environments it served went away."""
+        keep = np.asarray(keep, dtype=np.int64).reshape(-1)
+        if len(np.unique(keep)) != len(keep):
+            raise ValueError("compact: an environment is kept twice")
+        if len(keep) and (keep.min() < 0 or keep.max() >= self.n_envs):
+            raise ValueError(f"compact: environments are 0..{self.n_envs - 1}")
+        capacity = max(1, len(keep) if capacity is None else int(capacity))
+        if capacity < len(keep):
+            raise ValueError(f"compact: {len(keep)} environments do not fit {capacity} rows")
+        if self._packed is not None:
+            self._packed.compact(keep, capacity)
+            self._state.capacity = capacity  # (its columns were dropped when it was packed)
+        else:
+            self._state.compact(keep, capacity)
+        self._full_rows = np.arange(capacity)
+        self._no_reset = None
+
     # ------------------------------------------------------------------------------- the tick
     def step(self, fields: Mapping, step, episode=None, t=None, reset=None, env=None) -> Feedback:
         """Evaluate one sample for each environment of the batch.
@@ -296,6 +317,7 @@ class Supervisor:
             from .compiled.executor import PackedState
 
             self._packed = PackedState.of_columns(self.plan, compiled.layout, self._state)
+            self._state.drop_columns()  # the packed state is the live one now: no second copy
         n = len(step)
         if reset is None:
             if self._no_reset is None or len(self._no_reset) != n:

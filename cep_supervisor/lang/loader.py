@@ -86,18 +86,21 @@ def load_model(name_or_path: str | Path) -> Model:
     return compile_model(path.read_text(encoding="utf-8"), source=str(path))
 
 
-def compile_model(text: str, source: str = "<string>") -> Model:
-    """Compile model text; raises ModelError listing every problem."""
-    return ModelLoader(text, source).run()
+def compile_model(text: str, source: str = "<string>", *, allow_observers: bool = True) -> Model:
+    """Compile model text; raises ModelError listing every problem. `allow_observers=False`
+    refuses the Python observers (`observer = "module:function"`) a model names, without
+    importing them: for a model from an untrusted source (a recording from elsewhere)."""
+    return ModelLoader(text, source, allow_observers=allow_observers).run()
 
 
 # ------------------------------------------------------------------------------------ loader
 class ModelLoader:
     """One pass over a model file: every table checked, every expression type-checked."""
 
-    def __init__(self, text: str, source: str):
+    def __init__(self, text: str, source: str, *, allow_observers: bool = True):
         self.text = text
         self.source = source
+        self.allow_observers = allow_observers
         self.map = SourceMap(text)
         self.diags: list[Diagnostic] = []
         self.builder = ir.Builder()
@@ -357,6 +360,13 @@ class ModelLoader:
         """`module:function`: a domain observer; `function.properties` names what it returns."""
         if not isinstance(ref, str) or ref.count(":") != 1:
             self.error(path, "an observer is named 'module:function'")
+            return None
+        if not self.allow_observers:
+            self.error(
+                path,
+                f"observer {ref[:80]!r} is refused: the model is untrusted, and an observer is "
+                "Python code it would import",
+            )
             return None
         module, func = ref.split(":")
         try:

@@ -7,8 +7,16 @@
         sup.publish(state); fb = sup.feedback(env, seq)   # or streaming
         fb = sup.evaluate_batch("g", batch)      # a batch in, the batch's feedback back
 
-A supervisor that does not answer in time raises `SupervisorTimeout`; a rejected state raises
-`SupervisorError` with the daemon's error code. Nothing ever blocks without a timeout.
+A supervisor that does not answer in time raises `SupervisorTimeout` (`SupervisorUnavailable`,
+a kind of it, where no supervisor took the query at all: the call still waits out its timeout,
+so that a retry loop does not spin); a rejected state raises `SupervisorError` with the
+daemon's error code. Nothing ever blocks without a timeout.
+
+The answers it takes are the ones it asked for: `feedback(env, seq)` the feedback (or error)
+of exactly that `seq`, `evaluate` a reply from a supervisor it knows (its Zenoh id, learnt from
+the supervisors' status replies, or only those of the ids given as `supervisor_ids`). On an
+open network that keeps stray sessions' answers out, not an attacker's: only the secure
+deployment (TLS and access control, docs/deployment.md) does that.
 """
 
 from __future__ import annotations
@@ -25,6 +33,11 @@ from .transport import ZenohOptions, make_config
 
 class SupervisorTimeout(TimeoutError):
     pass
+
+
+class SupervisorUnavailable(SupervisorTimeout):
+    """No supervisor took the query: none runs, none serves that environment, or access
+    control denied it. Raised once the call's timeout has passed."""
 
 
 class SupervisorError(RuntimeError):
@@ -52,6 +65,14 @@ def _reply_error(payload: bytes, state: dict) -> Exception:
     return SupervisorError(message)
 
 
+def _unpacked(sample) -> object:
+    """A sample's payload decoded; None where it is not msgpack (it is no answer)."""
+    try:
+        return P.unpack(sample.payload.to_bytes())
+    except P.ProtocolError:
+        return None
+
+
 class SupervisorClient:
     def __init__(
         self,
@@ -60,8 +81,13 @@ class SupervisorClient:
         options: ZenohOptions | None = None,
         prefix: str = "cep",
         session: zenoh.Session | None = None,
+        supervisor_ids: list[str] | None = None,
     ):
+        """supervisor_ids: the ids (`serve --id`) of the supervisors whose lock-step replies
+        are taken (default: any whose status answers)."""
         self.prefix = prefix
+        self.supervisor_ids = None if supervisor_ids is None else set(supervisor_ids)
+        self._known: set[str] = set()  # Zenoh ids of the supervisors whose replies count
         if session is None:
             options = options or ZenohOptions(connect=list(connect or []))
             session = zenoh.open(make_config(options, default_listen=False))
@@ -70,6 +96,7 @@ class SupervisorClient:
             self._owns = False
         self.z = session
         self._inbox: dict[str, queue.Queue] = {}
+        self._later: dict[str, dict[int, tuple[str, dict]]] = {}  # answers to later seqs
         self._subs: dict[str, object] = {}
         self._lock = threading.Lock()
 
@@ -100,11 +127,14 @@ class SupervisorClient:
         while time.monotonic() < deadline:
             found = self.supervisors(timeout=min(1.0, max(0.1, deadline - time.monotonic())))
             if found:
+                self.status(timeout=min(1.0, max(0.1, deadline - time.monotonic())))
                 return found
             time.sleep(0.05)
         raise SupervisorTimeout(f"no supervisor under {self.prefix}/@supervisor after {timeout} s")
 
     def status(self, timeout: float = 1.0) -> list[dict]:
+        """Every supervisor's status (the ones of `supervisor_ids`, if given); the Zenoh ids
+        of those that answer become the known supervisors."""
         out = []
         replies = self.z.get(
             f"{self.prefix}/@supervisor/*/status",
@@ -113,49 +143,69 @@ class SupervisorClient:
             consolidation=zenoh.ConsolidationMode.NONE,
         )
         for reply in replies:
-            if reply.ok is not None:
-                out.append(P.unpack(reply.ok.payload.to_bytes()))
+            if reply.ok is None:
+                continue
+            try:
+                status = P.unpack(reply.ok.payload.to_bytes())
+            except P.ProtocolError:
+                continue
+            if not isinstance(status, dict):
+                continue
+            if self.supervisor_ids is not None and status.get("id") not in self.supervisor_ids:
+                continue
+            if reply.replier_id is not None:
+                self._known.add(str(reply.replier_id.zid))
+            out.append(status)
         return out
 
     # ------------------------------------------------------------------------------ lock-step
-    def evaluate(self, state: dict, timeout: float = 1.0) -> dict:
-        """Send one state to `<prefix>/<env>/evaluate` and return its feedback."""
-        key = f"{self.prefix}/{state['env']}/evaluate"
-        replies = self.z.get(key, payload=P.pack(state), timeout=timeout)
+    def _query(self, state: dict, timeout: float):
+        return self.z.get(
+            f"{self.prefix}/{state['env']}/evaluate",
+            payload=P.pack(state),
+            timeout=timeout,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+
+    def _answer(self, state: dict, replies, timeout: float, started: float) -> dict:
+        """The reply of a known supervisor among a query's replies; an error reply raises.
+        A reply from a session that is no known supervisor is ignored (after one look at the
+        status: a supervisor that restarted has a new Zenoh id)."""
         for reply in replies:
+            if not self._from_known(reply):
+                continue
             if reply.ok is not None:
                 return P.unpack(reply.ok.payload.to_bytes())
             raise _reply_error(reply.err.payload.to_bytes(), state)
-        raise SupervisorTimeout(
-            f"no feedback for env {state['env']} seq {state.get('seq')} "
-            f"within {timeout} s (is a supervisor running?)"
+        left = timeout - (time.monotonic() - started)
+        if left > 0:  # nobody took it: wait the timeout out rather than let a retry spin
+            time.sleep(left)
+        raise SupervisorUnavailable(
+            f"no supervisor answered env {state['env']} seq {state.get('seq')} within "
+            f"{timeout} s (none is running or serves it, or access control denied the query)"
         )
+
+    def _from_known(self, reply) -> bool:
+        replier = reply.replier_id
+        if replier is None:  # (Zenoh's own error replies, e.g. a timeout, name nobody)
+            return reply.ok is None
+        zid = str(replier.zid)
+        if zid not in self._known:
+            self.status(timeout=0.5)
+        return zid in self._known
+
+    def evaluate(self, state: dict, timeout: float = 1.0) -> dict:
+        """Send one state to `<prefix>/<env>/evaluate` and return its feedback."""
+        started = time.monotonic()
+        return self._answer(state, self._query(state, timeout), timeout, started)
 
     def evaluate_many(self, states: list[dict], timeout: float = 1.0) -> list[dict]:
         """`evaluate` for several states (of different environments) at once: all queries
         are sent before any reply is awaited. Replies come back in the order of `states`."""
-        pending = [
-            (
-                s,
-                self.z.get(
-                    f"{self.prefix}/{s['env']}/evaluate", payload=P.pack(s), timeout=timeout
-                ),
-            )
-            for s in states
-        ]
-        out = []
-        for state, replies in pending:
-            for reply in replies:
-                if reply.ok is not None:
-                    out.append(P.unpack(reply.ok.payload.to_bytes()))
-                    break
-                raise _reply_error(reply.err.payload.to_bytes(), state)
-            else:
-                raise SupervisorTimeout(
-                    f"no feedback for env {state['env']} seq {state.get('seq')} "
-                    f"within {timeout} s (is a supervisor running?)"
-                )
-        return out
+        started = time.monotonic()
+        pending = [(s, self._query(s, timeout)) for s in states]
+        return [self._answer(state, replies, timeout, started) for state, replies in pending]
 
     # ------------------------------------------------------------------------------ streaming
     def _watch(self, env) -> queue.Queue:
@@ -167,7 +217,7 @@ class SupervisorClient:
                 for kind in ("feedback", "errors"):
                     self._subs[f"{key}/{kind}"] = self.z.declare_subscriber(
                         f"{self.prefix}/{key}/{kind}",
-                        lambda s, kind=kind: box.put((kind, P.unpack(s.payload.to_bytes()))),
+                        lambda s, kind=kind: box.put((kind, _unpacked(s))),
                     )
         return box
 
@@ -213,8 +263,14 @@ class SupervisorClient:
         self.z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def feedback(self, env, seq: int | None = None, timeout: float = 1.0) -> dict:
-        """The next feedback of `env` (the one answering `seq` if given); errors raise."""
+        """The feedback of `env` answering exactly `seq` (without `seq`: its next one); its
+        error raises SupervisorError (and one whose seq could not be read, e.g. too_large).
+        Answers to other seqs are not it: earlier ones are dropped, later ones kept for a
+        later call."""
         box = self._watch(env)
+        later = self._later.setdefault(str(env), {})
+        if seq is not None and seq in later:
+            return self._taken(*later.pop(seq))
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
@@ -224,10 +280,16 @@ class SupervisorClient:
                 kind, msg = box.get(timeout=left)
             except queue.Empty:
                 continue
-            if seq is not None and msg.get("seq") is not None and msg["seq"] < seq:
-                continue  # an answer to an earlier state
-            if kind == "errors":
-                if msg.get("code") == P.SEQ_GAP:
-                    continue
-                raise SupervisorError(msg)
-            return msg
+            if not isinstance(msg, dict) or (kind == "errors" and msg.get("code") == P.SEQ_GAP):
+                continue
+            got = msg.get("seq")
+            if seq is None or got == seq or (kind == "errors" and got is None):
+                return self._taken(kind, msg)
+            if isinstance(got, int) and got > seq and len(later) < 4096:
+                later[got] = (kind, msg)  # an answer to a later state, asked for later
+
+    @staticmethod
+    def _taken(kind: str, msg: dict) -> dict:
+        if kind == "errors":
+            raise SupervisorError(msg)
+        return msg

@@ -6,13 +6,22 @@ come through callbacks into the same queue. One worker thread evaluates what is 
 engine is single-threaded), in micro-batches of whatever has arrived: samples of different
 environments share one vectorised tick, and the samples of one environment keep their order.
 Every accepted sample gets exactly one feedback; every rejected input one message on `errors`.
+
+What the daemon holds is bounded: its queue by count and bytes, Zenoh's channel before it by
+how many of the largest messages fit those bytes, the environments by `max_envs` and
+`env_idle_timeout` (the session forgets idle ones). Whatever fails while it answers a
+micro-batch, every input of it is still answered (`_process_guarded`). A stop answers what was
+taken in before Zenoh closes (`stop`), unless a second signal or `stop_timeout` cuts it short.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import gc
 import json
 import logging
+import math
 import queue
 import signal
 import threading
@@ -52,14 +61,39 @@ class DaemonOptions:
     # channel): then Zenoh's own queues fill and publishers that block (congestion control
     # BLOCK, as SupervisorClient's) wait for it
     max_queue: int = 65_536
+    max_queue_bytes: int = 256 * 1024 * 1024  # and bytes of inputs held (the payloads)
+    max_envs: int | None = 1 << 20  # environments remembered at once; new ones past: refused
+    env_idle_timeout: float | None = 600.0  # seconds: an environment silent so long is forgotten
+    stop_timeout: float | None = None  # seconds a stop may take to answer what is queued
+    record_flush: float = 1.0  # seconds between the recording's flushes (what a crash loses)
     backend: str | None = None  # the engine's executor: auto | numpy | compiled (Supervisor)
 
 
 BURST = 4096  # the most inputs taken off a queue at once
+MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
+PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
+
+
+def _give_back_memory() -> None:
+    """Return the heap's free pages to the operating system (glibc's `malloc_trim`): after
+    many environments are forgotten, their memory is free but, in the middle of the heap,
+    still counted as the process's until then. Nothing elsewhere."""
+    global _TRIM
+    gc.collect()  # (what a forgotten environment's objects were in cycles with)
+    if _TRIM is None:
+        try:
+            _TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM = None
 
 
 class _Item:
-    __slots__ = ("kind", "key", "payload", "query", "received")
+    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered")
 
     def __init__(self, kind, key, payload, query=None):
         self.kind = kind  # "state", "batch", "evaluate"
@@ -67,6 +101,8 @@ class _Item:
         self.payload = payload
         self.query = query
         self.received = time.perf_counter_ns()
+        self.result = None  # the session's answer, once made
+        self.answered = False  # its answer (feedback or error) went out
 
 
 class Daemon:
@@ -83,19 +119,42 @@ class Daemon:
         skip = {"all": (), "changes": ("update",), "none": EVENT_KINDS}[self.opts.events]
         progress = lambda message: log.info(json.dumps({"event": "compiling", "detail": message}))  # noqa: E731
         supervisor = Supervisor(model, n_envs=1, backend=self.opts.backend, progress=progress)
-        self.session = Session(supervisor, skip_events=skip)
+        idle = self.opts.env_idle_timeout
+        self.session = Session(
+            supervisor, skip_events=skip, max_envs=self.opts.max_envs,
+            idle_timeout=idle if idle else None,
+        )  # fmt: skip
         self.counters: Counter = self.session.counters
         self.latency_ns: deque = deque(maxlen=20000)
         if self.opts.max_queue < 1:
             raise ValueError(f"max_queue must be at least 1, got {self.opts.max_queue}")
-        self._queue: queue.Queue = queue.Queue()  # lists of inputs, bounded by _in_flight
+        if self.opts.max_queue_bytes < 1:
+            raise ValueError(f"max_queue_bytes must be at least 1, got {self.opts.max_queue_bytes}")
+        # Zenoh's channel holds what the intake has not taken yet: as many of the largest
+        # messages as the queue's bytes hold (no fewer than MIN_CHANNEL, no more than the queue)
+        self.channel_size = min(
+            self.opts.max_queue,
+            max(MIN_CHANNEL, self.opts.max_queue_bytes // max(1, self.limits.max_message_bytes)),
+        )
+        # (inputs, their bytes), bounded by _in_flight and _in_bytes
+        self._queue: queue.Queue = queue.Queue()
         self._queue_peak = 0  # the most inputs held at once
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # the worker ends once the queue is empty
+        self._cut = threading.Event()  # a stop cut short: leave what is queued
+        self._stopping = False
         self._busy = threading.Lock()  # held while the engine evaluates: one thing at a time
-        self._room = threading.Condition()  # guards _in_flight; notified as it falls
+        self._room = threading.Condition()  # guards _in_flight and _in_bytes
         self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
+        self._in_bytes = 0  # their payloads' bytes (at most max_queue_bytes)
+        self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
+        self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
+        self._next_sweep = time.monotonic()
         self._zconf = make_config(zenoh_options)
-        self._recorder = Recorder(self.opts.record) if self.opts.record else None
+        self._recorder = (
+            Recorder(self.opts.record, flush_every=self.opts.record_flush)
+            if self.opts.record
+            else None
+        )
         if self._recorder is not None:  # a recording says which model judged it
             self._recorder.add_metadata(
                 MODEL_METADATA, {"name": model.name, "sha256": model.sha256, "text": model.text}
@@ -125,7 +184,7 @@ class Daemon:
                 self._recorder.close()
             raise
         states = self.z.declare_subscriber(
-            f"{p}/{self.opts.envs}/state", zenoh.handlers.FifoChannel(self.opts.max_queue)
+            f"{p}/{self.opts.envs}/state", zenoh.handlers.FifoChannel(self.channel_size)
         )
         self._decl = [
             states,
@@ -150,24 +209,56 @@ class Daemon:
                     "envs": self.opts.envs,
                     "executor": self.session.sup.backend,
                     "executor_reason": self.session.sup.backend_reason,
+                    "zid": str(self.z.zid()),
+                    "listen": json.loads(self._zconf.get_json("listen/endpoints")),
+                    "connect": json.loads(self._zconf.get_json("connect/endpoints")),
+                    "mode": json.loads(self._zconf.get_json("mode")),
                 }
             )
         )
 
-    def stop(self) -> None:
-        """Stop taking input, answer what was queued, flush the recording, close Zenoh."""
-        if self._stop.is_set():
-            return
-        for d in self._decl:
+    def cut(self) -> None:
+        """Cut a stop short: what is still queued is left unanswered (and counted)."""
+        self._cut.set()
+        with self._room:
+            self._room.notify_all()
+
+    def stop(self) -> int:
+        """Stop taking input, answer everything taken in (however long that takes, with its
+        progress in the log, unless `cut` or `stop_timeout` cuts it short), flush the
+        recording, close Zenoh. Returns how many inputs were left unanswered."""
+        if self._stopping:
+            return 0
+        self._stopping = True
+        started = time.monotonic()
+        for d in reversed(self._decl):  # the liveliness token first: agents see it go
             try:
                 d.undeclare()
             except Exception:  # noqa: BLE001 - already gone with its session
                 pass
-        if self._intake is not None:  # its channel is closed: it queues what it holds, and ends
-            self._intake.join(timeout=10)
+        timeout = self.opts.stop_timeout
+        deadline = math.inf if timeout is None else started + timeout
+        last_log = started
+        log.info(json.dumps({"event": "stopping", "id": self.id, "queued": self._in_flight}))
+        while True:  # the intake queues what Zenoh's channel holds, the worker answers it
+            intake_done = self._intake is None or not self._intake.is_alive()
+            if intake_done and not self._in_flight:
+                break
+            now = time.monotonic()
+            if self._cut.is_set() or now >= deadline:
+                self.cut()
+                break
+            if now - last_log >= PROGRESS_S:
+                last_log = now
+                log.info(json.dumps({"event": "stopping", "queued": self._in_flight,
+                                     "answered": self.counters["feedback_out"]}))  # fmt: skip
+            self._cut.wait(0.02)
+        if self._intake is not None:
+            self._intake.join()
         self._stop.set()
         if self._worker is not None:
-            self._worker.join(timeout=10)
+            self._worker.join()
+        unanswered = self._in_flight + self._dropped
         for publisher in self._event_publishers.values():
             publisher.undeclare()
         if self._recorder is not None:
@@ -176,13 +267,26 @@ class Daemon:
             self._timeline.close()
         if self.z is not None:
             self.z.close()
-        log.info(json.dumps({"event": "stopped", "id": self.id, "counters": dict(self.counters)}))
+        stopped = {"event": "stopped", "id": self.id, "seconds": time.monotonic() - started,
+                   "unanswered": unanswered, "counters": dict(self.counters)}  # fmt: skip
+        if unanswered:
+            log.error(json.dumps(stopped))
+        else:
+            log.info(json.dumps(stopped))
+        return unanswered
 
-    def serve_forever(self) -> None:
-        """Run until SIGINT or SIGTERM."""
+    def serve_forever(self) -> int:
+        """Run until SIGINT or SIGTERM; a second one cuts the stop short. Returns how many
+        inputs were left unanswered."""
         done = threading.Event()
+
+        def on_signal(*_):
+            if done.is_set():
+                self.cut()
+            done.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: done.set())
+            signal.signal(sig, on_signal)
         self.start()
         # what exists now (the model, the engine, the libraries) lives as long as the process:
         # the collector's full passes need not walk it. A burst of thousands of samples keeps
@@ -194,7 +298,8 @@ class Daemon:
             while not done.wait(0.5):
                 pass
         finally:
-            self.stop()
+            unanswered = self.stop()
+        return unanswered
 
     # ------------------------------------------------------------------------------ zenoh side
     def _take_states(self, channel) -> None:
@@ -202,23 +307,45 @@ class Daemon:
         callback per sample needs the GIL per sample, and each hand-off of it cost the worker
         about 20 us a sample: more than checking and evaluating it."""
         burst = min(BURST, self.opts.max_queue)
+        burst_bytes = max(1, self.opts.max_queue_bytes // 4)
         while True:
             try:
-                samples = [channel.recv()]  # waits without the GIL
+                sample = channel.recv()  # waits without the GIL
             except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
                 return
+            items = [_Item("state", str(sample.key_expr), sample.payload.to_bytes())]
+            size = len(items[0].payload)
             closed = False
             try:
-                while len(samples) < burst and (sample := channel.try_recv()) is not None:
-                    samples.append(sample)
+                while (
+                    len(items) < burst
+                    and size < burst_bytes
+                    and (sample := channel.try_recv()) is not None
+                ):
+                    items.append(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
+                    size += len(items[-1].payload)
             except zenoh.ZError:  # closed while it drained: what it holds is still answered
                 closed = True
-            self._enqueue([_Item("state", str(s.key_expr), s.payload.to_bytes()) for s in samples])
+            if not self._enqueue(items, size):
+                self._dropped += self._drain(channel)  # a stop cut short: count what is left
+                return
             if closed:
                 return
 
+    @staticmethod
+    def _drain(channel) -> int:
+        """How many states Zenoh's channel still holds (taken out, unanswered)."""
+        count = 0
+        try:
+            while channel.try_recv() is not None:
+                count += 1
+        except zenoh.ZError:
+            pass
+        return count
+
     def _on_batch(self, sample: zenoh.Sample) -> None:
-        self._enqueue([_Item("batch", str(sample.key_expr), sample.payload.to_bytes())])
+        payload = sample.payload.to_bytes()
+        self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -232,16 +359,30 @@ class Daemon:
                     return
             finally:
                 self._busy.release()
-        self._enqueue([item])
+        self._enqueue([item], len(payload))
 
-    def _enqueue(self, items: list[_Item]) -> None:
-        """Queue inputs, waiting while max_queue are held: back-pressure, not loss."""
-        limit = self.opts.max_queue
+    def _enqueue(self, items: list[_Item], size: int) -> bool:
+        """Queue inputs (of `size` bytes in all), waiting while max_queue of them or
+        max_queue_bytes are held: back-pressure, not loss (an empty queue takes anything).
+        False where a stop was cut short meanwhile: the inputs are dropped, and counted."""
+        limit, byte_limit = self.opts.max_queue, self.opts.max_queue_bytes
+        n = len(items)
         with self._room:
-            self._room.wait_for(lambda: self._in_flight + len(items) <= limit)
-            self._in_flight += len(items)
+            self._room.wait_for(
+                lambda: (
+                    self._cut.is_set()
+                    or not self._in_flight
+                    or (self._in_flight + n <= limit and self._in_bytes + size <= byte_limit)
+                )
+            )
+            if self._cut.is_set():
+                self._dropped += n
+                return False
+            self._in_flight += n
+            self._in_bytes += size
             self._queue_peak = max(self._queue_peak, self._in_flight)
-        self._queue.put(items)
+        self._queue.put((items, size))
+        return True
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, P.pack(self.status()))
@@ -272,41 +413,86 @@ class Daemon:
             "rejected": rejected,
             "seq_gaps": self.counters["gaps"],
             "environments": self.session.environments(),
+            "environments_forgotten": self.counters["forgotten"],
+            "state_bytes": self.session.state_bytes(),
             "queue": self._in_flight,
+            "queue_bytes": self._in_bytes,
             "queue_peak": self._queue_peak,
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
                 for q in ("p50", "p90", "p99")
             },
             "uptime_s": time.time() - self._started,
+            "zid": str(self.z.zid()) if self.z is not None else None,
         }
 
     # ------------------------------------------------------------------------------ worker
     def _run(self) -> None:
-        while True:
+        while not self._cut.is_set():
+            if self._sweep_every is not None and time.monotonic() >= self._next_sweep:
+                self._sweep()
             try:
-                items = self._queue.get(timeout=0.05)
+                items, size = self._queue.get(timeout=0.05)
             except queue.Empty:
                 if self._stop.is_set():
                     return
                 continue
             while len(items) < BURST:  # (the list is the worker's once taken off the queue)
                 try:
-                    items.extend(self._queue.get_nowait())
+                    more, more_size = self._queue.get_nowait()
                 except queue.Empty:
                     break
+                items.extend(more)
+                size += more_size
             with self._busy:
                 self._process_guarded(items)
                 with self._room:
                     self._in_flight -= len(items)
+                    self._in_bytes -= size
                     self._room.notify_all()
 
+    def _sweep(self) -> None:
+        """Forget the environments idle past the timeout (the session's `forget_idle`)."""
+        with self._busy:
+            forgotten = self.session.forget_idle()
+        self._next_sweep = time.monotonic() + self._sweep_every
+        if forgotten >= 1024:
+            _give_back_memory()
+            log.info(json.dumps({"event": "forgotten", "environments": forgotten,
+                                 "live": len(self.session.slots)}))  # fmt: skip
+
     def _process_guarded(self, items: list[_Item]) -> None:
+        """`_process`, and where it fails, every input it did not answer answered on its own:
+        a result already made is sent, any other input processed alone, and one that fails
+        alone too gets an internal_error. No input costs another its answer."""
         try:
             self._process(items)
         except Exception:  # noqa: BLE001 - the daemon must outlive any one input
             log.exception("internal error while processing %d items", len(items))
             self.counters["internal_errors"] += 1
+            for item in items:
+                if item.answered:
+                    continue
+                try:
+                    if item.result is not None:
+                        self._send(item, self._env_of(item.key), item.result)
+                    else:
+                        self._process([item])
+                except Exception as exc:  # noqa: BLE001
+                    self._answer_internal(item, exc)
+
+    def _answer_internal(self, item: _Item, exc: Exception) -> None:
+        """The internal_error answer of an input the daemon failed on (as best it can)."""
+        try:
+            where = self._env_of(item.key)
+            err = P.ProtocolError(
+                P.INTERNAL, f"the supervisor failed on this input: {type(exc).__name__}",
+                env=where if item.kind != "batch" else None,
+            )  # fmt: skip
+            self.counters[f"rejected:{P.INTERNAL}"] += 1
+            self._error(where, err, item)
+        except Exception:  # noqa: BLE001 - nothing more to be done for it
+            log.exception("cannot answer an input")
 
     def _put(self, key: str, payload: bytes) -> None:
         # block rather than drop when Zenoh's queues are full: every answer must arrive
@@ -350,25 +536,31 @@ class Daemon:
             self.limits,
             keep_samples=self._timeline is not None,
         )
-        p = self.opts.prefix
+        for (item, _), result in zip(pending, results, strict=True):
+            item.result = result
         for (item, _), env_key, result in zip(pending, env_keys, results, strict=True):
-            for warning in result.warnings:
-                self._error(env_key, warning, None)
-            if result.error is not None:
-                self._error(env_key, result.error, item)
-                continue
-            payload = P.pack(result.feedback)
-            key = f"{p}/{env_key}/feedback"
-            if item.query is not None:
-                item.query.reply(item.key, payload)
-                self._finish(item)
-            else:
-                self._put(key, payload)
-            self._record(key, payload)
-            self._publish_events(env_key, result.events)
-            self.latency_ns.append(time.perf_counter_ns() - item.received)
-            if self._timeline is not None:
-                self._timeline.submit(result.sample, result.feedback, result.events)
+            self._send(item, env_key, result)
+
+    def _send(self, item: _Item, env_key: str, result) -> None:
+        """A state's answer: its warnings, then its feedback (and events) or its error."""
+        for warning in result.warnings:
+            self._error(env_key, warning, None)
+        if result.error is not None:
+            self._error(env_key, result.error, item)
+            return
+        payload = P.pack(result.feedback)
+        key = f"{self.opts.prefix}/{env_key}/feedback"
+        if item.query is not None:
+            item.query.reply(item.key, payload)
+            self._finish(item)
+        else:
+            self._put(key, payload)
+        item.answered = True
+        self._record(key, payload)
+        self._publish_events(env_key, result.events)
+        self.latency_ns.append(time.perf_counter_ns() - item.received)
+        if self._timeline is not None:
+            self._timeline.submit(result.sample, result.feedback, result.events)
 
     def _process_batch(self, item: _Item) -> None:
         group = item.key[len(self.opts.prefix) + len("/batch/") :].rsplit("/", 1)[0]
@@ -391,6 +583,7 @@ class Daemon:
             self._put(key, payload)
             self._record(key, payload)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
+        item.answered = True
         if events:  # like the feedback, the events of a batch travel as one message
             payload = P.pack({"v": P.VERSION, "group": group, "events": events})
             self._event_publishers[events_key].put(payload)
@@ -427,6 +620,8 @@ class Daemon:
         if item is not None and item.query is not None:
             item.query.reply_err(payload)
             self._finish(item)
+        if item is not None:
+            item.answered = True
         self._put(key, payload)
         self._record(key, payload)
         log.debug(

@@ -13,6 +13,7 @@ JSONL replay is the conformance interface for what the daemon sends). Every reje
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass, field
 from itertools import chain
 
@@ -37,6 +38,8 @@ UNKNOWN_ENV = "unknown_env"
 SEQ_REPEAT = "seq_repeat"
 SEQ_GAP = "seq_gap"  # reported, the sample is still accepted
 EVALUATION = "evaluation_error"
+TOO_MANY_ENVS = "too_many_envs"  # a new environment past the daemon's --max-envs
+INTERNAL = "internal_error"  # the supervisor failed on an input in a way it did not foresee
 
 DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "|u1": np.uint8}
 _ITEMSIZE = {name: np.dtype(dtype).itemsize for name, dtype in DTYPES.items()}
@@ -89,8 +92,18 @@ def _is_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 60, 60
+
+
+def shown(value) -> str:
+    """A value of untrusted input as an error message shows it: its repr, cut short (a list
+    nested 1000 deep, or a string of megabytes, is valid msgpack)."""
+    return _REPR.repr(value)
+
+
 MAX_WHOLE = 2**53  # |episode|, |step|, |seq| up to this: exact as float64 and as int64
-MAX_DIMS = 32  # dimensions of an array in the binary form (numpy's own limit is 64)
+MAX_DIMS = 32  # dimensions of an array, nested lists or binary (numpy's own limit is 64)
 
 
 def _whole(msg: dict, key: str, seq, env) -> int:
@@ -178,13 +191,22 @@ def decode_array(value, name: str, limits: Limits, seq=None, env=None) -> np.nda
             BAD_TYPE, f"field {name!r}: a number beyond float64", seq, env
         ) from None
     except (ValueError, TypeError):
-        if not set(_leaf_types(value)) <= _NUMBERS:
+        leaves = _leaf_types(value, MAX_DIMS)
+        if leaves is None:
+            raise ProtocolError(
+                TOO_LARGE, f"field {name!r}: lists nested deeper than {MAX_DIMS} levels", seq, env
+            ) from None
+        if not leaves <= _NUMBERS:
             raise ProtocolError(
                 BAD_TYPE, f"field {name!r}: an array's elements are numbers or nil", seq, env
             ) from None
         raise ProtocolError(
             BAD_SHAPE, f"field {name!r} is not a rectangular array of numbers", seq, env
         ) from None
+    if arr.ndim > MAX_DIMS:
+        raise ProtocolError(
+            TOO_LARGE, f"field {name!r}: lists nested deeper than {MAX_DIMS} levels", seq, env
+        )
     if arr.ndim and not _numbers_only(value, arr.ndim):
         raise ProtocolError(
             BAD_TYPE, f"field {name!r}: an array's elements are numbers or nil", seq, env
@@ -206,20 +228,30 @@ def _numbers_only(value: list, ndim: int) -> bool:
     return set(map(type, leaves)) <= _NUMBERS
 
 
-def _leaf_types(value):
-    """The types of a nested list's elements that are not lists (any nesting)."""
-    for v in value if type(value) is list else (value,):
-        if type(v) is list:
-            yield from _leaf_types(v)
-        else:
-            yield type(v)
+def _leaf_types(value, max_depth: int) -> set[type] | None:
+    """The types of a nested list's elements that are not lists, level by level and without
+    recursion (untrusted data); None where lists nest deeper than `max_depth`."""
+    types: set[type] = set()
+    level = value if type(value) is list else [value]
+    for _ in range(max_depth + 1):
+        inner = []
+        for v in level:
+            if type(v) is list:
+                inner.extend(v)
+            else:
+                types.add(type(v))
+        if not inner:
+            return types
+        level = inner
+    return None
 
 
 def _check_version(msg: dict, seq=None, env=None) -> None:
     if not _is_int(msg.get("v")) or msg["v"] != VERSION:  # (true == 1 in Python)
         raise ProtocolError(
             BAD_VERSION,
-            f"unsupported protocol version {msg.get('v')!r} (this supervisor speaks v={VERSION})",
+            f"unsupported protocol version {shown(msg.get('v'))} (this supervisor speaks "
+            f"v={VERSION})",
             seq,
             env,
         )
@@ -260,10 +292,11 @@ def _decode_fields(
     fields = {}
     for name, value in raw.items():
         if not isinstance(name, str):
-            raise ProtocolError(BAD_TYPE, f"field names are strings, got {name!r}", seq, env)
+            raise ProtocolError(BAD_TYPE, f"field names are strings, got {shown(name)}", seq, env)
         if rows is not None:
             value = _nil_rows(value, rows)
-        fields[name] = decode_array(value, f"fields.{name}", limits, seq, env)
+        label = f"fields.{name}" if len(name) <= 80 else f"fields.{name[:80]}..."
+        fields[name] = decode_array(value, label, limits, seq, env)
     return fields
 
 
@@ -313,7 +346,7 @@ def parse_keyed_state(msg, key_env: str, limits: Limits | None = None) -> StateS
     if str(sample.env) != key_env:
         raise ProtocolError(
             BAD_TYPE,
-            f"env {sample.env!r} of the payload is not the env {key_env!r} of the key",
+            f"env {shown(sample.env)} of the payload is not the env {shown(key_env)} of the key",
             sample.seq,
             key_env,
         )

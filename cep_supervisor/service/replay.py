@@ -1,8 +1,10 @@
 """Replay a recorded stream of state samples through the engine (docs/protocol.md, "Replay").
 
 Input: an MCAP recording of the daemon (its state channels), or JSON Lines: one
-`cep/<env>/state` map per line, arrays as lists, null for missing data.
-A malformed line is reported with its line number and skipped; the rest is still processed.
+`cep/<env>/state` map per line, arrays as lists, null for missing data. Both are untrusted:
+a malformed line is reported with its line number and skipped, the rest still processed; a
+recording cut short or damaged is read as far as it can be (`recording.scan`), and its
+`ReplayStats.damage` says what was skipped.
 Output: one JSON line per feedback, the keys of the feedback message (the conformance
 interface: the daemon sends the same feedback for the same samples).
 """
@@ -19,8 +21,8 @@ from pathlib import Path
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
-from .recording import message_counts, read_messages, topic_kind
-from .session import Result, Session
+from .recording import Damage, message_counts, read_messages, topic_kind
+from .session import Result, Session, internal_error
 
 #: how many input lines are evaluated together (micro-batched across environments)
 CHUNK = 512
@@ -35,36 +37,51 @@ class ReplayStats:
     gaps: int = 0
     seconds: float = 0.0
     terminations: dict = field(default_factory=dict)
+    damage: Damage = field(default_factory=Damage)  # what of a recording could not be read
+
+
+def _json(raw: bytes):
+    """A line's JSON value, or the ProtocolError that says why it is none."""
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        return P.ProtocolError(P.NOT_JSON, f"not UTF-8 text (byte {exc.start + 1})")
+    except json.JSONDecodeError as exc:
+        return P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column {exc.colno}")
+    except RecursionError:
+        return P.ProtocolError(P.NOT_JSON, "not JSON this supervisor reads: nested too deep")
 
 
 def read_jsonl(path: Path) -> Iterator[tuple[int, object, None]]:
     """(line number, sample or ProtocolError, no log time) for every non-blank line."""
-    with open(path, encoding="utf-8") as fh:
+    with open(path, "rb") as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
                 continue
-            try:
-                msg = json.loads(line)
-            except json.JSONDecodeError as exc:
-                yield (
-                    lineno,
-                    P.ProtocolError(P.NOT_JSON, f"not JSON: {exc.msg} at column {exc.colno}"),
-                    None,
-                )
+            msg = _json(line)
+            if isinstance(msg, P.ProtocolError):
+                yield lineno, msg, None
                 continue
             try:
                 yield lineno, P.parse_state(msg), None
             except P.ProtocolError as exc:
+                exc.__traceback__ = None  # (not the frames, and the line, with it)
                 yield lineno, exc, None
+            except Exception as exc:  # noqa: BLE001 - this line's problem, not the file's
+                yield lineno, internal_error(exc, env=None), None
 
 
 STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
 
 
-def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object, int]]:
+def read_mcap(
+    path: Path, prefix: str = "cep", damage: Damage | None = None
+) -> Iterator[tuple[int, object, int]]:
     """(message number, sample, batch or ProtocolError, log time in ns) for every state in a
-    daemon recording; the key's environment must be the payload's, as the daemon checks."""
-    for number, (topic, log_time, payload) in enumerate(read_messages(path), start=1):
+    daemon recording; the key's environment must be the payload's, as the daemon checks.
+    What of a damaged recording cannot be read is skipped and told in `damage`."""
+    messages = read_messages(path, damage)
+    for number, (topic, log_time, payload) in enumerate(messages, start=1):
         if topic_kind(topic) not in STATE_KINDS:
             continue
         inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
@@ -75,7 +92,10 @@ def read_mcap(path: Path, prefix: str = "cep") -> Iterator[tuple[int, object, in
                 continue
             yield number, P.parse_keyed_state(msg, inner), log_time
         except P.ProtocolError as exc:
+            exc.__traceback__ = None
             yield number, exc, log_time
+        except Exception as exc:  # noqa: BLE001 - this message's problem, not the file's
+            yield number, internal_error(exc, env=inner), log_time
 
 
 class Pace:
@@ -133,15 +153,18 @@ def replay(
     prefix: str = "cep",
     view: str | None = None,
     backend: str | None = None,
+    trust_model: bool = True,
 ) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
-    and with `rrd` the Rerun timeline of what was judged (timeline.py)."""
+    and with `rrd` the Rerun timeline of what was judged (timeline.py). Without
+    `trust_model` (a model read from the recording itself), the model's own timeline view
+    may only be an installed one."""
     session = Session(Supervisor(model, n_envs=1, backend=backend))
     timeline = None
     if rrd is not None:
         from .timeline import Timeline, load_view  # Rerun only when asked for
 
-        timeline = Timeline(model, path=rrd, view=load_view(view, model))
+        timeline = Timeline(model, path=rrd, view=load_view(view, model, trust_model))
     stats = ReplayStats()
     started = time.perf_counter()
     pace = Pace(model.dt) if realtime else None
@@ -176,7 +199,10 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, P.StateSample]] = []
-    items = read_mcap(source, prefix) if source.suffix.lower() == ".mcap" else read_jsonl(source)
+    if source.suffix.lower() == ".mcap":
+        items = read_mcap(source, prefix, stats.damage)
+    else:
+        items = read_jsonl(source)
     for lineno, item, log_time in items:
         stats.lines += 1
         if progress:
@@ -194,7 +220,10 @@ def replay(
             flush(chunk)
             chunk = []
             stats.samples += len(item)
-            message, errors, events = session.process_batch(item)
+            try:
+                message, errors, events = session.process_batch(item)
+            except Exception as exc:  # noqa: BLE001 - this batch's problem, not the file's
+                message, errors, events = None, [internal_error(exc)], []
             for err in errors:
                 failed = Result(None, error=err) if err.code != P.SEQ_GAP else None
                 _emit(lineno, failed or Result(None, warnings=[err]))
@@ -216,7 +245,8 @@ def replay(
     return stats
 
 
-def print_error(lineno: int, err: P.ProtocolError, stream=sys.stderr) -> None:
+def print_error(lineno: int, err: P.ProtocolError, stream=None) -> None:
+    stream = sys.stderr if stream is None else stream
     where = f"line {lineno}" + (f" (seq {err.seq})" if err.seq is not None else "")
     kind = "warning" if err.code == P.SEQ_GAP else "error"
     stream.write(f"{where}: {kind}: {err.code}: {err.detail}\n")

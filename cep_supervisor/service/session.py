@@ -10,12 +10,21 @@ streamed, or as a row of a batch, a burst is checked in one pass (seq repeats an
 shapes and the action), evaluated in one tick, and only then committed. The answers are those
 of checking and evaluating the states one at a time, in their order: a tick that fails is
 tried again on each half of its burst, down to the one sample that fails, which gets its own
-error, so that a bad sample never costs another environment its feedback.
+error, so that a bad sample never costs another environment its feedback. Whatever fails
+inside (a check, a tick, the answer's messages) is that one sample's problem: nothing an
+input holds can cost the others of its burst their answers.
+
+The session remembers an environment (its engine row, its last `seq` and episode) while it
+sends; one that has sent nothing for `idle_timeout` seconds is forgotten (`forget_idle`), and
+the engine's rows are compacted when many are free, so that memory follows the environments
+that are live. Past `max_envs` live environments a new one is refused (too_many_envs).
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -58,6 +67,17 @@ def _evaluation_problem(exc: Exception) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def internal_error(exc: Exception, seq=None, env=None) -> P.ProtocolError:
+    """The error of one input on which the supervisor failed unforeseen (a bug, logged with
+    its traceback once per kind): the input is rejected, and every other one answered."""
+    if type(exc) not in _logged_kinds:
+        _logged_kinds.add(type(exc))
+        log.error("an input made the supervisor fail: %s", type(exc).__name__, exc_info=exc)
+    return P.ProtocolError(
+        P.INTERNAL, f"the supervisor failed on this input: {type(exc).__name__}", seq, env
+    )
+
+
 def _missing(value: np.ndarray) -> bool:
     """nil (a NaN number): missing data, which fits a field of any shape."""
     return value.shape == () and bool(np.isnan(value))
@@ -69,7 +89,18 @@ def _parsed(key_env: str, msg, limits: P.Limits) -> P.StateSample | P.ProtocolEr
         return P.parse_keyed_state(msg, key_env, limits)
     except P.ProtocolError as err:
         err.env = key_env if err.env is None else err.env
+        err.__traceback__ = None  # kept in a Result: not the frames (and the payload) with it
         return err
+    except Exception as exc:  # noqa: BLE001 - whatever it holds, it is this state's problem
+        return internal_error(exc, env=key_env)
+
+
+def _envelope(msg, key_env: str, limits: P.Limits):
+    """`P.plain_envelope`, or None (the full check then says why) where it fails."""
+    try:
+        return P.plain_envelope(msg, key_env, limits)
+    except Exception:  # noqa: BLE001
+        return None
 
 
 @dataclass
@@ -168,15 +199,37 @@ class _Part:
 
 
 class Session:
-    def __init__(self, supervisor: Supervisor, skip_events: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        supervisor: Supervisor,
+        skip_events: tuple[str, ...] = (),
+        *,
+        max_envs: int | None = None,
+        idle_timeout: float | None = None,
+        clock=time.monotonic,
+    ):
+        """max_envs: the most environments remembered at once (None: no limit); idle_timeout:
+        seconds after which an environment that sent nothing is forgotten by `forget_idle`
+        (None: never); clock: the time those seconds are counted in."""
         self.sup = supervisor
         self.skip_events = skip_events  # event kinds nobody wants (e.g. "update")
+        self.max_envs = max_envs if max_envs is not None else math.inf
+        self.idle_timeout = idle_timeout
+        self.clock = clock
         self.slots: dict[str, int] = {}  # environment (as text) -> engine row
+        self._keys: list[str | None] = []  # engine row -> environment (None: forgotten)
         self.groups: dict[str, set] = {}  # batch group -> its environments, as text
+        self._group_seen: dict[str, float] = {}  # batch group -> when it last sent
         # batch group -> its last env list in which every row was valid and distinct, and
         # their engine rows
         self._group_rows: dict[str, tuple[list, np.ndarray]] = {}
-        self._last = np.full(16, _NO_SEQ, dtype=np.int64)  # last accepted seq, per slot
+        # per engine row: the last accepted seq and episode, and when it last sent (inf: a
+        # forgotten row, waiting for the next compaction)
+        self._last = np.full(16, _NO_SEQ, dtype=np.int64)
+        self._episode = np.zeros(16, dtype=np.int64)
+        self._seen = np.full(16, np.inf)
+        self._dead = 0  # forgotten rows not compacted away yet
+        self._now = clock()
         self._last_layout: P.FieldLayout | None = None  # of the last plain states
         self.counters: Counter = Counter()
 
@@ -186,27 +239,86 @@ class Session:
         return int(np.count_nonzero(self._last != _NO_SEQ))
 
     def slot(self, env) -> int:
-        """The engine row of an environment. Its identity is its text, as in its key
-        expression: `0` and `"0"` are the same environment `cep/0`."""
+        """The engine row of an environment, or -1 for a new one past `max_envs`. Its
+        identity is its text, as in its key expression: `0` and `"0"` are the same
+        environment `cep/0`."""
         key = str(env)
         slot = self.slots.get(key)
         if slot is None:
-            slot = self.slots[key] = len(self.slots)
+            if len(self.slots) >= self.max_envs:
+                return -1
+            slot = self.slots[key] = len(self._keys)
+            self._keys.append(key)
+            self._rows(slot + 1)[slot] = self._now  # known from now: forgotten if idle
         return slot
 
-    def _last_seq(self, slots: np.ndarray) -> np.ndarray:
-        """The last accepted seq of each slot (_NO_SEQ for none), growing the table."""
-        top = int(slots.max(initial=0)) + 1
+    def _rows(self, top: int) -> np.ndarray:
+        """Room for engine rows 0..top-1 in the per-row tables; the `_seen` table."""
         if top > len(self._last):
-            grown = np.full(max(top, 2 * len(self._last)), _NO_SEQ, dtype=np.int64)
-            grown[: len(self._last)] = self._last
-            self._last = grown
-        return np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
+            size = max(top, 2 * len(self._last))
+            for name, fill in (("_last", _NO_SEQ), ("_episode", 0), ("_seen", np.inf)):
+                old = getattr(self, name)
+                grown = np.full(size, fill, dtype=old.dtype)
+                grown[: len(old)] = old
+                setattr(self, name, grown)
+        return self._seen
+
+    def state_bytes(self) -> int:
+        """The memory of the environments' state: the engine's columns and these tables."""
+        tables = self._last.nbytes + self._episode.nbytes + self._seen.nbytes
+        return self.sup.state_bytes() + tables
+
+    def forget_idle(self, now: float | None = None) -> int:
+        """Forget the environments (and batch groups) that sent nothing for `idle_timeout`
+        seconds: their engine rows, intervals, `seq` and episode. The next sample of one starts
+        it afresh, as if it were new. Compacts the engine's rows once more of them are free
+        than live. Returns how many environments were forgotten."""
+        if self.idle_timeout is None:
+            return 0
+        now = self.clock() if now is None else now
+        cutoff = now - self.idle_timeout
+        for group in [g for g, at in self._group_seen.items() if at < cutoff]:
+            del self._group_seen[group]
+            self.groups.pop(group, None)
+            self._group_rows.pop(group, None)
+        idle = np.flatnonzero(self._seen[: len(self._keys)] < cutoff)
+        if not len(idle):
+            return 0
+        for row in idle.tolist():
+            del self.slots[self._keys[row]]
+            self._keys[row] = None
+        self._last[idle] = _NO_SEQ
+        self._seen[idle] = np.inf
+        self._dead += len(idle)
+        self._group_rows.clear()  # (their cached rows may name forgotten ones)
+        self.counters["forgotten"] += len(idle)
+        if self._dead > len(self.slots) and len(self._keys) > 64:
+            self.compact()
+        return len(idle)
+
+    def compact(self) -> None:
+        """Renumber the live environments' engine rows 0..n-1 and let the engine drop the
+        rest (`Supervisor.compact`): the memory of forgotten environments goes back."""
+        keep = np.array([row for row, key in enumerate(self._keys) if key is not None],
+                        dtype=np.int64)  # fmt: skip
+        self.sup.compact(keep, capacity=max(16, len(keep)))
+        self._keys = [self._keys[row] for row in keep.tolist()]
+        self.slots = {key: row for row, key in enumerate(self._keys)}  # a new dict: it shrinks
+        size = max(16, len(keep))
+        for name, fill in (("_last", _NO_SEQ), ("_episode", 0), ("_seen", np.inf)):
+            old = getattr(self, name)
+            new = np.full(size, fill, dtype=old.dtype)
+            new[: len(keep)] = old[keep]
+            setattr(self, name, new)
+        self._dead = 0
+        self._group_rows.clear()
+        log.info("compacted the state to %d environments", len(keep))
 
     # --------------------------------------------------------------------------- the inputs
     def process(self, samples: list[P.StateSample]) -> list[Result]:
         """Evaluate checked samples in their order; one Result per sample, in that order."""
         self.counters["samples_in"] += len(samples)
+        self._now = self.clock()
         results = [Result(s) for s in samples]
         burst: list[int] = []
         envs: set[str] = set()
@@ -237,25 +349,37 @@ class Session:
         check."""
         limits = limits or P.Limits()
         self.counters["samples_in"] += len(states)
+        self._now = self.clock()
         results: list[Result] = [Result(None) for _ in states]
         if len(states) == 1:  # a lone state (a lock-step query): columns of one cost more
             states_iter = [(0, None, states[0])]
         else:
-            states_iter = [
-                (i, P.plain_envelope(msg, key_env, limits), (key_env, msg))
-                for i, (key_env, msg) in enumerate(states)
-            ]
+            try:
+                states_iter = [
+                    (i, P.plain_envelope(msg, key_env, limits), (key_env, msg))
+                    for i, (key_env, msg) in enumerate(states)
+                ]
+            except Exception:  # noqa: BLE001 - one of them: each on its own
+                states_iter = [
+                    (i, _envelope(msg, key_env, limits), (key_env, msg))
+                    for i, (key_env, msg) in enumerate(states)
+                ]
         plain: list[tuple[int, tuple, dict]] = []  # a run of plain states of one layout
         parsed: list[tuple[int, P.StateSample]] = []  # a run of fully checked states
         envs: set[str] = set()  # the environments of the run
         layout = None
         for i, envelope, (key_env, msg) in states_iter:
             if envelope is not None:
-                if plain and key_env not in envs and layout.fits(msg):
+                try:
+                    fits = bool(plain) and key_env not in envs and layout.fits(msg)
+                    new_layout = None if fits else self._layout(msg, limits)
+                except Exception:  # noqa: BLE001 - the full check below says what it is
+                    fits, new_layout = False, None
+                if fits:
                     plain.append((i, envelope, msg))  # the run goes on
                     envs.add(key_env)
                     continue
-                if self._layout(msg, limits) is not None:  # a new run of plain states
+                if new_layout is not None:  # a new run of plain states
                     self._flush(plain, parsed, layout, results, keep_samples, limits)
                     plain, parsed, envs = [], [], set()
                     layout = self._layout(msg, limits)  # against the shapes they fixed
@@ -284,6 +408,15 @@ class Session:
             self._answer(_Burst.of_samples([s for _, s in parsed], idx), results)
         if not plain:
             return
+        try:
+            burst = self._plain_burst(plain, layout, results, keep_samples)
+        except Exception:  # noqa: BLE001 - as columns they fail: each takes the full check
+            self._flush_one_by_one(plain, results, limits)
+            return
+        self._answer(burst, results)
+
+    def _plain_burst(self, plain, layout, results, keep_samples) -> _Burst:
+        """A run of plain states as the columns of one burst."""
         msgs = [m for _, _, m in plain]
         env_ids, episode, step, seq, t, reset = map(
             list, zip(*(e for _, e, _ in plain), strict=True)
@@ -306,7 +439,23 @@ class Session:
         if keep_samples:
             for j, i in enumerate(burst.origin):
                 results[i].sample = make_sample(j)
-        self._answer(burst, results)
+        return burst
+
+    def _flush_one_by_one(self, plain, results, limits) -> None:
+        """Plain states whose columns could not be made, each checked in full: they are of
+        distinct environments, so they still form one burst."""
+        good: list[tuple[int, P.StateSample]] = []
+        for i, envelope, msg in plain:
+            checked = _parsed(str(envelope[0]), msg, limits)
+            if isinstance(checked, P.ProtocolError):
+                results[i].error = checked
+                self.counters[f"rejected:{checked.code}"] += 1
+            else:
+                results[i].sample = checked
+                good.append((i, checked))
+        if good:
+            idx = [i for i, _ in good]
+            self._answer(_Burst.of_samples([s for _, s in good], idx), results)
 
     def _layout(self, msg: dict, limits: P.Limits) -> P.FieldLayout | None:
         """A plain state's field layout (the last one, if it fits), if its shapes are the
@@ -335,6 +484,8 @@ class Session:
         """
         n = len(batch)
         self.counters["samples_in"] += n
+        self._now = self.clock()
+        self._group_seen[batch.group] = self._now
         results = [Result(None, error=batch.errors.get(i)) for i in range(n)]
         slots = self._batch_members(batch, results)
         for r in results:
@@ -387,19 +538,21 @@ class Session:
             if key not in members:
                 results[i].error = P.ProtocolError(
                     P.UNKNOWN_ENV,
-                    f"env {env!r} is not in batch group {batch.group!r} (its "
+                    f"env {P.shown(env)} is not in batch group {P.shown(batch.group)} (its "
                     "environments are those of its first batch)",
                     int(batch.seq[i]),
                     env,
                 )
             elif key in seen:
                 results[i].error = P.ProtocolError(
-                    P.BAD_SHAPE, f"env {env!r} appears twice in the batch", int(batch.seq[i]), env
-                )
+                    P.BAD_SHAPE, f"env {P.shown(env)} appears twice in the batch",
+                    int(batch.seq[i]), env,
+                )  # fmt: skip
             seen.add(key)
         if all(r.error is None for r in results):
             slots = np.array([self.slot(e) for e in batch.env], dtype=np.int64)
-            self._group_rows[batch.group] = (list(batch.env), slots)
+            if (slots >= 0).all():  # (a refused environment is refused at admission)
+                self._group_rows[batch.group] = (list(batch.env), slots)
             return slots
         return None
 
@@ -408,29 +561,27 @@ class Session:
         """Check, evaluate and commit a burst of distinct environments; each row's answer goes
         to `results[origin]`. Returns the successful ticks (`_Part`s), in row order.
 
-        The check (seq, shapes, the action) changes nothing; the tick of the accepted rows
-        follows, and only a tick that succeeded commits their seqs, counters and answers. A
-        tick that fails is tried again on each half of the burst: a lone sample that still
-        fails gets an evaluation_error (its seq taken, as a state checked alone has it)."""
-        if burst.slots is None:
-            burst.slots = np.array([self.slot(e) for e in burst.env], dtype=np.int64)
-        slots, seq = burst.slots, burst.seq
-        last = self._last_seq(slots)
-        known = last != _NO_SEQ
-        repeat = known & (seq <= last)
-        bad_shape, reasons = self._shape_problems(burst)
-        rejected = repeat | bad_shape
-        for j in np.flatnonzero(rejected).tolist():
-            r = results[burst.origin[j]]
-            if repeat[j]:  # a repeat before a bad shape, as the checks go one by one
-                r.error = _seq_problem(int(seq[j]), int(last[j]), burst.env[j])
-            else:
-                r.error = P.ProtocolError(P.BAD_SHAPE, reasons[j], int(seq[j]), burst.env[j])
-            self.counters[f"rejected:{r.error.code}"] += 1
-        accepted = np.flatnonzero(~rejected)
+        The check (environments, seq, shapes, the action) changes nothing; the tick of the
+        accepted rows follows, and only a tick that succeeded commits their seqs, counters and
+        answers. A check or a tick that fails is tried again on each half of the burst: a
+        lone sample whose tick still fails gets an evaluation_error (its seq taken, as a state
+        checked alone has it), one whose check fails an internal_error."""
+        try:
+            verdict = self._check(burst)
+        except Exception as exc:  # noqa: BLE001 - whose it is, each half finds
+            if len(burst) > 1:
+                return self._halves(burst, np.arange(len(burst)), results, want_messages)
+            r = results[burst.origin[0]]
+            r.error = internal_error(exc, _seq_of(burst), burst.env[0])
+            self.counters[f"rejected:{P.INTERNAL}"] += 1
+            return []
+        errors, accepted, gaps, last = verdict
+        for j, error in errors.items():
+            results[burst.origin[j]].error = error
+            self.counters[f"rejected:{error.code}"] += 1
         if not len(accepted):
             return []
-        gaps = accepted[(known & (seq > last + 1))[accepted]]
+        seq = burst.seq
         single = len(accepted) == 1
         if single:  # a lone sample's seq is taken whether its tick succeeds or not
             self._commit(burst, accepted, gaps, last, results)
@@ -438,12 +589,7 @@ class Session:
             fb = self._tick(burst, accepted)
         except Exception as exc:  # noqa: BLE001 - one sample's data, not the daemon's end
             if not single:  # nothing committed: each half on its own finds whose it was
-                half = len(accepted) // 2
-                return [
-                    p
-                    for part in (accepted[:half], accepted[half:])
-                    for p in self._answer(burst.rows(part), results, want_messages)
-                ]
+                return self._halves(burst, accepted, results, want_messages)
             j = int(accepted[0])
             r = results[burst.origin[j]]
             r.error = P.ProtocolError(
@@ -459,15 +605,85 @@ class Session:
         seqs = seq if all_rows else seq[accepted]
         self.counters["feedback_out"] += len(accepted)
         if want_messages:
-            messages = P.feedback_messages(fb, seqs.tolist(), env)
-            events = P.event_lists(fb, env, self.skip_events)
-            for i, message, evs in zip(origin, messages, events, strict=True):
-                results[i].feedback, results[i].events = message, evs
+            self._messages(fb, seqs, env, origin, results)
         return [_Part(fb, origin, env, seqs)]
 
+    def _halves(self, burst: _Burst, rows: np.ndarray, results, want_messages) -> list:
+        half = len(rows) // 2
+        return [
+            p
+            for part in (rows[:half], rows[half:])
+            for p in self._answer(burst.rows(part), results, want_messages)
+        ]
+
+    def _messages(self, fb, seqs: np.ndarray, env: list, origin: list, results) -> None:
+        """Each row's feedback and events into its result. The tick is done (the engine moved
+        on): a row whose messages cannot be made gets an internal_error, the others theirs."""
+        try:
+            messages = P.feedback_messages(fb, seqs.tolist(), env)
+            events = P.event_lists(fb, env, self.skip_events)
+        except Exception:  # noqa: BLE001 - row by row, to find whose it is
+            for k, i in enumerate(origin):
+                try:
+                    message = P.feedback_message(fb, k, int(seqs[k]), env[k])
+                    evs = [
+                        ev for ev in P.event_messages(fb, env, self.skip_events)
+                        if ev["env"] is env[k]
+                    ]  # fmt: skip
+                except Exception as exc:  # noqa: BLE001
+                    results[i].error = internal_error(exc, int(seqs[k]), env[k])
+                    self.counters["feedback_out"] -= 1
+                    self.counters[f"rejected:{P.INTERNAL}"] += 1
+                    continue
+                results[i].feedback, results[i].events = message, evs
+            return
+        for i, message, evs in zip(origin, messages, events, strict=True):
+            results[i].feedback, results[i].events = message, evs
+
+    def _check(self, burst: _Burst):
+        """The rejections of a burst (row -> error), its accepted rows, those of them with a
+        seq gap, and the last accepted seq of each row; nothing is changed. An environment
+        that starts a new episode with `reset` starts its seq afresh (docs/protocol.md)."""
+        if burst.slots is None:
+            burst.slots = np.array([self.slot(e) for e in burst.env], dtype=np.int64)
+        slots, seq = burst.slots, burst.seq
+        last = self._last_seq(slots)
+        known = last != _NO_SEQ
+        if burst.reset.any():  # a restarting agent: reset and another episode than the last
+            restart = burst.reset & (burst.episode != self._episode[np.maximum(slots, 0)])
+            known &= ~restart
+        repeat = known & (seq <= last)
+        refused = slots < 0
+        bad_shape, reasons = self._shape_problems(burst)
+        rejected = repeat | bad_shape | refused
+        errors: dict[int, P.ProtocolError] = {}
+        for j in np.flatnonzero(rejected).tolist():
+            if refused[j]:
+                errors[j] = P.ProtocolError(
+                    P.TOO_MANY_ENVS,
+                    f"env {P.shown(burst.env[j])} is new and the supervisor already serves "
+                    f"its limit of {self.max_envs} environments",
+                    int(seq[j]), burst.env[j],
+                )  # fmt: skip
+            elif repeat[j]:  # a repeat before a bad shape, as the checks go one by one
+                errors[j] = _seq_problem(int(seq[j]), int(last[j]), burst.env[j])
+            else:
+                errors[j] = P.ProtocolError(P.BAD_SHAPE, reasons[j], int(seq[j]), burst.env[j])
+        accepted = np.flatnonzero(~rejected)
+        gaps = accepted[(known & (seq > last + 1))[accepted]]
+        return errors, accepted, gaps, last
+
+    def _last_seq(self, slots: np.ndarray) -> np.ndarray:
+        """The last accepted seq of each row (_NO_SEQ for none or a refused one)."""
+        self._rows(int(slots.max(initial=0)) + 1)
+        return np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
+
     def _commit(self, burst: _Burst, accepted, gaps, last, results) -> None:
-        """Take the accepted rows' seqs; their gaps are reported."""
-        self._last[burst.slots[accepted]] = burst.seq[accepted]
+        """Take the accepted rows' seqs and episodes; their gaps are reported."""
+        rows = burst.slots[accepted]
+        self._last[rows] = burst.seq[accepted]
+        self._episode[rows] = burst.episode[accepted]
+        self._seen[rows] = self._now
         for j in gaps.tolist():
             gap = _seq_problem(int(burst.seq[j]), int(last[j]), burst.env[j])
             results[burst.origin[j]].warnings.append(gap)
@@ -556,3 +772,11 @@ class Session:
                     arr[i] = value
             fields[name] = arr
         return fields
+
+
+def _seq_of(burst: _Burst) -> int | None:
+    """The seq of a burst's first row, for an error message."""
+    try:
+        return int(burst.seq[0])
+    except Exception:  # noqa: BLE001
+        return None

@@ -319,9 +319,19 @@ class FieldsView(PathView):
 VIEW_ENTRY_POINTS = "cep_supervisor.views"
 
 
-def load_view(name: str | None, model: Model) -> View:
+def load_view(name: str | None, model: Model, trust_model: bool = True) -> View:
     """The view called `name` (an installed view, or `module:callable`), made for the model;
-    None: the model's own `[model] view`, else `FieldsView`."""
+    None: the model's own `[model] view`, else `FieldsView`. Without `trust_model` (a model
+    read from a recording), the model's own view may only be an installed one: a
+    `module:callable` is Python code it would import."""
+    if not name and model.view and not trust_model:
+        from importlib.metadata import entry_points
+
+        if not any(ep.name == model.view for ep in entry_points(group=VIEW_ENTRY_POINTS)):
+            raise ValueError(
+                f"the recorded model's view {model.view[:80]!r} is not an installed view and "
+                "is refused: the model is untrusted (give --view, or --trust-observers)"
+            )
     name = name or model.view
     if not name:
         return FieldsView(model)

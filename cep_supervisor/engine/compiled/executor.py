@@ -88,6 +88,17 @@ class PackedState:
         self._fill(slice(old[0], None))
         self.F[: old[0]], self.I[: old[0]], self.B[: old[0]] = old[1], old[2], old[3]
 
+    def compact(self, keep: np.ndarray, capacity: int) -> None:
+        """Keep only the rows `keep` (row i becomes old row keep[i]) in matrices of `capacity`
+        rows (new ones: the old ones' memory goes back)."""
+        old, k = (self.F, self.I, self.B), len(keep)
+        self.capacity = capacity
+        self.F = np.empty((capacity, old[0].shape[1]))
+        self.I = np.empty((capacity, old[1].shape[1]), dtype=np.int64)
+        self.B = np.empty((capacity, old[2].shape[1]), dtype=bool)
+        self._fill(slice(k, None))
+        self.F[:k], self.I[:k], self.B[:k] = old[0][keep], old[1][keep], old[2][keep]
+
     @classmethod
     def of_columns(cls, plan: Plan, layout, state) -> PackedState:
         """The numpy executor's columns (`state.State`), packed."""

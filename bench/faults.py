@@ -1,0 +1,367 @@
+"""The daemon under faults and attack, each in a daemon of its own over Zenoh on loopback:
+
+- valid samples lost among 10,000 malformed messages of every kind, deep nesting among them;
+- valid samples lost when SIGTERM comes with the queue full;
+- messages of a recording cut by `kill -9` while states stream in: how many `recover` reads,
+  and how old the newest one was when the daemon died (the flush interval bounds it);
+- the daemon's RSS before, at the peak of, and after 1,000,000 environments that go idle past
+  `--env-idle-timeout`;
+- its peak RSS under a flood of large messages, against `--max-queue-bytes`.
+
+    python bench/faults.py [--only NAME ...] [--envs 1000000] [--json]
+
+`--compat` runs the daemon without this version's options (to measure an older version, e.g.
+with `PYTHONPATH` pointing at its checkout); the rows that need them are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from rich.console import Console
+from rich.table import Table
+
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.client import SupervisorClient
+from cep_supervisor.service.transport import ZenohOptions, make_config
+
+BLOCK = zenoh.CongestionControl.BLOCK
+COMPAT = False
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_daemon(port: int, *options: str, log_level: str = "warning") -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
+           "--listen", f"tcp/127.0.0.1:{port}", "--id", "faults", "--log-level", log_level,
+           *options]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
+        c.wait_for_supervisor(timeout=60)
+    return proc
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return err
+
+
+def session(port: int) -> zenoh.Session:
+    opts = ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])
+    return zenoh.open(make_config(opts, default_listen=False))
+
+
+def rss(pid: int) -> tuple[float, float]:
+    """(resident, peak resident) MiB of a process, from /proc."""
+    fields = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        fields[key] = value.strip()
+    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+
+
+def counted(z: zenoh.Session, key: str) -> list:
+    got: list = []
+    z.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    return got
+
+
+def wait(check, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while not check():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def binary(msg: dict) -> dict:
+    fields = {k: P.encode_array(np.asarray(v, dtype=np.float64)) for k, v in msg["fields"].items()}
+    return dict(msg, fields=fields)
+
+
+# ----------------------------------------------------------------------------- the studies
+def nested(depth: int):
+    value = 1.0
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def malformed(good: dict, kind: int, rng) -> bytes:
+    """One bad message of 16 kinds (deep nesting among them), for the environment "bad"."""
+    m = dict(good, env="bad")
+    fields = dict(m["fields"])
+    variants = [
+        lambda: b"\xc1\xff not msgpack",
+        lambda: P.pack([1, 2, 3]),
+        lambda: P.pack({**m, "v": 2}),
+        lambda: P.pack({k: v for k, v in m.items() if k != "episode"}),
+        lambda: P.pack({**m, "step": "seven"}),
+        lambda: P.pack({**m, "fields": {**fields, "tcp": [1.0, 2.0]}}),
+        lambda: P.pack({**m, "seq": float("nan")}),
+        lambda: P.pack({**m, "t": float("inf")}),
+        lambda: P.pack({**m, "seq": 2**63}),
+        lambda: P.pack({**m, "fields": {**fields, "tcp": nested(1000)}}),  # deep nesting
+        lambda: P.pack({**m, "v": nested(900)}),
+        lambda: P.pack({**m, "action": nested(500)}),
+        lambda: P.pack({**m, "fields": {**fields, "x": [nested(400), nested(400)]}}),
+        lambda: P.pack({**m, "env": "e" * 100_000}),
+        lambda: P.pack({**m, "fields": {"k" * 1000: 1.0}}) + b"\x00",
+        lambda: rng.bytes(int(rng.integers(1, 200))),
+    ]
+    return variants[kind % len(variants)]()
+
+
+def malformed_flood(n_bad: int = 10_000) -> dict:
+    """Valid states of 8 environments (fields in the binary form) among n_bad malformed ones."""
+    rng = np.random.default_rng(0)
+    port = free_port()
+    proc = start_daemon(port)
+    try:
+        z = session(port)
+        feedback = counted(z, "cep/*/feedback")
+        errors = counted(z, "cep/bad/errors")
+        time.sleep(0.5)
+        episodes = [[binary(m) for m in hri_episode("cooperative-left", env=e)] for e in range(8)]
+        valid = sum(map(len, episodes))
+        per_good = max(1, n_bad // max(map(len, episodes)))
+        sent_bad = 0
+        for k in range(max(map(len, episodes))):
+            for e, episode in enumerate(episodes):
+                if k < len(episode):
+                    z.put(f"cep/{e}/state", P.pack(episode[k]), congestion_control=BLOCK)
+            for _ in range(per_good):
+                if sent_bad < n_bad:
+                    payload = malformed(episodes[0][0], int(rng.integers(0, 16)), rng)
+                    z.put("cep/bad/state", payload, congestion_control=BLOCK)
+                    sent_bad += 1
+        while sent_bad < n_bad:
+            z.put("cep/bad/state", malformed(episodes[0][0], sent_bad, rng),
+                  congestion_control=BLOCK)  # fmt: skip
+            sent_bad += 1
+        wait(lambda: len(feedback) >= valid and len(errors) >= n_bad, 120)
+        (status,) = SupervisorClient(session=z).status()
+        z.close()
+    finally:
+        stop(proc)
+    return {"valid sent": valid, "valid answered": len(feedback), "lost": valid - len(feedback),
+            "malformed sent": n_bad, "errors": len(errors),
+            "internal errors": status["rejected"].get("internal_error", 0)}  # fmt: skip
+
+
+def sigterm_full_queue(n: int = 32_000, envs: int = 1) -> dict:
+    """n states of `envs` environments (fields as lists: the full check of each, one tick per
+    state of an environment) sent as fast as Zenoh takes them, SIGTERM once the daemon holds
+    thousands; every state it took in must be answered."""
+    port = free_port()
+    folder = Path(tempfile.mkdtemp())
+    options = [] if COMPAT else ["--max-queue", "65536"]
+    proc = start_daemon(port, "--record", str(folder / "r.mcap"), *options, log_level="info")
+    try:
+        z = session(port)
+        got = counted(z, "cep/*/feedback")
+        time.sleep(0.5)
+        episode = hri_episode("cooperative-left", env=0)
+        for k in range(n):
+            env, j = k % envs, k // envs
+            m = dict(episode[j % len(episode)], env=env, seq=j, episode=j // len(episode))
+            z.put(f"cep/{env}/state", P.pack(m), congestion_control=BLOCK)
+        time.sleep(0.2)
+        (status,) = SupervisorClient(session=z).status()
+        queued = status["queue"]
+        signalled = time.monotonic()
+        err = stop(proc)
+        took = time.monotonic() - signalled
+        time.sleep(0.5)
+        z.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stopped = next((x for x in err.splitlines() if '"event": "stopped"' in x), None)
+    counters = json.loads(stopped[stopped.index("{") :])["counters"] if stopped else {}
+    taken = counters.get("samples_in", 0)
+    return {"sent": n, "queued at SIGTERM": queued, "evaluated": taken,
+            "answered (received)": len(got), "unanswered": n - len(got),
+            "exit status": proc.returncode, "stop took s": round(took, 1)}  # fmt: skip
+
+
+def kill_9_recording(seconds: float = 5.0, rate: float = 2000.0) -> dict:
+    """States stream in at `rate` a second; after `seconds`, `kill -9`. What the recording
+    holds against what the daemon answered, and the age of its newest message at the kill."""
+    from cep_supervisor.service.recording import Damage, read_messages
+
+    port = free_port()
+    folder = Path(tempfile.mkdtemp())
+    record = folder / "cut.mcap"
+    proc = start_daemon(port, "--record", str(record))
+    z = session(port)
+    got = counted(z, "cep/*/feedback")
+    time.sleep(0.5)
+    episode = [binary(m) for m in hri_episode("cooperative-left", env=0)]
+    started, k = time.monotonic(), 0
+    while time.monotonic() - started < seconds:
+        for env in range(4):
+            m = dict(episode[k % len(episode)], env=env, seq=k, episode=k // len(episode))
+            z.put(f"cep/{env}/state", P.pack(m), congestion_control=BLOCK)
+        k += 1
+        time.sleep(max(0.0, started + k * 4 / rate - time.monotonic()))
+    killed_ns = time.time_ns()
+    proc.kill()
+    proc.wait()
+    answered = len(got)
+    z.close()
+    damage = Damage()
+    messages = list(read_messages(record, damage))
+    states = sum(1 for topic, _, _ in messages if topic.endswith("/state"))
+    feedback = sum(1 for topic, _, _ in messages if topic.endswith("/feedback"))
+    newest = max((t for _, t, _ in messages), default=None)
+    return {"states sent": 4 * k, "feedback received": answered,
+            "states recovered": states, "feedback recovered": feedback,
+            "newest message age at kill s":
+                None if newest is None else round((killed_ns - newest) / 1e9, 2),
+            "damage": damage.summary()}  # fmt: skip
+
+
+def idle_environments(n_envs: int = 1_000_000, batch: int = 20_000, idle: float = 60.0) -> dict:
+    """n_envs environments, each one batch row (groups of `batch`), then silence past the idle
+    timeout: the daemon's RSS before, at the peak and after."""
+    port = free_port()
+    proc = start_daemon(port, "--env-idle-timeout", str(idle), "--max-message-bytes",
+                        str(64 << 20), "--events", "none")  # fmt: skip
+    try:
+        z = session(port)
+        client = SupervisorClient(session=z)
+        answers = counted(z, "cep/batch/*/feedback")
+        time.sleep(0.5)
+        start_rss, _ = rss(proc.pid)
+        one = hri_episode("cooperative-left")[0]
+        fields = {k: np.asarray(v, dtype=np.float64) for k, v in one["fields"].items()}
+        for g in range(n_envs // batch):
+            envs = list(range(g * batch, (g + 1) * batch))
+            msg = P.batch_state_message(
+                envs, np.zeros(batch), np.zeros(batch), np.zeros(batch),
+                {k: np.broadcast_to(v, (batch, *v.shape)) for k, v in fields.items()},
+                detail=False,
+            )  # fmt: skip
+            z.put(f"cep/batch/g{g}/state", P.pack(msg), congestion_control=BLOCK)
+            wait(lambda g=g: len(answers) > g - 2, 600)
+            if g == 0:  # the buffers of the traffic itself, beside 20,000 environments
+                wait(lambda: len(answers) >= 1, 600)
+                first_rss, _ = rss(proc.pid)
+        wait(lambda: len(answers) >= n_envs // batch, 600)
+        (full,) = client.status()
+        peak_rss, _ = rss(proc.pid)
+        wait(lambda: client.status()[0]["environments"] == 0, idle * 4 + 120)
+        time.sleep(1.0)
+        (after,) = client.status()
+        after_rss, hwm = rss(proc.pid)
+        z.close()
+    finally:
+        stop(proc)
+    return {"environments": full["environments"], "state MiB at peak":
+            round(full["state_bytes"] / 2**20), "RSS MiB at start": round(start_rss),
+            f"RSS MiB after the first {batch:,}": round(first_rss),
+            "RSS MiB with all live": round(peak_rss), "RSS MiB after idle": round(after_rss),
+            "peak RSS MiB": round(hwm), "forgotten": after["environments_forgotten"],
+            "state MiB after": round(after["state_bytes"] / 2**20, 2)}  # fmt: skip
+
+
+def large_flood(count: int = 120, size: int = 15 << 20) -> dict:
+    """`count` messages of `size` bytes (one binary field, too many elements: each is answered
+    with too_large after it is unpacked) sent as fast as Zenoh takes them."""
+    port = free_port()
+    proc = start_daemon(port)
+    try:
+        z = session(port)
+        errors = counted(z, "cep/big/errors")
+        time.sleep(0.5)
+        start_rss, _ = rss(proc.pid)
+        data = np.zeros(size // 8 - 64).tobytes()
+        state = {
+            "v": 1,
+            "env": "big",
+            "episode": 0,
+            "step": 0,
+            "seq": 0,
+            "fields": {"blob": {"dtype": "<f8", "shape": [len(data) // 8], "data": data}},
+        }
+        payload = P.pack(state)  # fmt: skip
+        started = time.monotonic()
+        for _ in range(count):
+            z.put("cep/big/state", payload, congestion_control=BLOCK)
+        wait(lambda: len(errors) >= count, 600)
+        took = time.monotonic() - started
+        _, hwm = rss(proc.pid)
+        z.close()
+    finally:
+        stop(proc)
+    bound = None if COMPAT else 256
+    return {"messages": count, "MiB each": round(len(payload) / 2**20, 1),
+            "answered": len(errors), "RSS MiB at start": round(start_rss),
+            "peak RSS MiB": round(hwm), "peak - start MiB": round(hwm - start_rss),
+            "--max-queue-bytes MiB": bound, "seconds": round(took, 1)}  # fmt: skip
+
+
+STUDIES = {
+    "malformed": malformed_flood,
+    "sigterm": sigterm_full_queue,
+    "kill-9": kill_9_recording,
+    "idle": idle_environments,
+    "flood": large_flood,
+}
+
+
+def main() -> None:
+    global COMPAT
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="+", choices=list(STUDIES), help="run only these")
+    parser.add_argument("--envs", type=int, default=1_000_000, help="environments that idle")
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--compat", action="store_true", help="no options of this version")
+    args = parser.parse_args()
+    COMPAT = args.compat
+    names = args.only or list(STUDIES)
+    if COMPAT:
+        names = [n for n in names if n not in ("kill-9", "idle")]
+    results = {}
+    for name in names:
+        started = time.monotonic()
+        results[name] = STUDIES[name](n_envs=args.envs) if name == "idle" else STUDIES[name]()
+        results[name]["bench seconds"] = round(time.monotonic() - started)
+        print(f"{name}: {results[name]}", file=sys.stderr, flush=True)
+    if args.json:
+        print(json.dumps(results, indent=2))
+        return
+    console = Console(width=max(Console().width, 120))
+    for name, row in results.items():
+        table = Table(title=name)
+        for col in row:
+            table.add_column(col, justify="right")
+        table.add_row(*(str(v) for v in row.values()))
+        console.print(table)
+
+
+if __name__ == "__main__":
+    main()

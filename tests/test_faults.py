@@ -1,0 +1,767 @@
+"""The supervisor under attack and faults: hostile input costs no other input its answer, a
+stop loses nothing, memory is bounded, recordings survive a crash and run no code, and
+clients take only the answers they asked for (docs/protocol.md; docs/deployment.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from test_daemon import batch_message
+from test_plain_states import binary
+from zenoh_helpers import client, daemon, free_port, serve_command
+
+from cep_supervisor import Supervisor, load_model
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.cli import main as cli_main
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.client import (
+    SupervisorClient,
+    SupervisorError,
+    SupervisorTimeout,
+    SupervisorUnavailable,
+)
+from cep_supervisor.service.recording import (
+    MODEL_METADATA,
+    Damage,
+    Recorder,
+    read_messages,
+)
+from cep_supervisor.service.session import Session
+from cep_supervisor.service.transport import ZenohOptions, make_config
+
+
+def nested(depth: int, leaf=1.0):
+    """A list nested `depth` deep around one number (msgpack takes about 1000)."""
+    value = leaf
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def deep_state(env, seq: int, depth: int = 1000) -> dict:
+    state = hri_episode("cooperative-left", env=env)[0]
+    return dict(state, seq=seq, fields={**state["fields"], "tcp": nested(depth)})
+
+
+def until(check, seconds: float = 20.0, what: str = "it"):
+    deadline = time.monotonic() + seconds
+    while not check():
+        assert time.monotonic() < deadline, f"{what} did not happen within {seconds} s"
+        time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------- 1. deep input
+@pytest.mark.parametrize("depth", [33, 200, 1000])
+def test_a_deeply_nested_field_is_too_large_and_costs_nobody_their_feedback(depth):
+    """A field nested deeper than an array's 32 dimensions is rejected (too_large), found
+    without recursion, and the other environments of its micro-batch are answered."""
+    states = [binary(m) for m in (hri_episode("cooperative-left", env=e)[0] for e in range(8))]
+    entries = [(str(e), P.unpack(P.pack(m))) for e, m in enumerate(states)]
+    deep = P.unpack(P.pack(deep_state("deep", 0, depth)))
+    entries.insert(4, ("deep", deep))
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    results = session.process_states(entries)
+    assert [r.feedback is not None for r in results] == [True] * 4 + [False] + [True] * 4
+    assert results[4].error.code == P.TOO_LARGE and "nested deeper" in results[4].error.detail
+    with pytest.raises(P.ProtocolError) as err:  # the full check says the same
+        P.parse_state(deep)
+    assert err.value.code == P.TOO_LARGE
+
+
+def test_deep_values_elsewhere_are_errors_with_short_messages():
+    state = hri_episode("cooperative-left", env=1)[0]
+    for bad, code in [
+        (dict(state, v=nested(900)), P.BAD_VERSION),
+        (dict(state, fields={**state["fields"], "x": [nested(500), nested(500)]}), P.TOO_LARGE),
+        (dict(state, action=nested(900)), P.TOO_LARGE),
+        (dict(state, env="e" * 100_000), P.BAD_TYPE),  # not the key's env: named, cut short
+    ]:
+        msg = P.unpack(P.pack(bad))
+        with pytest.raises(P.ProtocolError) as err:
+            P.parse_keyed_state(msg, "1")
+        assert err.value.code == code
+        assert len(err.value.detail) < 300
+        P.pack(err.value.message())
+
+
+def test_whatever_fails_inside_a_burst_is_the_one_sample_s_error(monkeypatch):
+    """A fault in making one row's answer (here injected into the feedback of env 'boom')
+    is that row's internal_error; every other row of the burst gets its feedback."""
+    states = [binary(hri_episode("cooperative-left", env=e)[0]) for e in ("a", "boom", "c")]
+    entries = [(str(m["env"]), P.unpack(P.pack(m))) for m in states]
+    real_one, real_all = P.feedback_message, P.feedback_messages
+
+    def one(fb, i, seq=None, env=None):
+        if env == "boom":
+            raise KeyError("injected")
+        return real_one(fb, i, seq, env)
+
+    def every(fb, seq, env):
+        if "boom" in env:
+            raise KeyError("injected")
+        return real_all(fb, seq, env)
+
+    monkeypatch.setattr(P, "feedback_message", one)
+    monkeypatch.setattr(P, "feedback_messages", every)
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    results = session.process_states(entries)
+    assert [r.feedback["env"] if r.feedback else r.error.code for r in results] == [
+        "a",
+        P.INTERNAL,
+        "c",
+    ]
+    # a check that fails on one sample (its action's shape, here) finds it by halves
+    calls = []
+    real_problem = Session._action_problem
+
+    def problem(self, action):
+        calls.append(1)
+        if action is not None and len(action) == 1:
+            raise RuntimeError("injected")
+        return real_problem(self, action)
+
+    monkeypatch.setattr(Session, "_action_problem", problem)
+    more = [hri_episode("cooperative-left", env=e)[0] for e in range(4)]
+    more[2] = dict(more[2], action=[0.5])
+    results = Session(Supervisor(load_model("hri_disassembly"))).process(
+        [P.parse_state(m) for m in more]
+    )
+    assert [r.error.code if r.error else "ok" for r in results] == ["ok", "ok", P.INTERNAL, "ok"]
+
+
+def test_the_daemon_answers_everyone_around_a_deep_state(tmp_path):
+    """Streamed: 8 environments' states with deep ones among them all get their feedback,
+    the deep ones a too_large each; lock-step, the deep state gets its error reply."""
+    episodes = [hri_episode("cooperative-left", env=e)[:40] for e in range(8)]
+    got: dict[int, list] = {e: [] for e in range(8)}
+    errors = []
+    with daemon() as (proc, port), client(port) as c:
+        for e in range(8):
+            c.z.declare_subscriber(
+                f"cep/{e}/feedback", lambda s, e=e: got[e].append(P.unpack(s.payload.to_bytes()))
+            )
+        c.z.declare_subscriber(
+            "cep/deep/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)
+        for k in range(40):
+            for e in range(8):
+                c.put(f"cep/{e}/state", P.pack(binary(episodes[e][k])))
+            if k % 10 == 5:
+                c.put("cep/deep/state", P.pack(deep_state("deep", k)))
+        until(lambda: sum(map(len, got.values())) == 320 and len(errors) == 4)
+        with pytest.raises(SupervisorError) as err:
+            c.evaluate(deep_state(9, 0), timeout=5)
+        assert err.value.code == P.TOO_LARGE
+        (status,) = c.status()
+    for e in range(8):
+        assert [f["seq"] for f in got[e]] == [m["seq"] for m in episodes[e]]
+    assert {e["code"] for e in errors} == {P.TOO_LARGE}
+    assert "internal_errors" not in status["rejected"]
+
+
+def test_the_daemon_answers_every_input_when_answering_one_fails(monkeypatch):
+    """A fault while the daemon sends one answer (injected: publishing env 'boom''s
+    feedback fails) costs no other input of the micro-batch its feedback; the one that
+    failed gets an internal_error."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+        DaemonOptions(),
+    )
+    real_put = d._put
+
+    def put(key, payload):
+        if key == "cep/boom/feedback":
+            raise zenoh.ZError("injected")
+        real_put(key, payload)
+
+    monkeypatch.setattr(d, "_put", put)
+    d.start()
+    feedback, errors = [], []
+    try:
+        d.z.declare_subscriber("cep/*/feedback", lambda s: feedback.append(str(s.key_expr)))
+        d.z.declare_subscriber(
+            "cep/boom/errors", lambda s: errors.append(P.unpack(s.payload.to_bytes()))
+        )
+        items = [
+            (env, P.pack(binary(hri_episode("cooperative-left", env=env)[0])))
+            for env in ("a", "b", "boom", "c", "d")
+        ]
+        from cep_supervisor.service.daemon import _Item
+
+        batch = [_Item("state", f"cep/{env}/state", payload) for env, payload in items]
+        d._process_guarded(batch)
+        until(lambda: len(feedback) == 4 and len(errors) == 1)
+    finally:
+        d.stop()
+    assert sorted(feedback) == ["cep/a/feedback", "cep/b/feedback", "cep/c/feedback",
+                                "cep/d/feedback"]  # fmt: skip
+    assert errors[0]["code"] == P.INTERNAL and errors[0]["env"] == "boom"
+
+
+def test_replay_reports_a_deep_line_and_goes_on(tmp_path, capfd):
+    states = hri_episode("cooperative-left")[:6]
+    lines = [json.dumps(m).encode() for m in states]
+    lines.insert(2, json.dumps(deep_state(0, 2, 100)).encode())  # JSON; too deep a field
+    lines.insert(4, b"[" * 100_000 + b"]" * 100_000)  # JSON too deep for Python's parser
+    lines.insert(5, b"\xff\xfe not text")
+    src = tmp_path / "deep.jsonl"
+    src.write_bytes(b"\n".join(lines) + b"\n")
+    out = tmp_path / "fb.jsonl"
+    code = cli_main(["replay", "--model", "hri_disassembly", str(src), "--out", str(out)])
+    err = capfd.readouterr().err
+    assert code == 3
+    assert "line 3 (seq 2): error: too_large" in err
+    assert "line 5: error: not_json: not JSON this supervisor reads: nested too deep" in err
+    assert "line 6: error: not_json: not UTF-8 text" in err
+    assert [json.loads(x)["seq"] for x in out.read_text().splitlines()] == list(range(6))
+
+
+# --------------------------------------------------------------------------- 2. graceful stop
+def _flood(port: int, n: int, env="s"):
+    """n states of one environment (each its own tick), published as fast as Zenoh takes
+    them; the session that sent them, and a list its feedback subscriber fills."""
+    got = []
+    z = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]),
+                               default_listen=False))  # fmt: skip
+    z.declare_subscriber(f"cep/{env}/feedback", lambda s: got.append(1))
+    episode = hri_episode("cooperative-left", env=env)
+    step = len(episode)
+    time.sleep(0.3)
+    for k in range(n):
+        m = dict(episode[k % step], seq=k, episode=k // step)
+        z.put(f"cep/{env}/state", P.pack(m), congestion_control=zenoh.CongestionControl.BLOCK)
+    return z, got
+
+
+def _stopped_log(stderr: str) -> dict:
+    line = next(x for x in stderr.splitlines() if '"event": "stopped"' in x)
+    return json.loads(line[line.index("{") :])
+
+
+def _wait_up(port: int) -> None:
+    with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
+        c.wait_for_supervisor(timeout=30)
+
+
+def test_sigterm_answers_everything_queued_then_exits_0(tmp_path):
+    port = free_port()
+    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
+                        "--record", str(tmp_path / "r.mcap"))  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_up(port)
+        z, got = _flood(port, 3000)
+        proc.send_signal(signal.SIGTERM)  # with thousands queued (one tick each)
+        _, stderr = proc.communicate(timeout=120)
+        time.sleep(0.3)
+        z.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    stopping = [json.loads(x[x.index("{") :]) for x in stderr.splitlines() if '"stopping"' in x]
+    assert stopping[0]["queued"] > 100  # it had work left when the signal came
+    stopped = _stopped_log(stderr)
+    assert stopped["unanswered"] == 0
+    taken = stopped["counters"]["samples_in"]
+    assert stopped["counters"]["feedback_out"] == taken == len(got) > 0
+    recorded = {}
+    for topic, _, _ in read_messages(tmp_path / "r.mcap"):
+        recorded[topic] = recorded.get(topic, 0) + 1
+    assert recorded["cep/s/state"] == recorded["cep/s/feedback"] == taken
+
+
+def test_a_stop_cut_short_says_how_many_were_not_answered():
+    port = free_port()
+    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
+                        "--stop-timeout", "0.1")  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_up(port)
+        z, got = _flood(port, 3000)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+        z.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 3
+    stopped = _stopped_log(stderr)
+    assert stopped["unanswered"] > 0
+    assert f"stopped with {stopped['unanswered']} inputs not answered" in stderr
+    counters = stopped["counters"]
+    assert counters["feedback_out"] == counters["samples_in"] < 3000
+
+
+# --------------------------------------------------------------------------- 3. whose answers
+def test_feedback_is_the_answer_to_exactly_the_seq_asked_for():
+    """A message on the feedback key with another seq (an earlier state's, or a forged one
+    far ahead) is not the answer to the seq asked for."""
+    with daemon() as (proc, port), client(port) as c:
+        attacker = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])))
+        msgs = hri_episode("wrong-way", env=3)
+        c.watch(3)
+        time.sleep(0.3)
+        for m in msgs[:6]:
+            c.publish(m)
+        c.feedback(3, 5, timeout=5)
+        forged = dict(c.evaluate(msgs[6], timeout=5), seq=10**6, reward=1000.0,
+                      terminate="success")  # fmt: skip
+        attacker.put("cep/3/feedback", P.pack(forged))
+        time.sleep(0.3)  # (the forgery has arrived: it is first in the client's inbox)
+        c.publish(msgs[7])
+        fb = c.feedback(3, 7, timeout=5)
+        assert fb["seq"] == 7 and fb["reward"] != 1000.0
+        with pytest.raises(SupervisorTimeout):
+            c.feedback(3, 6, timeout=0.5)  # answered lock-step, not on the feedback key
+        attacker.close()
+
+
+def test_evaluate_takes_replies_only_from_a_supervisor_it_knows():
+    """A session with a queryable on cep/*/evaluate and a supervisor's liveliness token, that
+    the client reaches too, never answers its evaluate calls."""
+    attacker_port = free_port()
+    attacker = zenoh.open(make_config(ZenohOptions(listen=[f"tcp/127.0.0.1:{attacker_port}"])))
+    asked = []
+    fake = attacker.declare_queryable(
+        "cep/*/evaluate",
+        lambda q: (asked.append(1), q.reply(q.key_expr, P.pack({"fake": True}))),
+    )
+    token = attacker.liveliness().declare_token("cep/@supervisor/fake")
+    try:
+        with daemon() as (proc, port):
+            _wait_up(port)
+            endpoints = [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{attacker_port}"]
+            with SupervisorClient(connect=endpoints) as c:
+                until(lambda: sorted(c.supervisors()) == ["fake", "test"], what="both tokens")
+                msgs = hri_episode("wrong-way", env=4)
+                answers = [c.evaluate(m, timeout=5) for m in msgs[:20]]
+        assert asked  # it was asked, and answered
+        assert all("fake" not in a for a in answers)
+        assert [a["seq"] for a in answers] == list(range(20))
+    finally:
+        fake.undeclare()
+        token.undeclare()
+        attacker.close()
+
+
+def test_evaluate_with_no_supervisor_waits_its_timeout_out():
+    port = free_port()
+    with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
+        state = hri_episode("wrong-way", env=1)[0]
+        started = time.monotonic()
+        with pytest.raises(SupervisorUnavailable):
+            c.evaluate(state, timeout=0.3)
+        assert time.monotonic() - started >= 0.3  # not at once: a retry loop cannot spin
+        with pytest.raises(SupervisorTimeout):  # (a kind of it, for older callers)
+            c.evaluate_many([state], timeout=0.2)
+
+
+def test_an_agent_that_restarts_starts_its_seq_again():
+    """A state with reset and a new episode starts its environment's seq afresh: one absurd
+    seq (2**53, forged or a bug) no longer locks the environment out."""
+    session = Session(Supervisor(load_model("hri_disassembly")))
+    ep = hri_episode("wrong-way", env=3)
+    (r,) = session.process([P.parse_state(dict(ep[0], seq=2**53))])
+    assert r.feedback is not None
+    (r,) = session.process([P.parse_state(dict(ep[1], seq=1))])
+    assert r.error.code == P.SEQ_REPEAT  # within the episode, the rule holds
+    (r,) = session.process([P.parse_state(dict(ep[1], seq=1, reset=True))])
+    assert r.error.code == P.SEQ_REPEAT  # a reset of the same episode is no restart
+    restart = dict(ep[0], seq=0, episode=1, reset=True)
+    (r,) = session.process([P.parse_state(restart)])
+    assert r.feedback is not None and r.warnings == [] and r.feedback["episode"] == 1
+    (r,) = session.process([P.parse_state(dict(ep[1], seq=1, episode=1))])
+    assert r.feedback is not None and r.warnings == []
+
+
+# --------------------------------------------------------------------------- 4. crash-safe
+def test_a_recording_cut_by_kill_9_replays_all_but_its_last_second(tmp_path):
+    record = tmp_path / "cut.mcap"
+    with daemon("--record-flush", "0.2", record=record) as (proc, port), client(port) as c:
+        msgs = hri_episode("cooperative-left", env=1)
+        for m in msgs:
+            c.evaluate(m, timeout=5)
+        time.sleep(1.0)  # past the flush
+        proc.kill()
+        proc.wait()
+    with open(record, "rb") as fh:  # no summary: mcap's indexed reader gives up
+        with pytest.raises(Exception):  # noqa: B017 - whatever mcap raises
+            list(make_reader(fh).iter_messages())
+    out = tmp_path / "fb.jsonl"
+    replay = subprocess.run(
+        [sys.executable, "-m", "cep_supervisor.cli", "replay", str(record), "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert replay.returncode == 4, replay.stderr
+    assert "Traceback" not in replay.stderr
+    assert "cut short" in replay.stderr
+    assert [json.loads(x)["seq"] for x in out.read_text().splitlines()] == list(range(len(msgs)))
+    fixed = tmp_path / "fixed.mcap"
+    assert cli_main(["recover", str(record), str(fixed)]) == 0
+    with open(fixed, "rb") as fh:
+        reader = make_reader(fh)
+        kinds = [ch.topic for _, ch, _ in reader.iter_messages()]
+        assert MODEL_METADATA in {m.name for m in reader.iter_metadata()}
+    assert kinds.count("cep/1/evaluate") == kinds.count("cep/1/feedback") == len(msgs)
+
+
+def _small_recording(path: Path, chunks: int = 4) -> int:
+    r = Recorder(path, flush_every=None)
+    r.add_metadata(MODEL_METADATA, {"name": "hri-disassembly", "text": ""})
+    n = 0
+    for k in range(chunks):
+        for m in hri_episode("cooperative-left", env=k)[:30]:
+            r.write(f"cep/{k}/state", P.pack(m))
+            n += 1
+        r.flush()
+    r.close()
+    return n
+
+
+def _zstd_bomb(good: bytes) -> bytes:
+    """The file with its first chunk replaced by one that claims a small size but holds
+    200 MB of zeros compressed (CRC and all consistent with the claim)."""
+    import struct
+    import zlib
+
+    import zstandard
+
+    from cep_supervisor.service.recording import MAGIC
+
+    at = good.index(b"\x06", len(MAGIC) + 1)  # (the header and metadata come first)
+    while True:
+        _, length = struct.unpack_from("<BQ", good, at)
+        if good[at] == 6 and at + 9 + length <= len(good):
+            break
+        at = good.index(b"\x06", at + 1)
+    payload = zstandard.ZstdCompressor().compress(b"\x00" * (200 << 20))
+    body = struct.pack("<QQQIQ", 0, 1, 1000, zlib.crc32(b"\x00" * 1000), 4) + b"zstd"
+    body += struct.pack("<Q", len(payload)) + payload
+    bomb = struct.pack("<BQ", 6, len(body)) + body
+    return good[:at] + bomb + good[at + 9 + length :]
+
+
+@pytest.mark.parametrize(
+    "kind", ["truncated", "corrupted", "huge-length", "zstd-bomb", "random", "empty", "header"]
+)
+def test_a_hostile_recording_gets_one_line_and_a_documented_status(tmp_path, capfd, kind):
+    good = tmp_path / "good.mcap"
+    n = _small_recording(good)
+    data = good.read_bytes()
+    rng = np.random.default_rng(1)
+    hostile = {
+        "truncated": lambda: data[: len(data) * 2 // 3],
+        "corrupted": lambda: data[:300] + rng.bytes(64) + data[364:],
+        "huge-length": lambda: data[:8] + bytes([6]) + (2**62).to_bytes(8, "little") + data[17:],
+        "zstd-bomb": lambda: _zstd_bomb(data),
+        "random": lambda: rng.bytes(4000),
+        "empty": lambda: b"",
+        "header": lambda: data[:8],
+    }[kind]()
+    path = tmp_path / f"{kind}.mcap"
+    path.write_bytes(hostile)
+    out = tmp_path / "fb.jsonl"
+    started = time.monotonic()
+    code = cli_main(["replay", "-q", "--model", "hri_disassembly", str(path), "--out", str(out)])
+    err = capfd.readouterr().err
+    assert time.monotonic() - started < 60
+    if kind in ("random", "empty"):
+        assert code == 2
+        assert err.count("\n") == 1 and err.startswith("error: ") and "not an MCAP" in err
+        return
+    assert code == 4, err
+    assert "Traceback" not in err
+    assert err.splitlines()[-2].startswith("warning: ") and "damaged" in err
+    replayed = len(out.read_text().splitlines())
+    damage = Damage()
+    assert sum(1 for _ in read_messages(path, damage)) == replayed
+    assert bool(damage)
+    if kind in ("corrupted", "zstd-bomb"):  # one chunk lost, the others read
+        assert n - 30 <= replayed < n
+    # recover writes a sound file of what could be read
+    fixed = tmp_path / "fixed.mcap"
+    assert cli_main(["recover", str(path), str(fixed)]) == 0
+    capfd.readouterr()
+    with open(fixed, "rb") as fh:
+        assert sum(1 for _ in make_reader(fh).iter_messages()) == replayed
+
+
+def test_recover_refuses_what_is_no_recording(tmp_path, capfd):
+    (tmp_path / "x.mcap").write_bytes(b"not mcap at all")
+    assert cli_main(["recover", str(tmp_path / "x.mcap"), str(tmp_path / "y.mcap")]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "not an MCAP recording" in err
+    assert not (tmp_path / "y.mcap").exists()
+
+
+# --------------------------------------------------------------------------- 5. no code run
+OBSERVED = """
+[model]
+name = "observed"
+dt = 0.1
+
+[action]
+names = ["u"]
+low = [-1.0]
+high = [1.0]
+
+[observations.O]
+observer = "planted_observer:observe"
+
+[steps.Clock]
+[situations.Always]
+
+[[solutions]]
+situation = "Always"
+step = "Clock"
+instances = { o = "O" }
+
+  [[solutions.conditions]]
+  name = "Seen"
+  constraint = "o.Seen > 0"
+  reward = 1
+"""
+
+PLANTED = """
+import pathlib, numpy as np
+pathlib.Path(__file__).with_name("RAN").write_text("the recording ran code")
+def observe(fields, n):
+    return {"Seen": np.ones(n)}
+observe.properties = ("Seen",)
+"""
+
+
+def test_a_recording_runs_no_code_unless_trusted(tmp_path):
+    (tmp_path / "planted_observer.py").write_text(PLANTED)
+    record = tmp_path / "planted.mcap"
+    r = Recorder(record, flush_every=None)
+    r.add_metadata(MODEL_METADATA, {"name": "observed", "sha256": "", "text": OBSERVED})
+    r.write("cep/0/state", P.pack({"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0,
+                                   "fields": {}}))  # fmt: skip
+    r.close()
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "cep_supervisor.cli", "replay", str(record), *a],
+        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    refused = run()
+    assert refused.returncode == 2
+    assert "observer 'planted_observer:observe' is refused" in refused.stderr
+    assert "--trust-observers" in refused.stderr
+    assert not (tmp_path / "RAN").exists()
+    trusted = run("--trust-observers", "--out", str(tmp_path / "fb.jsonl"))
+    assert trusted.returncode == 0, trusted.stderr
+    assert (tmp_path / "RAN").exists()
+
+
+# --------------------------------------------------------------------------- 6. bounded memory
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_supervisor_compact_keeps_the_rows_it_keeps(backend):
+    """`Supervisor.compact`: the kept environments go on exactly as if nothing happened, the
+    state shrinks, and the rest start afresh."""
+    model = load_model("hri_disassembly")
+    episodes = [hri_episode(name, env=e) for e, name in
+                enumerate(["cooperative-left", "collaborative-right", "switch-side",
+                           "wrong-way", "cooperative-right", "collaborative-left"])]  # fmt: skip
+    ticks = min(map(len, episodes))
+    half = ticks // 2
+
+    def step(sup, k, rows, envs):
+        fields = {n: np.array([episodes[e][k]["fields"][n] for e in envs], dtype=float)
+                  for n in episodes[0][0]["fields"]}  # fmt: skip
+        return sup.step(fields, step=[k] * len(envs), env=rows)
+
+    whole, compacted = (Supervisor(model, n_envs=64, backend=backend) for _ in range(2))
+    for sup in (whole, compacted):
+        for k in range(half):
+            step(sup, k, list(range(6)), list(range(6)))
+    before = compacted.state_bytes()
+    compacted.compact([4, 1], capacity=2)  # env 4 is row 0 now, env 1 row 1
+    assert compacted.n_envs == 2 and compacted.state_bytes() < before / 10
+    for k in range(half, ticks):
+        a = step(whole, k, [4, 1], [4, 1])
+        b = step(compacted, k, [0, 1], [4, 1])
+        np.testing.assert_array_equal(a.reward, b.reward)
+        np.testing.assert_array_equal(a.hint, b.hint)
+        assert [a.fired(i) for i in range(2)] == [b.fired(i) for i in range(2)]
+        assert [a.active(i) for i in range(2)] == [b.active(i) for i in range(2)]
+    with pytest.raises(ValueError):
+        compacted.compact([0, 0])
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_idle_environments_are_forgotten_and_their_memory_comes_back(backend):
+    now = [0.0]
+    sup = Supervisor(load_model("hri_disassembly"), backend=backend)
+    session = Session(sup, idle_timeout=10.0, clock=lambda: now[0])
+    group = [f"g{i}" for i in range(4000)]
+    first = [dict(hri_episode("cooperative-left", env=e)[0]) for e in group[:1]] * 4000
+    batch = P.parse_batch(P.unpack(P.pack(batch_message(first, group))), "g")
+    message, errors, _ = session.process_batch(batch)
+    assert len(message["env"]) == 4000 and not errors
+    session.process([P.parse_state(hri_episode("wrong-way", env="alone")[0])])
+    full = session.state_bytes()
+    now[0] = 5.0
+    (r,) = session.process([P.parse_state(hri_episode("wrong-way", env="alone")[1])])
+    assert r.feedback is not None
+    now[0] = 12.0  # the group idle for 12 s, "alone" for 7
+    assert session.forget_idle() == 4000
+    assert session.environments() == 1 and session.state_bytes() < full / 100
+    assert list(session.slots) == ["alone"]
+    (r,) = session.process([P.parse_state(hri_episode("wrong-way", env="alone")[2])])
+    assert r.feedback is not None and r.warnings == []  # its state was kept across
+    # a forgotten environment starts afresh: its seq too
+    (r,) = session.process([P.parse_state(dict(hri_episode("wrong-way", env="g7")[0], seq=0))])
+    assert r.feedback is not None and r.error is None
+    assert session.counters["forgotten"] == 4000
+
+
+def test_past_max_envs_a_new_environment_is_refused():
+    now = [0.0]
+    session = Session(Supervisor(load_model("hri_disassembly")), max_envs=2, idle_timeout=1.0,
+                      clock=lambda: now[0])  # fmt: skip
+    states = [P.parse_state(hri_episode("wrong-way", env=e)[0]) for e in ("a", "b", "c")]
+    results = session.process(states)
+    assert [r.error.code if r.error else "ok" for r in results] == ["ok", "ok", P.TOO_MANY_ENVS]
+    assert "limit of 2 environments" in results[2].error.detail
+    msg = batch_message([hri_episode("wrong-way", env=e)[1] for e in ("a", "c")], ["a", "c"])
+    _, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    assert [e.code for e in errors] == [P.TOO_MANY_ENVS]
+    now[0] = 5.0
+    assert session.forget_idle() == 2
+    (r,) = session.process([states[2]])
+    assert r.feedback is not None
+
+
+def test_the_queue_is_bounded_in_bytes():
+    """With the worker held up, a flood of 200 KB messages fills the queue up to its bytes
+    (not its count) and waits in Zenoh: every one is still answered."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    size, bound = 200_000, 1_000_000
+    port = free_port()
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+        DaemonOptions(max_queue_bytes=bound, limits=P.Limits(max_message_bytes=size + 100)),
+    )
+    assert d.channel_size == 16  # (the floor: 1 MB holds 4 of them)
+    d.start()
+    errors = []
+    try:
+        with client(port) as c:
+            c.z.declare_subscriber("cep/big/errors", lambda s: errors.append(1))
+            time.sleep(0.3)
+            payload = b"\xc1" * size  # no msgpack: each answered with not_msgpack
+            with d._busy:  # the worker cannot answer meanwhile
+                sender = threading.Thread(
+                    target=lambda: [c.put("cep/big/state", payload) for _ in range(60)]
+                )
+                sender.start()
+                until(lambda: d._in_bytes >= bound - size, what="a full queue")
+                time.sleep(0.5)  # (it stays full: nothing more comes in)
+                assert d._in_bytes <= bound
+                assert d.status()["queue_bytes"] == d._in_bytes
+            sender.join(timeout=60)
+            until(lambda: len(errors) == 60, what="every answer")
+            (status,) = c.status()
+    finally:
+        d.stop()
+    assert status["queue_peak"] * size <= bound
+    assert status["state_bytes"] > 0
+
+
+def test_the_daemon_forgets_idle_environments(tmp_path):
+    with daemon("--env-idle-timeout", "0.5") as (proc, port), client(port) as c:
+        for env in range(5):
+            c.evaluate(hri_episode("wrong-way", env=env)[0], timeout=5)
+        until(lambda: c.status()[0]["environments"] == 0, what="forgetting")
+        (status,) = c.status()
+        assert status["environments_forgotten"] == 5
+        fb = c.evaluate(hri_episode("wrong-way", env=0)[0], timeout=5)  # seq 0 again
+        assert fb["seq"] == 0
+
+
+# --------------------------------------------------------------------------- 7. safe defaults
+def test_a_zenoh_config_file_keeps_the_safe_defaults_it_leaves_unset(tmp_path):
+    bare = tmp_path / "bare.json5"
+    bare.write_text("// nothing but a comment and a mode\n{ mode: 'peer' }\n")
+    conf = make_config(ZenohOptions(config_file=str(bare)))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    agent = make_config(ZenohOptions(config_file=str(bare)), default_listen=False)
+    assert json.loads(agent.get_json("listen/endpoints")) == []  # never every interface
+    chosen = tmp_path / "chosen.json5"
+    chosen.write_text(
+        "{ scouting: { multicast: { enabled: true } }, "
+        "listen: { endpoints: ['tcp/127.0.0.1:7999'] }, connect: { endpoints: [] } }"
+    )
+    conf = make_config(ZenohOptions(config_file=str(chosen)))
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is True  # what it sets
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    connecting = tmp_path / "connecting.json5"
+    connecting.write_text("{ connect: { endpoints: ['tcp/127.0.0.1:7998'] } }")
+    conf = make_config(ZenohOptions(config_file=str(connecting)))
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    broken = tmp_path / "broken.json5"
+    broken.write_text("{ mode: ")
+    with pytest.raises(ValueError, match="not a JSON5 Zenoh config"):
+        make_config(ZenohOptions(config_file=str(broken)))
+
+
+def test_the_daemon_logs_every_endpoint_it_listens_on(tmp_path):
+    port = free_port()
+    conf = tmp_path / "daemon.json5"
+    conf.write_text(json.dumps({"listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))
+    cmd = serve_command("--id", "logs", "--zenoh-config", str(conf))
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_up(port)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    started = next(x for x in stderr.splitlines() if '"event": "started"' in x)
+    started = json.loads(started[started.index("{") :])
+    assert started["listen"] == [f"tcp/127.0.0.1:{port}"] and started["connect"] == []
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{}")
+    assert json.loads(make_config(ZenohOptions(config_file=str(bare))).get_json(
+        "listen/endpoints")) == ["tcp/127.0.0.1:7447"]  # fmt: skip
+
+
+def test_serve_help_states_the_limits():
+    from cep_supervisor.cli import build_parser
+
+    text = build_parser()._subparsers._group_actions[0].choices["serve"].format_help()
+    flat = " ".join(text.split())
+    for needle in ("16 MiB", "256 MiB", "--max-envs", "--env-idle-timeout", "--stop-timeout"):
+        assert needle in flat
+
+
+def test_batch_payload_of_a_deep_batch_row_is_rejected_alone():
+    states = [hri_episode("collaborative-left", env=i)[0] for i in range(3)]
+    msg = batch_message(states, [0, 1, 2])
+    msg["fields"]["extra"] = [nested(40), 1.0, 2.0]
+    with pytest.raises(P.ProtocolError) as err:
+        P.parse_batch(P.unpack(P.pack(msg)), "g")
+    assert err.value.code in (P.TOO_LARGE, P.BAD_SHAPE)
+    assert msgpack.packb(err.value.message())
