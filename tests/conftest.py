@@ -145,6 +145,14 @@ class CompiledDriver(Driver):
 
 
 @pytest.fixture(params=["numpy", "compiled"])
+def backend(request, monkeypatch):
+    """Every Supervisor the test makes without naming an executor runs on each of them (a
+    module opts in with `pytestmark = pytest.mark.usefixtures("backend")`)."""
+    monkeypatch.setenv("CEP_SUPERVISOR_BACKEND", request.param)
+    return request.param
+
+
+@pytest.fixture(params=["numpy", "compiled"])
 def driver(request):
     """The Driver class, on each executor."""
     return Driver if request.param == "numpy" else CompiledDriver

@@ -1,12 +1,15 @@
 """Evaluating N environments in one batch gives the feedback of N single-environment runs."""
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import TARGET_LEFT_WORKER, TCP_START, skeleton
 from cep_supervisor.service import protocol as P
+
+pytestmark = pytest.mark.usefixtures("backend")  # on both executors
 
 MODEL = load_model("hri_disassembly")
 

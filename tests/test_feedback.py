@@ -11,6 +11,8 @@ from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.engine.feedback import _distinct, _expand
 from cep_supervisor.service import protocol as P
 
+pytestmark = pytest.mark.usefixtures("backend")  # on both executors
+
 
 @pytest.mark.parametrize("k", [1, 5, 62, 63, 130])
 def test_per_row_lists_match_a_row_by_row_build(k):
@@ -74,7 +76,8 @@ def test_a_python_observer_supplies_properties(tmp_path, monkeypatch):
             condition("fast", "o.Speed > 1", reward=1, penalty=-1),
         )
     )
-    sup = Supervisor(model, n_envs=2)
+    sup = Supervisor(model, n_envs=2, backend="auto")  # (the compiled executor cannot call it)
+    assert sup.backend == "numpy" and "Python observer" in sup.backend_reason
     assert sup.step({"v": np.array([-3.0, 0.5])}, step=[0, 0]).reward.tolist() == [1, -1]
 
 

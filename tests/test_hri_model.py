@@ -7,6 +7,8 @@ from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.session import Session
 
+pytestmark = pytest.mark.usefixtures("backend")  # on both executors
+
 BEHIND = "HumanBehindRobot/Wait:Static:+1"
 
 

@@ -11,6 +11,8 @@ from cep_supervisor.engine import trajectory as T
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.session import Session
 
+pytestmark = pytest.mark.usefixtures("backend")  # on both executors
+
 
 def plane_basis(normal):
     normal = np.asarray(normal, dtype=float)
