@@ -352,7 +352,9 @@ def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> 
             m, d = stats[name]
             ax = axes[row, args.agents.index(agent)]
             ax.plot(steps, 100 * m, label=mode)
-            ax.fill_between(steps, 100 * (m - d), 100 * (m + d), alpha=0.15)
+            # a success rate's band stays within 0..100 %
+            low, high = np.clip(100 * (m - d), 0, 100), np.clip(100 * (m + d), 0, 100)
+            ax.fill_between(steps, low, high, alpha=0.15)
         rows += [(agent, mode, int(s), round(float(m), 4), round(float(d), 4))
                  for s, m, d in zip(steps, mean, sd, strict=True)]  # fmt: skip
         best = finals[agent, mode]["success"]

@@ -230,16 +230,16 @@ def cmd_demo(args) -> int:
     ) as bar:
         job = bar.add_task("demo", total=len(SCENARIOS), note="")
         with local_daemon(model, record=mcap, rerun=rrd) as (daemon, client):
-            for k, name in enumerate(SCENARIOS):
+            for name in SCENARIOS:
                 bar.update(job, description=name)
                 results[name] = run_through_daemon(
-                    client, model, name, args.episodes, env_base=100 * k, seed=args.seed
+                    client, model, name, args.episodes, env_prefix=f"{name}-", seed=args.seed
                 )
                 bar.advance(job)
             counters = dict(daemon.counters)
     seen: dict[int, list[str]] = defaultdict(list)  # scenario -> situations, in order
     for _, ev in decoded(mcap, "events"):
-        k = int(ev["env"]) // 100
+        k = list(results).index(str(ev["env"]).rsplit("-", 1)[0])  # env "<scenario>-<row>"
         if ev["kind"] == "start" and ev["element"] == "situation" and ev["name"] not in seen[k]:
             seen[k].append(ev["name"])
     console = Console(width=None if sys.stdout.isatty() else 150)
@@ -247,8 +247,9 @@ def cmd_demo(args) -> int:
         title=f"{model.name}: the daemon judging the simulated expert, "
         f"{args.episodes} episodes per scenario"
     )
-    for col in ("scenario", "verdicts", "situations seen", "ended by", "mean return", "ticks"):
-        table.add_column(col, justify="right" if col in ("mean return", "ticks") else "left")
+    numeric = ("mean return", "mean episode length (ticks)")
+    for col in ("scenario", "verdicts", "situations seen", "ended by", *numeric):
+        table.add_column(col, justify="right" if col in numeric else "left")
     for k, (name, summary) in enumerate(results.items()):
         verdicts = Counter(e.verdict for e in summary.episodes)
         ended = Counter(c for e in summary.episodes for c in set(e.ended_by))
@@ -379,7 +380,8 @@ def cmd_sim(args) -> int:
     table = Table(
         title=f"{args.policy} policy, {args.episodes} episodes: the supervisor's verdicts"
     )
-    for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return", "ticks"):
+    for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return",
+                "mean episode length (ticks)"):  # fmt: skip
         table.add_column(col, justify="left" if col == "scenario" else "right", no_wrap=True)
     for name, eps in summary.by_scenario().items():
         table.add_row(

@@ -46,15 +46,23 @@ def main() -> None:
     sx, sy, _ = scene.BASE_SIZE
     for ax, name in zip(axes.flat, SCENARIOS, strict=True):
         tcp, worker, keypoints, verdict, ret, ticks = episode(name, seed=4)
-        ax.add_patch(Rectangle((bx - sx / 2, by - sy / 2), sx, sy, color="0.75"))
-        ax.add_patch(Rectangle((bx - 0.01, by - sy / 2), 0.02, sy, color="0.55"))
-        for x, y in scene.TARGETS.values():
-            ax.add_patch(Rectangle((x - 0.02, y - 0.02), 0.04, 0.04, color="tab:red"))
-        ax.plot(worker[:, 0], worker[:, 1], color="tab:blue", lw=1, alpha=0.6, label="worker")
+        ax.add_patch(Rectangle((bx - sx / 2, by - sy / 2), sx, sy, color="0.75", label="base"))
+        ax.add_patch(Rectangle((bx - 0.01, by - sy / 2), 0.02, sy, color="0.55", label="slot"))
+        for k, (x, y) in enumerate(scene.TARGETS.values()):
+            ax.add_patch(
+                Rectangle(
+                    (x - 0.02, y - 0.02), 0.04, 0.04, color="tab:red",
+                    label="place targets" if k == 0 else None,
+                )
+            )  # fmt: skip
+        ax.plot(
+            worker[:, 0], worker[:, 1], color="tab:blue", lw=1, alpha=0.6, label="worker's path"
+        )
         for a, b in BONES:
             if a in ARMS and b in ARMS:  # from above, the arms are what reaches the table
                 ax.plot(keypoints[[a, b], 0], keypoints[[a, b], 1], color="tab:blue", lw=1.5)
-        ax.scatter(*keypoints[0, :2], color="tab:blue", s=40)  # the head
+        ax.plot([], [], color="tab:blue", lw=1.5, label="worker's arms (last tick)")
+        ax.scatter(*keypoints[0, :2], color="tab:blue", s=40, label="worker's head")
         ax.scatter(tcp[:, 0], tcp[:, 1], c=np.arange(len(tcp)), cmap="viridis", s=4, zorder=3)
         ax.plot([], [], color="tab:green", label="TCP (colour: time)")
         ax.set_title(f"{name}\n{verdict} after {ticks} ticks, return {ret:+.0f}", fontsize=10)

@@ -70,8 +70,11 @@ def main() -> None:
         colors = ["tab:red" if d >= 50 else "tab:blue" for d in degree]
         bars.bar(np.arange(1, 27), degree, color=colors)
         bars.set_ylim(0, 100)
-        bars.set_xticks(range(1, 27, 3))
-        bars.set_xlabel("direction class (SPEC 4.2)")
+        names = [  # each class by its number and direction, e.g. 10 (-1,-1,0)
+            f"{k} ({','.join(f'{int(c):d}' for c in T.CLASSES[k - 1])})" for k in range(1, 27)
+        ]
+        bars.set_xticks(range(1, 27), names, rotation=90, fontsize=6)
+        bars.set_xlabel("direction class (number and direction x,y,z)")
         bars.set_ylabel("membership")
         bars.axhline(50, color="grey", lw=0.5)
     fig.suptitle(

@@ -206,6 +206,9 @@ def test_the_demo_runs_the_daemon_the_simulation_and_writes_both_files(tmp_path,
     rows = rrd_rows(rrd)
     assert any(e.endswith("/situation/CooperativeHumanRight") for e in rows)
     assert np.all([len(v) > 0 for v in rows.values()])
+    # each scenario's entities carry its name; the table names what its columns count
+    assert "/reward/switch-side-0/ep0" in rows and "/reward/cooperative-left-0/ep0" in rows
+    assert "mean episode length (ticks)" in out and "mean return" in out
 
 
 def test_a_model_without_a_view_is_drawn_from_its_fields(tmp_path):

@@ -166,6 +166,7 @@ def run_through_daemon(
     *,
     policy: str = "expert",
     env_base: int = 0,
+    env_prefix: str | None = None,
     seed: int = 0,
     config=None,
 ) -> Summary:
@@ -173,7 +174,9 @@ def run_through_daemon(
     `client` reaches (lock-step over Zenoh)."""
     from .supervision import ZenohSupervisor
 
-    supervisor = ZenohSupervisor(client, env_base=env_base, timeout=10.0, owns_client=False)
+    supervisor = ZenohSupervisor(
+        client, env_base=env_base, env_prefix=env_prefix, timeout=10.0, owns_client=False
+    )
     env = HriDisassemblyVectorEnv(
         episodes, model=model, supervisor=supervisor, scenario=scenario, config=config
     )

@@ -3,7 +3,8 @@ over Zenoh. Both answer a batch of samples with the same arrays (reward, has_rew
 hint, correction, corrected) and the fired conditions of each row.
 
 Over Zenoh the simulation is an ordinary agent process of the wire protocol: each
-environment is `cep/<env_base + row>`, its samples the `cep/<env>/state` maps of SPEC 7 fields,
+environment is `cep/<env_base + row>` (or `cep/<env_prefix><row>`), its samples the
+`cep/<env>/state` maps of the task's fields,
 sent lock-step to `cep/<env>/evaluate` (all rows queried together), or as one
 `cep/batch/<group>/state` message per tick when a batch group is given.
 """
@@ -58,12 +59,14 @@ class ZenohSupervisor:
         client: SupervisorClient,
         *,
         env_base: int = 0,
+        env_prefix: str | None = None,
         group: str | None = None,
         timeout: float = 2.0,
         owns_client: bool = True,
     ):
         self.client = client
         self.env_base = env_base
+        self.env_prefix = env_prefix  # environments named "<prefix><row>" rather than numbered
         self.group = group
         self.timeout = timeout
         self.owns_client = owns_client  # close the client with this supervisor
@@ -73,14 +76,20 @@ class ZenohSupervisor:
         fields = task.fields()
         if self.group is not None:
             batch = P.batch_state_message(
-                [int(self.env_base + r) for r in rows], task.episode[rows],
+                [self.env_id(r) for r in rows], task.episode[rows],
                 task.step_count[rows], task.seq[rows], {k: v[rows] for k, v in fields.items()},
                 t=task.t[rows], action=task.action[rows], reset=reset,
             )  # fmt: skip
             answer = self.client.evaluate_batch(self.group, batch, self.timeout)
             return P.FeedbackColumns(batch=answer)
-        states = [state_message(task, int(r), self.env_base + int(r), reset, fields) for r in rows]
+        states = [state_message(task, int(r), self.env_id(r), reset, fields) for r in rows]
         return P.FeedbackColumns(messages=self.client.evaluate_many(states, self.timeout))
+
+    def env_id(self, row) -> int | str:
+        """The wire id of a row's environment."""
+        if self.env_prefix is not None:
+            return f"{self.env_prefix}{int(row)}"
+        return int(self.env_base + row)
 
     def close(self) -> None:
         if self.owns_client:

@@ -131,7 +131,8 @@ class Timeline:
     # ---------------------------------------------------------------------------------- tick
     def log(self, sample, feedback: dict, events: list[dict]) -> None:
         """One judged sample: the state (a protocol.StateSample), its feedback map and events."""
-        base = f"env{_name(sample.env)}/ep{int(sample.episode)}"
+        env = sample.env  # an environment named by text keeps its name: env3, or switch-side-0
+        base = f"{_name(env) if isinstance(env, str) else f'env{env}'}/ep{int(sample.episode)}"
         step = int(sample.step)
         t = float(sample.t) if sample.t is not None else step * self.model.dt
         for ev in events:
