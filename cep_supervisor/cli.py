@@ -610,6 +610,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="docs/language.md: the model language; docs/protocol.md: the wire protocol.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_parser = sub.add_parser
+
+    def add_parser(*a, **k):  # every command's options show their defaults
+        return _add_parser(*a, formatter_class=_Help, **k)
+
+    sub.add_parser = add_parser
 
     p = sub.add_parser("check", help="compile a model and print its errors or a summary")
     p.add_argument("model", help="a model file, or the name of a built-in model")
@@ -674,24 +680,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="events to publish: all, all but 'update' (default), none",
     )
     p.add_argument("--id", help="this supervisor's id (default: random)")
-    p.add_argument("--max-message-bytes", type=int, default=16 * 1024 * 1024)
+    p.add_argument(
+        "--max-message-bytes",
+        type=int,
+        default=16 * 1024 * 1024,
+        help="the largest message taken; a larger one is rejected as too_large",
+    )
     p.add_argument(
         "--max-queue",
         type=_at_least_one,
         default=65_536,
         help="inputs held before the daemon stops reading (back-pressure; default 65536)",
     )
-    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument(
+        "--log-level",
+        default="info",
+        choices=["debug", "info", "warning", "error"],
+        help="what the daemon logs (JSON lines on stderr)",
+    )
     ZenohOptions.add_arguments(p)
     _add_backend(p)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
-    p.add_argument("--policy", choices=["expert", "random"], default="expert")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument(
+        "--policy",
+        choices=["expert", "random"],
+        default="expert",
+        help="the agent: the scripted expert or uniformly random actions",
+    )
+    p.add_argument("--episodes", type=int, default=20, help="episodes to run (all environments)")
     p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
     p.add_argument("--scenario", help="fix the scenario (e.g. switch-side); default: drawn")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--corrective", action="store_true", help="execute the supervisor's corrections")
     p.add_argument("--model", default="hri_disassembly", help="the supervisor's model")
     p.add_argument(
@@ -744,22 +765,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true", help="send a recording as fast as possible")
     p.add_argument("--loops", type=int, default=1, help="times to send a recording")
     _add_fault_arguments(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_skeleton)
 
     p = sub.add_parser("train", help="train SAC, DDPG or PPO with the supervisor's feedback")
-    p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac")
+    p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac", help="the agent")
     p.add_argument(
         "--feedback",
         choices=FEEDBACK_MODES,
         default="corrective",
+        help="what the agent learns from the supervisor (docs/policies.md)",
     )
     p.add_argument("--steps", type=int, default=50_000, help="environment steps")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
-    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument(
+        "--preset",
+        choices=["cpu", "paper"],
+        default="cpu",
+        help="the hyperparameters: the paper's, or smaller ones that train on a CPU",
+    )
     p.add_argument(
         "--action-range",
         choices=ACTION_RANGES,
@@ -774,8 +801,8 @@ def build_parser() -> argparse.ArgumentParser:
         "the names: docs/policies.md)",
     )
     p.add_argument("--out", help="folder for the curve and checkpoints")
-    p.add_argument("--eval-every", type=int, default=5000)
-    p.add_argument("--eval-episodes", type=int, default=40)
+    p.add_argument("--eval-every", type=int, default=5000, help="steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=40, help="episodes per evaluation")
     p.add_argument(
         "--eval-seeds",
         choices=EVAL_SEEDS,
@@ -783,19 +810,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="the evaluations' episodes: others at every evaluation (by-step, seeds from "
         "10,000 + step) or the same ones every time (fixed)",
     )
-    p.add_argument("--supervisor", choices=["in-process", "zenoh"], default="in-process")
+    p.add_argument(
+        "--supervisor",
+        choices=["in-process", "zenoh"],
+        default="in-process",
+        help="the engine in this process, or a daemon over Zenoh",
+    )
     p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
-    p.add_argument("--timeout", type=float, default=5.0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ZenohOptions.add_arguments(p)
     _add_backend(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="the success rate of a trained agent's checkpoint")
-    p.add_argument("checkpoint")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--envs", type=_at_least_one, default=8)
+    p.add_argument("checkpoint", help="a checkpoint of `train` (best.pt or last.pt)")
+    p.add_argument("--episodes", type=int, default=100, help="episodes to judge")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the episodes (unseen ones)")
+    p.add_argument("--envs", type=_at_least_one, default=8, help="environments stepped together")
     _add_backend(p)
     p.set_defaults(func=cmd_eval)
 
@@ -804,11 +836,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)
     p.add_argument("--episodes", type=int, default=2, help="episodes per scenario (default 2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--out", default="cep-demo", help="folder for demo.mcap and demo.rrd")
     _add_backend(p)
     p.set_defaults(func=cmd_demo)
     return parser
+
+
+class _Help(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless it says it already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default in (None, False, argparse.SUPPRESS)
+            or action.option_strings == []
+            or isinstance(default, list)
+        ):
+            return text
+        return f"{text} (default: {default})"
 
 
 def _add_backend(parser) -> None:
