@@ -194,9 +194,10 @@ def cmd_replay(args) -> int:
             if fh is not None:
                 fh.close()
     rate = stats.samples / stats.seconds if stats.seconds > 0 else float("inf")
+    what = "lines" if source.suffix.lower() != ".mcap" else "state messages"
     print(
-        f"{stats.samples} samples, {stats.feedback} feedback, {stats.rejected} rejected, "
-        f"{stats.gaps} seq gaps; {rate:,.0f} samples/s",
+        f"{stats.lines} {what} ({stats.samples} states): {stats.feedback} answered, "
+        f"{stats.rejected} rejected, {stats.gaps} seq gaps; {rate:,.0f} states/s",
         file=sys.stderr,
     )
     if args.rrd:

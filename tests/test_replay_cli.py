@@ -54,7 +54,7 @@ def test_replay_writes_one_feedback_per_sample(tmp_path):
     }
     assert [fb["seq"] for fb in lines] == list(range(41))
     assert lines[-1]["terminate"] == "success" and lines[-1]["reward"] == 20.0
-    assert "41 samples, 41 feedback, 0 rejected" in proc.stderr
+    assert "41 lines (41 states): 41 answered, 0 rejected" in proc.stderr
 
 
 def test_replay_reports_malformed_lines_and_goes_on(tmp_path):
@@ -81,7 +81,12 @@ def test_replay_reports_malformed_lines_and_goes_on(tmp_path):
     assert "line 9 (seq 4): error: bad_version" in err
     assert "line 11 (seq 5): error: seq_repeat" in err
     assert len(out.read_text().splitlines()) == 41  # every good sample answered
-    assert "42 samples, 41 feedback, 5 rejected" in err  # 42 parsed, 1 of them a repeat
+    # every line counted: 46 lines, 42 of them states (1 a repeat), 4 no state at all
+    assert "46 lines (42 states): 41 answered, 5 rejected" in err
+    reported = [
+        int(line.split()[1].rstrip(":")) for line in err.splitlines() if line.startswith("line ")
+    ]
+    assert reported == sorted(reported) == [3, 5, 6, 9, 11]  # in line order
 
 
 def test_replay_reports_seq_gaps_but_keeps_the_sample(tmp_path):

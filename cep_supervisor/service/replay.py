@@ -146,10 +146,17 @@ def replay(
     started = time.perf_counter()
     pace = Pace(model.dt) if realtime else None
 
-    def flush(chunk: list[tuple[int, P.StateSample]]) -> None:
-        results = session.process([s for _, s in chunk])
-        for (lineno, _), result in zip(chunk, results, strict=True):
-            _emit(lineno, result)
+    def flush(chunk: list[tuple[int, object]]) -> None:
+        """Evaluate the chunk's states and report everything in line order (a line that is no
+        state among them, too)."""
+        results = iter(session.process([s for _, s in chunk if isinstance(s, P.StateSample)]))
+        for lineno, item in chunk:
+            if isinstance(item, P.ProtocolError):
+                stats.rejected += 1
+                if on_error:
+                    on_error(lineno, item)
+            else:
+                _emit(lineno, next(results))
 
     def _emit(lineno: int, result: Result) -> None:
         for warning in result.warnings:
@@ -175,16 +182,14 @@ def replay(
         if timeline is not None and result.sample is not None:
             timeline.log(result.sample, fb, result.events)
 
-    chunk: list[tuple[int, P.StateSample]] = []
+    chunk: list[tuple[int, object]] = []  # (line, state or why the line is none), in order
     items = read_mcap(source, prefix) if source.suffix.lower() == ".mcap" else read_jsonl(source)
     for lineno, item, log_time in items:
         stats.lines += 1
         if progress:
             progress(stats.lines)
         if isinstance(item, P.ProtocolError):
-            stats.rejected += 1
-            if on_error:
-                on_error(lineno, item)
+            chunk.append((lineno, item))  # reported in its turn
             continue
         if pace is not None:  # what is held back goes out first, in its order
             flush(chunk)
