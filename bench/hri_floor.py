@@ -18,7 +18,7 @@ DT = 0.01
 
 
 def _transition(active, start_t, gen_t, gen_f, end_t, end_f, gate=None):
-    """SPEC 4.2 interval rule: start where start & general & not end, end where general fails or
+    """The interval rule (docs/language.md): start where start & general & not end, end where general fails or
     end holds; a gated element ends where its gate is off."""
     can_start = ~active & start_t & gen_t & end_f
     stops = gen_f | end_t

@@ -10,7 +10,7 @@ points of that final value. It has not stabilised within the budget ("-" in the 
 task) or when it still moves at the end (the last 3 smoothed points span more than 5 points:
 a steady climb would otherwise "stabilise" at its third-last point).
 
-The budget fits the issue's four modes in 2 hours on a 2-core machine with 2 jobs (all five:
+The budget fits the four modes of the comparison in 2 hours on a 2-core machine with 2 jobs (all five:
 about 2 h 25 min): 40k environment steps for SAC and DDPG (one gradient update per environment
 step), 150k for PPO (on-policy, about 8x cheaper per step). A run that finished has a
 `result.json` in its folder (with the settings it ran with) and is not trained again while

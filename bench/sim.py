@@ -7,7 +7,7 @@ Rows, all in one run, each driven by the scripted expert over whole episodes wit
 - task: the simulation without a supervisor (physics, worker, observation);
 - env: the Gymnasium environment with the in-process supervisor (the target row).
 
-Target (issue 5): at least 5,000 steps/s for one environment with the supervisor. Each row is
+Target (docs/performance.md): at least 5,000 steps/s for one environment with the supervisor. Each row is
 timed in several short runs, interleaved with the others, and its median run is reported, so a
 slow phase of the machine hits every row alike.
 

@@ -5,7 +5,7 @@ Settings, both: one environment with the in-process supervisor, networks of 128 
 batch 256, one gradient update per step after 1,000 random steps, replay memory 100,000,
 learning rate 5e-4, gamma 0.99, initial entropy coefficient 1, evaluative feedback (SB3 has no
 corrective mode), no evaluation. Each timed run is `--steps` steps from scratch; the runs of
-the two alternate and the median is reported. Target (issue 8): ours at least as fast.
+the two alternate and the median is reported. Target: ours at least as fast.
 
     pip install stable-baselines3   # not a dependency of the project
     python bench/train.py [--steps 4000] [--repeats 3]

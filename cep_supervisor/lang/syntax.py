@@ -1,4 +1,4 @@
-"""Parse constraint and property-expression strings (SPEC 4.1) into a small syntax tree.
+"""Parse constraint and property-expression strings (docs/language.md) into a syntax tree.
 
 The tree keeps the position of every node inside its string so that the type checker can point
 at the offending token; it knows nothing about models, fields or observations.
