@@ -479,6 +479,46 @@ def _zenoh_supervisor(args, group: str | None = None):
     return ZenohSupervisor(client, env_base=args.env_base, group=group, timeout=args.timeout)
 
 
+def _own_task(args, kept=None) -> dict:
+    """A user's own task (--env, --model, --fields, --reward) as `train.Run` fields, checked
+    against its model before anything is trained: an error exit that says what and where.
+    `kept`: a checkpoint's Run, whose task the options not given keep."""
+    from .policies.environments import environments_of
+    from .policies.train import Run
+
+    def absolute(ref):  # a file the checkpoint should find again from another directory
+        if ref and Path(ref).is_file():
+            return str(Path(ref).resolve())
+        return ref
+
+    fields = getattr(args, "fields", None)
+    if fields and ":" in fields:
+        module, _, name = fields.rpartition(":")
+        fields = f"{absolute(module)}:{name}"
+    own = {
+        "env": args.env,
+        "model": absolute(args.model),
+        "fields": fields,
+        "reward": getattr(args, "reward", None),
+    }
+    base = kept if kept is not None else Run()
+    own = {k: getattr(base, k) if v is None else v for k, v in own.items()}
+    if own["env"] is not None and getattr(args, "supervisor", "in-process") != "in-process":
+        raise SystemExit(
+            "error: --supervisor zenoh judges the HRI simulation; a Gymnasium environment "
+            "(--env) is judged by the engine in this process"
+        )
+    try:
+        environments_of(Run(**own)).check()
+    except ModelError as exc:
+        for diag in exc.diagnostics:
+            print(diag, file=sys.stderr)
+        raise SystemExit(1) from None
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return own
+
+
 def cmd_train(args) -> int:
     """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
     checkpoints (best.pt, last.pt) in --out."""
@@ -502,6 +542,7 @@ def cmd_train(args) -> int:
         action_range=args.action_range,
         overrides=overrides,
         eval_seeds=args.eval_seeds,
+        **_own_task(args),
     )
     try:
         agent_config(run)
@@ -537,6 +578,9 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
     _need_torch()
+    from dataclasses import replace
+
+    from .policies.environments import environments_of
     from .policies.train import evaluate, load
 
     try:
@@ -544,12 +588,28 @@ def cmd_eval(args) -> int:
     except OSError as exc:
         print(f"error: cannot read the checkpoint: {exc}", file=sys.stderr)
         return 2
-    success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
+    run = replace(run, **_own_task(args, kept=run))
+    success, ret = evaluate(
+        agent, scale, args.episodes, args.seed, envs=args.envs, environments=environments_of(run)
+    )
     print(
         f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
         f"{args.episodes} episodes, mean return {ret:+.1f}"
     )
     return 0
+
+
+def _add_own_task_arguments(parser, default="") -> None:
+    g = parser.add_argument_group(f"a Gymnasium environment of your own {default}".strip())
+    g.add_argument("--env", help="a Gymnasium id, e.g. Reacher-v5 (default: the HRI simulation)")
+    g.add_argument("--model", help="the model that judges it, a file or a built-in name "
+                   "(examples/reacher)")  # fmt: skip
+    g.add_argument(
+        "--fields",
+        metavar="MODULE:FUNCTION",
+        help="where the samples' fields come from where the environment puts none in "
+        "info['fields']: FUNCTION(env, obs, info), MODULE importable or a .py file",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -713,6 +773,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
     p.add_argument("--timeout", type=float, default=5.0)
     p.add_argument("-q", "--quiet", action="store_true")
+    _add_own_task_arguments(p)
+    p.add_argument(
+        "--reward",
+        choices=["supervisor", "env"],
+        help="what the agent learns from: the supervisor's feedback (default), or the "
+        "environment's own reward (--env), the supervisor judging only (a baseline)",
+    )
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_train)
 
@@ -721,6 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--envs", type=_at_least_one, default=8)
+    _add_own_task_arguments(p, "(default: the checkpoint's)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(

@@ -1,4 +1,5 @@
-"""Train SAC, DDPG or PPO on the HRI environment with the supervisor in the loop, evaluate,
+"""Train SAC, DDPG or PPO with the supervisor in the loop, on the HRI environment or on a
+user's own Gymnasium environment (`Run.env`; `environments.py` makes either), evaluate,
 checkpoint, and log the learning curve (`cep-supervisor train`, `cep-supervisor eval`).
 
 The environment judges and returns the corrective feedback for the next action; this loop
@@ -19,10 +20,10 @@ import numpy as np
 import torch
 
 from cep_supervisor.adapters.sim.agent import run_episodes
-from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv
 
 from .buffer import ReplayBuffer
 from .ddpg import DDPG
+from .environments import environments_of, spaces_of
 from .modes import MODES, Feedback
 from .ppo import PPO
 from .presets import ACTION_RANGES, EVAL_SEEDS, PRESETS
@@ -52,6 +53,13 @@ class Run:
     # evaluation) or "fixed" (the same episodes every time, seeds from 10,000: the curve then
     # moves only where the policy does)
     eval_seeds: str = "by-step"  # one of presets.EVAL_SEEDS
+    # a user's own task: a Gymnasium id (None: the HRI simulation), the model that judges it
+    # (None: hri_disassembly), where its samples' fields come from (None: info["fields"]), and
+    # what the agent is rewarded with ("supervisor", or "env": the environment's own reward)
+    env: str | None = None
+    model: str | None = None
+    fields: str | None = None
+    reward: str = "supervisor"
 
 
 def agent_config(run: Run):
@@ -157,19 +165,23 @@ def policy_of(agent, scale: Scale):
 
 
 def evaluate_episodes(agent, scale: Scale, episodes: int, seed: int, envs: int = 8,
-                      supervisor=None):  # fmt: skip
+                      supervisor=None, environments=None):  # fmt: skip
     """The episodes (scenario, verdict, return, what ended them) of the deterministic policy,
-    no corrections executed."""
-    env = HriDisassemblyVectorEnv(envs, supervisor=supervisor)
+    no corrections executed, on `environments` (`environments.py`; default: the HRI
+    simulation). Success is the supervisor's verdict, whatever the environment."""
+    if environments is None:
+        environments = environments_of(Run())
+    env = environments.make(envs, supervisor=supervisor, training=False)
     try:
         return run_episodes(env, policy_of(agent, scale), episodes, seed=seed)
     finally:
         env.close()
 
 
-def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, supervisor=None):
+def evaluate(agent, scale: Scale, episodes: int, seed: int, envs: int = 8, supervisor=None,
+             environments=None):  # fmt: skip
     """(success rate, mean return) of the deterministic policy, no corrections executed."""
-    summary = evaluate_episodes(agent, scale, episodes, seed, envs, supervisor)
+    summary = evaluate_episodes(agent, scale, episodes, seed, envs, supervisor, environments)
     return summary.rate(), float(np.mean([e.ret for e in summary.episodes]))
 
 
@@ -193,9 +205,9 @@ def load(path: str | Path):
     run = Run(**ckpt["run"])
     if "scale" not in ckpt:  # so that its agent's config says so too
         run = replace(run, action_range="space")
-    env = HriDisassemblyVectorEnv(1)
+    env = environments_of(run).make(1)
     try:
-        n_obs, n_act = env.single_observation_space.shape[0], env.single_action_space.shape[0]
+        n_obs, n_act = spaces_of(env)
         scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env, "space")
     finally:
         env.close()
@@ -211,12 +223,14 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
         raise ValueError(f"unknown feedback mode {run.feedback!r}; one of {', '.join(MODES)}")
     if run.eval_seeds not in EVAL_SEEDS:
         raise ValueError(f"unknown eval_seeds {run.eval_seeds!r}; one of {', '.join(EVAL_SEEDS)}")
+    environments = environments_of(run)
+    environments.check()  # a user's environment against its model, before anything is made
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(run.seed)
-    env = HriDisassemblyVectorEnv(run.envs, supervisor=supervisor)
+    env = environments.make(run.envs, supervisor=supervisor)
     space = env.single_action_space
-    n_obs, n_act = env.single_observation_space.shape[0], space.shape[0]
+    n_obs, n_act = spaces_of(env)
     agent = make_agent(run, n_obs, n_act)
     config = agent.config
     scale = Scale.of(env, config.action_range)
@@ -302,6 +316,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     run.eval_episodes,
                     seed=10_000 + (step if run.eval_seeds == "by-step" else 0),
                     envs=min(8, run.eval_episodes),
+                    environments=environments,
                 )
                 row = {
                     "step": step,

@@ -398,9 +398,9 @@ def test_the_evaluations_take_other_episodes_each_time_or_the_same(
 
     seeds, original = [], train_module.evaluate
 
-    def spy(agent, scale, episodes, seed, envs):
+    def spy(agent, scale, episodes, seed, envs, **kwargs):
         seeds.append(seed)
-        return original(agent, scale, episodes, seed, envs)
+        return original(agent, scale, episodes, seed, envs, **kwargs)
 
     monkeypatch.setattr(train_module, "evaluate", spy)
     run = Run(agent="sac", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
@@ -495,8 +495,11 @@ def test_the_wrapper_gives_any_env_the_supervisors_reward_and_corrections():
         if term_r:
             break
     assert info_w["verdict"] == "success"
-    with pytest.raises(KeyError, match="info\\['fields'\\]"):
-        SupervisorWrapper(__import__("gymnasium").make("CartPole-v1"), "hri_disassembly").reset()
+    gym = __import__("gymnasium")
+    with pytest.raises(ValueError, match="no info\\['fields'\\]"):  # two actions, no fields
+        SupervisorWrapper(gym.make("Reacher-v5"), "hri_disassembly").reset()
+    with pytest.raises(ValueError, match="Discrete"):
+        SupervisorWrapper(gym.make("CartPole-v1"), "hri_disassembly")
 
 
 def test_train_and_eval_commands(tmp_path, capsys):

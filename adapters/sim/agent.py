@@ -81,13 +81,14 @@ def run_episodes(
 ) -> Summary:
     """Run `episodes` whole episodes over the vector environment's rows with a policy (one of
     POLICIES, or a function of the observations); `progress` is called with each finished
-    episode."""
+    episode. The environment is the HRI one, or any with its info layout (`final_info`'s
+    `success`, `failure`, `fired`, `step`)."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     act = make_policy(policy, env, rng) if isinstance(policy, str) else policy
     n = env.num_envs
-    labels = env.task.worker.describe(np.arange(n))
-    terminal = terminal_conditions(env.core.model)
+    labels = _labels(env, np.arange(n))
+    terminal = terminal_conditions(env.core.model if hasattr(env, "core") else env.model)
     returns = np.zeros(n)
     summary = Summary()
     started = n  # episodes begun; only the first `episodes` of them are counted
@@ -117,9 +118,18 @@ def run_episodes(
             counting[i] = started < episodes
             started += 1
         if len(done):
-            for i, label in zip(done, env.task.worker.describe(done), strict=True):
+            for i, label in zip(done, _labels(env, done), strict=True):
                 labels[i] = label
     return summary
+
+
+def _labels(env, rows) -> list[str]:
+    """What each row's episode is: the HRI scenario, or a Gymnasium environment's id (any
+    vector environment with the HRI environment's info layout, e.g.
+    `policies.wrapper.SupervisorVectorEnv`)."""
+    if hasattr(env, "task"):
+        return env.task.worker.describe(rows)
+    return [env.env_id] * len(rows)
 
 
 # ------------------------------------------------------------------ through a local daemon

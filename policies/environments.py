@@ -1,0 +1,140 @@
+"""What differs between training on the HRI simulation and on a user's own Gymnasium
+environment, so that `train.py` keeps one loop for both: making the vector environments (for
+training and for evaluation), and checking a user's environment against its model before
+anything is trained. Both kinds of vector environment have the same info layout (hint,
+correction, corrects, final_obs, final_info with the supervisor's verdict), and evaluation
+counts the supervisor's verdicts on either (`adapters/sim/agent.run_episodes`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv
+from cep_supervisor.kernels import EvaluationError
+from cep_supervisor.model import Model, load_model
+
+from .envcheck import (
+    check_action_space,
+    check_fields,
+    check_observation_space,
+    load_fields_function,
+    sample_fields,
+)
+from .wrapper import REWARDS, SupervisorVectorEnv
+
+
+@dataclass
+class HriEnvironments:
+    """The built-in HRI disassembly simulation (adapters/sim)."""
+
+    model: Model | str = "hri_disassembly"
+    label = "the HRI disassembly simulation"
+
+    def make(self, n: int, supervisor=None, training: bool = True):
+        return HriDisassemblyVectorEnv(n, model=self.model, supervisor=supervisor)
+
+    def check(self) -> None:
+        pass
+
+
+class GymEnvironments:
+    """A Gymnasium environment by id, judged by a model, its fields from `info["fields"]` or
+    a fields function. Training rewards with the supervisor's feedback (`reward="supervisor"`)
+    or with the environment's own (`"env"`, the baseline); evaluation always ends episodes at
+    the supervisor's verdict and counts it."""
+
+    def __init__(self, env_id: str, model: Model | str, fields: str | None = None,
+                 reward: str = "supervisor"):  # fmt: skip
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; one of {', '.join(REWARDS)}")
+        self.env_id = env_id
+        self.model = load_model(model) if isinstance(model, str) else model
+        self.fields_ref = fields
+        self.fields = load_fields_function(fields) if fields else None
+        self.reward = reward
+        self.label = env_id
+
+    def make(self, n: int, supervisor=None, training: bool = True) -> SupervisorVectorEnv:
+        if supervisor is not None:
+            raise ValueError(
+                "a supervisor daemon over Zenoh judges the HRI simulation; a Gymnasium "
+                "environment is judged by the engine in this process (no --supervisor zenoh)"
+            )
+        return SupervisorVectorEnv(
+            self.env_id,
+            n,
+            self.model,
+            fields=self.fields,
+            reward=self.reward if training else "supervisor",
+        )
+
+    def check(self) -> None:
+        """One environment made, reset and stepped once: its spaces and the fields of both
+        samples against the model, and the engine evaluating them. A ValueError that says what
+        is wrong and where, before anything is trained."""
+        where = f"environment {self.env_id!r}"
+        env = make_env(self.env_id)
+        try:
+            check_observation_space(env.observation_space, where)
+            check_action_space(self.model, env.action_space, where)
+            from cep_supervisor.engine import Supervisor
+
+            supervisor = Supervisor(self.model)
+            obs, info = env.reset(seed=0)
+            for tick, label in enumerate(("reset", "first step")):
+                try:
+                    fields = sample_fields(env, obs, info, self.fields)
+                except ValueError as exc:
+                    raise ValueError(f"{where}, at {label}: {exc}") from None
+                except Exception as exc:
+                    raise ValueError(
+                        f"{where}, at {label}: the fields function {self.fields_ref!r} "
+                        f"raised {exc!r}"
+                    ) from None
+                check_fields(self.model, fields, f"{where}, at {label}")
+                try:
+                    supervisor.step(
+                        {k: v[None] for k, v in fields.items()}, [tick], [0], reset=[tick == 0]
+                    )
+                except EvaluationError as exc:
+                    raise ValueError(
+                        f"{where}, at {label}: the model ({self.model.source}) cannot evaluate "
+                        f"the sample: {exc}"
+                    ) from None
+                if tick == 0:
+                    mid = (env.action_space.low + env.action_space.high) / 2
+                    obs, _, _, _, info = env.step(mid.astype(env.action_space.dtype))
+        finally:
+            env.close()
+
+
+def make_env(env_id: str) -> gym.Env:
+    """`gymnasium.make(env_id)`, its failures as one ValueError that names the id."""
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:  # no such id, version, or a missing dependency
+        raise ValueError(f"environment {env_id!r}: {exc}") from None
+    except ImportError as exc:
+        raise ValueError(f"environment {env_id!r} needs a package not installed: {exc}") from None
+
+
+def environments_of(run) -> HriEnvironments | GymEnvironments:
+    """The environments a `train.Run` trains and evaluates on."""
+    if run.env is None:
+        if run.reward != "supervisor":
+            raise ValueError("--reward env is for a Gymnasium environment (--env GYM_ID)")
+        if run.fields is not None:
+            raise ValueError("--fields is for a Gymnasium environment (--env GYM_ID)")
+        return HriEnvironments(run.model or "hri_disassembly")
+    if run.model is None:
+        raise ValueError(f"environment {run.env!r}: give the model that judges it (--model)")
+    return GymEnvironments(run.env, run.model, run.fields, run.reward)
+
+
+def spaces_of(env) -> tuple[int, int]:
+    """(observation size, action size) of a vector environment."""
+    return int(np.prod(env.single_observation_space.shape)), env.single_action_space.shape[0]

@@ -1,0 +1,261 @@
+"""A user's own task on any Gymnasium environment: the vector environment that judges N samples
+in one engine batch, the checks before training, train/eval on Reacher-v5 with the example
+model, and Stable-Baselines3 storing the executed action (docs/your-own-task.md)."""
+
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from cep_supervisor import Supervisor, compile_model, load_model
+from cep_supervisor.policies.envcheck import load_fields_function, model_fields
+from cep_supervisor.policies.environments import GymEnvironments, environments_of
+from cep_supervisor.policies.train import Run, load, train
+from cep_supervisor.policies.wrapper import SupervisorVectorEnv, SupervisorWrapper
+
+FIELDS = "cep_supervisor.models.examples.reacher_fields:fields"
+MODEL = "examples/reacher"
+MODEL_TEXT = load_model(MODEL).text
+
+
+def reacher_fields():
+    return load_fields_function(FIELDS)
+
+
+class ReacherWithFields(gym.Wrapper):
+    """Reacher-v5 that reports the example's fields in its info, as a user's own env would."""
+
+    def __init__(self, **kwargs):
+        super().__init__(gym.make("Reacher-v5", **kwargs))
+        self._fields = reacher_fields()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, {**info, "fields": self._fields(self.env, obs, info)}
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return obs, r, term, trunc, {**info, "fields": self._fields(self.env, obs, info)}
+
+
+if "test/ReacherWithFields-v0" not in gym.registry:
+    gym.register("test/ReacherWithFields-v0", entry_point=ReacherWithFields, max_episode_steps=50)
+
+
+def test_the_example_model_compiles_and_reads_the_fields_function_gives():
+    model = load_model(MODEL)
+    env = gym.make("Reacher-v5")
+    obs, info = env.reset(seed=0)
+    fields = reacher_fields()(env, obs, info)
+    assert {k: np.shape(v) for k, v in fields.items()} == {
+        k: tuple(v) for k, v in model_fields(model).items()
+    }
+    # a model without [fields]: the fields its properties read
+    bare = compile_model(re.sub(r"\[fields\]\n(.+\n)+", "", MODEL_TEXT))
+    assert bare.fields is None
+    assert set(model_fields(bare)) == {"fingertip", "target", "joints", "joint_speed"}
+
+
+def test_the_vector_env_judges_n_samples_in_one_batch_like_n_wrapped_envs(monkeypatch):
+    """Three Reacher-v5 in one SupervisorVectorEnv give the rewards, verdicts and hints of three
+    SupervisorWrapper(Reacher-v5) stepped with the same actions, with one engine tick per step
+    for all three rows; a fields function reads each sample before its environment resets."""
+    n = 3
+    ticks = []
+    original = Supervisor.step
+
+    def count(self, fields, *args, **kwargs):
+        ticks.append(len(next(iter(fields.values()))))
+        return original(self, fields, *args, **kwargs)
+
+    vec = SupervisorVectorEnv("Reacher-v5", n, MODEL, fields=reacher_fields(), corrective=True)
+    singles = [SupervisorWrapper(gym.make("Reacher-v5"), MODEL, corrective=True,
+                                 fields=reacher_fields()) for _ in range(n)]  # fmt: skip
+    obs, _ = vec.reset(seed=7)
+    for i, env in enumerate(singles):
+        o, _ = env.reset(seed=7 + i)
+        np.testing.assert_allclose(o, obs[i])
+    rng = np.random.default_rng(0)
+    monkeypatch.setattr(Supervisor, "step", count)
+    verdicts, corrected = [], 0
+    for _ in range(60):  # past the end of the first episodes (50 ticks at most)
+        ticks.clear()
+        action = rng.uniform(-0.3, 0.3, (n, 2))
+        obs, reward, terminated, truncated, info = vec.step(action)
+        done = terminated | truncated
+        assert ticks[0] == n  # one batch of all rows first (then one of the rows reset)
+        assert len(ticks) == (2 if done.any() else 1)
+        corrected += int(info["action_corrected"].any(axis=1).sum())
+        for i, env in enumerate(singles):
+            o, r, term, trunc, inf = env.step(action[i].astype(np.float32))
+            assert r == reward[i] and term == terminated[i] and (term or trunc) == done[i]
+            np.testing.assert_allclose(inf["executed_action"], info["executed_action"][i])
+            if done[i]:
+                assert info["final_info"]["success"][i] == (inf["verdict"] == "success")
+                np.testing.assert_allclose(o, info["final_obs"][i])
+                verdicts.append(inf["verdict"])
+                o, inf = env.reset()  # the same draw as the vector env's autoreset
+            np.testing.assert_allclose(o, obs[i])
+            np.testing.assert_array_equal(inf["hint"], info["hint"][i])
+    assert len(verdicts) >= n and "failure" in verdicts
+    assert corrected > 0  # corrections were executed
+    vec.close()
+
+
+def test_env_reward_baseline_keeps_the_environments_reward_and_ends(monkeypatch):
+    """reward="env": the environment's own reward, episodes ending where the environment ends
+    them (Reacher: 50 ticks), the supervisor's verdict kept in final_info."""
+    vec = SupervisorVectorEnv("Reacher-v5", 2, MODEL, fields=reacher_fields(), reward="env")
+    vec.reset(seed=3)
+    lengths = []
+    for tick in range(50):
+        obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 2)))
+        np.testing.assert_array_equal(reward, info["env_reward"])
+        assert (reward < 0).all() and not terminated.any()
+        if truncated.any():
+            lengths.append(tick + 1)
+            assert not info["final_info"]["success"].any()  # a still arm: "On time" failed
+            assert info["final_info"]["failure"].all()
+    assert lengths == [50]
+    with pytest.raises(ValueError, match="unknown reward 'dense'"):
+        SupervisorVectorEnv("Reacher-v5", 1, MODEL, fields=reacher_fields(), reward="dense")
+
+
+@pytest.mark.parametrize("change, env_id, fields, message", [
+    (None, "NoSuchEnv-v3", FIELDS, "environment 'NoSuchEnv-v3': .*doesn't exist"),
+    (None, "Reacher-v5", None, "at reset: the environment gave no info\\['fields'\\]"),
+    (None, "Pusher-v5", FIELDS, "the action space has 7 components, the model's \\[action\\] "
+                                "names 2 \\(shoulder, elbow\\)"),
+    (("high = [1.0, 1.0]", "high = [1.0, 2.5]"), "Reacher-v5", FIELDS,
+     "bounds of 'elbow' are \\[-1, 2.5\\], outside the environment's \\[-1, 1\\].*set \\[action\\] "
+     "low = \\[-1, -1\\], high = \\[1, 1\\]"),
+    (("joints = [2]", "joints = [3]"), "Reacher-v5", FIELDS,
+     "at reset: field 'joints' has shape \\[2\\], the model .* declares \\[3\\]"),
+    (("target = [3]", "goal = [3]"), "Reacher-v5", FIELDS, None),  # an unknown field: the model
+    (None, "Reacher-v5", "no_such_module:fields", "cannot import 'no_such_module'"),
+    (None, "Reacher-v5", "cep_supervisor.models.examples.reacher_fields:nope", "no function"),
+    (None, "Reacher-v5", "fields", "expected MODULE:FUNCTION"),
+])  # fmt: skip
+def test_a_bad_environment_is_a_clear_error_before_training(tmp_path, change, env_id, fields,
+                                                            message):  # fmt: skip
+    model = tmp_path / "model.toml"
+    text = MODEL_TEXT if change is None else MODEL_TEXT.replace(*change)
+    model.write_text(text)
+    if message is None:  # the model itself does not compile: the model says where
+        from cep_supervisor import ModelError
+
+        with pytest.raises(ModelError, match="unknown field 'target'"):
+            environments_of(Run(env=env_id, model=str(model), fields=fields))
+        return
+    with pytest.raises(ValueError, match=message):
+        environments_of(Run(env=env_id, model=str(model), fields=fields)).check()
+    run = Run(env=env_id, model=str(model), fields=fields, steps=8, out=str(tmp_path / "run"))
+    with pytest.raises(ValueError, match=message):
+        train(run)
+    assert not (tmp_path / "run").exists()  # nothing trained, nothing written
+
+
+def test_a_fields_function_from_a_file_and_its_mistakes(tmp_path):
+    good = tmp_path / "my_fields.py"
+    good.write_text(
+        "from cep_supervisor.models.examples.reacher_fields import fields\n"
+        "def listed(env, obs, info):\n    return [1, 2]\n"
+        "def words(env, obs, info):\n    return {**fields(env, obs, info), 'joints': 'two'}\n"
+        "def raises(env, obs, info):\n    raise RuntimeError('no arm')\n"
+    )
+    GymEnvironments("Reacher-v5", MODEL, f"{good}:fields").check()
+    for name, message in (("listed", "returned a list, not a mapping"),
+                          ("words", "field 'joints' is 'two', not a number"),
+                          ("raises", "raised RuntimeError\\('no arm'\\)")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            GymEnvironments("Reacher-v5", MODEL, f"{good}:{name}").check()
+    with pytest.raises(ValueError, match="no such file"):
+        load_fields_function(f"{tmp_path / 'missing.py'}:fields")
+
+
+@pytest.mark.parametrize("fields", [FIELDS, None], ids=["fields-function", "info-fields"])
+def test_train_and_eval_on_a_gymnasium_env(tmp_path, capsys, fields):
+    from cep_supervisor.cli import main
+
+    env_id = "Reacher-v5" if fields else "test/ReacherWithFields-v0"
+    out = tmp_path / "run"
+    argv = ["train", "--env", env_id, "--model", MODEL, "--agent", "sac",
+            "--feedback", "corrective", "--steps", "1100", "--envs", "2", "--eval-every", "1100",
+            "--eval-episodes", "2", "--out", str(out), "-q"]  # fmt: skip
+    assert main(argv + (["--fields", fields] if fields else [])) == 0
+    assert "final eval success" in capsys.readouterr().out
+    with open(out / "learning_curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["corrected"]) > 0  # the supervisor's corrections were executed
+    agent, run, _ = load(out / "best.pt")
+    assert (run.env, run.fields, run.reward) == (env_id, fields, "supervisor")
+    assert Path(run.model).is_absolute() is False  # a built-in name stays a name
+    assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
+    assert "over 3 episodes" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="action space has 7 components, the model's"):
+        main(["eval", str(out / "best.pt"), "--env", "Pusher-v5"])
+
+
+def test_the_env_reward_baseline_through_the_command_line(tmp_path, capsys):
+    from cep_supervisor.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--env", "Reacher-v5", "--model", MODEL, "--fields", FIELDS, "--reward",
+            "env", "--feedback", "evaluative", "--steps", "1100", "--envs", "2", "--eval-every",
+            "1100", "--eval-episodes", "2", "--out", str(out), "-q"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    _, run, _ = load(out / "last.pt")
+    assert run.reward == "env"
+    with pytest.raises(SystemExit, match="--reward env is for a Gymnasium environment"):
+        main(["train", "--reward", "env", "--out", str(tmp_path / "hri")])
+
+
+# ------------------------------------------------------------------------- Stable-Baselines3
+def sb3_run(buffer_class, steps=300):
+    """SB3's SAC on SupervisorWrapper(Reacher-v5, corrective=True); what its policy proposed
+    and what was executed at each step (a wrapper between SB3 and the supervisor records the
+    action SB3 gives and the info's executed action), and its replay buffer."""
+    sb3 = pytest.importorskip("stable_baselines3")
+
+    class Record(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.proposed, self.executed = [], []
+
+        def step(self, action):
+            out = self.env.step(action)
+            self.proposed.append(np.array(action, dtype=np.float64))
+            self.executed.append(out[4]["executed_action"])
+            return out
+
+    env = Record(SupervisorWrapper(gym.make("Reacher-v5"), MODEL, corrective=True,
+                                   fields=reacher_fields()))  # fmt: skip
+    kwargs = {} if buffer_class is None else {"replay_buffer_class": buffer_class}
+    model = sb3.SAC("MlpPolicy", env, learning_starts=100, batch_size=64, seed=0,
+                    policy_kwargs={"net_arch": [32, 32]}, **kwargs)  # fmt: skip
+    model.learn(steps)
+    stored = model.replay_buffer.actions[:steps, 0].astype(np.float64)
+    return np.array(env.proposed), np.array(env.executed), stored
+
+
+def test_sb3_stores_the_executed_action_where_a_correction_replaced_one():
+    from cep_supervisor.policies.sb3 import ExecutedActionReplayBuffer
+
+    proposed, executed, stored = sb3_run(ExecutedActionReplayBuffer)
+    replaced = ~np.isclose(proposed, executed)  # the components a correction replaced
+    assert replaced.sum() > 20  # corrections were executed, after the warm-up too
+    assert replaced[100:].any()
+    np.testing.assert_allclose(stored, executed, atol=1e-6)  # Reacher's bounds are +-1
+    assert not np.isclose(stored[replaced], proposed[replaced]).any()
+    # SB3's own buffer stores what the policy proposed: the executed action is lost there
+    proposed, executed, stored = sb3_run(None)
+    replaced = ~np.isclose(proposed, executed)
+    assert replaced.any()
+    np.testing.assert_allclose(stored, proposed, atol=1e-6)
+    assert not np.isclose(stored[replaced], executed[replaced]).any()
