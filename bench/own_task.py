@@ -55,7 +55,7 @@ COLUMNS = {
     "graded": ("supervisor", "evaluative", GRADED),
 }
 FINAL_SEED = 1_000_000  # past every training evaluation's seeds (10,000 + ...)
-LEVELS = (0.25, 0.5)  # "steps to a success rate": the first evaluation at or above these
+LEVELS = (0.1, 0.25, 0.5)  # "steps to a success rate": the first evaluation at or above these
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -80,6 +80,12 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("runs/own-task"))
     p.add_argument("--quick", action="store_true", help="a smoke test of the whole path")
     p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    p.add_argument(
+        "--teacher",
+        action="store_true",
+        help="only the corrections alone: an agent that always proposes 0, with and without "
+        "the corrections executed, over --final-episodes episodes",
+    )
     args = p.parse_args(argv)
     args.set = args.set or ["updates_per_step=0.25"]
     if args.quick:
@@ -160,6 +166,25 @@ def one(run: Run, final_episodes: int, label: str) -> dict:
     return result
 
 
+def teacher(episodes: int) -> dict[str, float]:
+    """The success rate of an agent that always proposes 0, with the model's corrections
+    executed and without: how good a controller the corrections alone are."""
+    from cep_supervisor.adapters.sim.agent import run_episodes
+    from cep_supervisor.policies.envcheck import load_fields_function
+    from cep_supervisor.policies.wrapper import SupervisorVectorEnv
+
+    out = {}
+    for corrective in (True, False):
+        env = SupervisorVectorEnv(ENV, 8, MODEL, fields=load_fields_function(FIELDS),
+                                  corrective=corrective)  # fmt: skip
+        try:
+            summary = run_episodes(env, lambda obs: np.zeros((len(obs), 2)), episodes, seed=0)
+        finally:
+            env.close()
+        out["corrections executed" if corrective else "no corrections"] = summary.rate()
+    return out
+
+
 def steps_to(curve, level: float):
     return next((step for step, success, _ in curve if success >= level), None)
 
@@ -193,6 +218,10 @@ def table(results: dict, args) -> str:
 def main(argv=None) -> int:
     args = parse(argv)
     torch.set_num_threads(args.threads)  # on 2 shared cores, 2 threads thrash (docs)
+    if args.teacher:
+        for name, rate in teacher(args.final_episodes).items():
+            print(f"an agent proposing 0, {name}: success {rate:.0%} of {args.final_episodes}")
+        return 0
     results: dict = {}
     jobs = [(c, s) for c in args.columns for s in args.seeds]
     why_not = graded_available() if "graded" in args.columns else None

@@ -38,7 +38,9 @@ class HriEnvironments:
         return HriDisassemblyVectorEnv(n, model=self.model, supervisor=supervisor)
 
     def check(self) -> None:
-        pass
+        """The model compiles (a ModelError that lists its problems otherwise)."""
+        if isinstance(self.model, str):
+            self.model = load_model(self.model)
 
 
 class GymEnvironments:
