@@ -72,6 +72,7 @@ class Supervisor:
         self._state = State(self.plan.layout, max(1, int(n_envs)))
         self._full_rows = np.arange(self._state.capacity)
         self._no_reset: np.ndarray | None = None
+        self._cached_inputs: dict[int, tuple] = {}  # n -> defaults of episode, reset, t
         self._compiled = None  # the compiled executor of the current field shapes
         self._packed = None  # the state packed for it, when it ran last
         self._progress = progress
@@ -226,6 +227,10 @@ class Supervisor:
         """
         step = _vector(step, _F8)
         n = len(step)
+        if self.backend == "compiled" and self._compiled is not None:
+            fb = self._step_fast(fields, step, n, episode, t, reset, env)
+            if fb is not None:
+                return fb
         st = self._state if self._packed is None else self._packed
         # the batch's state rows: None (all of them, in order: no gather and scatter), a
         # slice (an ascending run: contiguous copies), or the indices themselves
@@ -289,6 +294,50 @@ class Supervisor:
             self._shapes.update(new_shapes)
         st.scatter(rows, L)
         return fb
+
+    def _step_fast(self, fields, step, n, episode, t, reset, env) -> Feedback | None:
+        """The compiled executor's tick, with its inputs checked as `step` checks them (the
+        kernel fills in a missing t); None where a field shows a shape for the first time
+        (`step` takes it the general way)."""
+        if env is None:
+            if n > self.n_envs:
+                self._grow(n)
+            env = self._full_rows[:n]
+        else:
+            env = _vector(env, _I8)
+            if len(env) != n:
+                raise ValueError(f"env has {len(env)} entries for a batch of {n}")
+            if n > 1 or (n and env[0] < 0):
+                if env.min() < 0:
+                    raise ValueError("environment indices must be >= 0")
+                if (
+                    not (env[-1] - env[0] == n - 1 and not _count(np.diff(env) != 1))
+                    and len(np.unique(env)) != n
+                ):
+                    raise ValueError(
+                        "an environment appears twice in one batch; send its samples in "
+                        "separate calls"
+                    )
+            if n and env.max() >= self.n_envs:
+                self._grow(int(env.max()) + 1)
+        cached = self._cached_inputs.get(n)
+        if cached is None:
+            cached = self._cached_inputs[n] = (
+                np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(0)
+            )  # fmt: skip
+        episode = cached[0] if episode is None else _vector(episode, _I8)
+        t = cached[2] if t is None else _vector(t, _F8)
+        reset = cached[1] if reset is None else _vector(reset, _B1)
+        if not (len(episode) == n and len(t) in (0, n) and len(reset) == n):
+            raise ValueError("step, episode, t and reset must have the same length")
+        fields, new_shapes = self._fields(fields, n)
+        if new_shapes:
+            return None
+        if self._packed is None:
+            from .compiled.executor import PackedState
+
+            self._packed = PackedState.of_columns(self.plan, self._compiled.layout, self._state)
+        return self._compiled.run(self._packed, env, env, fields, step, t, episode, reset)
 
     def _step_compiled(self, fields, step, t, episode, reset, env) -> Feedback:
         compiled = self._compiled

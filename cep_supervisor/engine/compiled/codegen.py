@@ -727,7 +727,9 @@ class Generator:
             "    for i in range(rows.shape[0]):",
             "        r = rows[i]",
             "        st = step[i]",
-            "        tt = t[i]",
+            "        tt = t[i] if t.shape[0] else NAN",
+            "        if tt != tt:  # no timestamp: step x dt",
+            f"            tt = st * {float(self.plan.model.dt)!r}",
             "        ep = episode[i]",
         ]
         init = ["        " + line for line in self.row_init]

@@ -230,8 +230,15 @@ class CompiledExecutor:
             corrected=ob[:, 1 : 1 + A],
             fired=lambda: self._fired(of, ob),
             active=(self._intervals, _Columns(ob, self._b_active)),
-            events=lambda: self._events(of, ob, (episode, step, t)),
+            events=lambda: self._events(of, ob, (episode, step, self._times(step, t))),
         )
+
+    def _times(self, step, t) -> np.ndarray:
+        """Each row's timestamp as the kernel took it: t, or step x dt where there is none."""
+        dt = self.plan.model.dt
+        if not len(t):
+            return step * dt
+        return np.where(np.isnan(t), step * dt, t)
 
     def _fired(self, of, ob) -> list:
         masks = ob[:, self._b_fired : self._b_events]
