@@ -1,24 +1,28 @@
-"""The daemon end to end over Zenoh on loopback, beside a bare Zenoh echo in the same run.
+"""The daemon end to end over Zenoh on loopback, beside a bare Zenoh echo in the same run, with
+each of the engine's executors (`--backends numpy compiled`).
 
 - lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
-  echoes its payload (targets: p99 under 1.5 ms, p50 within 2x of the echo);
+  echoes its payload (target, compiled: p50 at most 1.5x the echo's);
 - the daemon's own work per streamed sample in process (no Zenoh), for states in the plain form
   (evaluated as batch columns) beside the same states with their fields as lists (the full
   check of each);
 - sustained streaming: 64 environments at 1 kHz each, counting lost and reordered feedback,
-  beside a bare Zenoh relay that answers each state with its own payload; with `--daemons K`
+  beside a bare Zenoh relay that answers each state with its own payload (target, compiled: at
+  least 0.5x the relay's decoded rate, none lost or reordered); with `--daemons K`
   also through K daemons behind a Zenoh router, each serving a K-th of the environments by
   key expression (how the daemon scales past one core: worth it where K + 2 cores are free);
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
   bare Zenoh relay of the same messages, with and without `"detail": false`, and lean from a
-  daemon that publishes no events (`serve --events none`) (target 500,000).
+  daemon that publishes no events (`serve --events none`) (target, compiled, `"detail":
+  false`: 1,000,000).
 
-    python bench/daemon.py [--seconds 60] [--quick] [--daemons K]
+    python bench/daemon.py [--seconds 60] [--quick] [--daemons K] [--backends ...] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import socket
 import subprocess
@@ -204,7 +208,7 @@ def _without_counters(msg: dict) -> bytes:
     return bytes([0x80 | (len(rest) + 2)]) + packed[1:] + msgpack.packb("episode")
 
 
-def in_process(envs: int, ticks: int) -> dict[str, float]:
+def in_process(envs: int, ticks: int, backend: str) -> dict[str, float]:
     """The daemon's own work per streamed sample, without Zenoh: unpacking, checking,
     evaluating `envs` environments' states per call and packing each feedback, for states in
     the plain form (binary fields: batch columns) and the same states with their fields as
@@ -221,7 +225,8 @@ def in_process(envs: int, ticks: int) -> dict[str, float]:
             m["fields"] = {k: P.decode_native(v).tolist() for k, v in m["fields"].items()}
         lists.append([P.pack(m) for m in msgs])
     keys = [f"s{e}" for e in range(envs)]
-    sessions = {name: Session(Supervisor(load_model("hri_disassembly"))) for name in ("p", "l")}
+    model = load_model("hri_disassembly")
+    sessions = {name: Session(Supervisor(model, backend=backend)) for name in ("p", "l")}
     times: dict[str, list[float]] = {"p": [], "l": []}
     for k in range(ticks):
         for name, payloads in (("p", plain[k]), ("l", lists[k])):
@@ -378,105 +383,147 @@ def batched(z: zenoh.Session, state_key: str, feedback_key: str, payloads: list[
     return {"env_samples_per_s": sum(done) / elapsed, "batches": len(done)}
 
 
+def with_daemon(backend: str, args, echo_port: int, seconds: float) -> dict:
+    """Every daemon row, with the daemon's engine on `backend`."""
+    port = free_port()
+    daemon = start_daemon(port, "--backend", backend)
+    out: dict = {}
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=120)  # (a first start may compile the model)
+        out["lock_step"] = lock_step(client, echo_port, 500 if args.quick else 3000)
+        out["in_process"] = in_process(64, 100 if args.quick else 400, backend)
+        names = [f"s{e}" for e in range(64)]
+        out["streaming"] = streaming(client.z, "cep", names, 1000.0, seconds)
+        if args.daemons > 1:
+            out["router"] = behind_a_router(args.daemons, seconds)
+        n, count = 4096, 20 if args.quick else 60
+        for k, (detail, group) in enumerate(((True, "full"), (False, "lean"))):
+            out[f"batched_{group}"] = batched(
+                client.z, f"cep/batch/{group}/state", f"cep/batch/{group}/feedback",
+                batch_payloads(n, count, detail, first_env=k * n),
+            )  # fmt: skip
+        client.close()
+    finally:
+        stop(daemon)
+    quiet_port = free_port()  # a daemon that publishes no events (`serve --events none`)
+    quiet = start_daemon(quiet_port, "--events", "none", "--backend", backend)
+    try:
+        quiet_client = SupervisorClient(connect=[f"tcp/127.0.0.1:{quiet_port}"])
+        quiet_client.wait_for_supervisor(timeout=120)
+        out["batched_quiet"] = batched(
+            quiet_client.z,
+            "cep/batch/lean/state",
+            "cep/batch/lean/feedback",
+            batch_payloads(4096, 20 if args.quick else 60, detail=False),
+        )
+        quiet_client.close()
+    finally:
+        stop(quiet)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="streaming duration")
     parser.add_argument("--quick", action="store_true", help="5 s of streaming, fewer queries")
     parser.add_argument("--daemons", type=int, default=1,
                         help="also stream through this many daemons behind a router")  # fmt: skip
+    parser.add_argument("--backends", nargs="+", default=["compiled", "numpy"],
+                        choices=["compiled", "numpy"], help="the daemons' executors")  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
     args = parser.parse_args()
     seconds = 5.0 if args.quick else args.seconds
-    port, echo_port = free_port(), free_port()
+    echo_port = free_port()
     echo = start_python(ECHO, f"tcp/127.0.0.1:{echo_port}", "4096")
-    daemon = start_daemon(port)
-    console = Console(width=max(Console().width, 120))  # the tables, untruncated in a log
+    results: dict = {"bare": {}, "daemon": {}}
     try:
-        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
-        client.wait_for_supervisor(timeout=30)
-        ls = lock_step(client, echo_port, 500 if args.quick else 3000)
-        table = Table(title="lock-step evaluate, one environment (ms)")
-        for col in ("", "p50", "p99"):
-            table.add_column(col, justify="right")
-        table.add_row("bare Zenoh echo", *(f"{v:.3f}" for v in ls["echo"]))
-        table.add_row("cep-supervisor evaluate", *(f"{v:.3f}" for v in ls["evaluate"]))
-        table.add_row(
-            "ratio",
-            f"{ls['evaluate'][0] / ls['echo'][0]:.2f}x",
-            f"{ls['evaluate'][1] / ls['echo'][1]:.2f}x",
-        )
-        console.print(table)
-        work = in_process(64, 100 if args.quick else 400)
-        table = Table(title="the daemon's work per streamed sample, in process, 64 environments")
-        for col in ("", "us per sample", "against the full check"):
-            table.add_column(col, justify="right")
-        table.add_row("full check (fields as lists)", f"{work['l']:.1f}", "1.00x")
-        table.add_row("plain (binary fields, columns)", f"{work['p']:.1f}",
-                      f"{work['p'] / work['l']:.2f}x")  # fmt: skip
-        console.print(table)
-        table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
-        columns = ("", "sent", "received", "lost", "envs reordered", "offered samples/s",
-                   "answered samples/s", "target samples/s")  # fmt: skip
-        for col in columns:
-            table.add_column(col, justify="right")
         z = session_to(echo_port)
         names = [f"s{e}" for e in range(64)]
-        rows = [
-            ("bare Zenoh relay, answers counted",
-             streaming(z, "echo/stream", names, 1000.0, seconds, decode=False)),
-            ("bare Zenoh relay", streaming(z, "echo/stream", names, 1000.0, seconds)),
-            ("cep-supervisor", streaming(client.z, "cep", names, 1000.0, seconds)),
-        ]  # fmt: skip
-        if args.daemons > 1:
-            rows.append((f"cep-supervisor, {args.daemons} daemons behind a router",
-                         behind_a_router(args.daemons, seconds)))  # fmt: skip
-        for name, st in rows:
-            table.add_row(
-                name,
-                f"{st['sent']:,}",
-                f"{st['received']:,}",
-                f"{st['lost']:,}",
-                "-" if st["reordered_envs"] is None else str(st["reordered_envs"]),
-                f"{st['offered_hz']:,.0f}",
-                f"{st['answered_hz']:,.0f}",
-                "64,000",
-            )
-        z.close()
-        console.print(table)
-        n, count = 4096, 20 if args.quick else 60
-        table = Table(title=f"batched: N = {n} environments per message")
-        for col in ("", "env-samples/s end to end", "batches"):
-            table.add_column(col, justify="right")
-        z = session_to(echo_port)
-        bare = batched(z, "echo/batch/state", "echo/batch/feedback",
-                       batch_payloads(n, count, detail=True))  # fmt: skip
-        z.close()
-        table.add_row("bare Zenoh relay", f"{bare['env_samples_per_s']:,.0f}", str(bare["batches"]))
-        rows = (
-            (True, "full", "cep-supervisor"),
-            (False, "lean", 'cep-supervisor, "detail": false'),
+        results["bare"]["streaming_counted"] = streaming(
+            z, "echo/stream", names, 1000.0, seconds, decode=False
         )
-        for k, (detail, group, name) in enumerate(rows):  # distinct environments per group
-            b = batched(client.z, f"cep/batch/{group}/state", f"cep/batch/{group}/feedback",
-                        batch_payloads(n, count, detail, first_env=k * n))  # fmt: skip
-            table.add_row(name, f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
-        client.close()
-        # a daemon that publishes no events (`serve --events none`) and serves this one group
-        quiet_port = free_port()
-        quiet = start_daemon(quiet_port, "--events", "none")
-        try:
-            quiet_client = SupervisorClient(connect=[f"tcp/127.0.0.1:{quiet_port}"])
-            quiet_client.wait_for_supervisor(timeout=30)
-            b = batched(quiet_client.z, "cep/batch/lean/state", "cep/batch/lean/feedback",
-                        batch_payloads(n, count, detail=False))  # fmt: skip
-            quiet_client.close()
-        finally:
-            stop(quiet)
-        name = 'cep-supervisor --events none, "detail": false'
-        table.add_row(name, f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
-        console.print(table)
+        results["bare"]["streaming"] = streaming(z, "echo/stream", names, 1000.0, seconds)
+        results["bare"]["batched"] = batched(
+            z, "echo/batch/state", "echo/batch/feedback",
+            batch_payloads(4096, 20 if args.quick else 60, detail=True),
+        )  # fmt: skip
+        z.close()
+        for backend in args.backends:
+            results["daemon"][backend] = with_daemon(backend, args, echo_port, seconds)
     finally:
-        stop(daemon)
         end_python(echo)
+    if args.json:
+        print(json.dumps(results, indent=1))
+        return
+    print_tables(results, seconds)
+
+
+BATCH_ROWS = (
+    ("batched_full", "cep-supervisor"),
+    ("batched_lean", 'cep-supervisor, "detail": false'),
+    ("batched_quiet", 'cep-supervisor --events none, "detail": false'),
+)
+
+
+def print_tables(results: dict, seconds: float) -> None:
+    console = Console(width=max(Console().width, 120))  # the tables, untruncated in a log
+    bare, daemons = results["bare"], results["daemon"]
+    table = Table(title="lock-step evaluate, one environment (ms)")
+    for col in ("", "p50", "p99", "p50 / echo's", "p99 / echo's"):
+        table.add_column(col, justify="right")
+    echo = next(iter(daemons.values()))["lock_step"]["echo"] if daemons else None
+    if echo:
+        table.add_row("bare Zenoh echo", f"{echo[0]:.3f}", f"{echo[1]:.3f}", "1.00x", "1.00x")
+    for backend, r in daemons.items():
+        ev, ec = r["lock_step"]["evaluate"], r["lock_step"]["echo"]
+        table.add_row(f"cep-supervisor ({backend})", f"{ev[0]:.3f}", f"{ev[1]:.3f}",
+                      f"{ev[0] / ec[0]:.2f}x", f"{ev[1] / ec[1]:.2f}x")  # fmt: skip
+    console.print(table)
+    table = Table(title="the daemon's work per streamed sample, in process, 64 environments")
+    for col in ("", "us per sample"):
+        table.add_column(col, justify="right")
+    for backend, r in daemons.items():
+        work = r["in_process"]
+        table.add_row(f"full check, fields as lists ({backend})", f"{work['l']:.1f}")
+        table.add_row(f"plain, binary fields ({backend})", f"{work['p']:.1f}")
+    console.print(table)
+    table = Table(title=f"streaming: 64 environments at 1 kHz each for {seconds:.0f} s")
+    columns = ("", "sent", "received", "lost", "envs reordered", "offered samples/s",
+               "answered samples/s", "/ relay's decoded")  # fmt: skip
+    for col in columns:
+        table.add_column(col, justify="right")
+    relay = bare["streaming"]["answered_hz"]
+    rows = [("bare Zenoh relay, answers counted", bare["streaming_counted"]),
+            ("bare Zenoh relay", bare["streaming"])]  # fmt: skip
+    for backend, r in daemons.items():
+        rows.append((f"cep-supervisor ({backend})", r["streaming"]))
+        if "router" in r:
+            rows.append((f"cep-supervisor ({backend}), daemons behind a router", r["router"]))
+    for name, st in rows:
+        table.add_row(
+            name,
+            f"{st['sent']:,}",
+            f"{st['received']:,}",
+            f"{st['lost']:,}",
+            "-" if st["reordered_envs"] is None else str(st["reordered_envs"]),
+            f"{st['offered_hz']:,.0f}",
+            f"{st['answered_hz']:,.0f}",
+            f"{st['answered_hz'] / relay:.2f}x",
+        )
+    console.print(table)
+    table = Table(title="batched: N = 4096 environments per message")
+    for col in ("", "env-samples/s end to end", "batches"):
+        table.add_column(col, justify="right")
+    b = bare["batched"]
+    table.add_row("bare Zenoh relay", f"{b['env_samples_per_s']:,.0f}", str(b["batches"]))
+    for backend, r in daemons.items():
+        for key, name in BATCH_ROWS:
+            b = r[key]
+            table.add_row(
+                f"{name} ({backend})", f"{b['env_samples_per_s']:,.0f}", str(b["batches"])
+            )
+    console.print(table)
 
 
 if __name__ == "__main__":

@@ -5,19 +5,23 @@ Rows, all in one run, each driven by the scripted expert over whole episodes wit
 (only the stepping and resetting is timed, not the expert):
 - mujoco: two bare `mj_step` calls per tick on the same scene, the floor under everything;
 - task: the simulation without a supervisor (physics, worker, observation);
-- env: the Gymnasium environment with the in-process supervisor (the target row).
+- env: the Gymnasium environment with the in-process supervisor, on each executor (compiled,
+  numpy).
 
-Target (docs/performance.md): at least 5,000 steps/s for one environment with the supervisor.
+Targets (docs/performance.md): with the compiled executor, at least 5,000 steps/s for one
+environment with the supervisor and 20,000 env-steps/s for 8.
 Each row is timed in several short runs, interleaved with the others, and its median run is
 reported, so a slow phase of the machine hits every row alike.
 
-    python bench/sim.py [--steps 4000] [--repeats 5]
+    python bench/sim.py [--steps 4000] [--repeats 5] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from functools import partial
 
 import mujoco
 import numpy as np
@@ -62,8 +66,12 @@ def run_task(n: int, steps: int) -> float:
     return n * steps / elapsed
 
 
-def run_env(n: int, steps: int) -> float:
-    env = HriDisassemblyEnv() if n == 1 else HriDisassemblyVectorEnv(n)
+def run_env(n: int, steps: int, backend: str) -> float:
+    env = (
+        HriDisassemblyEnv(backend=backend)
+        if n == 1
+        else HriDisassemblyVectorEnv(n, backend=backend)
+    )
     obs, _ = env.reset(seed=0)
     expert = ScriptedExpert(env.task.physics.start)
     elapsed = 0.0
@@ -84,7 +92,8 @@ def run_env(n: int, steps: int) -> float:
 ROWS = [
     ("mujoco", "2 x mj_step per tick", run_mujoco),
     ("task", "physics, worker, skeleton feed, observation", run_task),
-    ("env", "Gymnasium env + in-process supervisor", run_env),
+    ("env compiled", "Gymnasium env + in-process supervisor", partial(run_env, backend="compiled")),
+    ("env numpy", "the same on the numpy executor", partial(run_env, backend="numpy")),
 ]
 
 
@@ -92,12 +101,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000, help="ticks per timed run")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per row")
+    parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
     args = parser.parse_args()
     results: dict[tuple[str, int], list[float]] = {}
     for _ in range(args.repeats):
         for name, _, fn in ROWS:
             for n in (1, 8):
                 results.setdefault((name, n), []).append(fn(n, args.steps))
+    rows = {
+        name: {
+            "n1_steps_per_s": float(np.median(results[(name, 1)])),
+            "n8_env_steps_per_s": float(np.median(results[(name, 8)])),
+        }
+        for name, _, _ in ROWS
+    }
+    if args.json:
+        print(json.dumps({"rows": rows}, indent=1))
+        return
     table = Table(title="HRI simulation: env steps per second (median of runs)")
     for col in ("row", "what", "N = 1", "N = 8 (env-steps/s)", "N = 1 vs task"):
         table.add_column(col, justify="right" if col.startswith(("N", "vs")) else "left")
@@ -108,9 +128,11 @@ def main() -> None:
         table.add_row(name, what, f"{one:,.0f}", f"{eight:,.0f}", f"{one / task1:.2f}x")
     console = Console()
     console.print(table)
-    env1 = float(np.median(results[("env", 1)]))
-    verdict = "met" if env1 >= 5000 else "NOT met"
-    console.print(f"target: >= 5,000 steps/s for one environment with the supervisor: {verdict}")
+    env = rows["env compiled"]
+    for what, got, target in (("one environment", env["n1_steps_per_s"], 5000),
+                              ("8 environments", env["n8_env_steps_per_s"], 20000)):  # fmt: skip
+        verdict = "met" if got >= target else "NOT met"
+        console.print(f"target, {what} with the compiled supervisor: >= {target:,}: {verdict}")
 
 
 if __name__ == "__main__":
