@@ -283,7 +283,7 @@ def cmd_sim(args) -> int:
     model = _load(args.model)
     console = Console(stderr=True)
     supervisor = _zenoh_supervisor(args, group=args.batch_group)
-    config = TaskConfig(skeleton=_fault_config(args))
+    config = TaskConfig(skeleton=_fault_config(args), self_filter=_self_filter(args))
     physics = None
     if args.link:
         if args.envs != 1:
@@ -366,6 +366,17 @@ def _add_fault_arguments(parser) -> None:
     g.add_argument("--drop", type=float, default=0.0, help="probability a frame is lost")
     g.add_argument("--low-confidence", type=float, default=0.0, help="per keypoint probability")
     g.add_argument("--misidentify", type=float, default=0.0, help="per frame probability")
+    g.add_argument(
+        "--phantom", type=float, default=0.0, help="per frame probability: robot taken for a person"
+    )
+    g.add_argument(
+        "--swap", type=float, default=0.0, help="per frame probability: worker/phantom swaps"
+    )
+    g.add_argument(
+        "--no-self-filter",
+        action="store_true",
+        help="pass on keypoints on the robot's links as the worker (the self-filter is on)",
+    )
 
 
 def _fault_config(args):
@@ -379,10 +390,19 @@ def _fault_config(args):
             drop=args.drop,
             low_confidence=args.low_confidence,
             misidentify=args.misidentify,
+            phantom=args.phantom,
+            swap=args.swap,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def _self_filter(args):
+    """The skeleton feed's robot self-filter (docs/skeleton.md), or None with --no-self-filter."""
+    from .adapters.camera_skeleton.selffilter import FilterConfig
+
+    return None if args.no_self_filter else FilterConfig()
 
 
 def cmd_skeleton(args) -> int:
@@ -429,7 +449,9 @@ def cmd_skeleton(args) -> int:
                 return 2
             print(f"sent {sent} frames to {args.prefix}/{args.env}/skeleton")
             return 0
-        relay = SkeletonRelay(session, config, prefix=args.prefix, seed=args.seed)
+        relay = SkeletonRelay(
+            session, config, prefix=args.prefix, seed=args.seed, self_filter=_self_filter(args)
+        )
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())

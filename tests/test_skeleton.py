@@ -38,8 +38,9 @@ def walking_truth(ticks: int, n: int = 1) -> np.ndarray:
 
 
 def run_feed(config: FaultConfig, truth: np.ndarray, seed=0, tcp=None) -> CameraSkeleton:
+    """The tracker's faults alone (the self-filter has tests of its own)."""
     ticks, n = truth.shape[:2]
-    feed = CameraSkeleton(n, config, DT)
+    feed = CameraSkeleton(n, config, DT, self_filter=None)
     feed.reset(np.arange(n), np.random.default_rng(seed))
     tcp = np.tile([0.65, 0.0, 0.04], (n, 1)) if tcp is None else tcp
     feed.outputs = []
@@ -113,7 +114,7 @@ def test_misidentified_keypoints_snap_onto_the_robot_for_a_while():
     truth = np.repeat(walking_truth(1), ticks, axis=0) + np.array([3.0, 3.0, 0.0])  # far away
     tcp = np.array([[0.65, -0.05, 0.04]])
     config = FaultConfig(noise=0.0, misidentify=0.05, misidentify_frames=(10, 20))
-    feed = CameraSkeleton(1, config, DT)
+    feed = CameraSkeleton(1, config, DT, self_filter=None)  # what the tracker reports
     feed.reset([0], np.random.default_rng(6))
     links = robot_links(tcp, 8)[0]
     flags = []

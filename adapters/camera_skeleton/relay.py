@@ -29,6 +29,7 @@ from cep_supervisor import protocol as P
 
 from .feed import CameraSkeleton, FaultConfig
 from .recorded import read_keypoints
+from .selffilter import DEFAULT_FILTER, FilterConfig
 
 log = logging.getLogger("cep_supervisor.skeleton")
 
@@ -78,11 +79,20 @@ def parse_frame(msg) -> tuple[dict, np.ndarray]:
 
 class SkeletonRelay:
     """The feed as a service: every truth frame in, one tracked frame out, per environment.
-    Each environment has its own tracker state and its own random stream (seed, env)."""
+    Each environment has its own tracker state and its own random stream (seed, env), and its
+    own robot self-filter (from the truth frame's `tcp`; None: off)."""
 
-    def __init__(self, session: zenoh.Session, config: FaultConfig, prefix="cep", seed=0):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: FaultConfig,
+        prefix="cep",
+        seed=0,
+        self_filter: FilterConfig | None = DEFAULT_FILTER,
+    ):
         self.z = session
         self.config = config
+        self.self_filter = self_filter
         self.prefix = prefix
         self.seed = seed
         self._feeds: dict[str, tuple[CameraSkeleton, np.random.Generator]] = {}
@@ -94,7 +104,7 @@ class SkeletonRelay:
         key = str(env)
         if key not in self._feeds:
             rng = np.random.default_rng([self.seed, zlib.crc32(key.encode())])
-            feed = CameraSkeleton(1, self.config)
+            feed = CameraSkeleton(1, self.config, self_filter=self.self_filter)
             feed.reset([0], rng)
             self._feeds[key] = (feed, rng)
         return self._feeds[key]

@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.feed import CameraSkeleton, FaultConfig
+from cep_supervisor.adapters.camera_skeleton.selffilter import FilterConfig
 
 from .physics import CONTROL_DT, Physics, PhysicsConfig
 from .worker import SCENARIOS, Worker, WorkerConfig
@@ -49,6 +50,8 @@ class TaskConfig:
     worker: WorkerConfig = field(default_factory=WorkerConfig)
     # the tracker's faults (SPEC 7: noise up to 0.02 m per axis); None: ground truth
     skeleton: FaultConfig | None = field(default_factory=FaultConfig)
+    # the feed's robot self-filter (docs/skeleton.md); None: off
+    self_filter: FilterConfig | None = field(default_factory=FilterConfig)
 
 
 def scenario_spec(scenario) -> dict | None:
@@ -78,7 +81,9 @@ class HriTask:
         self.physics = physics if physics is not None else Physics(n_envs, self.config.physics)
         self.worker = Worker(n_envs, self.config.worker, CONTROL_DT)
         if skeleton_feed is None and self.config.skeleton is not None:
-            skeleton_feed = CameraSkeleton(n_envs, self.config.skeleton, CONTROL_DT)
+            skeleton_feed = CameraSkeleton(
+                n_envs, self.config.skeleton, CONTROL_DT, self_filter=self.config.self_filter
+            )
         self.skeleton_feed = skeleton_feed
         self.step_count = np.zeros(n_envs, dtype=np.int64)
         self.episode = np.full(n_envs, -1, dtype=np.int64)
@@ -112,7 +117,7 @@ class HriTask:
         self.physics.step(action)
         self.step_count += 1
         self.seq += 1
-        self.worker.step(self.step_count, self.physics.progress)
+        self.worker.step(self.step_count, self.physics.progress, self.physics.tcp)
         self._track(None)
 
     def _track(self, rows) -> None:

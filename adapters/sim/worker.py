@@ -9,6 +9,13 @@ A switch happens while the robot extracts: once the extraction progress passes a
 drawn per episode (from `switch_progress`), so that it falls mid-extraction whatever the
 robot's speed. A side switch walks in front of the robot, through `CROSSING`, keeping clear of
 the TCP; a mode switch is immediate.
+
+A reach (scenario key `reach`, or `WorkerConfig.p_reach`) is the worker putting a hand on the
+robot mid-extraction, as a body does it: it stops where it is, leans over the table and
+moves the hand nearer the robot onto the gripper (a point of the robot's forearm, 6 cm from
+the TCP), in `reach_time`, keeping every bone's length (the arm by two-link inverse
+kinematics). The model's safety condition exists for this; the tracker's self-filter must
+not hide it (docs/skeleton.md).
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cep_supervisor.adapters.camera_skeleton import links
 from cep_supervisor.coco import STANDING, WALKING
 from cep_supervisor.kernels import count_nonzero as _count
 
@@ -46,6 +54,15 @@ for _spec in SCENARIOS.values():
     _spec.setdefault("switch_side", False)
     _spec.setdefault("switch_mode", False)
 
+# Not among SCENARIOS (those the expert solves): the worker reaches onto the robot mid-
+# extraction, and the episode must end on the model's safety condition.
+REACH_IN = dict(side="left", mode="cooperative", switch_side=False, switch_mode=False, reach=True)
+
+HIP_CENTRE_Z = float(STANDING[11, 2] + FLOOR_Z)  # the lean's axis, worker frame
+UPPER_BODY = np.arange(11)  # head, shoulders, arms: what a lean moves
+ARM_CHAINS = ((5, 7, 9), (6, 8, 10))  # shoulder, elbow, wrist: left, right
+GRIP = 0.06  # m from the TCP along the robot's forearm: where a reaching hand takes hold
+
 
 @dataclass(frozen=True)
 class WorkerConfig:
@@ -55,6 +72,9 @@ class WorkerConfig:
     p_switch_side: float = 0.15
     p_switch_mode: float = 0.15
     switch_progress: tuple[float, float] = (0.02, 0.2)  # extraction progress at a switch
+    p_reach: float = 0.0  # probability that the worker reaches onto the robot (a reach)
+    reach_time: float = 0.5  # s: from the first move to the hand on the gripper
+    reach_lean: float = 0.8  # rad: how far the upper body leans over the table
 
 
 class Worker:
@@ -75,6 +95,10 @@ class Worker:
         self.choose_tick = np.zeros(n_envs, dtype=np.int64)
         self.switch_side_at = np.full(n_envs, np.inf)  # progress that triggers a side switch
         self.switch_mode_at = np.full(n_envs, np.inf)
+        self.reach_at = np.full(n_envs, np.inf)  # progress at which the worker reaches
+        self.reach = np.zeros(n_envs)  # 0..1: how far the reach has gone
+        self.dt = dt
+        self._grip = np.full((n_envs, 3), np.nan)  # where the reaching hand goes
         self.keypoints = np.zeros((n_envs, 17, 3))
         self.target = np.zeros((n_envs, 2))
         self._still = np.ones(n_envs, dtype=bool)  # standing, facing the part: nothing moves
@@ -117,13 +141,25 @@ class Worker:
         self.switch_mode_at[rows] = np.where(
             switch_mode, rng.uniform(*c.switch_progress, k), np.inf
         )
+        # drawn only where a reach can happen, so that other episodes draw as before
+        if "reach" in spec:
+            reach = np.full(k, bool(spec["reach"]))
+        elif c.p_reach:
+            reach = rng.random(k) < c.p_reach
+        else:
+            reach = np.zeros(k, dtype=bool)
+        self.reach_at[rows] = (
+            np.where(reach, rng.uniform(*c.switch_progress, k), np.inf) if reach.any() else np.inf
+        )
+        self.reach[rows] = 0.0
+        self._grip[rows] = np.nan
         self._still[rows] = True
         self._pose(rows)
 
     # ----------------------------------------------------------------------------------- step
-    def step(self, tick: np.ndarray, progress: np.ndarray) -> None:
+    def step(self, tick: np.ndarray, progress: np.ndarray, tcp: np.ndarray | None = None) -> None:
         """Advance every worker by one tick; `tick` is each episode's step, `progress` the
-        robot's extraction progress."""
+        robot's extraction progress, `tcp` (N, 3) where the robot is (for a reach)."""
         leave = tick == self.choose_tick
         if _count(leave):
             self._walk(leave, self.side[leave], crossing=False)
@@ -137,8 +173,23 @@ class Worker:
         if _count(flip):
             self.mode[flip] = 1.0 - self.mode[flip]
             self.switch_mode_at[flip] = np.inf
+        reach = (progress >= self.reach_at) & (tick >= self.choose_tick)
+        if _count(reach):  # it stops where it is and reaches
+            self.reach_at[reach] = np.inf
+            self.legs[reach] = 0
+            self.reach[reach] = 1e-9
+            self._still[reach] = False
         if _count(self._still) < self.n:
             self._move(np.flatnonzero(~self._still))
+        reaching = np.flatnonzero(self.reach > 0)
+        if len(reaching) and tcp is not None:
+            self.reach[reaching] = np.minimum(
+                self.reach[reaching] + self.dt / self.config.reach_time, 1.0
+            )
+            self._grip[reaching] = links.along(tcp[reaching], np.full((len(reaching), 1), GRIP))[
+                :, 0
+            ]
+            self._pose(reaching)
 
     def _walk(self, rows: np.ndarray, side: np.ndarray, crossing: bool) -> None:
         spot = np.where(side[:, None] > 0, SPOTS["left"], SPOTS["right"])
@@ -170,7 +221,7 @@ class Worker:
         self.position[rows] = pos
         self.leg[rows] = leg
         self.legs[rows] = legs
-        self._still[rows] = (legs == 0) & (np.abs(error) <= self.turn)
+        self._still[rows] = (legs == 0) & (np.abs(error) <= self.turn) & (self.reach[rows] == 0)
         self._pose(rows)
 
     def _pose(self, rows=None) -> None:
@@ -183,6 +234,9 @@ class Worker:
         kp[..., 0] = pos[:, :1] + c * body[..., 0] - s * body[..., 1]
         kp[..., 1] = pos[:, 1:] + s * body[..., 0] + c * body[..., 1]
         kp[..., 2] = body[..., 2]
+        reaching = self.reach[rows] > 0
+        if _count(reaching):
+            kp[reaching] = self._reached(np.flatnonzero(reaching), pos, c, s, body, rows)
         self.keypoints[rows] = kp
         # the place target: the cube on the side opposite the worker (NaN while the worker
         # stands straight behind the robot, on neither side)
@@ -190,6 +244,41 @@ class Worker:
         target = np.where(y > 0, scene.TARGETS["right"], scene.TARGETS["left"])
         target[y[:, 0] == 0] = np.nan
         self.target[rows] = target
+
+    def _reached(self, which, pos, c, s, body, rows) -> np.ndarray:
+        """The keypoints (m, 17, 3) of the rows `which` (indices into the posed rows) during a
+        reach: the upper body leaned about the hips by `reach * reach_lean`, the arm nearer
+        the gripper stretched towards it by two-link inverse kinematics."""
+        idx = np.arange(self.n)[rows][which]
+        r = self.reach[idx]
+        ease = 0.5 - 0.5 * np.cos(np.pi * r)  # starts and stops gently
+        lean = ease * self.config.reach_lean
+        local = body[which].copy()  # worker frame
+        dx = local[:, UPPER_BODY, 0]
+        dz = local[:, UPPER_BODY, 2] - HIP_CENTRE_Z
+        cl, sl = np.cos(lean)[:, None], np.sin(lean)[:, None]
+        local[:, UPPER_BODY, 0] = dx * cl + dz * sl
+        local[:, UPPER_BODY, 2] = HIP_CENTRE_Z - dx * sl + dz * cl
+        cw, sw, p = c[which], s[which], pos[which]
+        out = np.empty_like(local)
+        out[..., 0] = p[:, :1] + cw * local[..., 0] - sw * local[..., 1]
+        out[..., 1] = p[:, 1:] + sw * local[..., 0] + cw * local[..., 1]
+        out[..., 2] = local[..., 2]
+        grip = self._grip[idx]
+        if np.isnan(grip).any():  # not placed yet (the tick the reach starts)
+            return out
+        chains = np.array(ARM_CHAINS)  # (2, 3)
+        shoulders = out[:, chains[:, 0]]  # (m, 2, 3)
+        arm = np.argmin(np.linalg.norm(shoulders - grip[:, None], axis=2), axis=1)
+        sh, el, wr = (chains[arm, j] for j in range(3))
+        m = np.arange(len(idx))
+        upper = np.linalg.norm(STANDING[sh] - STANDING[el], axis=1)
+        fore = np.linalg.norm(STANDING[el] - STANDING[wr], axis=1)
+        hand = out[m, wr] + ease[:, None] * (grip - out[m, wr])
+        elbow, wrist = _two_link(out[m, sh], hand, upper, fore)
+        out[m, el] = elbow
+        out[m, wr] = wrist
+        return out
 
     def describe(self, rows) -> list[str]:
         """A scenario label for each row's episode, from what was drawn at its reset (e.g.
@@ -203,5 +292,24 @@ class Worker:
                 label += "+switch-side"
             if np.isfinite(self.switch_mode_at[i]):
                 label += "+switch-mode"
+            if np.isfinite(self.reach_at[i]) or self.reach[i] > 0:
+                label += "+reach"
             out.append(label)
         return out
+
+
+def _two_link(shoulder, target, upper, fore):
+    """(elbow, wrist), (m, 3) each: an arm of the given segment lengths (m,) from `shoulder`
+    reaching for `target` (as far as it goes), the elbow hanging below the line."""
+    d = target - shoulder
+    dist = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(dist, 1e-9)[:, None]
+    reach = np.clip(dist, np.abs(upper - fore) + 1e-6, upper + fore - 1e-6)
+    cos_a = (upper**2 + reach**2 - fore**2) / (2 * upper * reach)
+    sin_a = np.sqrt(np.maximum(1.0 - cos_a**2, 0.0))
+    down = np.array([0.0, 0.0, -1.0])
+    v = down - (u @ down)[:, None] * u
+    v /= np.maximum(np.linalg.norm(v, axis=1), 1e-9)[:, None]
+    elbow = shoulder + upper[:, None] * (cos_a[:, None] * u + sin_a[:, None] * v)
+    wrist = shoulder + reach[:, None] * u
+    return elbow, wrist

@@ -1,0 +1,266 @@
+"""The robot self-filter: keypoints that the tracker put on the robot's own links are marked
+missing, and a real worker whose hand is on the robot is passed on.
+
+A keypoint is removed when it is *on the robot* (within `margin` of a link's capsule,
+`links.py`) *and implausible for a human body*, by any of the rules that are on:
+- **confidence**: its confidence is below `min_confidence` (a keypoint on the robot needs more
+  than the tracker's own threshold);
+- **bones**: none of its bones (the COCO-17 chain) to the other keypoints of the frame has
+  the length of this skeleton's own recent estimate (within `bone_tolerance`, plus the
+  keypoints' position error);
+- **motion**: it is further from where it was last passed on than a body part moves in the
+  time since (`max_speed`, for at most `track_horizon`, plus the position error). A keypoint
+  that only this rule flags is kept when its bones to keypoints that moved plausibly are all
+  of the right length (a limb followed back onto the robot after tracking was lost).
+And **lost frames**: a frame whose tracked keypoints are mostly (`lost_fraction`) on the robot
+and implausible is lost as a whole, as if the tracker had found nobody.
+
+Keypoints off the robot are never removed (the filter can only hide what is on the robot),
+and they always move the keypoint's track on, so the worker is found again wherever it walked
+while not seen. The bone-length estimate is a running mean over the frames passed on, per
+environment and bone. Everything is vectorised over the environments of the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cep_supervisor.coco import BONES
+
+from . import links
+
+_A = np.array([a for a, _ in BONES])
+_B = np.array([b for _, b in BONES])
+# (bones, 17): one-hot of each bone's first and second end
+_END_A = np.eye(17)[_A]
+_END_B = np.eye(17)[_B]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Each rule is on by default; see the module's docstring and docs/skeleton.md."""
+
+    margin: float = 0.10  # m from a link's surface: a keypoint this close is on the robot
+    position_error: float = 0.035  # m: a tracked keypoint's error (0.02 m per axis: 0.035)
+    confidence: bool = True
+    min_confidence: float = 0.8  # below it, a keypoint on the robot is implausible
+    bones: bool = True
+    bone_tolerance: float = 0.2  # of the bone's estimated length (plus 2 x position_error)
+    bone_warmup: int = 5  # frames of a bone before its estimate is used
+    bone_memory: int = 50  # frames: the running mean forgets over about this many
+    motion: bool = True
+    max_speed: float = 2.0  # m/s: a hand's approach speed (ISO 13855)
+    track_horizon: float = 0.1  # s: the motion allowed grows with the time unseen up to this
+    reacquire: float = 0.5  # s: a keypoint that fits the body this long is taken back
+    lost_frames: bool = True
+    lost_fraction: float = 0.5  # of the tracked keypoints on the robot and implausible
+    arm: links.ArmGeometry = field(default_factory=links.ArmGeometry)
+
+    def __post_init__(self):
+        problems = []
+        for name in ("margin", "position_error", "max_speed", "track_horizon", "reacquire"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be >= 0 (got {getattr(self, name)})")
+        for name in ("min_confidence", "lost_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                problems.append(f"{name} must be in [0, 1] (got {getattr(self, name)})")
+        if self.bone_tolerance < 0:
+            problems.append(f"bone_tolerance must be >= 0 (got {self.bone_tolerance})")
+        if self.bone_warmup < 1 or self.bone_memory < 1:
+            problems.append("bone_warmup and bone_memory must be >= 1 frame")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+DEFAULT_FILTER = FilterConfig()  # every rule on, the documented defaults
+
+# which rules flagged a keypoint (`SelfFilter.flags`), as bits
+BY_CONFIDENCE, BY_BONES, BY_MOTION, BY_LOST_FRAME = 1, 2, 4, 8
+
+
+class SelfFilter:
+    """The filter's state for N environments: each keypoint's track (where and when it was
+    last passed on) and each bone's estimated length."""
+
+    def __init__(self, n_envs: int, config: FilterConfig | None = None):
+        self.config = config or FilterConfig()
+        self.n = n_envs
+        nb = len(BONES)
+        self._track = np.full((n_envs, 17, 3), np.nan)
+        self._track_t = np.full((n_envs, 17), np.nan)
+        self._seen = np.full((n_envs, 17, 3), np.nan)  # where each was last seen at all
+        self._seen_t = np.full((n_envs, 17), np.nan)
+        self._fits_since = np.full((n_envs, 17), np.nan)  # removed but fitting the body since
+        self._bone = np.full((n_envs, nb), np.nan)
+        self._bone_n = np.zeros((n_envs, nb), dtype=np.int64)
+        # of the last frame filtered: the keypoints removed, the rules that flagged each
+        # keypoint on the robot (BY_* bits), and whether the frame was lost
+        self.removed = np.zeros((n_envs, 17), dtype=bool)
+        self.flags = np.zeros((n_envs, 17), dtype=np.uint8)
+        self.lost = np.zeros(n_envs, dtype=bool)
+        self.counters = {"frames": 0, "keypoints_removed": 0, "frames_lost": 0}
+        self._all = np.arange(n_envs)
+
+    def reset(self, rows) -> None:
+        rows = np.atleast_1d(rows)
+        self._track[rows] = np.nan
+        self._track_t[rows] = np.nan
+        self._seen[rows] = np.nan
+        self._seen_t[rows] = np.nan
+        self._fits_since[rows] = np.nan
+        self._bone[rows] = np.nan
+        self._bone_n[rows] = 0
+        self.removed[rows] = False
+        self.flags[rows] = 0
+        self.lost[rows] = False
+
+    def apply(
+        self,
+        rows: np.ndarray,
+        keypoints: np.ndarray,
+        confidence: np.ndarray,
+        t: np.ndarray,
+        tcp: np.ndarray,
+    ) -> np.ndarray:
+        """The frame's keypoints (k, 17, 3; NaN where not tracked) of `rows` at times t (k,)
+        with the robot's TCP (k, 3), with the removed ones NaN."""
+        c = self.config
+        rows = np.asarray(rows)
+        t = np.asarray(t, dtype=np.float64)
+        kp = np.asarray(keypoints, dtype=np.float64)
+        k = len(rows)
+        self.counters["frames"] += k
+        if k == self.n and (rows == self._all).all():
+            rows = slice(None)  # every row in order: work on the state arrays themselves
+        seen = np.isfinite(kp).all(axis=-1)
+        near = self._near(kp, tcp)
+        length = np.linalg.norm(kp[:, _A] - kp[:, _B], axis=-1)  # (k, bones), NaN if unseen
+        estimate, count = self._bone[rows], self._bone_n[rows]
+        if c.bones:
+            known = (count >= c.bone_warmup) & np.isfinite(length)
+            tolerance = c.bone_tolerance * estimate + 2 * c.position_error
+            ok = known & (np.abs(length - estimate) <= tolerance)
+        else:
+            known = ok = np.zeros(length.shape, dtype=bool)
+        if not near.any():  # the common case: nothing on the robot, everything passed on
+            self._learn(rows, kp, t, seen, seen, length, ok, estimate, count)
+            self.removed[rows] = False
+            self.flags[rows] = 0
+            self.lost[rows] = False
+            self._fits_since[rows] = np.nan
+            return kp
+        no = np.zeros((k, 17), dtype=bool)
+        low = moved_far = path_ok = no
+        if c.confidence:
+            low = seen & (np.asarray(confidence) < c.min_confidence)
+        if c.motion:
+            # on the robot without a track is unproven too: a keypoint is believed there once
+            # it was followed there
+            track_t = self._track_t[rows]
+            moved_far = seen & (
+                np.isnan(track_t) | ~self._within_reach(kp, self._track[rows], track_t, t)
+            )
+            path_ok = self._within_reach(kp, self._seen[rows], self._seen_t[rows], t)
+        # a keypoint that moved plausibly (or has no track yet): what bones are checked against
+        confirmed = seen & ~low & ~moved_far
+        bad = known & ~ok
+        bone_bad = no
+        if c.bones:
+            bone_bad = (_to(bad, confirmed) > 0) | (
+                (_per_keypoint(bad) > 0) & (_per_keypoint(ok) == 0)
+            )
+        suspect = near & (low | bone_bad | moved_far)
+        # taken back: flagged by the motion rule alone, but on a plausible path of its own
+        # and of the right length to the body around it for `reacquire` seconds
+        fits = suspect & moved_far & ~low & ~bone_bad & path_ok
+        if c.bones:  # of the right length to a neighbour that moved plausibly (or of no
+            # length known yet: a keypoint never passed on has no bone estimate)
+            measured = np.isfinite(length)
+            fits &= (_to(ok, confirmed) > 0) | (
+                (_to(measured, confirmed) > 0) & (_to(known, confirmed) == 0)
+            )
+        start = self._fits_since[rows]
+        start = np.where(fits, np.where(np.isnan(start), t[:, None], start), np.nan)
+        self._fits_since[rows] = start
+        suspect &= ~(fits & (t[:, None] - start >= c.reacquire - 1e-9))
+        lost = np.zeros(k, dtype=bool)
+        if c.lost_frames:
+            tracked = seen.sum(axis=1)
+            lost = (tracked > 0) & (suspect.sum(axis=1) > c.lost_fraction * tracked)
+        removed = suspect | (lost[:, None] & seen)
+        kept = seen & ~removed
+        out = np.where(removed[..., None], np.nan, kp)
+        self._learn(rows, kp, t, seen, kept, length, ok, estimate, count)
+        self.flags[rows] = (
+            (near & low) * BY_CONFIDENCE
+            + (near & bone_bad) * BY_BONES
+            + (suspect & moved_far) * BY_MOTION
+            + (lost[:, None] & seen) * BY_LOST_FRAME
+        ).astype(np.uint8)
+        self.removed[rows] = removed
+        self.lost[rows] = lost
+        self.counters["keypoints_removed"] += int(removed.sum())
+        self.counters["frames_lost"] += int(lost.sum())
+        return out
+
+    def _near(self, kp, tcp) -> np.ndarray:
+        """(k, 17): the keypoints within `margin` of a link (NaN, or no robot: False), the
+        exact test only where a keypoint lies in the box around the arm."""
+        c = self.config
+        j = links.joints(tcp, c.arm)
+        reach = max(c.arm.radii) + c.margin
+        low, high = j.min(axis=1) - reach, j.max(axis=1) + reach
+        inside = ((kp >= low[:, None]) & (kp <= high[:, None])).all(axis=-1)
+        if not inside.any():
+            return inside
+        return inside & (links.distance(kp, tcp, c.arm) <= c.margin)
+
+    def _within_reach(self, kp, where, when, t) -> np.ndarray:
+        """(k, 17): each keypoint is no further from `where` (seen at `when`) than a body part
+        moves in the time since; True where there is nothing to compare with."""
+        c = self.config
+        since = t[:, None] - when
+        allowed = 2 * c.position_error + c.max_speed * np.minimum(
+            np.maximum(since, 0.0), c.track_horizon
+        )
+        return ~(np.linalg.norm(kp - where, axis=-1) > allowed)  # NaN compares False
+
+    def _learn(self, rows, kp, t, seen, kept, length, ok, estimate, count) -> None:
+        """The tracks move on with what is passed on, the paths with everything seen, and the
+        bone lengths with the bones of the right length (all of them while they warm up)."""
+        c = self.config
+        tt = t[:, None]
+        if isinstance(rows, slice):  # in place
+            np.copyto(self._track, kp, where=kept[..., None])
+            np.copyto(self._track_t, tt, where=kept)
+            np.copyto(self._seen, kp, where=seen[..., None])
+            np.copyto(self._seen_t, tt, where=seen)
+        else:
+            self._track[rows] = np.where(kept[..., None], kp, self._track[rows])
+            self._track_t[rows] = np.where(kept, tt, self._track_t[rows])
+            self._seen[rows] = np.where(seen[..., None], kp, self._seen[rows])
+            self._seen_t[rows] = np.where(seen, tt, self._seen_t[rows])
+        learn = kept[:, _A] & kept[:, _B]
+        if c.bones:
+            learn &= ok | (count < c.bone_warmup)
+        count = count + learn
+        rate = 1.0 / np.minimum(np.maximum(count, 1), c.bone_memory)
+        old = np.where(np.isnan(estimate), length, estimate)
+        self._bone[rows] = np.where(learn, old + rate * (length - old), estimate)
+        self._bone_n[rows] = count
+
+
+def _per_keypoint(flags: np.ndarray) -> np.ndarray:
+    """(k, 17): per keypoint, the number of its bones flagged in `flags` (k, bones)."""
+    f = flags.astype(np.float64)
+    return f @ _END_A + f @ _END_B
+
+
+def _to(flags: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """(k, 17): per keypoint, the number of its bones flagged in `flags` (k, bones) whose other
+    end is an anchor (k, 17)."""
+    counted_at_a = (flags & anchor[:, _B]).astype(np.float64)  # for end a, when b anchors
+    counted_at_b = (flags & anchor[:, _A]).astype(np.float64)
+    return counted_at_a @ _END_A + counted_at_b @ _END_B
