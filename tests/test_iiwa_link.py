@@ -14,8 +14,9 @@ from hypothesis import strategies as st
 from cep_supervisor.adapters.iiwa_fri import frames as F
 from cep_supervisor.adapters.iiwa_fri.link import LinkedPhysics, LinkError, RobotLink, open_bus
 from cep_supervisor.adapters.iiwa_fri.robot import SafetyConfig, SimulatedRobot
+from cep_supervisor.adapters.sim.agent import SAFETY_STOP, run_episodes
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert
-from cep_supervisor.adapters.sim.env import HriDisassemblyEnv
+from cep_supervisor.adapters.sim.env import HriDisassemblyEnv, HriDisassemblyVectorEnv, stop_penalty
 
 _channels = itertools.count()
 
@@ -359,3 +360,77 @@ def test_a_setpoint_at_the_workspace_edge_is_not_refused(buses):
         env.step(np.array([0.0, -0.02], dtype=np.float32))
     assert robot.counters["refused"] == 0
     assert physics.tcp[0, 1] < -0.39
+
+
+# ------------------------------------------------------------------ a safety stop is a failure
+def test_a_safety_stop_ends_the_episode_as_a_failure_with_the_worst_failure_penalty(buses):
+    """Pushing into the slot's wall at full scale trips the 3 N stop: the episode terminates
+    there (not truncated, not run on to the supervisor's On time) as a failure, with the
+    model's most negative failure penalty as the tick's reward, and the next reset clears
+    the stop. Before, the episode ran on frozen, without a verdict."""
+    robot, link, physics, env = linked_episode(buses)
+    ticks, terminated, truncated = 0, False, False
+    while not (terminated or truncated) and ticks < 200:
+        _, reward, terminated, truncated, info = env.step(np.array([0.02, 0.0], dtype=np.float32))
+        ticks += 1
+    assert terminated and not truncated and ticks < 50
+    assert info["verdict"] == "failure" and info["safety_stop"]
+    assert robot.counters["stops"] == 1 and physics.stopped[0]
+    worst = stop_penalty(env.core.model)
+    assert worst == -50.0 and reward <= worst
+    _, info = env.reset(seed=2)
+    assert not physics.stopped[0] and not info["safety_stop"] and robot.status != F.STOPPED
+    _, reward, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert not terminated and not info["safety_stop"] and reward > worst
+
+
+def test_every_success_rate_counts_a_stop_as_a_failure(buses):
+    """run_episodes (`cep-supervisor sim`, the policies' evaluation) and the vector
+    environment's final_info (the training loop's success counter) over the link."""
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    physics = LinkedPhysics(RobotLink(controller_bus), reset_robot=robot.reset, pump=robot.step)
+    env = HriDisassemblyVectorEnv(1, physics=physics, scenario="cooperative-right")
+    finals = []
+    original = env.step
+
+    def step(actions):
+        out = original(actions)
+        if out[2].any() or out[3].any():
+            finals.append(out[4]["final_info"])
+        return out
+
+    env.step = step
+    push = lambda obs: np.tile(np.array([0.02, 0.0], dtype=np.float32), (len(obs), 1))  # noqa: E731
+    summary = run_episodes(env, push, 2, seed=4)
+    assert [e.verdict for e in summary.episodes] == ["failure", "failure"]
+    assert all(SAFETY_STOP in e.ended_by for e in summary.episodes)
+    assert all(e.length < 50 for e in summary.episodes)  # ended by the stop, not by On time
+    assert summary.rate() == 0.0 and summary.rate("failure") == 1.0
+    assert all(f["failure"][0] and not f["success"][0] and f["safety_stop"][0] for f in finals)
+    assert robot.counters["stops"] == 2
+
+
+def test_table3_counts_a_stop_as_a_failure():
+    """With a force limit below the 2 N preload released when the peg leaves the slot, every
+    cooperative attempt stops: Table 3 counts each as a failure and a safety stop."""
+    from cep_supervisor.adapters.camera_skeleton.feed import FaultConfig
+    from cep_supervisor.adapters.iiwa_fri.table3 import attempt_all
+
+    scenario = dict(side="right", mode="cooperative", switch_side=False, switch_mode=False)
+    out = attempt_all(1e-3, scenario, 2, 0, FaultConfig(), safety=SafetyConfig(force_limit=1.0))
+    assert out["success"] == 0 and out["failure"] == 2 and out["safety stops"] == 2
+
+
+def test_the_stop_penalty_is_the_models_most_negative_failure_penalty():
+    from cep_supervisor.model import compile_model, resolve_model_path
+
+    text = resolve_model_path("hri_disassembly").read_text(encoding="utf-8")
+    assert stop_penalty(compile_model(text)) == -50.0
+    # a failure condition worse than the others, and a non-failing penalty worse still
+    text = text.replace(
+        'name = "Incorrect disassembly"\n  constraint = "r.Displacement < 0.1"\n  penalty = -50',
+        'name = "Incorrect disassembly"\n  constraint = "r.Displacement < 0.1"\n  penalty = -80',
+        1,
+    ).replace("penalty = -2", "penalty = -100", 1)
+    assert stop_penalty(compile_model(text)) == -80.0

@@ -104,7 +104,8 @@ class LinkedPhysics:
     measured TCP, so that it never runs ahead of the robot into a refusal (a setpoint more than
     the robot's `max_jump` from its own). `pump` advances the robot when it runs in this
     process on its own clock (the simulated robot stepped lock-step; None for a robot that
-    runs by itself)."""
+    runs by itself). A safety stop the robot reports is `stopped` until the next reset: the
+    environment ends the episode there as a failure (adapters/sim/env.py)."""
 
     def __init__(self, link: RobotLink, reset_robot=None, pump=None, owns=(), config=None):
         self.link = link
@@ -122,6 +123,7 @@ class LinkedPhysics:
         self.setpoint = np.zeros((1, 2))  # relative to the start
         self.executed = np.zeros((1, 2))
         self.progress = np.zeros(1)
+        self.stopped = np.zeros(1, dtype=bool)  # the robot's safety stopped it (until a reset)
         self.state: F.State | None = None
 
     def reset(self, rows, friction: np.ndarray) -> None:
@@ -154,6 +156,7 @@ class LinkedPhysics:
         return self.state
 
     def _take(self, state: F.State) -> None:
+        self.stopped[0] = state.status == F.STOPPED
         self.tcp[0] = state.tcp
         self.force[0] = state.force
         self.progress[0] = min(abs(state.tcp[1] - scene.BASE_CENTRE[1]) / scene.EXTRACTION, 1.0)

@@ -1,7 +1,8 @@
 """The paper's Table 3 protocol against the simulated robot: two part tolerances (1e-3 m and
 5e-4 m) x cooperative and collaborative x worker left, right and switching sides, 20 attempts
 each, through the CAN link (virtual bus) with the 3 N safety stop, the scripted expert as the
-policy and the supervisor's verdicts. Writes the table to docs/iiwa-table3.md.
+policy and the supervisor's verdicts (a safety stop is a failure). Writes the table to
+docs/iiwa-table3.md.
 
     python -m cep_supervisor.adapters.iiwa_fri.table3 [--attempts 20] [--out docs/iiwa-table3.md]
 """
@@ -20,7 +21,7 @@ from cep_supervisor.adapters.sim.physics import Physics, PhysicsConfig
 from cep_supervisor.adapters.sim.task import TaskConfig
 
 from .link import LinkedPhysics, RobotLink, open_bus
-from .robot import SimulatedRobot
+from .robot import SafetyConfig, SimulatedRobot
 
 TOLERANCES = (1e-3, 5e-4)
 MODES = ("cooperative", "collaborative")
@@ -32,12 +33,19 @@ SIDES = {
 
 
 def attempt_all(
-    tolerance: float, scenario: dict, attempts: int, seed: int, skeleton: FaultConfig
+    tolerance: float,
+    scenario: dict,
+    attempts: int,
+    seed: int,
+    skeleton: FaultConfig,
+    safety: SafetyConfig | None = None,
 ) -> dict:
     robot_bus, controller_bus = open_bus(channel=f"table3-{tolerance}"), None
     try:
         controller_bus = open_bus(channel=f"table3-{tolerance}")
-        robot = SimulatedRobot(robot_bus, Physics(1, PhysicsConfig(tolerance=tolerance)))
+        robot = SimulatedRobot(
+            robot_bus, Physics(1, PhysicsConfig(tolerance=tolerance)), safety=safety
+        )
         link = RobotLink(controller_bus)
         env = HriDisassemblyEnv(
             physics=LinkedPhysics(
@@ -47,7 +55,6 @@ def attempt_all(
         )
         out = {"success": 0, "failure": 0, "no verdict": 0, "safety stops": 0, "max force": 0.0}
         for k in range(attempts):
-            stops = robot.counters["stops"]
             obs, _ = env.reset(seed=seed + k, options={"scenario": scenario})
             expert = ScriptedExpert(env.task.physics.start[0])
             while True:
@@ -55,13 +62,10 @@ def attempt_all(
                 out["max force"] = max(
                     out["max force"], float(np.linalg.norm(robot.external_force))
                 )
-                if robot.counters["stops"] > stops:  # the robot stopped: the attempt failed
-                    info = {"verdict": "failure"}
-                    break
-                if terminated or truncated:
+                if terminated or truncated:  # a safety stop terminates it as a failure
                     break
             out[info["verdict"] or "no verdict"] += 1
-            out["safety stops"] += robot.counters["stops"] - stops
+            out["safety stops"] += info["safety_stop"]
         return out
     finally:
         for bus in (robot_bus, controller_bus):

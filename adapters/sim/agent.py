@@ -19,6 +19,7 @@ from .controllers import RandomPolicy, ScriptedExpert
 from .env import HriDisassemblyVectorEnv
 
 POLICIES = ("expert", "random", "wrong-way")
+SAFETY_STOP = "robot safety stop"  # what ended an episode the robot's safety stopped (a failure)
 
 
 @dataclass
@@ -106,6 +107,8 @@ def run_episodes(
                 else ("truncated")
             )
             ended_by = ending(final["fired"][i], terminal)
+            if final["safety_stop"][i]:
+                ended_by.append(SAFETY_STOP)
             result = EpisodeResult(
                 labels[i], verdict, float(returns[i]), int(final["step"][i]), ended_by
             )

@@ -7,6 +7,10 @@
 - reward: the supervisor's consolidated evaluative feedback (0 where nothing fired);
 - terminated: the supervisor's verdict (a `terminate = "success" | "failure"` condition fired),
   in `info["verdict"]`; truncated: `max_steps` ticks passed without a verdict;
+- a robot safety stop (over the compliance link, whose physics reports `stopped`) is a
+  failure: terminated, verdict "failure", `info["safety_stop"]`, and the tick's reward the
+  model's most negative failure penalty (or the supervisor's own where that is lower), so a
+  stop is never the cheapest way out of an episode (docs/iiwa.md);
 - `info["hint"]`, `info["correction"]`, `info["corrects"]` (the components a correction
   replaces): the corrective feedback for the *next* action (SPEC 4.2; after an autoreset, the
   new episode's); with `corrective=True` the environment executes it: each corrected component
@@ -49,6 +53,8 @@ class Supervised:
         self.task = HriTask(n_envs, config, skeleton_feed, physics)
         self.supervisor = supervisor or InProcessSupervisor(self.model, n_envs)
         self.corrective = corrective
+        self.stop_penalty = stop_penalty(self.model)
+        self.stopped = np.zeros(n_envs, dtype=bool)  # a safety stop ended this tick's episode
         self.low = np.asarray(self.model.action_low, dtype=np.float64)
         self.high = np.asarray(self.model.action_high, dtype=np.float64)
         a = len(self.low)
@@ -64,6 +70,7 @@ class Supervised:
         """Start new episodes in `rows` and judge their first samples."""
         rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
         self.task.reset(rows, rng, scenario)
+        self.stopped[rows] = False
         fb = self.supervisor.judge(self.task, None if len(rows) == self.n else rows, reset=True)
         self._keep(fb, rows)
         return fb
@@ -81,9 +88,28 @@ class Supervised:
             executed = np.minimum(np.maximum(action, self.low), self.high)
             replaced = np.zeros_like(self.corrected)
         self.task.step(executed)
-        fb = self.supervisor.judge(self.task, None, reset=False)
+        fb = self._safety_stops(self.supervisor.judge(self.task, None, reset=False))
         self._keep(fb, slice(None))
         return executed, replaced, fb
+
+    def _safety_stops(self, fb):
+        """A robot whose safety stopped it (the physics' `stopped`; only a robot link has one)
+        fails its episode: the verdict is a failure whatever the supervisor said of the tick,
+        and the reward the model's most negative failure penalty, or the supervisor's own
+        where that is lower."""
+        stopped = getattr(self.task.physics, "stopped", None)
+        self.stopped = np.zeros(self.n, dtype=bool) if stopped is None else stopped.copy()
+        if not self.stopped.any():
+            return fb
+        s = self.stopped
+        reward = np.asarray(fb.reward, dtype=np.float64).copy()
+        has_reward = np.asarray(fb.has_reward, dtype=bool).copy()
+        reward[s] = np.minimum(np.where(has_reward[s], reward[s], 0.0), self.stop_penalty)
+        has_reward[s] = True
+        terminate = np.asarray(fb.terminate, dtype=np.int8).copy()
+        terminate[s] = TERMINATE_NAMES.index("failure")
+        fb.reward, fb.has_reward, fb.terminate = reward, has_reward, terminate
+        return fb
 
     def _keep(self, fb, rows) -> None:
         self.hint[rows] = fb.hint
@@ -108,6 +134,16 @@ class Supervised:
             close = getattr(part, "close", None)  # a feed or a robot link over the network
             if close is not None:
                 close()
+
+
+def stop_penalty(model: Model) -> float:
+    """The reward of a tick on which the robot's safety stopped it: the most negative penalty
+    among the model's `terminate = "failure"` conditions (of any condition, in a model without
+    one; 0 in a model without penalties)."""
+    conditions = [c for sol in model.solutions for c in sol.conditions if c.penalty is not None]
+    failing = [c.penalty for c in conditions if c.terminate == "failure"]
+    every = failing or [c.penalty for c in conditions]
+    return float(min(every)) if every else 0.0
 
 
 def _observation_bounds() -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +222,7 @@ class HriDisassemblyEnv(gym.Env):
             "action_corrected": replaced.copy(),
             "has_reward": bool(fb.has_reward[0]),
             "verdict": TERMINATE_NAMES[int(fb.terminate[0])],
+            "safety_stop": bool(self.core.stopped[0]),
             "fired": fb.fired(0),
             "progress": float(self.task.physics.progress[0]),
         }
@@ -290,6 +327,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
             "has_reward": fb.has_reward.copy(),
             "success": fb.terminate == 1,
             "failure": fb.terminate == 2,
+            "safety_stop": self.core.stopped.copy(),  # a failure, by the robot's safety stop
             "step": self.task.step_count.copy(),
         }
 
