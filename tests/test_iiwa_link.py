@@ -120,7 +120,11 @@ def test_setpoints_move_the_robot_and_states_come_back(buses):
     assert state.status == F.FOLLOWING and state.safety == F.SAFETY_OK
     assert state.seq == link.seq and state.tick == 20
     assert state.tcp[1] - start[1] == pytest.approx(0.04, abs=0.003)
-    assert np.linalg.norm(state.force) < 1.0  # tared at the grasp: sliding friction only
+    # the stop's force is tared at the grasp: sliding friction only; the state reports the
+    # contact force as the simulation measures it (the 2 N preload in the slot included)
+    assert np.linalg.norm(robot.external_force) < 1.0
+    np.testing.assert_allclose(state.force, robot.physics.force[0], rtol=1e-6, atol=1e-6)
+    assert state.force[2] > 1.5
 
 
 @given(spike_at=st.integers(1, 30), size=st.floats(3.5, 40.0))
@@ -434,3 +438,73 @@ def test_the_stop_penalty_is_the_models_most_negative_failure_penalty():
         1,
     ).replace("penalty = -2", "penalty = -100", 1)
     assert stop_penalty(compile_model(text)) == -80.0
+
+
+# ----------------------------------------------------------------------- the state after RESET
+def test_the_state_after_a_reset_answers_the_reset_not_a_stale_frame(buses):
+    """A robot on its own clock goes on sending states between episodes; the first state
+    taken after a reset must be one that answers the RESET (it echoes its seq), with the new
+    part's TCP, not a stale one of the last part. Before, the first state of any tick was
+    taken: a stale one made the episode's start the last part's end."""
+    robot, link, physics, env = linked_episode(buses)
+    for _ in range(80):  # out along the slot
+        env.step(np.array([0.0, 0.02], dtype=np.float32))
+    for _ in range(5):  # the robot's own clock: states the controller has not read
+        robot.step()
+    out_there = np.array(robot.physics.tcp[0])
+    env.reset(seed=3, options={"scenario": "cooperative-left"})
+    assert link.counters["stale"] == 5
+    np.testing.assert_allclose(physics.start[0], robot.physics.start[0], atol=1e-6)
+    assert abs(physics.start[0, 1] - out_there[1]) > 0.05
+    assert physics.state.seq == link.seq and physics.state.tick == 1
+
+
+def test_a_robot_on_its_own_clock_starts_each_episode_at_its_new_part(buses):
+    """The simulated robot run in real time in a thread (`run`), the controller unpumped."""
+    import threading
+
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    robot.reset()
+    link = RobotLink(controller_bus, timeout=5.0)  # no timing asserted: generous
+    physics = LinkedPhysics(link, reset_robot=robot.reset, pump=None)
+    env = HriDisassemblyEnv(physics=physics)
+    clock = threading.Thread(target=robot.run, daemon=True)
+    clock.start()
+    try:
+        for seed in range(2):
+            env.reset(seed=seed, options={"scenario": "cooperative-right"})
+            np.testing.assert_allclose(physics.start[0], robot.physics.start[0], atol=1e-6)
+            assert physics.state.seq == link.seq
+            for _ in range(60):
+                env.step(np.array([0.0, 0.02], dtype=np.float32))
+            assert physics.tcp[0, 1] > physics.start[0, 1] + 0.02  # it followed
+    finally:
+        robot.stop()
+        clock.join(timeout=5)
+
+
+# ------------------------------------------------------------- the same observation on both ends
+def test_the_agent_sees_the_same_observation_over_the_link_as_in_the_simulation(buses):
+    """The same seed and actions: every observation over the link is the simulation's, to
+    f32 (the frames' precision), the 2 N preload in the slot included. Before, the link's
+    force was tared at the grasp: 2 N less in z than what the policies were trained on."""
+    robot_bus, controller_bus = buses
+    robot = SimulatedRobot(robot_bus)
+    physics = LinkedPhysics(RobotLink(controller_bus), reset_robot=robot.reset, pump=robot.step)
+    linked, simulated = HriDisassemblyEnv(physics=physics), HriDisassemblyEnv()
+    for scenario in ("cooperative-right", "collaborative-left"):
+        a, _ = linked.reset(seed=3, options={"scenario": scenario})
+        b, _ = simulated.reset(seed=3, options={"scenario": scenario})
+        expert = ScriptedExpert(linked.task.physics.start[0])
+        in_slot = 0
+        for _ in range(400):
+            action = expert(a)[0]
+            a, ra, ta, tra, ia = linked.step(action)
+            b, rb, tb, trb, ib = simulated.step(action)
+            np.testing.assert_allclose(a, b, atol=1e-5)
+            assert ra == rb and ia["verdict"] == ib["verdict"]
+            in_slot += a[8] > 1.5  # the preload, seen on both ends
+            if ta or tra:
+                break
+        assert ta and ia["verdict"] == "success" and in_slot > 10

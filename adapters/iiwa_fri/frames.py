@@ -6,7 +6,8 @@ under a compliance controller, or the simulated robot), little-endian, 11-bit id
 - 0x101 RESET, controller -> robot, 7 bytes: u8 version, u16 seq, u32 magic 0x52534554 ("RSET");
 - 0x110 HEARTBEAT, controller -> robot, 5 bytes: u8 version, u32 counter (echoed on 0x210);
 - 0x200 STATE, robot -> controller, 33 bytes (48 on the bus): u8 version, u16 seq (the last
-  setpoint applied), u32 tick, 3 x f32 TCP (m), 3 x f32 external force (N), u8 status, u8 safety;
+  setpoint applied or RESET taken), u32 tick, 3 x f32 TCP (m), 3 x f32 contact force (N), u8
+  status, u8 safety;
 - 0x201 REFUSED, robot -> controller, 4 bytes: u8 version, u16 seq (the setpoint), u8 reason;
 - 0x210 HEARTBEAT, robot -> controller, 5 bytes: u8 version, u32 counter.
 

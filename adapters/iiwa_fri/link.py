@@ -41,7 +41,9 @@ class RobotLink:
         self.seq = 0
         self.last_state: F.State | None = None
         self.refusals: list[F.Refused] = []
-        self.counters = {"sent": 0, "states": 0, "refused": 0, "malformed": 0, "bus_errors": 0}
+        self.counters = {
+            "sent": 0, "states": 0, "stale": 0, "refused": 0, "malformed": 0, "bus_errors": 0
+        }  # fmt: skip
 
     def _send(self, frame) -> None:
         try:
@@ -56,15 +58,22 @@ class RobotLink:
         self._send(F.Setpoint(self.seq, tuple(float(v) for v in position)))
         return self.seq
 
-    def reset_safety(self) -> None:
+    def reset_safety(self) -> int:
+        """Send RESET with a sequence number of its own, which the robot's next STATE echoes:
+        the seq to wait for (`wait_state(acknowledging=...)`)."""
+        self.seq = (self.seq + 1) & 0xFFFF
         self._send(F.Reset(self.seq))
+        return self.seq
 
     def heartbeat(self, counter: int) -> None:
         self._send(F.Heartbeat(counter, from_robot=False))
 
-    def wait_state(self, after_tick: int = -1, timeout: float | None = None) -> F.State:
-        """The first STATE frame newer than `after_tick`; refusals are kept in `refusals`.
-        Raises LinkError when none arrives in time (a stale state)."""
+    def wait_state(
+        self, after_tick: int = -1, timeout: float | None = None, acknowledging: int | None = None
+    ) -> F.State:
+        """The first STATE frame newer than `after_tick` (and, with `acknowledging`, one that
+        echoes that seq: the first state after a RESET); refusals are kept in `refusals`, the
+        states skipped counted (`stale`). Raises LinkError when none arrives in time."""
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             left = deadline - time.monotonic()
@@ -84,7 +93,12 @@ class RobotLink:
             if isinstance(frame, F.Refused):
                 self.counters["refused"] += 1
                 self.refusals.append(frame)
-            elif isinstance(frame, F.State) and frame.tick > after_tick:
+            elif isinstance(frame, F.State):
+                if frame.tick <= after_tick or (
+                    acknowledging is not None and frame.seq != acknowledging
+                ):
+                    self.counters["stale"] += 1
+                    continue
                 self.counters["states"] += 1
                 self.last_state = frame
                 return frame
@@ -103,8 +117,8 @@ class LinkedPhysics:
     `max_step` a tick per component, inside the workspace and within `max_lead` of the
     measured TCP, so that it never runs ahead of the robot into a refusal (a setpoint more than
     the robot's `max_jump` from its own). `pump` advances the robot when it runs in this
-    process on its own clock (the simulated robot stepped lock-step; None for a robot that
-    runs by itself). A safety stop the robot reports is `stopped` until the next reset: the
+    process (the simulated robot stepped lock-step; None for a robot that runs on its own
+    clock). A safety stop the robot reports is `stopped` until the next reset: the
     environment ends the episode there as a failure (adapters/sim/env.py)."""
 
     def __init__(self, link: RobotLink, reset_robot=None, pump=None, owns=(), config=None):
@@ -130,9 +144,11 @@ class LinkedPhysics:
         self.friction[:] = np.atleast_1d(friction)[0]
         if self.reset_robot is not None:
             self.reset_robot(float(self.friction[0]))
-        self.link.reset_safety()
-        self.state = None  # a new part: the robot's ticks start again
-        state = self._next_state()
+        # the first state that answers this RESET: a robot on its own clock has sent states
+        # of the last part meanwhile, which are stale (and a new part starts its ticks again)
+        seq = self.link.reset_safety()
+        self.state = None
+        state = self._next_state(acknowledging=seq)
         self.start[0] = state.tcp
         self.setpoint[:] = 0.0
         self.executed[:] = 0.0
@@ -148,11 +164,11 @@ class LinkedPhysics:
         self.link.send_setpoint(self.start[0] + np.array([*moved[0], 0.0]))
         self._take(self._next_state())
 
-    def _next_state(self) -> F.State:
+    def _next_state(self, acknowledging: int | None = None) -> F.State:
         after = -1 if self.state is None else self.state.tick
         if self.pump is not None:
             self.pump()
-        self.state = self.link.wait_state(after)
+        self.state = self.link.wait_state(after, acknowledging=acknowledging)
         return self.state
 
     def _take(self, state: F.State) -> None:

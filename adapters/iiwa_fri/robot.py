@@ -3,7 +3,8 @@ simulated on the MuJoCo physics of `adapters/sim` (its TCP and contact forces).
 
 Each control period (`step`, or `run` in real time) it
 1. reads every frame waiting on the bus: the latest SETPOINT wins, a RESET clears a latched
-   safety stop; malformed frames are counted and dropped;
+   safety stop (and its seq is echoed in the next STATE, so the controller knows which state
+   answers it); malformed frames are counted and dropped;
 2. refuses a setpoint outside the workspace or more than `max_jump` from the current setpoint
    (a REFUSED frame with the reason), or any setpoint while stopped;
 3. holds position when no setpoint arrived for `watchdog` periods (status HOLDING);
@@ -11,7 +12,12 @@ Each control period (`step`, or `run` in real time) it
 5. stops and latches (status STOPPED, safety FORCE) in the same period when the external force
    (the measured force minus the one at the grasp, taken at reset) exceeds `force_limit`: the
    setpoint becomes where the TCP is, and stays so until a RESET;
-6. sends a STATE frame.
+6. sends a STATE frame, with the contact force as the simulation measures it (its 2 N preload
+   in the slot included), so that an agent sees the same observation over the link as in the
+   simulation; the tare is the stop's business only.
+
+`step` and `reset` take a lock: a robot that `run`s on its own clock in a thread can be given
+a new part from the controller's thread.
 """
 
 from __future__ import annotations
@@ -60,9 +66,14 @@ class SimulatedRobot:
         self.counters = {"setpoints": 0, "refused": 0, "malformed": 0, "stops": 0, "resets": 0}
         self._target: np.ndarray | None = None  # the setpoint to reach, robot frame (x, y)
         self._stop = threading.Event()
+        self._lock = threading.Lock()
 
     def reset(self, friction: float = 0.05) -> None:
         """A new part: the peg in the middle of the slot, at rest; the force sensor tared."""
+        with self._lock:
+            self._reset(friction)
+
+    def _reset(self, friction: float) -> None:
         self.physics.reset([0], np.array([friction]))
         self.tare = self.physics.force[0].copy()
         self.tick = 0
@@ -72,12 +83,17 @@ class SimulatedRobot:
 
     @property
     def external_force(self) -> np.ndarray:
+        """The force the stop watches: the measured one minus the one at the grasp."""
         return self.physics.force[0] - self.tare
 
     # ------------------------------------------------------------------------------- period
     def step(self) -> F.State:
+        with self._lock:
+            return self._step()
+
+    def _step(self) -> F.State:
         if self._target is None:
-            self.reset()
+            self._reset(0.05)
         self.silent += 1
         self._read_frames()  # a setpoint sets `silent` back to 0
         p = self.physics
@@ -98,7 +114,7 @@ class SimulatedRobot:
             self.seq,
             self.tick,
             tuple(float(v) for v in p.tcp[0]),
-            tuple(float(v) for v in self.external_force),
+            tuple(float(v) for v in p.force[0]),
             self.status,
             self.safety_state,
         )
@@ -125,7 +141,7 @@ class SimulatedRobot:
             if isinstance(frame, F.Setpoint):
                 self._setpoint(frame)
             elif isinstance(frame, F.Reset):
-                self._reset_safety()
+                self._reset_safety(frame)
             elif isinstance(frame, F.Heartbeat) and not frame.from_robot:
                 self._send(F.Heartbeat(frame.counter, from_robot=True))
 
@@ -149,7 +165,8 @@ class SimulatedRobot:
         self.silent = 0
         self.status = F.FOLLOWING
 
-    def _reset_safety(self) -> None:
+    def _reset_safety(self, frame: F.Reset) -> None:
+        self.seq = frame.seq  # the next STATE answers this RESET
         if self.status == F.STOPPED:
             self.counters["resets"] += 1
             self.status, self.safety_state = F.HOLDING, F.SAFETY_OK
