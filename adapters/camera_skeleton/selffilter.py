@@ -1,24 +1,25 @@
 """The robot self-filter: keypoints that the tracker put on the robot's own links are marked
-missing, and a real worker whose hand is on the robot is passed on.
+missing, and a real worker whose hand is on the robot is passed on (docs/skeleton.md).
 
 A keypoint is removed when it is *on the robot* (within `margin` of a link's capsule,
 `links.py`) *and implausible for a human body*, by any of the rules that are on:
 - **confidence**: its confidence is below `min_confidence` (a keypoint on the robot needs more
   than the tracker's own threshold);
-- **bones**: none of its bones (the COCO-17 chain) to the other keypoints of the frame has
-  the length of this skeleton's own recent estimate (within `bone_tolerance`, plus the
-  keypoints' position error);
+- **bones**: a bone (the COCO-17 chain) to a keypoint that moved plausibly is not of the length
+  of this skeleton's own recent estimate (within `bone_tolerance`, plus the position error);
 - **motion**: it is further from where it was last passed on than a body part moves in the
-  time since (`max_speed`, for at most `track_horizon`, plus the position error). A keypoint
-  that only this rule flags is kept when its bones to keypoints that moved plausibly are all
-  of the right length (a limb followed back onto the robot after tracking was lost).
+  time since (`max_speed`, for at most `track_horizon`, plus the position error), or it was
+  never passed on: a keypoint is believed on the robot once it was followed there.
 And **lost frames**: a frame whose tracked keypoints are mostly (`lost_fraction`) on the robot
 and implausible is lost as a whole, as if the tracker had found nobody.
 
 Keypoints off the robot are never removed (the filter can only hide what is on the robot),
 and they always move the keypoint's track on, so the worker is found again wherever it walked
-while not seen. The bone-length estimate is a running mean over the frames passed on, per
-environment and bone. Everything is vectorised over the environments of the batch.
+while not seen. Hiding is bounded: a keypoint flagged by the motion rule alone that stays on a
+plausible path of its own, with its bones to the keypoints around it of the right length (or
+not known yet), is taken back after `reacquire` seconds. The bone-length estimate is a running
+mean over the bones passed on, per environment and bone. Everything is vectorised over the
+environments of the batch.
 """
 
 from __future__ import annotations
@@ -167,10 +168,8 @@ class SelfFilter:
         confirmed = seen & ~low & ~moved_far
         bad = known & ~ok
         bone_bad = no
-        if c.bones:
-            bone_bad = (_to(bad, confirmed) > 0) | (
-                (_per_keypoint(bad) > 0) & (_per_keypoint(ok) == 0)
-            )
+        if c.bones:  # a bone to a keypoint that moved plausibly says which end is wrong
+            bone_bad = _to(bad, confirmed) > 0
         suspect = near & (low | bone_bad | moved_far)
         # taken back: flagged by the motion rule alone, but on a plausible path of its own
         # and of the right length to the body around it for `reacquire` seconds
@@ -250,12 +249,6 @@ class SelfFilter:
         old = np.where(np.isnan(estimate), length, estimate)
         self._bone[rows] = np.where(learn, old + rate * (length - old), estimate)
         self._bone_n[rows] = count
-
-
-def _per_keypoint(flags: np.ndarray) -> np.ndarray:
-    """(k, 17): per keypoint, the number of its bones flagged in `flags` (k, bones)."""
-    f = flags.astype(np.float64)
-    return f @ _END_A + f @ _END_B
 
 
 def _to(flags: np.ndarray, anchor: np.ndarray) -> np.ndarray:
