@@ -1,10 +1,12 @@
 """The paper's Table 3 protocol against the simulated robot: two part tolerances (1e-3 m and
 5e-4 m) x cooperative and collaborative x worker left, right and switching sides, 20 attempts
 each, through the CAN link (virtual bus) with the 3 N safety stop, the scripted expert as the
-policy and the supervisor's verdicts (a safety stop is a failure). Writes the table to
-docs/iiwa-table3.md.
+policy and the supervisor's verdicts (a safety stop is a failure). With tracker faults
+(`--misidentify`, `--phantom`, `--swap`) it runs every attempt twice, with the skeleton feed's
+robot self-filter off and on (the same seeds), side by side.
 
-    python -m cep_supervisor.adapters.iiwa_fri.table3 [--attempts 20] [--out docs/iiwa-table3.md]
+    python -m cep_supervisor.adapters.iiwa_fri.table3 [--attempts 20] [--misidentify 0.01]
+        [--self-filter both|on|off] [--out table.md]
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.feed import FaultConfig
+from cep_supervisor.adapters.camera_skeleton.selffilter import DEFAULT_FILTER, FilterConfig
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert
 from cep_supervisor.adapters.sim.env import HriDisassemblyEnv
 from cep_supervisor.adapters.sim.physics import Physics, PhysicsConfig
@@ -38,6 +41,7 @@ def attempt_all(
     attempts: int,
     seed: int,
     skeleton: FaultConfig,
+    self_filter: FilterConfig | None = DEFAULT_FILTER,
     safety: SafetyConfig | None = None,
 ) -> dict:
     robot_bus, controller_bus = open_bus(channel=f"table3-{tolerance}"), None
@@ -51,7 +55,7 @@ def attempt_all(
             physics=LinkedPhysics(
                 link, reset_robot=robot.reset, pump=robot.step, config=robot.physics.config
             ),
-            config=TaskConfig(skeleton=skeleton),
+            config=TaskConfig(skeleton=skeleton, self_filter=self_filter),
         )
         out = {"success": 0, "failure": 0, "no verdict": 0, "safety stops": 0, "max force": 0.0}
         for k in range(attempts):
@@ -73,45 +77,91 @@ def attempt_all(
                 bus.shutdown()
 
 
+FILTERS = {"off": None, "on": FilterConfig()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--attempts", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="also write the table here")
+    for name, what in (
+        ("misidentify", "keypoints on the robot's links"),
+        ("phantom", "the robot taken for the person"),
+        ("swap", "worker and phantom swapping identities"),
+    ):
+        parser.add_argument(
+            f"--{name}", type=float, default=0.0, help=f"per frame probability: {what}"
+        )
     parser.add_argument(
-        "--misidentify",
-        type=float,
-        default=0.0,
-        help="the tracker's misidentification rate (per frame), as on the paper's real robot",
+        "--self-filter",
+        choices=("both", "on", "off"),
+        default=None,
+        help="the skeleton feed's robot self-filter (default: both, side by side, where the "
+        "tracker misidentifies; on otherwise)",
     )
     args = parser.parse_args()
-    skeleton = FaultConfig(noise=0.02, misidentify=args.misidentify)
-    rows, total, won = [], 0, 0
+    skeleton = FaultConfig(
+        noise=0.02, misidentify=args.misidentify, phantom=args.phantom, swap=args.swap
+    )
+    faulty = args.misidentify or args.phantom or args.swap
+    which = args.self_filter or ("both" if faulty else "on")
+    filters = ("off", "on") if which == "both" else (which,)
+    rows, total, won = [], 0, dict.fromkeys(filters, 0)
     for tolerance in TOLERANCES:
         for mode in MODES:
             for label, side in SIDES.items():
                 scenario = {"mode": mode, "switch_mode": False, "switch_side": False, **side}
-                r = attempt_all(tolerance, scenario, args.attempts, args.seed, skeleton)
+                results = {}
+                for f in filters:
+                    r = attempt_all(
+                        tolerance, scenario, args.attempts, args.seed, skeleton, FILTERS[f]
+                    )
+                    results[f] = r
+                    won[f] += r["success"]
                 total += args.attempts
-                won += r["success"]
-                rows.append((tolerance, mode, label, r))
-                print(f"{tolerance:g} m {mode} {label}: {r['success']}/{args.attempts}", flush=True)
-    lines = [
-        "| tolerance (m) | mode | worker | success | failure | no verdict | safety stops | "
-        "max external force (N) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for tolerance, mode, label, r in rows:
-        lines.append(
-            f"| {tolerance:g} | {mode} | {label} | {r['success']}/{args.attempts} | "
-            f"{r['failure']} | {r['no verdict']} | {r['safety stops']} | {r['max force']:.2f} |"
-        )
-    lines.append(f"| all | | | {won}/{total} ({won / total:.1%}) | | | | |")
-    text = "\n".join(lines) + "\n"
+                rows.append((tolerance, mode, label, results))
+                wins = ", ".join(f"filter {f} {r['success']}/{args.attempts}"
+                                 for f, r in results.items())  # fmt: skip
+                print(f"{tolerance:g} m {mode} {label}: {wins}", flush=True)
+    text = _table(rows, filters, args.attempts, won, total)
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
+
+
+def _table(rows, filters, attempts, won, total) -> str:
+    """The Markdown table; a column per self-filter setting where there are two."""
+    two = len(filters) > 1
+
+    def cells(key, fmt=str):
+        def of(results):
+            return " / ".join(fmt(results[f][key]) for f in filters)
+
+        return of
+
+    heads = ["success", "failure", "no verdict", "safety stops", "max external force (N)"]
+    if two:
+        heads = [f"success, filter {f}" for f in filters] + [
+            f"{h} (filter {' / '.join(filters)})" for h in heads[1:]
+        ]
+    lines = [
+        "| tolerance (m) | mode | worker | " + " | ".join(heads) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in heads) + " |",
+    ]
+    for tolerance, mode, label, results in rows:
+        success = [f"{results[f]['success']}/{attempts}" for f in filters]
+        rest = [
+            cells("failure")(results),
+            cells("no verdict")(results),
+            cells("safety stops")(results),
+            cells("max force", lambda v: f"{v:.2f}")(results),
+        ]
+        lines.append(f"| {tolerance:g} | {mode} | {label} | " + " | ".join(success + rest) + " |")
+    overall = [f"{won[f]}/{total} ({won[f] / total:.1%})" for f in filters]
+    lines.append("| all | | | " + " | ".join(overall + [""] * 4) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
