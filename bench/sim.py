@@ -4,8 +4,10 @@ vectorised batch of 8, physics alone and with the in-process supervisor.
 Rows, all in one run, each driven by the scripted expert over whole episodes with their resets
 (only the stepping and resetting is timed, not the expert):
 - mujoco: two bare `mj_step` calls per tick on the same scene, the floor under everything;
-- task: the simulation without a supervisor (physics, worker, observation);
-- env: the Gymnasium environment with the in-process supervisor (the target row).
+- task: the simulation without a supervisor (physics, worker, skeleton feed with its robot
+  self-filter, observation); task-unfiltered: the same without the self-filter, beside it;
+- env: the Gymnasium environment with the in-process supervisor (the target row);
+  env-unfiltered: the same without the self-filter.
 
 Target (issue 5): at least 5,000 steps/s for one environment with the supervisor. Each row is
 timed in several short runs, interleaved with the others, and its median run is reported, so a
@@ -27,7 +29,7 @@ from rich.table import Table
 from cep_supervisor.adapters.sim.controllers import ScriptedExpert
 from cep_supervisor.adapters.sim.env import HriDisassemblyEnv, HriDisassemblyVectorEnv
 from cep_supervisor.adapters.sim.scene import build_model
-from cep_supervisor.adapters.sim.task import HriTask
+from cep_supervisor.adapters.sim.task import HriTask, TaskConfig
 
 
 def run_mujoco(n: int, steps: int) -> float:
@@ -41,8 +43,8 @@ def run_mujoco(n: int, steps: int) -> float:
     return n * steps / (time.perf_counter() - t0)
 
 
-def run_task(n: int, steps: int) -> float:
-    task = HriTask(n)
+def run_task(n: int, steps: int, self_filter: bool = True) -> float:
+    task = HriTask(n, TaskConfig() if self_filter else TaskConfig(self_filter=None))
     rng = np.random.default_rng(0)
     task.reset(np.arange(n), rng)
     expert = ScriptedExpert(task.physics.start)
@@ -62,8 +64,9 @@ def run_task(n: int, steps: int) -> float:
     return n * steps / elapsed
 
 
-def run_env(n: int, steps: int) -> float:
-    env = HriDisassemblyEnv() if n == 1 else HriDisassemblyVectorEnv(n)
+def run_env(n: int, steps: int, self_filter: bool = True) -> float:
+    config = TaskConfig() if self_filter else TaskConfig(self_filter=None)
+    env = HriDisassemblyEnv(config=config) if n == 1 else HriDisassemblyVectorEnv(n, config=config)
     obs, _ = env.reset(seed=0)
     expert = ScriptedExpert(env.task.physics.start)
     elapsed = 0.0
@@ -84,7 +87,17 @@ def run_env(n: int, steps: int) -> float:
 ROWS = [
     ("mujoco", "2 x mj_step per tick", run_mujoco),
     ("task", "physics, worker, skeleton feed, observation", run_task),
+    (
+        "task-unfiltered",
+        "the same, the feed without its robot self-filter",
+        lambda n, steps: run_task(n, steps, self_filter=False),
+    ),
     ("env", "Gymnasium env + in-process supervisor", run_env),
+    (
+        "env-unfiltered",
+        "the same, the feed without its robot self-filter",
+        lambda n, steps: run_env(n, steps, self_filter=False),
+    ),
 ]
 
 

@@ -191,6 +191,7 @@ class CameraSkeleton:
         self.confidence = np.full((n_envs, 17), np.nan)
         self.misidentified = np.zeros((n_envs, 17), dtype=bool)
         self.filtered = np.zeros((n_envs, 17), dtype=bool)
+        self._filtered_any = False
         # what the self-filter did with the keypoints the tracker found, over the feed's life:
         # `misplaced` are those it put on the robot; `caught_by` the rules that flagged the
         # misplaced ones it removed (a keypoint may be flagged by several)
@@ -251,20 +252,29 @@ class CameraSkeleton:
         return out
 
     def _filter(self, rows, out, confidence, t, tcp, misplaced=None) -> np.ndarray:
-        if self.self_filter is None:
+        f = self.self_filter
+        if f is None:
             return out
-        seen = np.isfinite(out).all(axis=-1)
-        out = self.self_filter.apply(rows, out, confidence, t, tcp)
-        removed = self.self_filter.removed[rows]
-        self.filtered[rows] = removed
-        misplaced = np.zeros_like(seen) if misplaced is None else misplaced & seen
+        seen_before = f.counters["keypoints"]
+        out_before = out
+        out = f.apply(rows, out, confidence, t, tcp)
         stats = self.filter_stats
-        stats["keypoints"] += int(seen.sum())
-        stats["misplaced"] += int(misplaced.sum())
+        stats["keypoints"] += f.counters["keypoints"] - seen_before
+        if not f.any_removed and (misplaced is None or not misplaced.any()):
+            if self._filtered_any:
+                self.filtered[rows] = False
+                self._filtered_any = not isinstance(rows, slice) and len(rows) < self.n
+            return out
+        removed = f.removed[rows]
+        self.filtered[rows] = removed
+        self._filtered_any = True
+        seen = np.isfinite(out_before).all(axis=-1)
+        misplaced = np.zeros_like(seen) if misplaced is None else misplaced & seen
         caught = misplaced & removed
+        stats["misplaced"] += int(misplaced.sum())
         stats["misplaced_removed"] += int(caught.sum())
         stats["worker_removed"] += int((removed & seen & ~misplaced).sum())
-        flags = self.self_filter.flags[rows]
+        flags = f.flags[rows]
         for name, bit in _RULES.items():
             stats["caught_by"][name] += int((caught & (flags & bit > 0)).sum())
         return out

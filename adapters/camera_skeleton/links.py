@@ -63,10 +63,9 @@ def distance(points: np.ndarray, tcp: np.ndarray, arm: ArmGeometry = ARM) -> np.
     a = j[:, None, :-1]  # (n, 1, L, 3): each link's start
     ab = j[:, None, 1:] - a  # and its axis
     ap = points[:, :, None, :] - a  # (n, k, L, 3)
-    u = np.einsum("nkld,nkld->nkl", ap, ab) / np.maximum(np.einsum("nkld,nkld->nkl", ab, ab), 1e-12)
-    gap = ap - np.clip(u, 0.0, 1.0)[..., None] * ab
-    d = np.sqrt(np.einsum("nkld,nkld->nkl", gap, gap)) - np.asarray(arm.radii)
-    return d.min(axis=2)
+    u = (ap * ab).sum(axis=-1) / np.maximum((ab * ab).sum(axis=-1), 1e-12)
+    gap = ap - np.minimum(np.maximum(u, 0.0), 1.0)[..., None] * ab
+    return (np.sqrt((gap * gap).sum(axis=-1)) - np.asarray(arm.radii)).min(axis=2)
 
 
 def link_points(tcp: np.ndarray, k: int, arm: ArmGeometry = ARM) -> np.ndarray:

@@ -37,6 +37,7 @@ _B = np.array([b for _, b in BONES])
 # (bones, 17): one-hot of each bone's first and second end
 _END_A = np.eye(17)[_A]
 _END_B = np.eye(17)[_B]
+_BONE_EVERY = 4  # frames with nothing on the robot per bone sample
 
 
 @dataclass(frozen=True)
@@ -101,8 +102,11 @@ class SelfFilter:
         self.removed = np.zeros((n_envs, 17), dtype=bool)
         self.flags = np.zeros((n_envs, 17), dtype=np.uint8)
         self.lost = np.zeros(n_envs, dtype=bool)
-        self.counters = {"frames": 0, "keypoints_removed": 0, "frames_lost": 0}
+        self.counters = {"frames": 0, "keypoints": 0, "keypoints_removed": 0, "frames_lost": 0}
+        self.any_removed = False  # whether the last frame had a keypoint removed
         self._all = np.arange(n_envs)
+        self._frames = 0  # frames with nothing on the robot (a bone sample every few)
+        self._marked = False  # the last frame on the robot left removals and flags
 
     def reset(self, rows) -> None:
         rows = np.atleast_1d(rows)
@@ -136,22 +140,13 @@ class SelfFilter:
         if k == self.n and (rows == self._all).all():
             rows = slice(None)  # every row in order: work on the state arrays themselves
         seen = np.isfinite(kp).all(axis=-1)
+        self.counters["keypoints"] += int(np.count_nonzero(seen))
         near = self._near(kp, tcp)
-        length = np.linalg.norm(kp[:, _A] - kp[:, _B], axis=-1)  # (k, bones), NaN if unseen
-        estimate, count = self._bone[rows], self._bone_n[rows]
-        if c.bones:
-            known = (count >= c.bone_warmup) & np.isfinite(length)
-            tolerance = c.bone_tolerance * estimate + 2 * c.position_error
-            ok = known & (np.abs(length - estimate) <= tolerance)
-        else:
-            known = ok = np.zeros(length.shape, dtype=bool)
+        self.any_removed = False
         if not near.any():  # the common case: nothing on the robot, everything passed on
-            self._learn(rows, kp, t, seen, seen, length, ok, estimate, count)
-            self.removed[rows] = False
-            self.flags[rows] = 0
-            self.lost[rows] = False
-            self._fits_since[rows] = np.nan
+            self._pass(rows, kp, t, seen)
             return kp
+        bones = length, known, ok, estimate, count = self._bones(rows, kp)
         no = np.zeros((k, 17), dtype=bool)
         low = moved_far = path_ok = no
         if c.confidence:
@@ -163,7 +158,6 @@ class SelfFilter:
             moved_far = seen & (
                 np.isnan(track_t) | ~self._within_reach(kp, self._track[rows], track_t, t)
             )
-            path_ok = self._within_reach(kp, self._seen[rows], self._seen_t[rows], t)
         # a keypoint that moved plausibly (or has no track yet): what bones are checked against
         confirmed = seen & ~low & ~moved_far
         bad = known & ~ok
@@ -171,8 +165,14 @@ class SelfFilter:
         if c.bones:  # a bone to a keypoint that moved plausibly says which end is wrong
             bone_bad = _to(bad, confirmed) > 0
         suspect = near & (low | bone_bad | moved_far)
+        if not suspect.any():  # on the robot, and every keypoint there plausible
+            self._pass(rows, kp, t, seen, bones)
+            return kp
+        self._marked = self.any_removed = True
         # taken back: flagged by the motion rule alone, but on a plausible path of its own
         # and of the right length to the body around it for `reacquire` seconds
+        if c.motion:
+            path_ok = self._within_reach(kp, self._seen[rows], self._seen_t[rows], t)
         fits = suspect & moved_far & ~low & ~bone_bad & path_ok
         if c.bones:  # of the right length to a neighbour that moved plausibly (or of no
             # length known yet: a keypoint never passed on has no bone estimate)
@@ -191,7 +191,8 @@ class SelfFilter:
         removed = suspect | (lost[:, None] & seen)
         kept = seen & ~removed
         out = np.where(removed[..., None], np.nan, kp)
-        self._learn(rows, kp, t, seen, kept, length, ok, estimate, count)
+        self._learn_tracks(rows, kp, t, seen, kept)
+        self._learn_bones(rows, kept, length, ok, estimate, count)
         self.flags[rows] = (
             (near & low) * BY_CONFIDENCE
             + (near & bone_bad) * BY_BONES
@@ -204,17 +205,56 @@ class SelfFilter:
         self.counters["frames_lost"] += int(lost.sum())
         return out
 
+    def _pass(self, rows, kp, t, seen, bones=None) -> None:
+        """A frame with nothing removed: the tracks moved on, the bones learnt from every
+        frame with a keypoint on the robot and from one in `_BONE_EVERY` of the others (the
+        estimate changes slowly)."""
+        self._learn_tracks(rows, kp, t, seen, seen)
+        self._frames += 1
+        if bones is None and self._frames % _BONE_EVERY == 0:
+            bones = self._bones(rows, kp)
+        if bones is not None:
+            length, _, ok, estimate, count = bones
+            self._learn_bones(rows, seen, length, ok, estimate, count)
+        if self._marked:  # what the last frame with a removal left
+            self.removed[rows] = False
+            self.flags[rows] = 0
+            self.lost[rows] = False
+            self._fits_since[rows] = np.nan
+            self._marked = not isinstance(rows, slice)
+
+    def _bones(self, rows, kp):
+        """(length, known, ok) per bone (k, bones), and the estimate and its sample count."""
+        c = self.config
+        length = np.linalg.norm(kp[:, _A] - kp[:, _B], axis=-1)  # NaN where an end is unseen
+        estimate, count = self._bone[rows], self._bone_n[rows]
+        if not c.bones:
+            none = np.zeros(length.shape, dtype=bool)
+            return length, none, none, estimate, count
+        known = (count >= c.bone_warmup) & np.isfinite(length)
+        tolerance = c.bone_tolerance * estimate + 2 * c.position_error
+        ok = known & (np.abs(length - estimate) <= tolerance)
+        return length, known, ok, estimate, count
+
     def _near(self, kp, tcp) -> np.ndarray:
         """(k, 17): the keypoints within `margin` of a link (NaN, or no robot: False), the
         exact test only where a keypoint lies in the box around the arm."""
         c = self.config
-        j = links.joints(tcp, c.arm)
-        reach = max(c.arm.radii) + c.margin
-        low, high = j.min(axis=1) - reach, j.max(axis=1) + reach
+        arm = c.arm
+        tcp = np.asarray(tcp, dtype=np.float64)
+        reach = max(arm.radii) + c.margin
+        # the box around base, shoulder, elbow and TCP: the elbow lies above the middle of
+        # shoulder and TCP, so only its height can pass the others'
+        corner = np.array([arm.base, arm.shoulder])
+        top = (arm.shoulder[2] + tcp[:, 2]) / 2 + arm.elbow_lift
+        low = np.minimum(tcp, corner.min(axis=0)) - reach
+        high = np.maximum(tcp, corner.max(axis=0))
+        high[:, 2] = np.maximum(high[:, 2], top)
+        high += reach
         inside = ((kp >= low[:, None]) & (kp <= high[:, None])).all(axis=-1)
         if not inside.any():
             return inside
-        return inside & (links.distance(kp, tcp, c.arm) <= c.margin)
+        return inside & (links.distance(kp, tcp, arm) <= c.margin)
 
     def _within_reach(self, kp, where, when, t) -> np.ndarray:
         """(k, 17): each keypoint is no further from `where` (seen at `when`) than a body part
@@ -226,10 +266,8 @@ class SelfFilter:
         )
         return ~(np.linalg.norm(kp - where, axis=-1) > allowed)  # NaN compares False
 
-    def _learn(self, rows, kp, t, seen, kept, length, ok, estimate, count) -> None:
-        """The tracks move on with what is passed on, the paths with everything seen, and the
-        bone lengths with the bones of the right length (all of them while they warm up)."""
-        c = self.config
+    def _learn_tracks(self, rows, kp, t, seen, kept) -> None:
+        """The tracks move on with what is passed on, the paths with everything seen."""
         tt = t[:, None]
         if isinstance(rows, slice):  # in place
             np.copyto(self._track, kp, where=kept[..., None])
@@ -241,6 +279,11 @@ class SelfFilter:
             self._track_t[rows] = np.where(kept, tt, self._track_t[rows])
             self._seen[rows] = np.where(seen[..., None], kp, self._seen[rows])
             self._seen_t[rows] = np.where(seen, tt, self._seen_t[rows])
+
+    def _learn_bones(self, rows, kept, length, ok, estimate, count) -> None:
+        """The running mean of the bones passed on: those of the right length, all of them
+        while they warm up."""
+        c = self.config
         learn = kept[:, _A] & kept[:, _B]
         if c.bones:
             learn &= ok | (count < c.bone_warmup)
