@@ -12,7 +12,7 @@ self-filter off and on (the same seeds).
 
 Each setting runs `--episodes` drawn episodes (default 100) of the MuJoCo simulation.
 
-    python docs/skeleton_robustness.py [--episodes 100]
+    python docs/skeleton_robustness.py [--episodes 100] [--position-error 0.035] [--figure PATH]
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ KINDS = {
     "phantom": "the robot taken for a person",
     "swap": "worker and phantom swapping",
 }
-FILTERS = {"off": None, "on": FilterConfig()}
 
 
 def success(faults: FaultConfig, self_filter, episodes: int, seed: int, scenario=None):
@@ -71,35 +70,49 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--position-error",
+        type=float,
+        default=FilterConfig().position_error,
+        help="the self-filter's position error of a keypoint (m; the default is the paper's "
+        "tracker's)",
+    )
+    parser.add_argument("--figure", type=Path, default=OUT, help="where to draw the figure")
     args = parser.parse_args()
     n, seed = args.episodes, args.seed
-    grids = {f: np.zeros((len(NOISE), len(DROP))) for f in FILTERS}
-    rows = []
+    filters = {"off": None, "on": FilterConfig(position_error=args.position_error)}
+    grids = {f: np.zeros((len(NOISE), len(DROP))) for f in filters}
+    rows, grid_removed = [], []
     for i, noise in enumerate(NOISE):
         for j, drop in enumerate(DROP):
             faults = FaultConfig(noise=noise, drop=drop)
-            got = {f: success(faults, cfg, n, seed) for f, cfg in FILTERS.items()}
-            for f in FILTERS:
+            got = {f: success(faults, cfg, n, seed) for f, cfg in filters.items()}
+            for f in filters:
                 grids[f][i, j] = got[f][0]
             rows.append((f"{noise:.2f}", f"{drop:.0%}", "off", got))
             print(rows[-1][:3], {f: g[0] for f, g in got.items()}, flush=True)
-    bars = {kind: {f: [] for f in FILTERS} for kind in KINDS}
+            grid_removed.append((noise, drop, got["on"][2]))
+    bars = {kind: {f: [] for f in filters} for kind in KINDS}
     caught = {}  # kind: the filter's statistics over its misidentification rates
+    clean: dict = {}  # and with no misidentification
     for kind in KINDS:
         for p in MISIDENTIFY:
             faults = FaultConfig(noise=0.02, **{kind: p})
-            got = {f: success(faults, cfg, n, seed) for f, cfg in FILTERS.items()}
-            for f in FILTERS:
+            got = {f: success(faults, cfg, n, seed) for f, cfg in filters.items()}
+            for f in filters:
                 bars[kind][f].append(got[f][0])
-            _add(caught.setdefault(kind, {}), got["on"][2])
+            if p:
+                _add(caught.setdefault(kind, {}), got["on"][2])
+            else:
+                _add(clean, got["on"][2])
             if p:
                 rows.append(("0.02", "0%", f"{kind} {p:.0%} of frames", got))
                 print(rows[-1][:3], {f: g[0] for f, g in got.items()}, flush=True)
-    reach = {f: success(FaultConfig(), cfg, n, seed, REACH_IN) for f, cfg in FILTERS.items()}
+    reach = {f: success(FaultConfig(), cfg, n, seed, REACH_IN) for f, cfg in filters.items()}
 
-    fig = plt.figure(figsize=(14, 8.2))
-    grid = fig.add_gridspec(2, 3, height_ratios=(1, 1))
-    for k, f in enumerate(FILTERS):
+    fig = plt.figure(figsize=(14, 8.6))
+    grid = fig.add_gridspec(2, 3, height_ratios=(1, 1), wspace=0.3, hspace=0.35)
+    for k, f in enumerate(filters):
         ax = fig.add_subplot(grid[0, k])
         im = ax.imshow(100 * grids[f], vmin=0, vmax=100, cmap="RdYlGn", origin="lower")
         for i in range(len(NOISE)):
@@ -108,9 +121,10 @@ def main() -> None:
         ax.set_xticks(range(len(DROP)), [f"{d:.0%}" for d in DROP])
         ax.set_yticks(range(len(NOISE)), [f"{v:.2f}" for v in NOISE])
         ax.set_xlabel("dropped frames")
-        ax.set_ylabel("keypoint noise (m per axis)")
-        ax.set_title(f"noise x dropped frames, self-filter {f}")
-    fig.colorbar(im, ax=fig.axes[:2], label="expert success (%)", shrink=0.9)
+        if k == 0:
+            ax.set_ylabel("keypoint noise (m per axis)")
+        ax.set_title(f"noise x drops, self-filter {f}")
+    fig.colorbar(im, ax=ax, label="expert success (%)", shrink=0.9)
     ax = fig.add_subplot(grid[0, 2])
     ax.axis("off")
     lines = ["the worker's hand onto the robot", f"(reach-in, {n} episodes):", ""]
@@ -122,7 +136,7 @@ def main() -> None:
     x = np.arange(len(MISIDENTIFY))
     for k, (kind, label) in enumerate(KINDS.items()):
         ax = fig.add_subplot(grid[1, k])
-        for m, (f, colour) in enumerate(zip(FILTERS, ("tab:gray", "tab:blue"), strict=True)):
+        for m, (f, colour) in enumerate(zip(filters, ("tab:gray", "tab:blue"), strict=True)):
             values = 100 * np.array(bars[kind][f])
             ax.bar(x + (m - 0.5) * width, values, width, color=colour, label=f"self-filter {f}")
             for xi, v in zip(x, values, strict=True):
@@ -138,8 +152,8 @@ def main() -> None:
         f"Scripted expert in the MuJoCo simulation against tracker faults, robot self-filter "
         f"off and on ({n} drawn episodes per setting, supervisor's verdicts)"
     )
-    fig.savefig(OUT, dpi=100, bbox_inches="tight")
-    print(OUT)
+    fig.savefig(args.figure, dpi=100, bbox_inches="tight")
+    print(args.figure)
     print(
         "| noise (m) | dropped frames | misidentification | expert success, filter off | "
         "filter on | not successful, filter off | filter on |"
@@ -157,8 +171,16 @@ def main() -> None:
             f"not successful: {_why(failures)}"
         )
     for kind in KINDS:
-        for f in FILTERS:
+        for f in filters:
             print(kind, f, [f"{v:.0%}" for v in bars[kind][f]])
+    print()
+    print("the worker's keypoints the filter removed, filter on:")
+    for noise, drop, st in grid_removed:
+        print(f"  noise {noise:.2f}, drops {drop:.0%}: {st['worker_removed']} of {st['keypoints']}")
+    print(
+        f"  no misidentification (0.02 m, {3 * n} episodes): {clean['worker_removed']} of "
+        f"{clean['keypoints']}"
+    )
     print()
     rules = list(next(iter(caught.values()))["caught_by"])
     print(
