@@ -131,11 +131,11 @@ def one(run: Run, final_episodes: int, label: str) -> dict:
             return result
     started = time.perf_counter()
 
-    def progress(step, row):
+    def progress(status, row):
         if row is not None:
             print(
-                f"{label}: step {step}: eval success {row['eval_success']:.0%}, train success "
-                f"{row['train_success']:.0%}, {row['corrected']} corrected steps, "
+                f"{label}: step {status.step}: eval success {row['eval_success']:.0%}, "
+                f"train success {row['train_success']:.0%}, {row['corrected']} corrected steps, "
                 f"{row['sps']:.0f} steps/s",
                 flush=True,
             )

@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from collections import Counter, defaultdict
 from importlib import resources
 from importlib.util import find_spec
@@ -589,6 +590,20 @@ def _own_task(args, kept=None) -> dict:
     return own
 
 
+PROGRESS_LINE_S = 30.0  # without a terminal, `train` prints where it stands this often
+
+
+def _progress_line(status) -> str:
+    """Where a training run stands, as one line of a log."""
+    train = "-" if status.train_success is None else f"{status.train_success:.0%}"
+    evaluated = "-" if status.eval_success is None else f"{status.eval_success:.0%}"
+    return (
+        f"step {status.step}/{status.steps} ({status.step / status.steps:.0%}), "
+        f"{status.steps_per_second:.0f} steps/s, {status.episodes} episodes; success: last "
+        f"{len(status.recent)} training episodes {train}, last evaluation {evaluated}"
+    )
+
+
 def cmd_train(args) -> int:
     """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
     checkpoints (best.pt, last.pt) in --out."""
@@ -619,28 +634,37 @@ def cmd_train(args) -> int:
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     console = Console(stderr=True)
-    with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, not args.quiet) as bar:
+    bar_shown = console.is_terminal and not args.quiet
+    lines_shown = not console.is_terminal and not args.quiet  # a log: a line now and then
+    with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, bar_shown) as bar:
         job = bar.add_task("train", total=run.steps, note="")
+        next_line = time.monotonic() + PROGRESS_LINE_S
 
-        def progress(step, row):
-            if row is None:
-                bar.update(job, completed=step)
-                return
-            last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
-            bar.update(job, completed=step, note=last)
-            if args.quiet:
-                return
-            console.print(
-                f"step {step}: eval success {row['eval_success']:.1%} "
-                f"(return {row['eval_return']:+.1f}), train success {row['train_success']:.1%}, "
-                f"{row['sps']:.0f} steps/s"
-            )
+        def progress(status, row):
+            nonlocal next_line
+            if row is not None:
+                last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
+                bar.update(job, completed=status.step, note=last)
+                if not args.quiet:
+                    console.print(
+                        f"step {status.step}: eval success {row['eval_success']:.1%} "
+                        f"(return {row['eval_return']:+.1f}), train success "
+                        f"{row['train_success']:.1%}, {row['sps']:.0f} steps/s",
+                        soft_wrap=True,
+                    )
+            elif bar_shown:
+                bar.update(job, completed=status.step)
+            elif lines_shown and time.monotonic() >= next_line:
+                next_line = time.monotonic() + PROGRESS_LINE_S
+                console.print(_progress_line(status), highlight=False, soft_wrap=True)
 
         result = train(run, supervisor=_zenoh_supervisor(args), progress=progress)
+    best = result["best_success"]
     print(
-        f"{run.agent} {run.feedback}: final eval success {result['final_success']:.1%}, "
-        f"best {result['best_success']:.1%} after {result['steps']} steps "
-        f"({result['episodes']} episodes); curve and checkpoints in {run.out}"
+        f"{run.agent} {run.feedback}, {result['steps']} steps ({result['episodes']} training "
+        f"episodes): the deterministic policy, no corrections executed, succeeded in "
+        f"{result['final_success']:.1%} of {run.eval_episodes} evaluation episodes at the end"
+        f" and in {best:.1%} at its best evaluation (best.pt); curve and checkpoints in {run.out}"
     )
     return 0
 

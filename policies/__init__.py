@@ -1,4 +1,4 @@
-"""SAC, DDPG and PPO that learn from the supervisor's feedback (SPEC 2 `policies/`), installed
+"""SAC, DDPG and PPO that learn from the supervisor's feedback (docs/policies.md), installed
 as `cep_supervisor.policies`.
 
 Modules: `networks` (two hidden layers, 128 and 64), `buffer` (the replay buffer of executed

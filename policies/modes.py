@@ -1,10 +1,11 @@
-"""The ways an agent takes the supervisor's feedback (issue 8), applied in the training
+"""The ways an agent takes the supervisor's feedback (docs/policies.md), applied in the training
 loop where a reader sees them.
 
 - `evaluative`: the supervisor's reward only; the agent's own action is executed and stored.
-- `corrective`: the reward, and the supervisor's corrections executed (SPEC 4.2): each corrected
-  component of the agent's action is replaced; the agents store the executed action (paper
-  5.3), and PPO takes its ratio over the components the agent chose (ppo.py).
+- `corrective`: the reward, and the supervisor's corrections executed (docs/language.md,
+  Corrections): each corrected component of the agent's action is replaced; the agents store
+  the executed action (paper 5.3), and PPO takes its ratio over the components the agent chose
+  (ppo.py).
 - `hint-gradient`: the reward, and no executed corrections: the hints (-1/0/+1 per component)
   add a D-COACH-style term to the actor's loss that moves the policy's mean action towards
   `a + h * e` on hinted samples (the paper's future work: directional cues, not values).

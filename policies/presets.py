@@ -1,4 +1,4 @@
-"""Hyperparameters: the paper's (section 5.4, SPEC 7) and a CPU preset for a 2-core machine.
+"""Hyperparameters: the paper's (its section 5.4) and a CPU preset for a 2-core machine.
 
 The CPU preset changes, and why:
 - SAC, DDPG: batch 256 instead of 4096 (an update of 4096 samples costs about 16x more on the

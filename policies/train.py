@@ -11,6 +11,7 @@ executed action, feed the hints to the actor. Evaluation runs the deterministic 
 from __future__ import annotations
 
 import csv
+import json
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -216,9 +217,30 @@ def load(path: str | Path):
     return agent, run, scale
 
 
+@dataclass
+class Status:
+    """Where a training run stands, for a progress line between evaluations."""
+
+    steps: int
+    step: int = 0
+    episodes: int = 0
+    started: float = field(default_factory=time.perf_counter)
+    recent: deque = field(default_factory=lambda: deque(maxlen=50))  # the last episodes' wins
+    eval_success: float | None = None  # of the last evaluation
+
+    @property
+    def train_success(self) -> float | None:
+        return float(np.mean(self.recent)) if self.recent else None
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.step / max(time.perf_counter() - self.started, 1e-9)
+
+
 def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) -> dict:
-    """Train; returns the final and best evaluation. `progress(step, row)` after each step,
-    with the CSV row at an evaluation (None otherwise)."""
+    """Train; returns the final and best evaluation. `progress(status, row)` after each
+    step, with the CSV row at an evaluation (None otherwise). `run.json` beside the curve
+    says what the run was."""
     if run.feedback not in MODES:
         raise ValueError(f"unknown feedback mode {run.feedback!r}; one of {', '.join(MODES)}")
     if run.eval_seeds not in EVAL_SEEDS:
@@ -227,6 +249,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     environments.check()  # a user's environment against its model, before anything is made
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps(asdict(run), indent=1) + "\n")
     rng = np.random.default_rng(run.seed)
     env = environments.make(run.envs, supervisor=supervisor)
     space = env.single_action_space
@@ -240,11 +263,11 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     buffer = None if agent.on_policy else ReplayBuffer(config.buffer, n_obs, n_act, rng)
     rollout_len = max(1, config.rollout // run.envs) if agent.on_policy else 0
     rollout: dict[str, list] = {}
-    recent = deque(maxlen=50)
+    status = Status(run.steps)
+    recent = status.recent
     episodes, corrected_steps, step, loss, owed = 0, 0, 0, {}, 0.0
     best, success = -1.0, None
     next_eval = run.eval_every
-    started = time.perf_counter()
     log = open(out / "learning_curve.csv", "w", newline="")
     writer = csv.DictWriter(log, CSV_FIELDS)
     writer.writeheader()
@@ -306,8 +329,9 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 episodes += int(done.sum())
             obs = next_obs
             step += run.envs
+            status.step, status.episodes = step, episodes
             if progress is not None:
-                progress(step, None)
+                progress(status, None)
             if step >= next_eval or (eval_at_end and step >= run.steps):
                 next_eval += run.eval_every
                 success, ret = evaluate(
@@ -326,7 +350,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     "eval_return": round(ret, 2),
                     "p_correct": round(feedback.decay.p, 3) if run.feedback == "decay" else "",
                     "corrected": corrected_steps,
-                    "sps": round(step / (time.perf_counter() - started), 1),
+                    "sps": round(status.steps_per_second, 1),
                     "loss": ";".join(f"{k}={v:.4g}" for k, v in loss.items()),
                 }
                 writer.writerow(row)
@@ -335,8 +359,9 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 if success >= best:
                     best = success
                     save(out / "best.pt", run, agent, scale, step, success)
+                status.eval_success = success
                 if progress is not None:
-                    progress(step, row)
+                    progress(status, row)
     finally:
         log.close()
         env.close()

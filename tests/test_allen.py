@@ -1,4 +1,5 @@
-"""The 13 Allen relations on half-open tick intervals, boundary ticks included (SPEC 4.2)."""
+"""The 13 Allen relations on half-open tick intervals, boundary ticks included
+(docs/language.md, Allen relations)."""
 
 import pytest
 from conftest import TWO_STEPS

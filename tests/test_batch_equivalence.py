@@ -237,7 +237,7 @@ def test_a_feedback_keeps_what_it_says_after_later_ticks():
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 6))
 def test_batch_event_messages_are_the_events_as_messages(seed, n):
-    """What the daemon publishes for a batch (built from columns) is `events()` as SPEC 5
+    """What the daemon publishes for a batch (built from columns) is `events()` as docs/protocol.md
     maps, in the same order: grouped by row, in level order within a row."""
     streams = random_streams(seed, n, 60)
     sup = Supervisor(MODEL, n_envs=n)

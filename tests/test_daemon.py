@@ -1,4 +1,4 @@
-"""The daemon over real Zenoh sessions on loopback, in separate processes (SPEC 5)."""
+"""The daemon over real Zenoh sessions on loopback, in separate processes (docs/protocol.md)."""
 
 from __future__ import annotations
 
@@ -263,7 +263,8 @@ def test_restart_mid_stream_times_out_then_goes_on():
 
 
 def malformed(valid: dict, rng: np.random.Generator, kind: int) -> tuple[bytes, str]:
-    """One bad message of each kind SPEC 5 lists, and the code the daemon must answer with."""
+    """One bad message of each kind docs/protocol.md lists, and the code the daemon must answer
+    with."""
     m = dict(valid)
     if kind == 0:
         return b"\xc1\xff not msgpack", P.NOT_MSGPACK

@@ -48,7 +48,7 @@ PTS = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, np.nan, np.nan], [0.0, 2.0, 0.
         ("a", {"a": math.inf}, math.nan),  # an infinite field value is missing data
         ("-(a - 1) * 2", {"a": 3.0}, -4.0),
         ("min(1, 2) + abs(-3)", {}, 4.0),
-        ("isfinite(a)", {"a": 2.0}, 1.0),  # a value function too (SPEC 4.1): 1 or 0
+        ("isfinite(a)", {"a": 2.0}, 1.0),  # a value function too (docs/language.md): 1 or 0
         ("isfinite(a)", {"a": math.nan}, 0.0),
         ("isfinite(tcp) * 2 + 1", {"tcp": [1.0, math.nan, 3.0]}, 1.0),  # all components
         ("max(isfinite(a), 0.5)", {"a": 1.0}, 1.0),

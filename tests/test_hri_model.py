@@ -1,4 +1,4 @@
-"""The reference HRI model on scripted episodes: the exact sequence of what fires (SPEC 7)."""
+"""The reference HRI model on scripted episodes: the exact sequence of what fires."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""The compliance link to the LBR iiwa (issue 9): frames, the robot's safety behaviour, faults
+"""The compliance link to the LBR iiwa: frames, the robot's safety behaviour, faults
 on the bus, and the deployment path, on python-can's virtual interface."""
 
 from __future__ import annotations

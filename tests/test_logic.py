@@ -1,4 +1,4 @@
-"""Three-valued (Kleene) logic with missing data (SPEC 4.2)."""
+"""Three-valued (Kleene) logic with missing data (docs/language.md)."""
 
 import itertools
 import math

@@ -1,4 +1,5 @@
-"""Compile errors name the file, line and column (or key path) and say what is wrong (SPEC 4)."""
+"""Compile errors name the file, line and column (or key path) and say what is wrong
+(docs/language.md, Mistakes)."""
 
 import pytest
 from conftest import condition

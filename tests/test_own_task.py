@@ -188,7 +188,7 @@ def test_train_and_eval_on_a_gymnasium_env(tmp_path, capsys, fields):
             "--feedback", "corrective", "--steps", "1100", "--envs", "2", "--eval-every", "1100",
             "--eval-episodes", "2", "--out", str(out), "-q"]  # fmt: skip
     assert main(argv + (["--fields", fields] if fields else [])) == 0
-    assert "final eval success" in capsys.readouterr().out
+    assert "of 2 evaluation episodes at the end" in capsys.readouterr().out
     with open(out / "learning_curve.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert int(rows[-1]["corrected"]) > 0  # the supervisor's corrections were executed

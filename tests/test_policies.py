@@ -1,9 +1,10 @@
-"""The agents and the feedback modes (issue 8)."""
+"""The agents and the feedback modes."""
 
 from __future__ import annotations
 
 import csv
 import json
+import re
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -502,15 +503,25 @@ def test_the_wrapper_gives_any_env_the_supervisors_reward_and_corrections():
         SupervisorWrapper(gym.make("CartPole-v1"), "hri_disassembly")
 
 
-def test_train_and_eval_commands(tmp_path, capsys):
+def test_train_and_eval_commands(tmp_path, capsys, monkeypatch):
+    from cep_supervisor import cli
     from cep_supervisor.cli import main
 
+    monkeypatch.setattr(cli, "PROGRESS_LINE_S", 0.0)  # a line at every step, into the log
     out = tmp_path / "run"
     assert main(["train", "--agent", "ddpg", "--feedback", "decay", "--steps", "1100",
                  "--envs", "2", "--eval-every", "1000", "--eval-episodes", "2",
                  "--out", str(out), "--action-range", "reach", "--set", "lr=1e-4",
-                 "--eval-seeds", "fixed", "-q"]) == 0  # fmt: skip
-    assert "final eval success" in capsys.readouterr().out
+                 "--eval-seeds", "fixed"]) == 0  # fmt: skip
+    printed = capsys.readouterr()
+    log = printed.err.splitlines()  # no terminal: progress lines, not a bar
+    assert re.fullmatch(r"step 2/1100 \(0%\), \d+ steps/s, 0 episodes; success: last 0 "
+                        r"training episodes -, last evaluation -", log[0])  # fmt: skip
+    assert any(line.startswith("step 1000: eval success") for line in log)
+    assert re.search(r", last evaluation \d+%$", log[-2])  # after the first one
+    assert "ddpg decay, 1100 steps (" in printed.out
+    assert "succeeded in" in printed.out and "of 2 evaluation episodes" in printed.out
+    assert json.loads((out / "run.json").read_text())["agent"] == "ddpg"
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
     agent, run, scale = load(out / "best.pt")  # trained in the reach, and loaded in it

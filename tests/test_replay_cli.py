@@ -1,4 +1,4 @@
-"""`cep-supervisor replay`, `check` and `demo` as a user runs them (SPEC 6)."""
+"""`cep-supervisor replay`, `check` and `demo` as a user runs them."""
 
 import json
 import subprocess

@@ -1,5 +1,5 @@
 """The session (what the daemon and replay share): a bad sample is answered with its error and
-costs no other environment its feedback (SPEC 5)."""
+costs no other environment its feedback (docs/protocol.md)."""
 
 from __future__ import annotations
 
@@ -380,7 +380,8 @@ def test_an_env_of_the_wrong_type_is_bad_type_not_missing(env):
 
 
 def test_a_batch_row_whose_field_is_nil_is_missing_there_not_a_bad_batch():
-    """SPEC 5: nil is missing data, not an error, in a batch's row as in a single state."""
+    """Nil is missing data (docs/protocol.md), not an error, in a batch's row as in a single
+    state."""
     from test_daemon import batch_message
 
     episodes = [hri_episode("collaborative-left", env=i) for i in range(3)]

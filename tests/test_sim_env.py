@@ -1,4 +1,4 @@
-"""The Gymnasium environments with the supervisor in the loop (issue 5)."""
+"""The Gymnasium environments with the supervisor in the loop."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The MuJoCo scene and its compliant controller (issue 5): real physics, no supervisor."""
+"""The MuJoCo scene and its compliant controller: real physics, no supervisor."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The skeleton-tracking feed (issue 6): each fault, the recorded format, the relay over Zenoh,
+"""The skeleton-tracking feed: each fault, the recorded format, the relay over Zenoh,
 and what the supervisor makes of lost tracking."""
 
 from __future__ import annotations
@@ -240,7 +240,7 @@ def test_lost_tracking_makes_the_human_pending_then_ends_it_and_nothing_fires_on
         (120, "pending"),
         (125, "continue"),  # back within the pending limit: the same observation goes on
         (140, "pending"),
-        (150, "end"),  # 10 ticks pending: it ends (SPEC 3)
+        (150, "end"),  # 10 ticks pending: it ends (docs/language.md, Observations)
         (160, "new"),  # seen again: a new observation
     ], human_events
     assert "Safety distance" not in fired_when_lost

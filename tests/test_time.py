@@ -59,7 +59,7 @@ def test_finished_interval_keeps_its_end(driver):
 
 
 def test_time_keywords_and_units_are_case_insensitive(driver):
-    """SPEC 4.1: keywords are case-insensitive: Duration, Start, End and the units too."""
+    """docs/language.md: keywords are case-insensitive: Duration, Start, End and the units too."""
     d = driver(
         TWO_STEPS
         + cond("short", "duration(x) < 3 STEPS")

@@ -1,4 +1,4 @@
-"""Trajectory constraints: Arc and Fuzzy (SPEC 4.2), alone and through the engine."""
+"""Trajectory constraints: Arc and Fuzzy (docs/language.md), alone and through the engine."""
 
 import math
 
@@ -37,7 +37,8 @@ def features(points):
 
 
 def seen_from_up(angle, normal):
-    """The expected signed angle: SPEC orients the normal to +z (vertical: +x, then +y)."""
+    """The expected signed angle: docs/language.md orients the normal to +z (vertical: +x, then
+    +y)."""
     n = np.asarray(normal, dtype=float)
     for axis in (2, 0, 1):
         if abs(n[axis]) > 1e-12:

@@ -1,4 +1,4 @@
-"""The skeleton-tracking feed (SPEC 2 `adapters/camera_skeleton/`): COCO-17 keypoints in the
+"""The skeleton-tracking feed (docs/skeleton.md): COCO-17 keypoints in the
 robot frame, from the simulation's ground truth or a recorded file, with the faults of a real
 tracker (noise, a slower camera, latency, dropped frames, low confidence, misidentification).
 

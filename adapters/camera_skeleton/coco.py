@@ -1,7 +1,7 @@
 """COCO-17 keypoints: their names and order, and a standing worker's pose.
 
 Shared by the scripted episodes, the MuJoCo simulation's worker and the skeleton feed, so that
-all three speak of the same 17 points in the same order (SPEC 7: `keypoints` [17][3]).
+all three speak of the same 17 points in the same order (the model's field `keypoints`, [17][3]).
 """
 
 from __future__ import annotations

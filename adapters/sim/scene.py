@@ -1,5 +1,6 @@
-"""The MuJoCo scene of the HRI disassembly task (SPEC 7): a base with its slot, the peg held by a
-compliant task-space controller, the two place targets and the worker's body for the viewer.
+"""The MuJoCo scene of the HRI disassembly task (docs/simulation.md): a base with its slot, the
+peg held by a compliant task-space controller, the two place targets and the worker's body for
+the viewer.
 
 Frame: robot base at the origin on the table top (z = 0), x forward, y to the robot's left,
 z up, metres. The peg's centre sits on the slot's axis; its top centre is the TCP.

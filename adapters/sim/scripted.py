@@ -1,4 +1,4 @@
-"""Scripted, kinematic episodes of the HRI disassembly task (SPEC 7), as state messages.
+"""Scripted, kinematic episodes of the HRI disassembly task (docs/simulation.md), as state messages.
 
 No physics: the TCP follows a scripted path and the worker's COCO-17 skeleton is placed at a
 scripted spot. These streams are the bundled examples of the demo, the fixtures of the HRI model

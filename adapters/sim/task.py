@@ -1,5 +1,5 @@
 """The HRI disassembly task for N environments: physics and worker together, read out as the
-supervisor's sample fields (SPEC 7) and as the agent's observation (paper eq. 12).
+supervisor's sample fields (docs/simulation.md) and as the agent's observation (paper eq. 12).
 
 No supervisor here: `env.py` puts one around it.
 """
@@ -48,7 +48,7 @@ class TaskConfig:
     max_steps: int = 1000  # ticks per episode: t_ep = step / max_steps
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
-    # the tracker's faults (SPEC 7: noise up to 0.02 m per axis); None: ground truth
+    # the tracker's faults (docs/skeleton.md: noise up to 0.02 m per axis); None: ground truth
     skeleton: FaultConfig | None = field(default_factory=FaultConfig)
     # the feed's robot self-filter (docs/skeleton.md); None: off
     self_filter: FilterConfig | None = field(default_factory=FilterConfig)
@@ -140,7 +140,7 @@ class HriTask:
         return self.step_count * CONTROL_DT
 
     def fields(self) -> dict[str, np.ndarray]:
-        """The sample fields of SPEC 7, (N, ...) each."""
+        """The sample fields the HRI model reads (docs/simulation.md), (N, ...) each."""
         return {
             "tcp": self.physics.tcp,
             "tcp_prev": self.tcp_prev,
