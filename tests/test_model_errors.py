@@ -148,9 +148,15 @@ def test_constraint_errors_point_into_the_string(old, new, line, column, words):
         ('o = "O", s', 'o = "Nope", s', "solutions[0].instances.o", ["unknown observation 'Nope'"]),
         (
             "reward = 1",
+            "reward = true",
+            "solutions[0].conditions[0].reward",
+            ["must be a number or an expression (a string), got a boolean"],
+        ),
+        (
+            "reward = 1",
             'reward = "one"',
             "solutions[0].conditions[0].reward",
-            ["must be a number, got a string"],
+            ["unknown name 'one'"],
         ),
         (
             "reward = 1",

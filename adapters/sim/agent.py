@@ -83,7 +83,7 @@ def run_episodes(
     """Run `episodes` whole episodes over the vector environment's rows with a policy (one of
     POLICIES, or a function of the observations); `progress` is called with each finished
     episode. The environment is the HRI one, or any with its info layout (`final_info`'s
-    `success`, `failure`, `fired`, `step`)."""
+    `success`, `failure`, `fired`, `step`, and optionally `safety_stop`)."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     act = make_policy(policy, env, rng) if isinstance(policy, str) else policy
@@ -108,7 +108,7 @@ def run_episodes(
                 else ("truncated")
             )
             ended_by = ending(final["fired"][i], terminal)
-            if final["safety_stop"][i]:
+            if "safety_stop" in final and final["safety_stop"][i]:  # the HRI task's only
                 ended_by.append(SAFETY_STOP)
             result = EpisodeResult(
                 labels[i], verdict, float(returns[i]), int(final["step"][i]), ended_by

@@ -490,6 +490,14 @@ class ModelLoader:
         if isinstance(spec.get(key), str):
             node = self.check(spec[key], path + (key,), scope, ir.NUM, f"a {key}")
             return node.value if isinstance(node, ir.Const) else node
+        value = spec.get(key)
+        if key in spec and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            got = _TYPE_NAMES.get(type(value), type(value).__name__)
+            self.error(
+                path + (key,),
+                f"{key!r} must be a number or an expression (a string), got a {got}",
+            )
+            return None
         return self._number(spec, key, path)
 
     def _number(self, spec, key, path):

@@ -17,6 +17,7 @@ import os
 import platform
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -37,15 +38,22 @@ def cache_dir() -> Path:
     return Path(base) / "cep-supervisor"
 
 
+def _package_version() -> str:
+    """The installed distribution's version (read from its metadata: the engine wing does not
+    import the top package)."""
+    try:
+        return metadata.version("cep-supervisor")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _versions() -> str:
     import llvmlite
     import numba
 
-    from ... import __version__
-
     return "|".join(
         [
-            f"cep-supervisor {__version__}",
+            f"cep-supervisor {_package_version()}",
             f"codegen {CODEGEN_VERSION}",
             f"numba {numba.__version__}",
             f"llvmlite {llvmlite.__version__}",
