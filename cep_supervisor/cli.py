@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from collections import Counter, defaultdict
 from importlib import resources
 from importlib.util import find_spec
@@ -227,9 +228,10 @@ def _replay(args, source: Path) -> int:
             if fh is not None:
                 fh.close()
     rate = stats.samples / stats.seconds if stats.seconds > 0 else float("inf")
+    what = "lines" if source.suffix.lower() != ".mcap" else "state messages"
     print(
-        f"{stats.samples} samples, {stats.feedback} feedback, {stats.rejected} rejected, "
-        f"{stats.gaps} seq gaps; {rate:,.0f} samples/s",
+        f"{stats.lines} {what} ({stats.samples} states): {stats.feedback} answered, "
+        f"{stats.rejected} rejected, {stats.gaps} seq gaps; {rate:,.0f} states/s",
         file=sys.stderr,
     )
     if args.rrd:
@@ -321,16 +323,16 @@ def cmd_demo(args) -> int:
     ) as bar:
         job = bar.add_task("demo", total=len(SCENARIOS), note="")
         with local_daemon(model, record=mcap, rerun=rrd) as (daemon, client):
-            for k, name in enumerate(SCENARIOS):
+            for name in SCENARIOS:
                 bar.update(job, description=name)
                 results[name] = run_through_daemon(
-                    client, model, name, args.episodes, env_base=100 * k, seed=args.seed
+                    client, model, name, args.episodes, env_prefix=f"{name}-", seed=args.seed
                 )
                 bar.advance(job)
             counters = dict(daemon.counters)
     seen: dict[int, list[str]] = defaultdict(list)  # scenario -> situations, in order
     for _, ev in decoded(mcap, "events"):
-        k = int(ev["env"]) // 100
+        k = list(results).index(str(ev["env"]).rsplit("-", 1)[0])  # env "<scenario>-<row>"
         if ev["kind"] == "start" and ev["element"] == "situation" and ev["name"] not in seen[k]:
             seen[k].append(ev["name"])
     console = Console(width=None if sys.stdout.isatty() else 150)
@@ -338,8 +340,9 @@ def cmd_demo(args) -> int:
         title=f"{model.name}: the daemon judging the simulated expert, "
         f"{args.episodes} episodes per scenario"
     )
-    for col in ("scenario", "verdicts", "situations seen", "ended by", "mean return", "ticks"):
-        table.add_column(col, justify="right" if col in ("mean return", "ticks") else "left")
+    numeric = ("mean return", "mean episode length (ticks)")
+    for col in ("scenario", "verdicts", "situations seen", "ended by", *numeric):
+        table.add_column(col, justify="right" if col in numeric else "left")
     for k, (name, summary) in enumerate(results.items()):
         verdicts = Counter(e.verdict for e in summary.episodes)
         ended = Counter(c for e in summary.episodes for c in set(e.ended_by))
@@ -439,7 +442,7 @@ def cmd_sim(args) -> int:
     model = _load(args.model)
     console = Console(stderr=True)
     supervisor = _zenoh_supervisor(args, group=args.batch_group)
-    config = TaskConfig(skeleton=_fault_config(args))
+    config = TaskConfig(skeleton=_fault_config(args), self_filter=_self_filter(args))
     physics = None
     if args.link:
         if args.envs != 1:
@@ -478,7 +481,8 @@ def cmd_sim(args) -> int:
     table = Table(
         title=f"{args.policy} policy, {args.episodes} episodes: the supervisor's verdicts"
     )
-    for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return", "ticks"):
+    for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return",
+                "mean episode length (ticks)"):  # fmt: skip
         table.add_column(col, justify="left" if col == "scenario" else "right", no_wrap=True)
     for name, eps in summary.by_scenario().items():
         table.add_row(
@@ -522,6 +526,17 @@ def _add_fault_arguments(parser) -> None:
     g.add_argument("--drop", type=float, default=0.0, help="probability a frame is lost")
     g.add_argument("--low-confidence", type=float, default=0.0, help="per keypoint probability")
     g.add_argument("--misidentify", type=float, default=0.0, help="per frame probability")
+    g.add_argument(
+        "--phantom", type=float, default=0.0, help="per frame probability: robot taken for a person"
+    )
+    g.add_argument(
+        "--swap", type=float, default=0.0, help="per frame probability: worker/phantom swaps"
+    )
+    g.add_argument(
+        "--no-self-filter",
+        action="store_true",
+        help="pass on keypoints on the robot's links as the worker (the self-filter is on)",
+    )
 
 
 def _fault_config(args):
@@ -535,10 +550,19 @@ def _fault_config(args):
             drop=args.drop,
             low_confidence=args.low_confidence,
             misidentify=args.misidentify,
+            phantom=args.phantom,
+            swap=args.swap,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def _self_filter(args):
+    """The skeleton feed's robot self-filter (docs/skeleton.md), or None with --no-self-filter."""
+    from .adapters.camera_skeleton.selffilter import FilterConfig
+
+    return None if args.no_self_filter else FilterConfig()
 
 
 def cmd_skeleton(args) -> int:
@@ -585,7 +609,9 @@ def cmd_skeleton(args) -> int:
                 return 2
             print(f"sent {sent} frames to {args.prefix}/{args.env}/skeleton")
             return 0
-        relay = SkeletonRelay(session, config, prefix=args.prefix, seed=args.seed)
+        relay = SkeletonRelay(
+            session, config, prefix=args.prefix, seed=args.seed, self_filter=_self_filter(args)
+        )
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
@@ -623,6 +649,60 @@ def _zenoh_supervisor(args, group: str | None = None):
     return ZenohSupervisor(client, env_base=args.env_base, group=group, timeout=args.timeout)
 
 
+def _own_task(args, kept=None) -> dict:
+    """A user's own task (--env, --model, --fields, --reward) as `train.Run` fields, checked
+    against its model before anything is trained: an error exit that says what and where.
+    `kept`: a checkpoint's Run, whose task the options not given keep."""
+    from .policies.environments import environments_of
+    from .policies.train import Run
+
+    def absolute(ref):  # a file the checkpoint should find again from another directory
+        if ref and Path(ref).is_file():
+            return str(Path(ref).resolve())
+        return ref
+
+    fields = getattr(args, "fields", None)
+    if fields and ":" in fields:
+        module, _, name = fields.rpartition(":")
+        fields = f"{absolute(module)}:{name}"
+    own = {
+        "env": args.env,
+        "model": absolute(args.model),
+        "fields": fields,
+        "reward": getattr(args, "reward", None),
+    }
+    base = kept if kept is not None else Run()
+    own = {k: getattr(base, k) if v is None else v for k, v in own.items()}
+    if own["env"] is not None and getattr(args, "supervisor", "in-process") != "in-process":
+        raise SystemExit(
+            "error: --supervisor zenoh judges the HRI simulation; a Gymnasium environment "
+            "(--env) is judged by the engine in this process"
+        )
+    try:
+        environments_of(Run(**own)).check()
+    except ModelError as exc:
+        for diag in exc.diagnostics:
+            print(diag, file=sys.stderr)
+        raise SystemExit(1) from None
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return own
+
+
+PROGRESS_LINE_S = 30.0  # without a terminal, `train` prints where it stands this often
+
+
+def _progress_line(status) -> str:
+    """Where a training run stands, as one line of a log."""
+    train = "-" if status.train_success is None else f"{status.train_success:.0%}"
+    evaluated = "-" if status.eval_success is None else f"{status.eval_success:.0%}"
+    return (
+        f"step {status.step}/{status.steps} ({status.step / status.steps:.0%}), "
+        f"{status.steps_per_second:.0f} steps/s, {status.episodes} episodes; success: last "
+        f"{len(status.recent)} training episodes {train}, last evaluation {evaluated}"
+    )
+
+
 def cmd_train(args) -> int:
     """Train an agent with the supervisor's feedback; a progress bar, a learning curve (CSV),
     checkpoints (best.pt, last.pt) in --out."""
@@ -646,34 +726,44 @@ def cmd_train(args) -> int:
         action_range=args.action_range,
         overrides=overrides,
         eval_seeds=args.eval_seeds,
+        **_own_task(args),
     )
     try:
         agent_config(run)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     console = Console(stderr=True)
-    with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, not args.quiet) as bar:
+    bar_shown = console.is_terminal and not args.quiet
+    lines_shown = not console.is_terminal and not args.quiet  # a log: a line now and then
+    with progress_bar(f"[bold]{run.agent} {run.feedback}", "steps", console, bar_shown) as bar:
         job = bar.add_task("train", total=run.steps, note="")
+        next_line = time.monotonic() + PROGRESS_LINE_S
 
-        def progress(step, row):
-            if row is None:
-                bar.update(job, completed=step)
-                return
-            last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
-            bar.update(job, completed=step, note=last)
-            if args.quiet:
-                return
-            console.print(
-                f"step {step}: eval success {row['eval_success']:.1%} "
-                f"(return {row['eval_return']:+.1f}), train success {row['train_success']:.1%}, "
-                f"{row['sps']:.0f} steps/s"
-            )
+        def progress(status, row):
+            nonlocal next_line
+            if row is not None:
+                last = f"eval success {row['eval_success']:.0%}, train {row['train_success']:.0%}"
+                bar.update(job, completed=status.step, note=last)
+                if not args.quiet:
+                    console.print(
+                        f"step {status.step}: eval success {row['eval_success']:.1%} "
+                        f"(return {row['eval_return']:+.1f}), train success "
+                        f"{row['train_success']:.1%}, {row['sps']:.0f} steps/s",
+                        soft_wrap=True,
+                    )
+            elif bar_shown:
+                bar.update(job, completed=status.step)
+            elif lines_shown and time.monotonic() >= next_line:
+                next_line = time.monotonic() + PROGRESS_LINE_S
+                console.print(_progress_line(status), highlight=False, soft_wrap=True)
 
         result = train(run, supervisor=_zenoh_supervisor(args), progress=progress)
+    best = result["best_success"]
     print(
-        f"{run.agent} {run.feedback}: final eval success {result['final_success']:.1%}, "
-        f"best {result['best_success']:.1%} after {result['steps']} steps "
-        f"({result['episodes']} episodes); curve and checkpoints in {run.out}"
+        f"{run.agent} {run.feedback}, {result['steps']} steps ({result['episodes']} training "
+        f"episodes): the deterministic policy, no corrections executed, succeeded in "
+        f"{result['final_success']:.1%} of {run.eval_episodes} evaluation episodes at the end"
+        f" and in {best:.1%} at its best evaluation (best.pt); curve and checkpoints in {run.out}"
     )
     return 0
 
@@ -681,6 +771,9 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     """The success rate of a checkpoint's deterministic policy (no corrections executed)."""
     require("eval", "train", "sim")
+    from dataclasses import replace
+
+    from .policies.environments import environments_of
     from .policies.train import evaluate, load
 
     try:
@@ -688,12 +781,28 @@ def cmd_eval(args) -> int:
     except OSError as exc:
         print(f"error: cannot read the checkpoint: {exc}", file=sys.stderr)
         return 2
-    success, ret = evaluate(agent, scale, args.episodes, args.seed, envs=args.envs)
+    run = replace(run, **_own_task(args, kept=run))
+    success, ret = evaluate(
+        agent, scale, args.episodes, args.seed, envs=args.envs, environments=environments_of(run)
+    )
     print(
         f"{args.checkpoint} ({run.agent}, {run.feedback}): success {success:.1%} over "
         f"{args.episodes} episodes, mean return {ret:+.1f}"
     )
     return 0
+
+
+def _add_own_task_arguments(parser, default="") -> None:
+    g = parser.add_argument_group(f"a Gymnasium environment of your own {default}".strip())
+    g.add_argument("--env", help="a Gymnasium id, e.g. Reacher-v5 (default: the HRI simulation)")
+    g.add_argument("--model", help="the model that judges it, a file or a built-in name "
+                   "(examples/reacher)")  # fmt: skip
+    g.add_argument(
+        "--fields",
+        metavar="MODULE:FUNCTION",
+        help="where the samples' fields come from where the environment puts none in "
+        "info['fields']: FUNCTION(env, obs, info), MODULE importable or a .py file",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -707,6 +816,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="docs/language.md: the model language; docs/protocol.md: the wire protocol.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_parser = sub.add_parser
+
+    def add_parser(*a, **k):  # every command's options show their defaults
+        return _add_parser(*a, formatter_class=_Help, **k)
+
+    sub.add_parser = add_parser
 
     p = sub.add_parser("check", help="compile a model and print its errors or a summary")
     p.add_argument("model", help="a model file, or the name of a built-in model")
@@ -850,17 +965,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds between the recording's flushes to the file: what a crash may lose "
         "(default 1)",
     )
-    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument(
+        "--log-level",
+        default="info",
+        choices=["debug", "info", "warning", "error"],
+        help="what the daemon logs (JSON lines on stderr)",
+    )
     ZenohOptions.add_arguments(p)
     _add_backend(p)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
-    p.add_argument("--policy", choices=["expert", "random"], default="expert")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument(
+        "--policy",
+        choices=["expert", "random"],
+        default="expert",
+        help="the agent: the scripted expert or uniformly random actions",
+    )
+    p.add_argument("--episodes", type=int, default=20, help="episodes to run (all environments)")
     p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
     p.add_argument("--scenario", help="fix the scenario (e.g. switch-side); default: drawn")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--corrective", action="store_true", help="execute the supervisor's corrections")
     p.add_argument("--model", default="hri_disassembly", help="the supervisor's model")
     p.add_argument(
@@ -913,22 +1038,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true", help="send a recording as fast as possible")
     p.add_argument("--loops", type=int, default=1, help="times to send a recording")
     _add_fault_arguments(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_skeleton)
 
     p = sub.add_parser("train", help="train SAC, DDPG or PPO with the supervisor's feedback")
-    p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac")
+    p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac", help="the agent")
     p.add_argument(
         "--feedback",
         choices=FEEDBACK_MODES,
         default="corrective",
+        help="what the agent learns from the supervisor (docs/policies.md)",
     )
     p.add_argument("--steps", type=int, default=50_000, help="environment steps")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--envs", type=_at_least_one, default=4, help="environments stepped together")
-    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument(
+        "--preset",
+        choices=["cpu", "paper"],
+        default="cpu",
+        help="the hyperparameters: the paper's, or smaller ones that train on a CPU",
+    )
     p.add_argument(
         "--action-range",
         choices=ACTION_RANGES,
@@ -943,8 +1074,8 @@ def build_parser() -> argparse.ArgumentParser:
         "the names: docs/policies.md)",
     )
     p.add_argument("--out", help="folder for the curve and checkpoints")
-    p.add_argument("--eval-every", type=int, default=5000)
-    p.add_argument("--eval-episodes", type=int, default=40)
+    p.add_argument("--eval-every", type=int, default=5000, help="steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=40, help="episodes per evaluation")
     p.add_argument(
         "--eval-seeds",
         choices=EVAL_SEEDS,
@@ -952,19 +1083,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="the evaluations' episodes: others at every evaluation (by-step, seeds from "
         "10,000 + step) or the same ones every time (fixed)",
     )
-    p.add_argument("--supervisor", choices=["in-process", "zenoh"], default="in-process")
+    p.add_argument(
+        "--supervisor",
+        choices=["in-process", "zenoh"],
+        default="in-process",
+        help="the engine in this process, or a daemon over Zenoh",
+    )
     p.add_argument("--env-base", type=int, default=0, help="wire env id of the first row (zenoh)")
-    p.add_argument("--timeout", type=float, default=5.0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_own_task_arguments(p)
+    p.add_argument(
+        "--reward",
+        choices=["supervisor", "env"],
+        help="what the agent learns from: the supervisor's feedback (default), or the "
+        "environment's own reward (--env), the supervisor judging only (a baseline)",
+    )
     ZenohOptions.add_arguments(p)
     _add_backend(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="the success rate of a trained agent's checkpoint")
-    p.add_argument("checkpoint")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--envs", type=_at_least_one, default=8)
+    p.add_argument("checkpoint", help="a checkpoint of `train` (best.pt or last.pt)")
+    p.add_argument("--episodes", type=int, default=100, help="episodes to judge")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the episodes (unseen ones)")
+    p.add_argument("--envs", type=_at_least_one, default=8, help="environments stepped together")
+    _add_own_task_arguments(p, "(default: the checkpoint's)")
     _add_backend(p)
     p.set_defaults(func=cmd_eval)
 
@@ -973,11 +1117,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", default="hri_disassembly", help=argparse.SUPPRESS)
     p.add_argument("--episodes", type=int, default=2, help="episodes per scenario (default 2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' draws")
     p.add_argument("--out", default="cep-demo", help="folder for demo.mcap and demo.rrd")
     _add_backend(p)
     p.set_defaults(func=cmd_demo)
     return parser
+
+
+class _Help(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless it says it already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default in (None, False, argparse.SUPPRESS)
+            or action.option_strings == []
+            or isinstance(default, list)
+        ):
+            return text
+        return f"{text} (default: {default})"
 
 
 def _add_backend(parser) -> None:

@@ -1,4 +1,4 @@
-"""The reference HRI model on scripted episodes: the exact sequence of what fires (SPEC 7)."""
+"""The reference HRI model on scripted episodes: the exact sequence of what fires."""
 
 import pytest
 
@@ -6,6 +6,8 @@ from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.session import Session
+
+pytestmark = pytest.mark.usefixtures("backend")  # on both executors
 
 BEHIND = "HumanBehindRobot/Wait:Static:+1"
 

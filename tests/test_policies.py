@@ -1,9 +1,10 @@
-"""The agents and the feedback modes (issue 8)."""
+"""The agents and the feedback modes."""
 
 from __future__ import annotations
 
 import csv
 import json
+import re
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -398,9 +399,9 @@ def test_the_evaluations_take_other_episodes_each_time_or_the_same(
 
     seeds, original = [], train_module.evaluate
 
-    def spy(agent, scale, episodes, seed, envs):
+    def spy(agent, scale, episodes, seed, envs, **kwargs):
         seeds.append(seed)
-        return original(agent, scale, episodes, seed, envs)
+        return original(agent, scale, episodes, seed, envs, **kwargs)
 
     monkeypatch.setattr(train_module, "evaluate", spy)
     run = Run(agent="sac", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
@@ -495,19 +496,32 @@ def test_the_wrapper_gives_any_env_the_supervisors_reward_and_corrections():
         if term_r:
             break
     assert info_w["verdict"] == "success"
-    with pytest.raises(KeyError, match="info\\['fields'\\]"):
-        SupervisorWrapper(__import__("gymnasium").make("CartPole-v1"), "hri_disassembly").reset()
+    gym = __import__("gymnasium")
+    with pytest.raises(ValueError, match="no info\\['fields'\\]"):  # two actions, no fields
+        SupervisorWrapper(gym.make("Reacher-v5"), "hri_disassembly").reset()
+    with pytest.raises(ValueError, match="Discrete"):
+        SupervisorWrapper(gym.make("CartPole-v1"), "hri_disassembly")
 
 
-def test_train_and_eval_commands(tmp_path, capsys):
+def test_train_and_eval_commands(tmp_path, capsys, monkeypatch):
+    from cep_supervisor import cli
     from cep_supervisor.cli import main
 
+    monkeypatch.setattr(cli, "PROGRESS_LINE_S", 0.0)  # a line at every step, into the log
     out = tmp_path / "run"
     assert main(["train", "--agent", "ddpg", "--feedback", "decay", "--steps", "1100",
                  "--envs", "2", "--eval-every", "1000", "--eval-episodes", "2",
                  "--out", str(out), "--action-range", "reach", "--set", "lr=1e-4",
-                 "--eval-seeds", "fixed", "-q"]) == 0  # fmt: skip
-    assert "final eval success" in capsys.readouterr().out
+                 "--eval-seeds", "fixed"]) == 0  # fmt: skip
+    printed = capsys.readouterr()
+    log = printed.err.splitlines()  # no terminal: progress lines, not a bar
+    assert re.fullmatch(r"step 2/1100 \(0%\), \d+ steps/s, 0 episodes; success: last 0 "
+                        r"training episodes -, last evaluation -", log[0])  # fmt: skip
+    assert any(line.startswith("step 1000: eval success") for line in log)
+    assert re.search(r", last evaluation \d+%$", log[-2])  # after the first one
+    assert "ddpg decay, 1100 steps (" in printed.out
+    assert "succeeded in" in printed.out and "of 2 evaluation episodes" in printed.out
+    assert json.loads((out / "run.json").read_text())["agent"] == "ddpg"
     assert main(["eval", str(out / "best.pt"), "--episodes", "3", "--envs", "3"]) == 0
     assert "over 3 episodes" in capsys.readouterr().out
     agent, run, scale = load(out / "best.pt")  # trained in the reach, and loaded in it

@@ -19,6 +19,7 @@ from .controllers import RandomPolicy, ScriptedExpert
 from .env import HriDisassemblyVectorEnv
 
 POLICIES = ("expert", "random", "wrong-way")
+SAFETY_STOP = "robot safety stop"  # what ended an episode the robot's safety stopped (a failure)
 
 
 @dataclass
@@ -81,13 +82,14 @@ def run_episodes(
 ) -> Summary:
     """Run `episodes` whole episodes over the vector environment's rows with a policy (one of
     POLICIES, or a function of the observations); `progress` is called with each finished
-    episode."""
+    episode. The environment is the HRI one, or any with its info layout (`final_info`'s
+    `success`, `failure`, `fired`, `step`, and optionally `safety_stop`)."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     act = make_policy(policy, env, rng) if isinstance(policy, str) else policy
     n = env.num_envs
-    labels = env.task.worker.describe(np.arange(n))
-    terminal = terminal_conditions(env.core.model)
+    labels = _labels(env, np.arange(n))
+    terminal = terminal_conditions(env.core.model if hasattr(env, "core") else env.model)
     returns = np.zeros(n)
     summary = Summary()
     started = n  # episodes begun; only the first `episodes` of them are counted
@@ -106,6 +108,8 @@ def run_episodes(
                 else ("truncated")
             )
             ended_by = ending(final["fired"][i], terminal)
+            if "safety_stop" in final and final["safety_stop"][i]:  # the HRI task's only
+                ended_by.append(SAFETY_STOP)
             result = EpisodeResult(
                 labels[i], verdict, float(returns[i]), int(final["step"][i]), ended_by
             )
@@ -117,9 +121,18 @@ def run_episodes(
             counting[i] = started < episodes
             started += 1
         if len(done):
-            for i, label in zip(done, env.task.worker.describe(done), strict=True):
+            for i, label in zip(done, _labels(env, done), strict=True):
                 labels[i] = label
     return summary
+
+
+def _labels(env, rows) -> list[str]:
+    """What each row's episode is: the HRI scenario, or a Gymnasium environment's id (any
+    vector environment with the HRI environment's info layout, e.g.
+    `policies.wrapper.SupervisorVectorEnv`)."""
+    if hasattr(env, "task"):
+        return env.task.worker.describe(rows)
+    return [env.env_id] * len(rows)
 
 
 # ------------------------------------------------------------------ through a local daemon
@@ -166,6 +179,7 @@ def run_through_daemon(
     *,
     policy: str = "expert",
     env_base: int = 0,
+    env_prefix: str | None = None,
     seed: int = 0,
     config=None,
 ) -> Summary:
@@ -173,7 +187,9 @@ def run_through_daemon(
     `client` reaches (lock-step over Zenoh)."""
     from .supervision import ZenohSupervisor
 
-    supervisor = ZenohSupervisor(client, env_base=env_base, timeout=10.0, owns_client=False)
+    supervisor = ZenohSupervisor(
+        client, env_base=env_base, env_prefix=env_prefix, timeout=10.0, owns_client=False
+    )
     env = HriDisassemblyVectorEnv(
         episodes, model=model, supervisor=supervisor, scenario=scenario, config=config
     )

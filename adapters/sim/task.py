@@ -1,5 +1,5 @@
 """The HRI disassembly task for N environments: physics and worker together, read out as the
-supervisor's sample fields (SPEC 7) and as the agent's observation (paper eq. 12).
+supervisor's sample fields (docs/simulation.md) and as the agent's observation (paper eq. 12).
 
 No supervisor here: `env.py` puts one around it.
 """
@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.feed import CameraSkeleton, FaultConfig
+from cep_supervisor.adapters.camera_skeleton.selffilter import FilterConfig
 
 from .physics import CONTROL_DT, Physics, PhysicsConfig
 from .worker import SCENARIOS, Worker, WorkerConfig
@@ -47,8 +48,10 @@ class TaskConfig:
     max_steps: int = 1000  # ticks per episode: t_ep = step / max_steps
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
-    # the tracker's faults (SPEC 7: noise up to 0.02 m per axis); None: ground truth
+    # the tracker's faults (docs/skeleton.md: noise up to 0.02 m per axis); None: ground truth
     skeleton: FaultConfig | None = field(default_factory=FaultConfig)
+    # the feed's robot self-filter (docs/skeleton.md); None: off
+    self_filter: FilterConfig | None = field(default_factory=FilterConfig)
 
 
 def scenario_spec(scenario) -> dict | None:
@@ -78,7 +81,9 @@ class HriTask:
         self.physics = physics if physics is not None else Physics(n_envs, self.config.physics)
         self.worker = Worker(n_envs, self.config.worker, CONTROL_DT)
         if skeleton_feed is None and self.config.skeleton is not None:
-            skeleton_feed = CameraSkeleton(n_envs, self.config.skeleton, CONTROL_DT)
+            skeleton_feed = CameraSkeleton(
+                n_envs, self.config.skeleton, CONTROL_DT, self_filter=self.config.self_filter
+            )
         self.skeleton_feed = skeleton_feed
         self.step_count = np.zeros(n_envs, dtype=np.int64)
         self.episode = np.full(n_envs, -1, dtype=np.int64)
@@ -112,7 +117,7 @@ class HriTask:
         self.physics.step(action)
         self.step_count += 1
         self.seq += 1
-        self.worker.step(self.step_count, self.physics.progress)
+        self.worker.step(self.step_count, self.physics.progress, self.physics.tcp)
         self._track(None)
 
     def _track(self, rows) -> None:
@@ -135,7 +140,7 @@ class HriTask:
         return self.step_count * CONTROL_DT
 
     def fields(self) -> dict[str, np.ndarray]:
-        """The sample fields of SPEC 7, (N, ...) each."""
+        """The sample fields the HRI model reads (docs/simulation.md), (N, ...) each."""
         return {
             "tcp": self.physics.tcp,
             "tcp_prev": self.tcp_prev,

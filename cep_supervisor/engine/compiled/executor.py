@@ -17,6 +17,7 @@ import os
 import platform
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -37,15 +38,22 @@ def cache_dir() -> Path:
     return Path(base) / "cep-supervisor"
 
 
+def _package_version() -> str:
+    """The installed distribution's version (read from its metadata: the engine wing does not
+    import the top package)."""
+    try:
+        return metadata.version("cep-supervisor")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _versions() -> str:
     import llvmlite
     import numba
 
-    from ... import __version__
-
     return "|".join(
         [
-            f"cep-supervisor {__version__}",
+            f"cep-supervisor {_package_version()}",
             f"codegen {CODEGEN_VERSION}",
             f"numba {numba.__version__}",
             f"llvmlite {llvmlite.__version__}",
@@ -241,8 +249,15 @@ class CompiledExecutor:
             corrected=ob[:, 1 : 1 + A],
             fired=lambda: self._fired(of, ob),
             active=(self._intervals, _Columns(ob, self._b_active)),
-            events=lambda: self._events(of, ob, (episode, step, t)),
+            events=lambda: self._events(of, ob, (episode, step, self._times(step, t))),
         )
+
+    def _times(self, step, t) -> np.ndarray:
+        """Each row's timestamp as the kernel took it: t, or step x dt where there is none."""
+        dt = self.plan.model.dt
+        if not len(t):
+            return step * dt
+        return np.where(np.isnan(t), step * dt, t)
 
     def _fired(self, of, ob) -> list:
         masks = ob[:, self._b_fired : self._b_events]
