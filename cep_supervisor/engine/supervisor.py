@@ -72,7 +72,8 @@ class Supervisor:
         self._state = State(self.plan.layout, max(1, int(n_envs)))
         self._full_rows = np.arange(self._state.capacity)
         self._no_reset: np.ndarray | None = None
-        self._cached_inputs: dict[int, tuple] = {}  # n -> defaults of episode, reset, t
+        self._cached_inputs: dict[int, tuple] = {}  # n -> defaults of episode, reset, t, env
+        self._batch_layouts: dict[int, tuple] = {}  # n -> the fields' shapes, for a kernel
         self._compiled = None  # the compiled executor of the current field shapes
         self._packed = None  # the state packed for it, when it ran last
         self._progress = progress
@@ -192,6 +193,36 @@ class Supervisor:
             out[name] = arr
         return out, new
 
+    def _kernel_arguments(self, fields: Mapping, n: int) -> list | None:
+        """The compiled kernel's field arguments where every field of the batch is as it
+        should be (a C-contiguous float64 array of its known shape, the kernel's fields all
+        there), checked in one pass; else None, and `_fields` takes them the general way."""
+        compiled = self._compiled
+        known = self._batch_layouts.get(n)
+        if known is None or known[0] is not compiled:
+            position = {name: k for k, name in enumerate(compiled.fields)}
+            layout = {
+                name: ((n, *shape), position.get(name, -1)) for name, shape in self._shapes.items()
+            }
+            known = self._batch_layouts[n] = (compiled, layout, len(position))
+        _, layout, count = known
+        args, filled = [None] * count, 0
+        for name, value in fields.items():
+            entry = layout.get(name)
+            if (
+                entry is None
+                or type(value) is not np.ndarray
+                or value.dtype is not _F8
+                or value.shape != entry[0]
+            ):
+                return None
+            if entry[1] >= 0:
+                if not value.flags.c_contiguous:
+                    return None
+                args[entry[1]] = value
+                filled += 1
+        return args if filled == count else None
+
     def check_fields(self, fields: Mapping) -> None:
         """Raise EvaluationError if one sample's fields do not fit the field shapes (declared by
         the model, or fixed by the first tick that evaluated the field)."""
@@ -278,6 +309,7 @@ class Supervisor:
             fb = self._step_compiled(field_arrays, step, t, episode, reset, env)
             if new_shapes:
                 self._shapes.update(new_shapes)
+                self._batch_layouts.clear()
             return fb
         st = self._columns()
         L = st.gather(rows)
@@ -292,6 +324,7 @@ class Supervisor:
         fb = self.executor.tick(ctx, env, episode, fresh)
         if new_shapes:
             self._shapes.update(new_shapes)
+            self._batch_layouts.clear()
         st.scatter(rows, L)
         return fb
 
@@ -299,10 +332,15 @@ class Supervisor:
         """The compiled executor's tick, with its inputs checked as `step` checks them (the
         kernel fills in a missing t); None where a field shows a shape for the first time
         (`step` takes it the general way)."""
+        cached = self._cached_inputs.get(n)
+        if cached is None:
+            cached = self._cached_inputs[n] = (
+                np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(0), np.arange(n)
+            )  # fmt: skip
         if env is None:
-            if n > self.n_envs:
+            if n > len(self._full_rows):
                 self._grow(n)
-            env = self._full_rows[:n]
+            env = cached[3]
         else:
             env = _vector(env, _I8)
             if len(env) != n:
@@ -318,26 +356,25 @@ class Supervisor:
                         "an environment appears twice in one batch; send its samples in "
                         "separate calls"
                     )
-            if n and env.max() >= self.n_envs:
+            if n and env.max() >= len(self._full_rows):
                 self._grow(int(env.max()) + 1)
-        cached = self._cached_inputs.get(n)
-        if cached is None:
-            cached = self._cached_inputs[n] = (
-                np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(0)
-            )  # fmt: skip
         episode = cached[0] if episode is None else _vector(episode, _I8)
         t = cached[2] if t is None else _vector(t, _F8)
         reset = cached[1] if reset is None else _vector(reset, _B1)
         if not (len(episode) == n and len(t) in (0, n) and len(reset) == n):
             raise ValueError("step, episode, t and reset must have the same length")
-        fields, new_shapes = self._fields(fields, n)
-        if new_shapes:
-            return None
+        compiled = self._compiled
+        args = self._kernel_arguments(fields, n)  # the common case, checked in one pass
+        if args is None:
+            fields, new_shapes = self._fields(fields, n)
+            if new_shapes:
+                return None
+            args = compiled.arguments_of(fields, n)
         if self._packed is None:
             from .compiled.executor import PackedState
 
-            self._packed = PackedState.of_columns(self.plan, self._compiled.layout, self._state)
-        return self._compiled.run(self._packed, env, env, fields, step, t, episode, reset)
+            self._packed = PackedState.of_columns(self.plan, compiled.layout, self._state)
+        return compiled.run(self._packed, env, env, args, step, t, episode, reset)
 
     def _step_compiled(self, fields, step, t, episode, reset, env) -> Feedback:
         compiled = self._compiled
@@ -350,7 +387,8 @@ class Supervisor:
             if self._no_reset is None or len(self._no_reset) != n:
                 self._no_reset = np.zeros(n, dtype=bool)
             reset = self._no_reset
-        return compiled.run(self._packed, env, env, fields, step, t, episode, reset)
+        args = compiled.arguments_of(fields, n)
+        return compiled.run(self._packed, env, env, args, step, t, episode, reset)
 
     def _grow(self, capacity: int) -> None:
         capacity = max(capacity, 2 * self.n_envs)

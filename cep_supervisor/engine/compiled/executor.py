@@ -17,6 +17,8 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Mapping
+from functools import cached_property
 from importlib import metadata
 from pathlib import Path
 
@@ -194,22 +196,30 @@ class CompiledExecutor:
         if progress is not None and not cached:
             progress(f"compiling the model {self.plan.model.name!r} (cached after the first time)")
         started = time.perf_counter()
-        self._call(np.zeros(0, dtype=np.int64), PackedState(self.plan, self.layout, 1), {},
+        self._call(np.zeros(0, dtype=np.int64), PackedState(self.plan, self.layout, 1),
+                   self.arguments_of({}, 0),
                    np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=bool))  # fmt: skip
         return time.perf_counter() - started, cached
 
-    def _call(self, rows, packed, fields, step, t, episode, reset):
+    def arguments_of(self, fields: Mapping, n: int) -> list:
+        """The kernel's field arguments from checked float64 batch arrays: a missing field is
+        missing data (NaN), a strided one is copied."""
+        args = []
+        for name in self.fields:
+            value = fields.get(name)
+            if value is None:
+                value = self._missing(name, n)
+            elif not value.flags.c_contiguous:
+                value = np.ascontiguousarray(value)
+            args.append(value)
+        return args
+
+    def _call(self, rows, packed, args, step, t, episode, reset):
         n = len(rows)
         of = np.zeros((n, self._widths[0]))
         oi = np.zeros((n, self._widths[1]), dtype=np.int8)
         ob = np.zeros((n, self._widths[2]), dtype=bool)
-        args = [fields.get(name) for name in self.fields]
-        for k, value in enumerate(args):
-            if value is None:  # missing from these samples: missing data
-                args[k] = self._missing(self.fields[k], n)
-            elif not value.flags.c_contiguous:
-                args[k] = np.ascontiguousarray(value)
         self.kernel(rows, packed.F, packed.I, packed.B, *args, step, t, episode, reset, of, oi, ob)
         return of, oi, ob
 
@@ -220,26 +230,13 @@ class CompiledExecutor:
             value = self._nan_fields[(name, n)] = np.full((n, *self.field_shapes[name]), np.nan)
         return value
 
-    def run(self, packed: PackedState, rows, env, fields, step, t, episode, reset) -> Feedback:
-        """One tick over the engine rows `rows` (an int64 array); inputs as the numpy
-        executor's, float64 and int64 arrays of the batch. The conditions that fired and the
-        events are made into lists only if asked for."""
-        of, oi, ob = self._call(rows, packed, fields, step, t, episode, reset)
-        A = self.plan.n_actions
-        return Feedback(
-            env=env,
-            episode=episode,
-            step=step,
-            reward=of[:, 0],
-            has_reward=ob[:, 0],
-            terminate=oi[:, 0],
-            hint=oi[:, 1 : 1 + A],
-            correction=of[:, 1 : 1 + A],
-            corrected=ob[:, 1 : 1 + A],
-            fired=lambda: self._fired(of, ob),
-            active=(self._intervals, _Columns(ob, self._b_active)),
-            events=lambda: self._events(of, ob, (episode, step, self._times(step, t))),
-        )
+    def run(self, packed: PackedState, rows, env, args, step, t, episode, reset) -> Feedback:
+        """One tick over the engine rows `rows` (an int64 array); `args` the kernel's fields
+        (`fields`, in order: C-contiguous float64 batch arrays), the rest float64 and int64
+        arrays of the batch. The conditions that fired and the events are made into lists
+        only if asked for."""
+        of, oi, ob = self._call(rows, packed, args, step, t, episode, reset)
+        return _KernelFeedback(self, of, oi, ob, env, episode, step, t)
 
     def _times(self, step, t) -> np.ndarray:
         """Each row's timestamp as the kernel took it: t, or step x dt where there is none."""
@@ -269,6 +266,44 @@ class CompiledExecutor:
                 (kind, element, name, masks[:, k], closed_info if closing else tick_info)
             )
         return entries
+
+
+class _KernelFeedback(Feedback):
+    """A compiled tick's answer: its arrays are views of the kernel's three output matrices,
+    each made when first read (a tick costs microseconds here, and most callers read a few)."""
+
+    def __init__(self, executor: CompiledExecutor, of, oi, ob, env, episode, step, t):
+        self.env, self.episode, self.step = env, episode, step
+        self._of, self._oi, self._ob, self._actions = of, oi, ob, executor.plan.n_actions
+        self._fired_source = lambda: executor._fired(of, ob)
+        self._active = (executor._intervals, _Columns(ob, executor._b_active))
+        self._events_source = lambda: executor._events(
+            of, ob, (episode, step, executor._times(step, t))
+        )
+
+    @cached_property
+    def reward(self):
+        return self._of[:, 0]
+
+    @cached_property
+    def has_reward(self):
+        return self._ob[:, 0]
+
+    @cached_property
+    def terminate(self):
+        return self._oi[:, 0]
+
+    @cached_property
+    def hint(self):
+        return self._oi[:, 1 : 1 + self._actions]
+
+    @cached_property
+    def correction(self):
+        return self._of[:, 1 : 1 + self._actions]
+
+    @cached_property
+    def corrected(self):
+        return self._ob[:, 1 : 1 + self._actions]
 
 
 class _Columns:
