@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -371,6 +372,24 @@ def test_evaluate_with_no_supervisor_waits_its_timeout_out():
         assert time.monotonic() - started >= 0.3  # not at once: a retry loop cannot spin
         with pytest.raises(SupervisorTimeout):  # (a kind of it, for older callers)
             c.evaluate_many([state], timeout=0.2)
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda s: s.pop("env"), "the state has no 'env' key"),
+        (lambda s: s.update(env=None), "'env' must be an integer or a string, got None"),
+        (lambda s: s.update(env="a/b"), "must be one key-expression chunk"),
+    ],
+)
+def test_a_state_without_a_usable_env_is_a_value_error_that_names_it(change, words):
+    port = free_port()
+    with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
+        state = hri_episode("wrong-way", env=1)[0]
+        change(state)
+        for send in (c.publish, lambda s: c.evaluate(s, timeout=0.1)):
+            with pytest.raises(ValueError, match=re.escape(words)):
+                send(state)
 
 
 def test_an_agent_that_restarts_starts_its_seq_again():

@@ -65,6 +65,28 @@ def _reply_error(payload: bytes, state: dict) -> Exception:
     return SupervisorError(message)
 
 
+def _env_of(state) -> str:
+    """The key-expression chunk of a state's environment (docs/protocol.md, "Key
+    expressions"); a ValueError that names what is wrong before anything is sent."""
+    if not isinstance(state, dict):
+        raise ValueError(f"a state is a dict (docs/protocol.md#state), got {type(state).__name__}")
+    if "env" not in state:
+        raise ValueError(
+            "the state has no 'env' key: every state names its environment (an integer or a "
+            f"string), got the keys {sorted(map(str, state))}"
+        )
+    env = state["env"]
+    if isinstance(env, bool) or not isinstance(env, (int, str)):
+        raise ValueError(f"the state's 'env' must be an integer or a string, got {env!r}")
+    text = str(env)
+    if not text or any(c in text for c in "/*$?#"):
+        raise ValueError(
+            f"the state's 'env' {text!r} must be one key-expression chunk: not empty, no '/', "
+            "'*', '$', '?' or '#'"
+        )
+    return text
+
+
 def _unpacked(sample) -> object:
     """A sample's payload decoded; None where it is not msgpack (it is no answer)."""
     try:
@@ -161,7 +183,7 @@ class SupervisorClient:
     # ------------------------------------------------------------------------------ lock-step
     def _query(self, state: dict, timeout: float):
         return self.z.get(
-            f"{self.prefix}/{state['env']}/evaluate",
+            f"{self.prefix}/{_env_of(state)}/evaluate",
             payload=P.pack(state),
             timeout=timeout,
             target=zenoh.QueryTarget.ALL,
@@ -226,8 +248,9 @@ class SupervisorClient:
         self._watch(env)
 
     def publish(self, state: dict) -> None:
-        self._watch(state["env"])
-        self.put(f"{self.prefix}/{state['env']}/state", P.pack(state))
+        env = _env_of(state)
+        self._watch(env)
+        self.put(f"{self.prefix}/{env}/state", P.pack(state))
 
     def publish_batch(self, group: str, batch: dict) -> None:
         self._watch(f"batch/{group}")
