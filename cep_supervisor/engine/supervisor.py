@@ -141,8 +141,9 @@ class Supervisor:
         return self._state
 
     def state_bytes(self) -> int:
-        """The memory the per-environment state takes now."""
-        return self._packed.nbytes() if self._packed is not None else self._state.nbytes()
+        """The memory the per-environment state takes now (both forms, where both are held)."""
+        packed = self._packed.nbytes() if self._packed is not None else 0
+        return packed + self._state.nbytes()
 
     @property
     def n_envs(self) -> int:
@@ -392,18 +393,13 @@ class Supervisor:
                 return None
             args = compiled.arguments_of(fields, n)
         if self._packed is None:
-            from .compiled.executor import PackedState
-
-            self._packed = PackedState.of_columns(self.plan, compiled.layout, self._state)
+            self._pack()
         return compiled.run(self._packed, env, env, args, step, t, episode, reset)
 
     def _step_compiled(self, fields, step, t, episode, reset, env) -> Feedback:
         compiled = self._compiled
-        if self._packed is None:  # the numpy executor ran last, or none did: pack its state
-            from .compiled.executor import PackedState
-
-            self._packed = PackedState.of_columns(self.plan, compiled.layout, self._state)
-            self._state.drop_columns()  # the packed state is the live one now: no second copy
+        if self._packed is None:  # the numpy executor ran last, or none did
+            self._pack()
         n = len(step)
         if reset is None:
             if self._no_reset is None or len(self._no_reset) != n:
@@ -411,6 +407,14 @@ class Supervisor:
             reset = self._no_reset
         args = compiled.arguments_of(fields, n)
         return compiled.run(self._packed, env, env, args, step, t, episode, reset)
+
+    def _pack(self) -> None:
+        """Pack the state for the compiled executor: the packed form is the live one from now
+        on, and the columns are dropped (no second copy; `_columns` makes them again)."""
+        from .compiled.executor import PackedState
+
+        self._packed = PackedState.of_columns(self.plan, self._compiled.layout, self._state)
+        self._state.drop_columns()
 
     def _grow(self, capacity: int) -> None:
         capacity = max(capacity, 2 * self.n_envs)
