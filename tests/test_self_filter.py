@@ -307,3 +307,24 @@ def test_a_real_hand_on_the_robot_still_fires_the_safety_condition_with_the_filt
             assert links.distance(seen[None], core.task.physics.tcp[i : i + 1])[0, nearest] < margin
     assert ended.all()
     assert feed.self_filter.counters["keypoints_removed"] == 0
+
+
+def test_the_compiled_near_test_is_the_capsule_distance_of_links():
+    # points around the arm at random TCPs (some unknown), many close to the margin: the
+    # filter's compiled test says "near" exactly where links.distance is within the margin
+    rng = np.random.default_rng(5)
+    k = 400
+    tcp = np.column_stack(
+        [rng.uniform(0.3, 0.9, k), rng.uniform(-0.4, 0.4, k), rng.uniform(0, 0.2, k)]
+    )
+    tcp[::37] = np.nan
+    kp = rng.uniform([-0.3, -0.7, -0.3], [1.1, 0.7, 0.9], (k, 17, 3))
+    kp[::5, 3] = np.nan
+    f = SelfFilter(k)
+    near = f._near(kp, tcp)
+    distance = links.distance(kp, tcp, f.config.arm)
+    np.testing.assert_array_equal(near, distance <= f.config.margin)
+    assert 0 < near.sum() < near.size
+    # the points within a millimetre of the margin are among them
+    edge = np.isclose(distance, f.config.margin, atol=1e-3)
+    assert edge.any() and (near[edge] == (distance[edge] <= f.config.margin)).all()

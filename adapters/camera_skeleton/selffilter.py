@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from cep_supervisor.adapters.camera_skeleton.coco import BONES
 
@@ -107,6 +108,10 @@ class SelfFilter:
         self._all = np.arange(n_envs)
         self._frames = 0  # frames with nothing on the robot (a bone sample every few)
         self._marked = False  # the last frame on the robot left removals and flags
+        arm = self.config.arm
+        # base, shoulder, (elbow lift, 0, 0): the arm's constants for `_near_links`
+        self._arm_points = np.array([arm.base, arm.shoulder, (arm.elbow_lift, 0.0, 0.0)])
+        self._radii = np.asarray(arm.radii, dtype=np.float64)
 
     def reset(self, rows) -> None:
         rows = np.atleast_1d(rows)
@@ -240,21 +245,10 @@ class SelfFilter:
         """(k, 17): the keypoints within `margin` of a link (NaN, or no robot: False), the
         exact test only where a keypoint lies in the box around the arm."""
         c = self.config
-        arm = c.arm
         tcp = np.asarray(tcp, dtype=np.float64)
-        reach = max(arm.radii) + c.margin
-        # the box around base, shoulder, elbow and TCP: the elbow lies above the middle of
-        # shoulder and TCP, so only its height can pass the others'
-        corner = np.array([arm.base, arm.shoulder])
-        top = (arm.shoulder[2] + tcp[:, 2]) / 2 + arm.elbow_lift
-        low = np.minimum(tcp, corner.min(axis=0)) - reach
-        high = np.maximum(tcp, corner.max(axis=0))
-        high[:, 2] = np.maximum(high[:, 2], top)
-        high += reach
-        inside = ((kp >= low[:, None]) & (kp <= high[:, None])).all(axis=-1)
-        if not inside.any():
-            return inside
-        return inside & (links.distance(kp, tcp, arm) <= c.margin)
+        near = np.empty(kp.shape[:2], dtype=bool)
+        _near_links(kp, tcp, self._arm_points, self._radii, c.margin, near)
+        return near
 
     def _within_reach(self, kp, where, when, t) -> np.ndarray:
         """(k, 17): each keypoint is no further from `where` (seen at `when`) than a body part
@@ -300,3 +294,52 @@ def _to(flags: np.ndarray, anchor: np.ndarray) -> np.ndarray:
     counted_at_a = (flags & anchor[:, _B]).astype(np.float64)  # for end a, when b anchors
     counted_at_b = (flags & anchor[:, _A]).astype(np.float64)
     return counted_at_a @ _END_A + counted_at_b @ _END_B
+
+
+@njit(cache=True, nogil=True)
+def _near_links(kp, tcp, arm, radii, margin, near) -> None:  # pragma: no cover (compiled)
+    """near (k, 17) = each keypoint of kp (k, 17, 3) within `margin` of a link of the arm at
+    tcp (k, 3): the arithmetic of `links.distance`, operation for operation (so the same
+    bits), tried only for a keypoint inside the box around base, shoulder, elbow and TCP.
+    arm: base, shoulder, (elbow lift, 0, 0); radii: the links' (3,). One loop instead of
+    some thirty numpy calls on arrays of a few elements: the filter's cost per tick."""
+    base, shoulder, lift = arm[0], arm[1], arm[2, 0]
+    reach = max(radii[0], max(radii[1], radii[2])) + margin
+    joint = np.empty((4, 3))
+    low = np.empty(3)
+    high = np.empty(3)
+    for r in range(kp.shape[0]):
+        near[r, :] = False
+        if np.isnan(tcp[r, 0]) or np.isnan(tcp[r, 1]) or np.isnan(tcp[r, 2]):
+            continue  # the robot's position unknown: nothing is near it
+        for d in range(3):  # links.joints
+            joint[0, d] = base[d]
+            joint[1, d] = shoulder[d]
+            joint[2, d] = (shoulder[d] + tcp[r, d]) / 2
+            joint[3, d] = tcp[r, d]
+            low[d] = min(tcp[r, d], min(base[d], shoulder[d])) - reach
+            high[d] = max(tcp[r, d], max(base[d], shoulder[d]))
+        joint[2, 2] += lift
+        high[2] = max(high[2], joint[2, 2])
+        for d in range(3):
+            high[d] += reach
+        for i in range(kp.shape[1]):
+            p = kp[r, i]
+            if not (
+                low[0] <= p[0] <= high[0]
+                and low[1] <= p[1] <= high[1]
+                and low[2] <= p[2] <= high[2]
+            ):
+                continue  # outside the box (or NaN)
+            best = np.inf
+            for li in range(3):
+                a, b = joint[li], joint[li + 1]
+                ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+                ap0, ap1, ap2 = p[0] - a[0], p[1] - a[1], p[2] - a[2]
+                u = (ap0 * ab0 + ap1 * ab1 + ap2 * ab2) / max(
+                    ab0 * ab0 + ab1 * ab1 + ab2 * ab2, 1e-12
+                )
+                u = min(max(u, 0.0), 1.0)
+                g0, g1, g2 = ap0 - u * ab0, ap1 - u * ab1, ap2 - u * ab2
+                best = min(best, np.sqrt(g0 * g0 + g1 * g1 + g2 * g2) - radii[li])
+            near[r, i] = best <= margin

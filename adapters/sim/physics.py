@@ -76,9 +76,17 @@ class Physics:
             for _ in range(n_envs - 1)
         ]
         self.datas = [mujoco.MjData(m) for m in self.models]
+        site, body = base.site("tcp").id, base.body("tcp").id
+        # each scene's arrays that a tick reads and writes, as views taken once (MjData makes
+        # a new array object at each attribute read): ctrl, TCP site, constraint force, push
+        self._io = [
+            (d.ctrl, d.site_xpos[site], d.qfrc_constraint[:3], d.xfrc_applied[body, :3])
+            for d in self.datas
+        ]
+        self._frictionloss = [m.dof_frictionloss for m in self.models]
         self.substeps = max(1, round(CONTROL_DT / base.opt.timestep))
-        self._site = base.site("tcp").id
-        self._body = base.body("tcp").id
+        self._site = site
+        self._body = body
         self._y_dof = base.joint("y").dofadr[0]
         self._worker = base.body("worker").mocapid[0]
         self.start = np.zeros((n_envs, 3))  # TCP at the start of the episode
@@ -111,7 +119,7 @@ class Physics:
             mujoco.mj_step(m, d, nstep=40)  # settle onto the slot's floor (0.2 s)
             self.friction[i] = mu
             self._measure(i)
-            m.dof_frictionloss[self._y_dof] = mu * self._normal(i)
+            self._set_friction((i,))
             self.start[i] = self.tcp_true[i]
             self.tcp[i] = self.tcp_true[i]
             self.setpoint[i] = 0.0
@@ -130,13 +138,16 @@ class Physics:
         delta = target - offset
         velocity = delta / CONTROL_DT
         ramp = offset[:, None, :] + self._ramp * delta[:, None, :]  # (N, substeps, 2)
+        tcp, force = self.tcp_true, self.force
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
-            d.ctrl[3:5] = velocity[i]
+            ctrl, site, constraint, push = self._io[i]
+            ctrl[3:5] = velocity[i]
             for s in range(self.substeps):
-                d.ctrl[0:2] = ramp[i, s]
+                ctrl[0:2] = ramp[i, s]
                 mujoco.mj_step(m, d)
-            self._measure(i)
-            m.dof_frictionloss[self._y_dof] = self.friction[i] * self._normal(i)
+            tcp[i] = site
+            np.add(constraint, push, out=force[i])
+        self._set_friction(range(self.n))
         self.setpoint = target
         self.executed = delta
         moved = (np.abs(self.tcp_true - self.tcp) > c.report_deadband).any(axis=1)
@@ -145,15 +156,18 @@ class Physics:
         self._update_progress()
 
     def _measure(self, i: int) -> None:
-        d = self.datas[i]
-        self.tcp_true[i] = d.site_xpos[self._site]
+        _, site, constraint, push = self._io[i]
+        self.tcp_true[i] = site
         # slide joints along x, y, z: the world axes; plus any push from outside (a collision
         # with the worker, a test's spike), as the arm's joint-torque sensors would feel it
-        self.force[i] = d.qfrc_constraint[:3] + d.xfrc_applied[self._body, :3]
+        np.add(constraint, push, out=self.force[i])
 
-    def _normal(self, i: int) -> float:
-        """The normal force of the slot on the peg: its floor (z) and walls (x)."""
-        return abs(self.force[i, 0]) + abs(self.force[i, 2])
+    def _set_friction(self, rows) -> None:
+        """The peg's Coulomb friction for the next tick: mu times the normal force of the
+        slot on the peg, its floor (z) and walls (x), at the end of this one."""
+        normal = self.friction * (np.abs(self.force[:, 0]) + np.abs(self.force[:, 2]))
+        for i in rows:
+            self._frictionloss[i][self._y_dof] = normal[i]
 
     # ---------------------------------------------------------------------------- measurements
     def _update_progress(self) -> None:
