@@ -122,17 +122,22 @@ class HriTask:
 
     def _track(self, rows) -> None:
         """The keypoints the tracker reports for `rows` (all by default) at this tick."""
-        rows = self._all if rows is None else rows
-        truth = self.worker.keypoints[rows]
+        every = rows is None  # all rows, in order: slices, not copies by index
+        rows = slice(None) if every else rows
+        truth = self.worker.keypoints.copy() if every else self.worker.keypoints[rows]
+        tcp = self.physics.tcp.copy() if every else self.physics.tcp[rows]
         if self.skeleton_feed is None:
             self.keypoints[rows] = truth
         else:
             self.keypoints[rows] = self.skeleton_feed.observe(
-                truth, rows, self.step_count[rows] * CONTROL_DT, self.physics.tcp[rows]
+                truth, self._all if every else rows, self.step_count[rows] * CONTROL_DT, tcp
             )
         # what the agent sees: each keypoint relative to the TCP, the last tracked one held
-        rel = self.keypoints[rows] - self.physics.tcp[rows, None, :]
-        self._last_seen[rows] = np.where(np.isnan(rel), self._last_seen[rows], rel)
+        rel = self.keypoints[rows] - tcp[:, None, :]
+        if every:
+            np.copyto(self._last_seen, rel, where=~np.isnan(rel))
+        else:
+            self._last_seen[rows] = np.where(np.isnan(rel), self._last_seen[rows], rel)
 
     # --------------------------------------------------------------------------------- views
     @property

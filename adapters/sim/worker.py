@@ -102,6 +102,8 @@ class Worker:
         self.keypoints = np.zeros((n_envs, 17, 3))
         self.target = np.zeros((n_envs, 2))
         self._still = np.ones(n_envs, dtype=bool)  # standing, facing the part: nothing moves
+        self._next_at = np.full(n_envs, np.inf)  # the earliest threshold of a switch or reach
+        self._reaching = False  # some row's reach has begun (`reach` > 0)
         self._pose()
 
     # ---------------------------------------------------------------------------------- reset
@@ -154,6 +156,8 @@ class Worker:
         self.reach[rows] = 0.0
         self._grip[rows] = np.nan
         self._still[rows] = True
+        self._update_next()
+        self._reaching = bool(_count(self.reach > 0))
         self._pose(rows)
 
     # ----------------------------------------------------------------------------------- step
@@ -163,7 +167,27 @@ class Worker:
         leave = tick == self.choose_tick
         if _count(leave):
             self._walk(leave, self.side[leave], crossing=False)
-        # switches: once the worker has left point 1 and the extraction passed the threshold
+        # switches and reaches: once the worker has left point 1 and the extraction passed the
+        # threshold (the earliest of a row's thresholds first: on most ticks none is due)
+        due = (progress >= self._next_at) & (tick >= self.choose_tick)
+        if _count(due):
+            self._events(tick, progress)
+        if _count(self._still) < self.n:
+            self._move(np.flatnonzero(~self._still))
+        if not self._reaching:
+            return
+        reaching = np.flatnonzero(self.reach > 0)
+        if len(reaching) and tcp is not None:
+            self.reach[reaching] = np.minimum(
+                self.reach[reaching] + self.dt / self.config.reach_time, 1.0
+            )
+            self._grip[reaching] = links.along(tcp[reaching], np.full((len(reaching), 1), GRIP))[
+                :, 0
+            ]
+            self._pose(reaching)
+
+    def _events(self, tick: np.ndarray, progress: np.ndarray) -> None:
+        """The switches and reaches whose threshold the extraction passed at this tick."""
         switch = (progress >= self.switch_side_at) & (tick >= self.choose_tick)
         if _count(switch):
             self.side[switch] *= -1
@@ -179,17 +203,12 @@ class Worker:
             self.legs[reach] = 0
             self.reach[reach] = 1e-9
             self._still[reach] = False
-        if _count(self._still) < self.n:
-            self._move(np.flatnonzero(~self._still))
-        reaching = np.flatnonzero(self.reach > 0)
-        if len(reaching) and tcp is not None:
-            self.reach[reaching] = np.minimum(
-                self.reach[reaching] + self.dt / self.config.reach_time, 1.0
-            )
-            self._grip[reaching] = links.along(tcp[reaching], np.full((len(reaching), 1), GRIP))[
-                :, 0
-            ]
-            self._pose(reaching)
+            self._reaching = True
+        self._update_next()
+
+    def _update_next(self) -> None:
+        np.minimum(np.minimum(self.switch_side_at, self.switch_mode_at), self.reach_at,
+                   out=self._next_at)  # fmt: skip
 
     def _walk(self, rows: np.ndarray, side: np.ndarray, crossing: bool) -> None:
         spot = np.where(side[:, None] > 0, SPOTS["left"], SPOTS["right"])
