@@ -10,7 +10,9 @@ Beside them, in the same run and on the same samples:
 Targets (docs/performance.md): the compiled executor's median tick at most 10 us at N = 1 and at
 least 5x RTAMT's env-ticks/s; at N = 4096 at least 5x the floor's, the Approach (trajectory)
 conditions on. Timings are medians over the ticks of a run, the best of several runs (the
-machine's noise only adds time); the executors and the floor take turns tick by tick.
+machine's noise only adds time); the executors and the floor take turns tick by tick. The
+compiled executor is also timed back to back ("alone"), as RTAMT is: interleaved with the other
+rows, each of its ticks starts with colder caches, which at N = 1 doubles it.
 
     python bench/engine.py [--ticks 300] [--repeats 5] [--json]
 """
@@ -175,6 +177,18 @@ def measure(n: int, ticks: int, repeats: int, eps, with_rtamt: bool, model=None)
     out = {k: min(v) for k, v in medians.items() if v}
     out["agree"] = agree if full else None
     out["state_bytes_per_env"] = state
+    # the compiled executor back to back, as RTAMT is timed: no other row's work between its
+    # ticks to evict its caches (interleaved, each tick starts colder)
+    alone = []
+    for _ in range(repeats):
+        sup = Supervisor(model, n_envs=n, backend="compiled")
+        ts = []
+        for fields, step, episode in inputs:
+            t0 = time.perf_counter()
+            sup.step(fields, step=step, episode=episode)
+            ts.append(time.perf_counter() - t0)
+        alone.append(float(np.median(ts)))
+    out["compiled_alone"] = min(alone)
     if with_rtamt:
         monitors = rtamt_monitors(n)
         signals = [rtamt_inputs(f, s) for f, s, _ in inputs[: min(ticks, 100)]]
@@ -215,6 +229,8 @@ def main() -> None:
                 "rtamt": rate(n, r.get("rtamt")),
                 "tick_us_numpy": r["numpy"] * 1e6,
                 "tick_us_compiled": r["compiled"] * 1e6,
+                "engine_compiled_alone": rate(n, r["compiled_alone"]),
+                "tick_us_compiled_alone": r["compiled_alone"] * 1e6,
                 "tick_us_floor": r["floor"] * 1e6,
                 "tick_us_rtamt": None if "rtamt" not in r else r["rtamt"] * 1e6,
                 "agree_with_floor": r["agree"],
@@ -229,8 +245,9 @@ def main() -> None:
         print(json.dumps({"rows": rows}, indent=1))
         return
     table = Table(title="HRI model, env-ticks/s (median tick; higher is better)")
-    for col in ("N", "compiled", "tick (us)", "numpy", "tick (us) ", "floor (numpy)",
-                "compiled/floor", "rtamt", "compiled/rtamt", "agree", "state B/env"):  # fmt: skip
+    for col in ("N", "compiled", "tick (us)", "alone", "tick (us)  ", "numpy", "tick (us) ",
+                "floor (numpy)", "compiled/floor", "rtamt", "alone/rtamt", "agree",
+                "state B/env"):  # fmt: skip
         table.add_column(col, justify="right")
     for row in rows:
         n, rt = row["n"], row["rtamt"]
@@ -238,12 +255,14 @@ def main() -> None:
             str(n),
             f"{row['engine_compiled']:,.0f}",
             f"{row['tick_us_compiled']:,.1f}",
+            f"{row['engine_compiled_alone']:,.0f}",
+            f"{row['tick_us_compiled_alone']:,.1f}",
             f"{row['engine_numpy']:,.0f}",
             f"{row['tick_us_numpy']:,.1f}",
             f"{row['floor']:,.0f}",
             f"{row['engine_compiled'] / row['floor']:.2f}x",
             "-" if rt is None else f"{rt:,.0f}",
-            "-" if rt is None else f"{row['engine_compiled'] / rt:.1f}x",
+            "-" if rt is None else f"{row['engine_compiled_alone'] / rt:.1f}x",
             "yes" if all(row["agree_with_floor"].values()) else "NO",
             f"{row['state_bytes_per_env']['numpy']:,.0f}",
         )

@@ -281,16 +281,31 @@ class CompiledExecutor:
 
 class _KernelFeedback(Feedback):
     """A compiled tick's answer: its arrays are views of the kernel's three output matrices,
-    each made when first read (a tick costs microseconds here, and most callers read a few)."""
+    and its lists of fired conditions, intervals and events are made from them, each when
+    first read (a tick costs microseconds here, and most callers read a few)."""
 
     def __init__(self, executor: CompiledExecutor, of, oi, ob, env, episode, step, t):
         self.env, self.episode, self.step = env, episode, step
-        self._of, self._oi, self._ob, self._actions = of, oi, ob, executor.plan.n_actions
-        self._fired_source = lambda: executor._fired(of, ob)
-        self._active = (executor._intervals, _Columns(ob, executor._b_active))
-        self._events_source = lambda: executor._events(
-            of, ob, (episode, step, executor._times(step, t))
-        )
+        self._executor, self._of, self._oi, self._ob, self._t = executor, of, oi, ob, t
+
+    @cached_property
+    def _fired(self) -> list:
+        return self._executor._fired(self._of, self._ob)
+
+    @cached_property
+    def _events(self) -> list:
+        executor = self._executor
+        tick_info = (self.episode, self.step, executor._times(self.step, self._t))
+        return executor._events(self._of, self._ob, tick_info)
+
+    @cached_property
+    def _active(self) -> tuple:
+        executor = self._executor
+        return executor._intervals, _Columns(self._ob, executor._b_active)
+
+    @cached_property
+    def _actions(self) -> int:
+        return self._executor.plan.n_actions
 
     @cached_property
     def reward(self):
