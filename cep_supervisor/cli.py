@@ -271,13 +271,19 @@ def cmd_recover(args) -> int:
 def cmd_deploy(args) -> int:
     """Certificates and Zenoh configs for a secure test deployment (docs/deployment.md)."""
     require("deploy", "secure")
-    from .service.secure import make_deployment, parse_agent
+    from .service.secure import CertificateAuthority, make_deployment, parse_agent
 
+    if (args.ca is None) != (args.ca_key is None):
+        print("error: --ca and --ca-key go together (the authority's certificate and key)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     try:
         agents = [parse_agent(a) for a in args.agent] or [parse_agent("agent1")]
+        ca = None if args.ca is None else CertificateAuthority.load(args.ca, args.ca_key)
         dep = make_deployment(
-            args.folder, agents, args.host, port=args.port, prefix=args.prefix, days=args.days
-        )
+            args.folder, agents, args.host, port=args.port, prefix=args.prefix, days=args.days,
+            ca=ca, ca_key_path=args.ca_key,
+        )  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -293,6 +299,11 @@ def cmd_deploy(args) -> int:
         )
         print(f"agent {name} ({share}): --zenoh-config {path}")
     print(f"a further supervisor session: --zenoh-config {dep.supervisor_connect_config}")
+    if ca is not None:
+        kept = [n for n in [dep.supervisor.name, *dep.agents] if n not in dep.issued]
+        print(f"issued: {', '.join(dep.issued) or 'none'}; kept as they were: "
+              f"{', '.join(kept) or 'none'} (restart the supervisor: it reads the access "
+              "control when it starts)")  # fmt: skip
     print(f"keep {dep.ca_key} off the deployment: whoever holds it can make identities")
     return 0
 
@@ -891,6 +902,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=7447, help="the supervisor's TLS port (7447)")
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
     p.add_argument("--days", type=int, default=365, help="how long the identities are valid")
+    p.add_argument(
+        "--ca",
+        metavar="CA.pem",
+        help="issue from this existing authority (with --ca-key) instead of a new one: the "
+        "folder's identities it signed are kept, the others issued (to add or revoke agents)",
+    )
+    p.add_argument("--ca-key", metavar="CA-KEY.pem", help="the private key of --ca")
     p.set_defaults(func=cmd_deploy)
 
     p = sub.add_parser("serve", help="run the supervisor daemon over Zenoh")

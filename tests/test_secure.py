@@ -35,7 +35,11 @@ from zenoh_helpers import free_port, serve_command  # noqa: E402
 from cep_supervisor.adapters.sim.scripted import hri_episode  # noqa: E402
 from cep_supervisor.cli import main as cli_main  # noqa: E402
 from cep_supervisor.service import protocol as P  # noqa: E402
-from cep_supervisor.service.client import SupervisorClient, SupervisorUnavailable  # noqa: E402
+from cep_supervisor.service.client import (  # noqa: E402
+    SupervisorClient,
+    SupervisorTimeout,
+    SupervisorUnavailable,
+)
 from cep_supervisor.service.secure import (  # noqa: E402
     AgentSpec,
     CertificateAuthority,
@@ -332,3 +336,100 @@ def test_the_deploy_command(tmp_path, capsys):
     assert {"cep/3/state", "cep/4/state", "cep/batch/left/state"} <= keys
     assert cli_main(["deploy", str(tmp_path / "e"), "--agent", "arm:3:left"]) == 2
     assert "cannot have batch groups" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "agents, clash",
+    [
+        (["supervisor"], "supervisor.json5"),
+        (["supervisor-connect"], "supervisor-connect.json5"),
+        (["cep-supervisor-key"], "cep-supervisor-key.pem"),
+        (["a", "a-key"], "a-key.pem"),
+        (["a-key", "a"], "a-key.pem"),
+        (["Robot", "robot"], "robot.pem"),
+        (["ca"], "ca.pem"),
+        (["ca-key"], "ca-key.pem"),
+        (["supervisor", "cep-supervisor-key"], "supervisor.json5"),
+    ],
+)
+def test_identities_whose_files_would_collide_are_refused(tmp_path, agents, clash):
+    """Every identity's files go into one folder: a name whose file is another's (the
+    supervisor's configs or key, the authority's, another agent's key) is refused, and
+    nothing is written."""
+    with pytest.raises(ValueError, match=f"its file {clash} is also"):
+        make_deployment(tmp_path / "d", agents)
+    assert not (tmp_path / "d").exists()
+
+
+def _serve(dep) -> subprocess.Popen:
+    cmd = serve_command("--id", "s9", "--log-level", "warning",
+                        "--zenoh-config", str(dep.supervisor_config))  # fmt: skip
+    return subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+
+
+def _agent_evaluates(config, proc, env: int, wait: float = 30.0) -> bool:
+    """Whether the agent of `config` gets its state answered (False: it sees no supervisor
+    within `wait` seconds, or nobody answers)."""
+    deadline = time.monotonic() + 60
+    while True:  # a client gives up at once while nothing listens yet
+        try:
+            session = zenoh.open(zenoh.Config.from_file(str(config)))
+            break
+        except zenoh.ZError:
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    with session, SupervisorClient(session=session) as c:
+        try:
+            c.wait_for_supervisor(timeout=wait)  # (a revoked agent sees no supervisor)
+        except SupervisorTimeout:
+            return False
+        try:
+            return c.evaluate(hri_episode("wrong-way", env=env)[0], timeout=WAIT)["env"] == env
+        except SupervisorUnavailable:
+            return False
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 0
+
+
+@pytest.mark.skipif(not ACL, reason="revoking an agent is the access control's work")
+def test_deploy_with_the_existing_authority_adds_and_revokes_agents(tmp_path, capsys):
+    """`deploy --ca --ca-key` issues more identities from the deployment's authority: the
+    identities it already signed keep their files (and keep working), a new agent is let
+    in, and one left out is shut out by the access control."""
+    folder, port = tmp_path / "dep", str(free_port())
+    assert cli_main(["deploy", str(folder), "--agent", "robot1", "--port", port]) == 0
+    before = {p.name: p.read_bytes() for p in folder.glob("*.pem")}
+    ca = ["--ca", str(folder / "ca.pem"), "--ca-key", str(folder / "ca-key.pem")]
+    capsys.readouterr()
+    assert cli_main(["deploy", str(folder), "--agent", "robot1", "--agent", "robot2",
+                     "--port", port, *ca]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "issued: robot2; kept as they were: cep-supervisor, robot1" in out
+    for name, data in before.items():  # nothing of the first deployment was rewritten
+        assert (folder / name).read_bytes() == data, name
+    ca_cert = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    x509.load_pem_x509_certificate((folder / "robot2.pem").read_bytes()).verify_directly_issued_by(
+        ca_cert
+    )
+    authority = CertificateAuthority.load(folder / "ca.pem", folder / "ca-key.pem")
+    dep = make_deployment(folder, ["robot1", "robot2"], port=int(port), ca=authority)
+    assert dep.issued == []
+    proc = _serve(dep)
+    try:
+        assert _agent_evaluates(dep.agent_configs["robot1"], proc, 1)
+        assert _agent_evaluates(dep.agent_configs["robot2"], proc, 2)
+    finally:
+        _stop(proc)
+    assert cli_main(["deploy", str(folder), "--agent", "robot2", "--port", port, *ca]) == 0
+    proc = _serve(dep)
+    try:
+        assert _agent_evaluates(dep.agent_configs["robot2"], proc, 3)
+        assert not _agent_evaluates(dep.agent_configs["robot1"], proc, 4, wait=2.0)  # revoked
+    finally:
+        _stop(proc)
+    assert cli_main(["deploy", str(folder), "--ca", str(folder / "ca.pem")]) == 2
+    assert "--ca and --ca-key go together" in capsys.readouterr().err

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -484,13 +485,71 @@ class Deployment:
 
     folder: Path
     ca_cert: Path
-    ca_key: Path
+    ca_key: Path | None  # (None: the authority's key was not named)
     endpoint: str
     supervisor: Identity
     supervisor_config: Path  # the listening router (the supervisor's own session)
     supervisor_connect_config: Path  # another supervisor session connecting to it
     agents: dict[str, Identity] = field(default_factory=dict)
     agent_configs: dict[str, Path] = field(default_factory=dict)
+    issued: list[str] = field(default_factory=list)  # identities made now (the others kept)
+
+
+CONFIG_FILES = ("supervisor.json5", "supervisor-connect.json5")
+
+
+def _check_files(supervisor: str, agents: Sequence[str]) -> None:
+    """Refuse identity names whose files would overwrite another's: every identity writes
+    NAME.pem and NAME-key.pem, every agent NAME.json5, into one folder, with the
+    authority's ca.pem and ca-key.pem and the supervisor's configs (so agents `a` and
+    `a-key`, or an agent `supervisor`, are refused). Compared without case, as on a
+    case-insensitive file system."""
+    owners: dict[str, str] = {"ca.pem": "the certificate authority's",
+                              "ca-key.pem": "the certificate authority's"}  # fmt: skip
+    for conf in CONFIG_FILES:
+        owners[conf] = f"supervisor {supervisor!r}'s"
+    files = [(f"supervisor {supervisor!r}", [f"{supervisor}.pem", f"{supervisor}-key.pem"])]
+    files += [(f"agent {a!r}", [f"{a}.pem", f"{a}-key.pem", f"{a}.json5"]) for a in agents]
+    taken = {k.casefold(): v for k, v in owners.items()}
+    for who, names in files:
+        for name in names:
+            other = taken.get(name.casefold())
+            if other is not None:
+                raise ValueError(
+                    f"{who} cannot be deployed: its file {name} is also {other} file in the "
+                    "same folder (choose another name)"
+                )
+        for name in names:
+            taken[name.casefold()] = f"{who}'s"
+
+
+def _kept_identity(
+    folder: Path, name: str, ca: CertificateAuthority, server_hosts: Sequence[str]
+) -> Identity | None:
+    """An identity already in `folder` to keep: its certificate signed by `ca`, of common
+    name `name`, valid now, its key the certificate's, and (a server's) valid for
+    `server_hosts`. None where any of it is not so (it is issued anew)."""
+    cert_path, key_path = folder / f"{name}.pem", folder / f"{name}-key.pem"
+    try:
+        cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        cert.verify_directly_issued_by(ca.cert)
+    except (OSError, ValueError, TypeError, InvalidSignature):
+        return None
+    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    now = _dt.datetime.now(_dt.UTC)
+    if not cn or cn[0].value != name or key.public_key() != cert.public_key():
+        return None
+    if not cert.not_valid_before_utc <= now < cert.not_valid_after_utc:
+        return None
+    if server_hosts:
+        try:
+            sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        except x509.ExtensionNotFound:
+            return None
+        if not set(_san_entries(server_hosts)) <= set(sans):
+            return None
+    return Identity(name, cert_path.resolve(), key_path.resolve())
 
 
 def make_deployment(
@@ -503,6 +562,8 @@ def make_deployment(
     supervisor: str = SUPERVISOR_CN,
     days: int = 365,
     acl: bool = True,
+    ca: CertificateAuthority | None = None,
+    ca_key_path: str | os.PathLike | None = None,
 ) -> Deployment:
     """Write a CA, the supervisor's and each agent's certificate and key, and a Zenoh config
     per identity into `folder`:
@@ -514,26 +575,48 @@ def make_deployment(
 
     `host` is the name (or address) the agents connect to; it goes into the supervisor's
     certificate, with 127.0.0.1 and ::1 for `localhost`.
+
+    Without `ca` a new certificate authority is made (and every identity with it: files of
+    an earlier deployment in `folder` stop working). With the `ca` of an existing deployment
+    (`CertificateAuthority.load`, whose key file `ca_key_path` is only named, not copied),
+    the identities whose files in `folder` that authority signed are kept as they are and
+    the others issued: that adds agents, and one left out of `agents` is revoked by the
+    access control (its certificate still verifies, but no rule names it).
     """
+    keep = ca is not None
     out = Path(folder).resolve()
-    out.mkdir(parents=True, exist_ok=True)
     specs = [_as_spec(a) for a in agents]
     if not specs:
         raise ValueError("a deployment needs at least one agent")
     for name in [supervisor, *(s.name for s in specs)]:
-        if not name or "/" in name or name.startswith(".") or name in {"ca", "ca-key"}:
+        if not name or "/" in name or "\\" in name or name.startswith(".") or "\0" in name:
             raise ValueError(f"identity name {name!r} cannot name its files")
     acl_section = acl_config(specs, supervisor=supervisor, prefix=prefix)  # validates names
+    _check_files(supervisor, [s.name for s in specs])
+    out.mkdir(parents=True, exist_ok=True)
 
-    ca = CertificateAuthority.create()
-    ca_cert, ca_key = ca.save(out)
+    if ca is None:
+        ca = CertificateAuthority.create()
+        ca_cert, ca_key = ca.save(out)
+    else:  # more identities of an existing deployment: its key is not copied
+        ca_cert, ca_key = out / "ca.pem", Path(ca_key_path) if ca_key_path else None
+        _write_cert(ca_cert, ca.cert)
     ca_cert = ca_cert.resolve()
     ep = endpoint(host, port)
-    sup = ca.issue(out, supervisor, server_hosts=[host], days=days)
+    issued: list[str] = []
+
+    def identity(name: str, server_hosts: Sequence[str] = ()) -> Identity:
+        kept = _kept_identity(out, name, ca, server_hosts) if keep else None
+        if kept is not None:
+            return kept
+        issued.append(name)
+        return ca.issue(out, name, server_hosts=server_hosts, days=days)
+
+    sup = identity(supervisor, [host])
     dep = Deployment(
         folder=out,
         ca_cert=ca_cert,
-        ca_key=ca_key.resolve(),
+        ca_key=None if ca_key is None else ca_key.resolve(),
         endpoint=ep,
         supervisor=sup,
         supervisor_config=write_config(
@@ -548,13 +631,14 @@ def make_deployment(
         ),
     )
     for s in specs:
-        ident = ca.issue(out, s.name, days=days)
+        ident = identity(s.name)
         dep.agents[s.name] = ident
         dep.agent_configs[s.name] = write_config(
             out / f"{s.name}.json5",
             connect_config(ident, ca_cert, [ep]),
             f"cep-supervisor: agent {s.name} connecting to {ep}",
         )
+    dep.issued = issued
     return dep
 
 
