@@ -215,6 +215,104 @@ def test_the_daemon_answers_every_input_when_answering_one_fails(monkeypatch):
     assert errors[0]["code"] == P.INTERNAL and errors[0]["env"] == "boom"
 
 
+def _recorded_counts(path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for topic, _, _ in read_messages(path):
+        counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("failures", [1, 1000])
+def test_a_batch_whose_answer_fails_is_answered_once_and_recorded_once(
+    tmp_path, monkeypatch, failures
+):
+    """The batch's feedback fails to go out (injected: its publish raises, once or every
+    time) after the session committed its rows: the fallback sends the answer it made (or,
+    where that fails too, internal_error), never re-runs the batch (which would answer
+    seq_repeat for every row), and the recording holds the input once."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    port = free_port()
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+        DaemonOptions(record=str(tmp_path / "r.mcap"), record_flush=None),
+    )
+    real_put, left = d._put, [failures]
+
+    def put(key, payload):
+        if key == "cep/batch/g/feedback" and left[0] > 0:
+            left[0] -= 1
+            raise zenoh.ZError("injected")
+        real_put(key, payload)
+
+    monkeypatch.setattr(d, "_put", put)
+    d.start()
+    try:
+        with client(port) as c:
+            batch = batch_message([hri_episode("wrong-way", env=e)[0] for e in (1, 2)], [1, 2])
+            more = batch_message([hri_episode("wrong-way", env=e)[1] for e in (1, 2)], [1, 2])
+            if failures == 1:
+                fb = c.evaluate_batch("g", batch, timeout=10)
+                assert P.decode_native(fb["seq"]).tolist() == [0, 0]
+                fb = c.evaluate_batch("g", more, timeout=10)  # on from the committed seqs
+                assert P.decode_native(fb["seq"]).tolist() == [1, 1]
+            else:
+                with pytest.raises(SupervisorError) as err:
+                    c.evaluate_batch("g", batch, timeout=10)
+                assert err.value.code == P.INTERNAL
+    finally:
+        d.stop()
+    counts = _recorded_counts(tmp_path / "r.mcap")
+    if failures == 1:
+        assert counts["cep/batch/g/state"] == counts["cep/batch/g/feedback"] == 2
+        assert "cep/batch/g/errors" not in counts
+    else:
+        assert counts["cep/batch/g/state"] == 1 and "cep/batch/g/feedback" not in counts
+        errors = [P.unpack(p) for t, _, p in read_messages(tmp_path / "r.mcap")
+                  if t == "cep/batch/g/errors"]  # fmt: skip
+        assert [e["code"] for e in errors] == [P.INTERNAL]
+
+
+def test_a_burst_the_session_fails_on_is_internal_error_and_recorded_once(tmp_path, monkeypatch):
+    """The session fails on a whole burst (injected: process_states raises once): each of
+    its states reached the session, which may have committed it, so each gets
+    internal_error rather than being evaluated again, and each is recorded once."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions, _Item
+
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+        DaemonOptions(record=str(tmp_path / "r.mcap"), record_flush=None),
+    )
+    real, calls = d.session.process_states, []
+
+    def process_states(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyError("injected")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(d.session, "process_states", process_states)
+    d.start()
+    try:
+        envs = ("a", "b", "c")
+        items = [_Item("state", f"cep/{e}/state",
+                       P.pack(binary(hri_episode("cooperative-left", env=e)[0])))
+                 for e in envs]  # fmt: skip
+        d._process_guarded(items)
+        assert all(item.answered for item in items) and len(calls) == 1
+    finally:
+        d.stop()
+    counts = _recorded_counts(tmp_path / "r.mcap")
+    for e in envs:
+        assert counts[f"cep/{e}/state"] == counts[f"cep/{e}/errors"] == 1
+        assert f"cep/{e}/feedback" not in counts
+    codes = {P.unpack(p)["code"] for t, _, p in read_messages(tmp_path / "r.mcap")
+             if t.endswith("/errors")}  # fmt: skip
+    assert codes == {P.INTERNAL}
+
+
 def test_replay_reports_a_deep_line_and_goes_on(tmp_path, capfd):
     states = hri_episode("cooperative-left")[:6]
     lines = [json.dumps(m).encode() for m in states]

@@ -274,8 +274,11 @@ class SupervisorClient:
                 kind, msg = box.get(timeout=left)
             except queue.Empty:
                 continue
-            if kind == "errors":
-                if msg.get("code") == P.SEQ_GAP or msg.get("seq") not in want:
+            if not isinstance(msg, dict):
+                continue
+            if kind == "errors":  # a row's error, or the whole batch's (it names no seq)
+                got = msg.get("seq")
+                if msg.get("code") == P.SEQ_GAP or (got is not None and got not in want):
                     continue
                 raise SupervisorError(msg)
             if P.decode_native(msg["seq"]).tolist() == want:

@@ -93,7 +93,8 @@ _TRIM = None
 
 
 class _Item:
-    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered")
+    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered",
+                 "recorded", "reached")  # fmt: skip
 
     def __init__(self, kind, key, payload, query=None):
         self.kind = kind  # "state", "batch", "evaluate"
@@ -101,8 +102,21 @@ class _Item:
         self.payload = payload
         self.query = query
         self.received = time.perf_counter_ns()
-        self.result = None  # the session's answer, once made
+        self.result = None  # the session's answer, once made (a Result, or a _BatchAnswer)
         self.answered = False  # its answer (feedback or error) went out
+        self.recorded = False  # it is in the recording
+        self.reached = False  # it was handed to the session, which may have committed it
+
+
+class _BatchAnswer:
+    """What the session made of a batch, and what of it is still to be sent: its rows'
+    errors (each taken off once sent), its feedback, its events."""
+
+    __slots__ = ("group", "batch", "errors", "message", "events")
+
+    def __init__(self, group, batch, message, errors, events):
+        self.group, self.batch, self.message, self.events = group, batch, message, events
+        self.errors = deque(errors)
 
 
 class Daemon:
@@ -463,18 +477,26 @@ class Daemon:
 
     def _process_guarded(self, items: list[_Item]) -> None:
         """`_process`, and where it fails, every input it did not answer answered on its own:
-        a result already made is sent, any other input processed alone, and one that fails
-        alone too gets an internal_error. No input costs another its answer."""
+        an answer already made is sent (what of it is left), an input that reached the
+        session without an answer gets an internal_error (the session may have committed it:
+        evaluated again it would be a seq_repeat), and any other input is processed alone
+        (an internal_error where that fails too). No input costs another its answer, and
+        none is recorded twice."""
         try:
             self._process(items)
-        except Exception:  # noqa: BLE001 - the daemon must outlive any one input
+        except Exception as failure:  # noqa: BLE001 - the daemon must outlive any one input
             log.exception("internal error while processing %d items", len(items))
             self.counters["internal_errors"] += 1
             for item in items:
                 if item.answered:
                     continue
+                if item.result is None and item.reached:
+                    self._answer_internal(item, failure)
+                    continue
                 try:
-                    if item.result is not None:
+                    if isinstance(item.result, _BatchAnswer):
+                        self._send_batch(item, item.result)
+                    elif item.result is not None:
                         self._send(item, self._env_of(item.key), item.result)
                     else:
                         self._process([item])
@@ -508,7 +530,9 @@ class Daemon:
     def _process(self, items: list[_Item]) -> None:
         pending: list[tuple[_Item, object]] = []  # (item, its decoded map)
         for item in items:
-            self._record(item.key, item.payload)
+            if not item.recorded:  # (an input processed again alone is recorded once)
+                item.recorded = True
+                self._record(item.key, item.payload)
             if item.kind == "batch":
                 self._flush(pending)
                 pending = []
@@ -531,6 +555,8 @@ class Daemon:
         if not pending:
             return
         env_keys = [self._env_of(item.key) for item, _ in pending]
+        for item, _ in pending:
+            item.reached = True
         results = self.session.process_states(
             [(env, msg) for env, (_, msg) in zip(env_keys, pending, strict=True)],
             self.limits,
@@ -545,6 +571,7 @@ class Daemon:
         """A state's answer: its warnings, then its feedback (and events) or its error."""
         for warning in result.warnings:
             self._error(env_key, warning, None)
+        result.warnings = []  # (sent: not again, should the rest be sent again)
         if result.error is not None:
             self._error(env_key, result.error, item)
             return
@@ -572,11 +599,20 @@ class Daemon:
             self._error(f"batch/{group}", err, item)
             return
         events_key = f"{self.opts.prefix}/batch/{group}/events"
-        message, errors, events = self.session.process_batch(
-            batch, events=self._events_wanted(events_key), packed=True
-        )
-        for err in errors:
-            self._error(f"batch/{group}", err, None)
+        wanted = self._events_wanted(events_key)
+        item.reached = True
+        message, errors, events = self.session.process_batch(batch, events=wanted, packed=True)
+        item.result = _BatchAnswer(group, batch, message, errors, events)
+        self._send_batch(item, item.result)
+
+    def _send_batch(self, item: _Item, answer: _BatchAnswer) -> None:
+        """A batch's answer: its rows' errors, its feedback, its events (what of it is not
+        sent yet: a fallback sends the rest, not the whole again)."""
+        group = answer.group
+        while answer.errors:
+            self._error(f"batch/{group}", answer.errors[0], None)
+            answer.errors.popleft()
+        message, events = answer.message, answer.events
         if message is not None:
             payload = P.pack_map(message)
             key = f"{self.opts.prefix}/batch/{group}/feedback"
@@ -585,14 +621,15 @@ class Daemon:
             self.latency_ns.append(time.perf_counter_ns() - item.received)
         item.answered = True
         if events:  # like the feedback, the events of a batch travel as one message
+            events_key = f"{self.opts.prefix}/batch/{group}/events"
             payload = P.pack({"v": P.VERSION, "group": group, "events": events})
             self._event_publishers[events_key].put(payload)
             self._record(events_key, payload)
         if self._timeline is not None and message is not None:
-            rows = {env: i for i, env in enumerate(batch.env)}
+            rows = {env: i for i, env in enumerate(answer.batch.env)}
             for row in P.batch_rows(message):
                 evs = [e for e in events if e["env"] == row["env"]]
-                self._timeline.submit(batch.sample(rows[row["env"]]), row, evs)
+                self._timeline.submit(answer.batch.sample(rows[row["env"]]), row, evs)
 
     def _events_wanted(self, key: str) -> bool:
         """Whether a batch's events are worth making: for the recording, the timeline, or a
