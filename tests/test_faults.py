@@ -18,6 +18,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import HEADER, clock_model, condition
+from gate_observer import GATE
 from mcap.reader import make_reader
 from test_daemon import batch_message
 from test_plain_states import binary
@@ -34,6 +36,7 @@ from cep_supervisor.service.client import (
     SupervisorUnavailable,
 )
 from cep_supervisor.service.recording import (
+    MAGIC,
     MODEL_METADATA,
     Damage,
     Recorder,
@@ -332,80 +335,164 @@ def test_replay_reports_a_deep_line_and_goes_on(tmp_path, capfd):
 
 
 # --------------------------------------------------------------------------- 2. graceful stop
-def _flood(port: int, n: int, env="s"):
-    """n states of one environment (each its own tick), published as fast as Zenoh takes
-    them; the session that sent them, and a list its feedback subscriber fills."""
-    got = []
-    z = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]),
-                               default_listen=False))  # fmt: skip
-    z.declare_subscriber(f"cep/{env}/feedback", lambda s: got.append(1))
-    episode = hri_episode("cooperative-left", env=env)
-    step = len(episode)
-    time.sleep(0.3)
-    for k in range(n):
-        m = dict(episode[k % step], seq=k, episode=k // step)
-        z.put(f"cep/{env}/state", P.pack(m), congestion_control=zenoh.CongestionControl.BLOCK)
-    return z, got
-
-
-def _stopped_log(stderr: str) -> dict:
-    line = next(x for x in stderr.splitlines() if '"event": "stopped"' in x)
-    return json.loads(line[line.index("{") :])
-
-
 def _wait_up(port: int) -> None:
     with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
         c.wait_for_supervisor(timeout=30)
 
 
+GATE_MODEL = HEADER + clock_model(
+    '[observations.O]\nobserver = "gate_observer:held"',
+    condition("big", "o.X > 100", reward=1, penalty=-1),
+)
+
+
+def _gate_state(env, seq: int, v: float = 0.0) -> dict:
+    """A state of GATE_MODEL; v = GATE holds the daemon's tick (tests/gate_observer.py)."""
+    return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq, "t": 0.1 * seq,
+            "fields": {"v": v}}  # fmt: skip
+
+
+class _Gated:
+    """A daemon process of GATE_MODEL whose tick the test holds and lets go, with its
+    log lines as they come."""
+
+    def __init__(self, tmp_path: Path, *args: str):
+        self.gate = tmp_path / "gate"
+        model = tmp_path / "gate.toml"
+        model.write_text(GATE_MODEL)
+        self.port = free_port()
+        here = str(Path(__file__).parent)
+        path = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
+        env = dict(os.environ, CEP_TEST_GATE=str(self.gate), PYTHONPATH=path)
+        cmd = [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", str(model),
+               "--id", "g", "--listen", f"tcp/127.0.0.1:{self.port}", *args]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+
+    def logged(self, event: str) -> list[dict]:
+        return [json.loads(x[x.index("{") :]) for x in list(self.lines)
+                if f'"event": "{event}"' in x]  # fmt: skip
+
+    def held(self) -> None:
+        until(lambda: Path(f"{self.gate}.held").exists(), what="the tick held")
+
+    def release(self) -> None:
+        self.gate.touch()
+
+    def wait(self) -> int:
+        code = self.proc.wait(timeout=120)
+        self._reader.join()
+        return code
+
+    def kill(self) -> None:
+        self.release()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _held_with_queue(g: _Gated, c: SupervisorClient, n: int, got: list) -> None:
+    """The daemon holds the tick of state 0 of env s, with states 1..n taken in behind it;
+    `got` fills with the seqs of env s's feedback."""
+    c.z.declare_subscriber(
+        "cep/s/feedback", lambda s: got.append(P.unpack(s.payload.to_bytes())["seq"])
+    )
+    c.status()  # (a query after the subscription, on the same link: the daemon knows of it)
+    c.put("cep/s/state", P.pack(_gate_state("s", 0, GATE)))
+    g.held()
+    for k in range(1, n + 1):
+        c.put("cep/s/state", P.pack(_gate_state("s", k)))
+    until(lambda: c.status()[0]["queue"] == n + 1, what="every state taken in")
+
+
 def test_sigterm_answers_everything_queued_then_exits_0(tmp_path):
-    port = free_port()
-    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
-                        "--record", str(tmp_path / "r.mcap"))  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    """SIGTERM while the engine is busy and 40 states wait behind it: the stop answers every
+    one, records every one, and exits 0."""
+    n, got = 40, []
+    g = _Gated(tmp_path, "--record", str(tmp_path / "r.mcap"))
     try:
-        _wait_up(port)
-        z, got = _flood(port, 3000)
-        proc.send_signal(signal.SIGTERM)  # with thousands queued (one tick each)
-        _, stderr = proc.communicate(timeout=120)
-        time.sleep(0.3)
-        z.close()
+        with client(g.port) as c:
+            _held_with_queue(g, c, n, got)
+            g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("stopping"), what="the stop")
+            g.release()
+            assert g.wait() == 0, "".join(g.lines)
+            until(lambda: len(got) == n + 1, what="every feedback")
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
-    stopping = [json.loads(x[x.index("{") :]) for x in stderr.splitlines() if '"stopping"' in x]
-    assert stopping[0]["queued"] > 100  # it had work left when the signal came
-    stopped = _stopped_log(stderr)
+        g.kill()
+    assert g.logged("stopping")[0]["queued"] == n + 1  # it had work left when the signal came
+    (stopped,) = g.logged("stopped")
     assert stopped["unanswered"] == 0
-    taken = stopped["counters"]["samples_in"]
-    assert stopped["counters"]["feedback_out"] == taken == len(got) > 0
-    recorded = {}
-    for topic, _, _ in read_messages(tmp_path / "r.mcap"):
-        recorded[topic] = recorded.get(topic, 0) + 1
-    assert recorded["cep/s/state"] == recorded["cep/s/feedback"] == taken
+    assert stopped["counters"]["feedback_out"] == stopped["counters"]["samples_in"] == n + 1
+    assert got == list(range(n + 1))
+    recorded = _recorded_counts(tmp_path / "r.mcap")
+    assert recorded["cep/s/state"] == recorded["cep/s/feedback"] == n + 1
 
 
-def test_a_stop_cut_short_says_how_many_were_not_answered():
-    port = free_port()
-    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
-                        "--stop-timeout", "0.1")  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("cut", ["second-signal", "stop-timeout"])
+def test_a_stop_cut_short_says_how_many_were_not_answered(tmp_path, cut):
+    """A second SIGTERM (or --stop-timeout passing) while the engine is busy with 40 states
+    behind it: the tick under way is finished, the 40 are left, counted, and the exit
+    status is 3."""
+    n, got = 40, []
+    g = _Gated(tmp_path, *(["--stop-timeout", "0.2"] if cut == "stop-timeout" else []))
     try:
-        _wait_up(port)
-        z, got = _flood(port, 3000)
-        proc.send_signal(signal.SIGTERM)
-        _, stderr = proc.communicate(timeout=120)
-        z.close()
+        with client(g.port) as c:
+            _held_with_queue(g, c, n, got)
+            g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("stopping"), what="the stop")
+            if cut == "second-signal":
+                g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("cut"), what="the stop cut short")
+            g.release()
+            assert g.wait() == 3, "".join(g.lines)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 3
-    stopped = _stopped_log(stderr)
-    assert stopped["unanswered"] > 0
-    assert f"stopped with {stopped['unanswered']} inputs not answered" in stderr
-    counters = stopped["counters"]
-    assert counters["feedback_out"] == counters["samples_in"] < 3000
+        g.kill()
+    (stopped,) = g.logged("stopped")
+    assert stopped["unanswered"] == n
+    assert f"stopped with {n} inputs not answered" in "".join(g.lines)
+    assert stopped["counters"]["feedback_out"] == stopped["counters"]["samples_in"] == 1
+
+
+def test_a_stop_waits_for_a_lock_step_answer_under_way(tmp_path):
+    """A stop while a lock-step query is being answered (in Zenoh's callback, not counted in
+    the queue) closes neither Zenoh nor the recording under it: the agent gets its feedback
+    and the recording holds it."""
+    g = _Gated(tmp_path, "--record", str(tmp_path / "r.mcap"))
+    answer: dict = {}
+
+    def ask(c):
+        try:
+            answer["feedback"] = c.evaluate(_gate_state("q", 0, GATE), timeout=60)
+        except Exception as exc:  # noqa: BLE001 - the test says what it was
+            answer["error"] = exc
+
+    try:
+        with client(g.port) as c:
+            asking = threading.Thread(target=ask, args=(c,))
+            asking.start()
+            g.held()
+            g.proc.send_signal(signal.SIGTERM)
+            # the stop says it waits for the answer under way, or (what it must not do) has
+            # closed the recording: only then is the answer let go on
+            mcap = tmp_path / "r.mcap"
+            until(lambda: any("callbacks" in e for e in g.logged("stopping"))
+                  or mcap.read_bytes().endswith(MAGIC), what="the stop")  # fmt: skip
+            g.release()
+            asking.join()
+            assert g.wait() == 0, "".join(g.lines)
+    finally:
+        g.kill()
+    assert "error" not in answer, answer
+    assert answer["feedback"]["seq"] == 0
+    recorded = _recorded_counts(tmp_path / "r.mcap")
+    assert recorded["cep/q/evaluate"] == recorded["cep/q/feedback"] == 1
 
 
 # --------------------------------------------------------------------------- 3. whose answers
@@ -515,7 +602,12 @@ def test_a_recording_cut_by_kill_9_replays_all_but_its_last_second(tmp_path):
         msgs = hri_episode("cooperative-left", env=1)
         for m in msgs:
             c.evaluate(m, timeout=5)
-        time.sleep(1.0)  # past the flush
+
+        def flushed() -> bool:  # every state and feedback is in the file (a flush since)
+            counts = _recorded_counts(record)
+            return counts.get("cep/1/evaluate") == counts.get("cep/1/feedback") == len(msgs)
+
+        until(flushed, what="the flush of every message")
         proc.kill()
         proc.wait()
     with open(record, "rb") as fh:  # no summary: mcap's indexed reader gives up

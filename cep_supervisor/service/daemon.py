@@ -161,6 +161,8 @@ class Daemon:
         self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
         self._in_bytes = 0  # their payloads' bytes (at most max_queue_bytes)
         self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
+        self._callbacks = 0  # Zenoh's callbacks under way (batches, queries): guarded by _room
+        self._closed = False  # a stop took in its last input: callbacks take nothing more
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
         self._zconf = make_config(zenoh_options)
@@ -240,7 +242,14 @@ class Daemon:
     def stop(self) -> int:
         """Stop taking input, answer everything taken in (however long that takes, with its
         progress in the log, unless `cut` or `stop_timeout` cuts it short), flush the
-        recording, close Zenoh. Returns how many inputs were left unanswered."""
+        recording, close Zenoh. Returns how many inputs were left unanswered.
+
+        What is taken in comes three ways: Zenoh's channel of states (the intake), batches
+        and queries in Zenoh's callbacks, which queue them or, a lock-step query, answer it
+        on the spot. Undeclared, Zenoh may still be running a callback, so the stop waits
+        until the intake is done, nothing is queued and no callback is under way, and then
+        closes the door (`_closed`) in the same step: from then on nothing more comes in,
+        and Zenoh and the recording are closed under no answer being made."""
         if self._stopping:
             return 0
         self._stopping = True
@@ -254,14 +263,25 @@ class Daemon:
         deadline = math.inf if timeout is None else started + timeout
         last_log = started
         log.info(json.dumps({"event": "stopping", "id": self.id, "queued": self._in_flight}))
+        said_answering = False
         while True:  # the intake queues what Zenoh's channel holds, the worker answers it
             intake_done = self._intake is None or not self._intake.is_alive()
-            if intake_done and not self._in_flight:
-                break
+            with self._room:
+                if intake_done and not self._in_flight and not self._callbacks:
+                    self._closed = True
+                    break
+                answering = self._callbacks
             now = time.monotonic()
             if self._cut.is_set() or now >= deadline:
+                why = "a second signal" if self._cut.is_set() else "stop_timeout"
+                log.warning(json.dumps({"event": "cut", "why": why, "queued": self._in_flight}))
+                with self._room:
+                    self._closed = True
                 self.cut()
                 break
+            if answering and not said_answering:  # (a lock-step answer under way, say)
+                said_answering = True
+                log.info(json.dumps({"event": "stopping", "callbacks": answering}))
             if now - last_log >= PROGRESS_S:
                 last_log = now
                 log.info(json.dumps({"event": "stopping", "queued": self._in_flight,
@@ -272,15 +292,18 @@ class Daemon:
         self._stop.set()
         if self._worker is not None:
             self._worker.join()
+        with self._room:  # (cut short: a callback still finishes the answer it is making)
+            self._room.wait_for(lambda: not self._callbacks)
+        with self._busy:  # nothing is evaluated or answered while it closes
+            for publisher in self._event_publishers.values():
+                publisher.undeclare()
+            if self._recorder is not None:
+                self._recorder.close()
+            if self._timeline is not None:
+                self._timeline.close()
+            if self.z is not None:
+                self.z.close()
         unanswered = self._in_flight + self._dropped
-        for publisher in self._event_publishers.values():
-            publisher.undeclare()
-        if self._recorder is not None:
-            self._recorder.close()
-        if self._timeline is not None:
-            self._timeline.close()
-        if self.z is not None:
-            self.z.close()
         stopped = {"event": "stopped", "id": self.id, "seconds": time.monotonic() - started,
                    "unanswered": unanswered, "counters": dict(self.counters)}  # fmt: skip
         if unanswered:
@@ -357,23 +380,49 @@ class Daemon:
             pass
         return count
 
+    def _enter(self, counted: bool = True) -> bool:
+        """A callback begins: False once a stop closed the door (an input then is counted
+        as unanswered, with `counted`)."""
+        with self._room:
+            if self._closed:
+                self._dropped += counted
+                return False
+            self._callbacks += 1
+            return True
+
+    def _leave(self) -> None:
+        with self._room:
+            self._callbacks -= 1
+            self._room.notify_all()
+
     def _on_batch(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
+        if not self._enter():
+            return
+        try:
+            payload = sample.payload.to_bytes()
+            self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
+        finally:
+            self._leave()
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        item = _Item("evaluate", str(query.key_expr), payload, query)
-        # lock-step agents wait for this answer: when nothing is queued before it, answer it
-        # right here rather than hand it to the worker thread (a thread hop costs ~0.5 ms)
-        if self._busy.acquire(blocking=False):
-            try:
-                if not self._in_flight:  # nothing queued or being taken off the queue
-                    self._process_guarded([item])
-                    return
-            finally:
-                self._busy.release()
-        self._enqueue([item], len(payload))
+        if not self._enter():
+            query.drop()
+            return
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            item = _Item("evaluate", str(query.key_expr), payload, query)
+            # lock-step agents wait for this answer: when nothing is queued before it, answer
+            # it right here rather than hand it to the worker (a thread hop costs ~0.5 ms)
+            if self._busy.acquire(blocking=False):
+                try:
+                    if not self._in_flight:  # nothing queued or being taken off the queue
+                        self._process_guarded([item])
+                        return
+                finally:
+                    self._busy.release()
+            self._enqueue([item], len(payload))
+        finally:
+            self._leave()
 
     def _enqueue(self, items: list[_Item], size: int) -> bool:
         """Queue inputs (of `size` bytes in all), waiting while max_queue of them or
@@ -399,8 +448,14 @@ class Daemon:
         return True
 
     def _on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, P.pack(self.status()))
-        query.drop()
+        if not self._enter(counted=False):
+            query.drop()
+            return
+        try:
+            query.reply(query.key_expr, P.pack(self.status()))
+            query.drop()
+        finally:
+            self._leave()
 
     @staticmethod
     def _finish(item: _Item) -> None:
