@@ -519,6 +519,65 @@ def test_feedback_is_the_answer_to_exactly_the_seq_asked_for():
         attacker.close()
 
 
+def test_answers_kept_for_later_do_not_outlive_a_restart():
+    """Answers of an episode that arrive after the agent restarted (reset, a new episode,
+    seq from 0 again) are not the answers to the new episode's seqs."""
+    with daemon() as (proc, port), client(port) as c:
+        ep = hri_episode("wrong-way", env=5)
+        c.watch(5)
+        c.status()  # (a query after the subscription, on the same link: the daemon knows of it)
+        for m in ep[:4]:  # seq 0..3 of episode 0
+            c.publish(m)
+        assert c.feedback(5, 0, timeout=5)["episode"] == 0
+        until(lambda: c._inbox["5"].qsize() == 3, what="episode 0's answers 1..3")
+        restart = [dict(m, episode=1, reset=(m["seq"] == 0)) for m in ep[:4]]
+        c.publish(restart[0])
+        assert c.feedback(5, 0, timeout=5)["episode"] == 1  # (1..3 of episode 0 came first)
+        for m in restart[1:]:
+            c.publish(m)
+            fb = c.feedback(5, m["seq"], timeout=5)
+            assert (fb["seq"], fb["episode"]) == (m["seq"], 1)
+
+
+def test_forged_far_future_answers_cannot_crowd_out_real_ones():
+    """Thousands of forged feedbacks with seqs far ahead do not take the room of a real
+    answer that arrives before the one asked for."""
+    attacker_port = free_port()
+    attacker = zenoh.open(make_config(ZenohOptions(listen=[f"tcp/127.0.0.1:{attacker_port}"])))
+    endpoints = [f"tcp/127.0.0.1:{attacker_port}"]
+    try:
+        with (
+            daemon() as (proc, port),
+            SupervisorClient(connect=[f"tcp/127.0.0.1:{port}", *endpoints]) as c,
+        ):
+            c.wait_for_supervisor(timeout=20)
+            ep = hri_episode("wrong-way", env=6)
+            c.watch(6)
+            c.status()  # (a query after the subscription, on the same link: the daemon knows)
+            real = c.evaluate(ep[0], timeout=5)  # seq 0: answered lock-step
+            until(lambda: _matching(attacker, "cep/6/feedback"), what="the client's subscription")
+            for k in range(5000):
+                attacker.put("cep/6/feedback", P.pack(dict(real, seq=10**6 + k)),
+                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            until(lambda: c._inbox["6"].qsize() == 5000, what="the forgeries")
+            c.publish(ep[1])  # seq 1, streamed
+            until(lambda: c._inbox["6"].qsize() == 5001, what="the answer to seq 1")
+            with pytest.raises(SupervisorTimeout):  # seq 0 was answered lock-step
+                c.feedback(6, 0, timeout=0.5)
+            assert c.feedback(6, 1, timeout=5)["seq"] == 1
+    finally:
+        attacker.close()
+
+
+def _matching(session: zenoh.Session, key: str) -> bool:
+    """Whether a put of `session` on `key` reaches a subscriber."""
+    publisher = session.declare_publisher(key)
+    try:
+        return publisher.matching_status.matching
+    finally:
+        publisher.undeclare()
+
+
 def test_evaluate_takes_replies_only_from_a_supervisor_it_knows():
     """A session with a queryable on cep/*/evaluate and a supervisor's liveliness token, that
     the client reaches too, never answers its evaluate calls."""

@@ -30,6 +30,8 @@ import zenoh
 from . import protocol as P
 from .transport import ZenohOptions, make_config
 
+LATER = 4096  # answers kept for a later call: those of the next LATER seqs after the one asked
+
 
 class SupervisorTimeout(TimeoutError):
     pass
@@ -119,6 +121,10 @@ class SupervisorClient:
         self.z = session
         self._inbox: dict[str, queue.Queue] = {}
         self._later: dict[str, dict[int, tuple[str, dict]]] = {}  # answers to later seqs
+        # per environment: the episode of each seq it sent (the last LATER of them), and the
+        # episode of its last state: answers are matched to the episode of their seq
+        self._sent: dict[str, dict[int, object]] = {}
+        self._episode: dict[str, object] = {}
         self._subs: dict[str, object] = {}
         self._lock = threading.Lock()
 
@@ -173,7 +179,10 @@ class SupervisorClient:
                 continue
             if not isinstance(status, dict):
                 continue
-            if self.supervisor_ids is not None and status.get("id") not in self.supervisor_ids:
+            sid = status.get("id")  # (a stray session's may be anything, unhashable too)
+            if self.supervisor_ids is not None and (
+                not isinstance(sid, str) or sid not in self.supervisor_ids
+            ):
                 continue
             if reply.replier_id is not None:
                 self._known.add(str(reply.replier_id.zid))
@@ -182,8 +191,10 @@ class SupervisorClient:
 
     # ------------------------------------------------------------------------------ lock-step
     def _query(self, state: dict, timeout: float):
+        env = _env_of(state)
+        self._sending(env, state)
         return self.z.get(
-            f"{self.prefix}/{_env_of(state)}/evaluate",
+            f"{self.prefix}/{env}/evaluate",
             payload=P.pack(state),
             timeout=timeout,
             target=zenoh.QueryTarget.ALL,
@@ -250,7 +261,24 @@ class SupervisorClient:
     def publish(self, state: dict) -> None:
         env = _env_of(state)
         self._watch(env)
+        self._sending(env, state)
         self.put(f"{self.prefix}/{env}/state", P.pack(state))
+
+    def _sending(self, env: str, state: dict) -> None:
+        """Note a state about to be sent: the episode of its seq. A restart (reset and
+        another episode: its seq starts again, docs/protocol.md) forgets the answers kept of
+        the episode before, which may have the new episode's seqs."""
+        seq, episode = state.get("seq"), state.get("episode")
+        sent = self._sent.setdefault(env, {})
+        if state.get("reset") and env in self._episode and episode != self._episode[env]:
+            sent.clear()
+            self._later.pop(env, None)
+        self._episode[env] = episode
+        if isinstance(seq, int):
+            sent.pop(seq, None)  # (re-inserted: the newest)
+            sent[seq] = episode
+            if len(sent) > LATER:
+                del sent[next(iter(sent))]  # the oldest
 
     def publish_batch(self, group: str, batch: dict) -> None:
         self._watch(f"batch/{group}")
@@ -293,10 +321,19 @@ class SupervisorClient:
         error raises SupervisorError (and one whose seq could not be read, e.g. too_large).
         Answers to other seqs are not it: earlier ones are dropped, later ones kept for a
         later call."""
-        box = self._watch(env)
-        later = self._later.setdefault(str(env), {})
-        if seq is not None and seq in later:
-            return self._taken(*later.pop(seq))
+        key = str(env)
+        box = self._watch(key)
+        later = self._later.setdefault(key, {})
+        episode = None if seq is None else self._sent.get(key, {}).get(seq)
+
+        def ours(kind: str, msg: dict) -> bool:  # (an error names no episode)
+            return kind == "errors" or episode is None or msg.get("episode") == episode
+
+        if seq is not None:
+            for old in [s for s in later if s <= seq]:  # (answers to seqs asked for already)
+                kept = later.pop(old)
+                if old == seq and ours(*kept):
+                    return self._taken(*kept)
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
@@ -309,10 +346,14 @@ class SupervisorClient:
             if not isinstance(msg, dict) or (kind == "errors" and msg.get("code") == P.SEQ_GAP):
                 continue
             got = msg.get("seq")
-            if seq is None or got == seq or (kind == "errors" and got is None):
+            if seq is None or (got == seq and ours(kind, msg)):
                 return self._taken(kind, msg)
-            if isinstance(got, int) and got > seq and len(later) < 4096:
-                later[got] = (kind, msg)  # an answer to a later state, asked for later
+            if kind == "errors" and got is None:  # (one whose seq could not be read)
+                return self._taken(kind, msg)
+            # an answer to a later state, asked for later: only of the next LATER seqs, so
+            # that forged ones far ahead take no room from real ones
+            if isinstance(got, int) and seq < got <= seq + LATER:
+                later[got] = (kind, msg)
 
     @staticmethod
     def _taken(kind: str, msg: dict) -> dict:
