@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -24,7 +25,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from .lang import ModelError, builtin_models, load_model
-from .service.replay import mcap_state_count, print_error, replay
+from .service.replay import ReplaySetupError, mcap_state_count, print_error, replay
 from .service.transport import ZenohOptions
 
 #: What each extra brings, by the module a command imports (pyproject.toml's extras).
@@ -151,8 +152,7 @@ def _recorded_model(source: Path, trust: bool):
     except ModelError as exc:
         for diag in exc.diagnostics:
             print(diag, file=sys.stderr)
-        if not trust and any("observer" in d.message and "refused" in d.message
-                             for d in exc.diagnostics):  # fmt: skip
+        if not trust and any(d.refused_observer for d in exc.diagnostics):
             print(
                 "error: a recording runs no code of its own: give the model with --model, or "
                 "--trust-observers if you trust where the recording comes from",
@@ -220,7 +220,7 @@ def _replay(args, source: Path) -> int:
                 view=args.view,
                 trust_model=trusted,
             )
-    except ValueError as exc:  # e.g. a recorded model's view that is not installed
+    except ReplaySetupError as exc:  # e.g. a recorded model's view that is not installed
         print(f"error: {exc}", file=sys.stderr)
         return 2
     finally:
@@ -385,6 +385,28 @@ def _at_least_one(text: str) -> int:
 
 
 _at_least_one.__name__ = "int"  # what argparse names in "invalid int value: 'abc'"
+
+
+def _non_negative_int(text: str) -> int:
+    """An argparse type: a whole number >= 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+_non_negative_int.__name__ = "int"
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds >= 0."""
+    value = float(text)
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be finite seconds, 0 or more, got {text}")
+    return value
+
+
+_seconds.__name__ = "float"
 
 
 def cmd_serve(args) -> int:
@@ -958,30 +980,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-envs",
-        type=int,
+        type=_non_negative_int,
         default=1 << 20,
         help="environments served at once; a new one past it is refused with too_many_envs "
         "(default 1048576; 0: no limit)",
     )
     p.add_argument(
         "--env-idle-timeout",
-        type=float,
+        type=_seconds,
         default=600.0,
         help="seconds after which an environment that sent nothing is forgotten (default "
         "600; 0: never)",
     )
     p.add_argument(
         "--stop-timeout",
-        type=float,
+        type=_seconds,
         help="seconds a stop (SIGTERM, SIGINT) may take to answer what is queued; past it, "
         "or at a second signal, the rest is left and the exit status is 3 (default: no limit)",
     )
     p.add_argument(
         "--record-flush",
-        type=float,
+        type=_seconds,
         default=1.0,
         help="seconds between the recording's flushes to the file: what a crash may lose "
-        "(default 1)",
+        "(default 1; 0: only when a chunk is full)",
     )
     p.add_argument(
         "--log-level",

@@ -839,6 +839,43 @@ def test_a_recording_runs_no_code_unless_trusted(tmp_path):
     assert (tmp_path / "RAN").exists()
 
 
+def _recording_of(path: Path, model_text: str) -> Path:
+    r = Recorder(path, flush_every=None)
+    r.add_metadata(MODEL_METADATA, {"name": "m", "sha256": "", "text": model_text})
+    r.write("cep/0/state", P.pack({"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0,
+                                   "fields": {}}))  # fmt: skip
+    r.close()
+    return path
+
+
+def test_replay_exit_statuses_of_a_recorded_model(tmp_path, capsys, monkeypatch):
+    """A recorded model that does not compile (not for an observer) is status 1, one that
+    names an observer (untrusted) status 2 whatever its message says, and a fault in the
+    middle of the replay is no status 2 of a setup error (it is not caught as one)."""
+
+    def status(*args) -> int:
+        try:
+            return cli_main(list(args))
+        except SystemExit as exit_:
+            return exit_.code
+
+    broken = _recording_of(tmp_path / "broken.mcap", "[model]\nname = 'x'\nobserver = 1\n")
+    assert status("replay", str(broken)) == 1
+    err = capsys.readouterr().err
+    assert "error:" in err and "--trust-observers" not in err
+    observed = _recording_of(tmp_path / "observed.mcap", OBSERVED)
+    assert status("replay", str(observed)) == 2
+    assert "--trust-observers" in capsys.readouterr().err
+    good = _recording_of(tmp_path / "good.mcap", load_model("hri_disassembly").text)
+
+    def fails(*args, **kwargs):
+        raise ValueError("a bug in the middle of the replay")
+
+    monkeypatch.setattr(Session, "process", fails)
+    with pytest.raises(ValueError, match="a bug in the middle"):
+        cli_main(["replay", str(good), "--quiet"])
+
+
 # --------------------------------------------------------------------------- 6. bounded memory
 @pytest.mark.parametrize("backend", ["numpy", "compiled"])
 def test_supervisor_compact_keeps_the_rows_it_keeps(backend):
@@ -1033,3 +1070,24 @@ def test_batch_payload_of_a_deep_batch_row_is_rejected_alone():
         P.parse_batch(P.unpack(P.pack(msg)), "g")
     assert err.value.code in (P.TOO_LARGE, P.BAD_SHAPE)
     assert msgpack.packb(err.value.message())
+
+
+@pytest.mark.parametrize(
+    "option, value, words",
+    [
+        ("--max-envs", "-1", "must be 0 or more, got -1"),
+        ("--max-envs", "1.5", "invalid int value"),
+        ("--env-idle-timeout", "-5", "must be finite seconds, 0 or more, got -5"),
+        ("--env-idle-timeout", "nan", "got nan"),
+        ("--stop-timeout", "-0.1", "got -0.1"),
+        ("--stop-timeout", "inf", "got inf"),
+        ("--record-flush", "NaN", "got NaN"),
+        ("--record-flush", "soon", "invalid float value"),
+    ],
+)
+def test_serve_refuses_a_negative_or_not_finite_limit(capsys, option, value, words):
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["serve", "--model", "hri_disassembly", option, value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert option in err and words in err

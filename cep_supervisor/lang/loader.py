@@ -42,6 +42,7 @@ class Diagnostic:
     column: int | None
     path: str
     message: str
+    refused_observer: bool = False  # an observer refused because the model is untrusted
 
     def __str__(self) -> str:
         where = self.file
@@ -367,6 +368,7 @@ class ModelLoader:
                 f"observer {ref[:80]!r} is refused: the model is untrusted, and an observer is "
                 "Python code it would import",
             )
+            self.diags[-1].refused_observer = True
             return None
         module, func = ref.split(":")
         try:

@@ -28,6 +28,11 @@ from .session import Result, Session, internal_error
 CHUNK = 512
 
 
+class ReplaySetupError(ValueError):
+    """What the replay was asked for cannot be set up (e.g. a timeline view that is not
+    installed): raised before any state is read."""
+
+
 @dataclass
 class ReplayStats:
     lines: int = 0
@@ -164,7 +169,11 @@ def replay(
     if rrd is not None:
         from .timeline import Timeline, load_view  # Rerun only when asked for
 
-        timeline = Timeline(model, path=rrd, view=load_view(view, model, trust_model))
+        try:
+            shown = load_view(view, model, trust_model)
+        except ValueError as exc:
+            raise ReplaySetupError(str(exc)) from None
+        timeline = Timeline(model, path=rrd, view=shown)
     stats = ReplayStats()
     started = time.perf_counter()
     pace = Pace(model.dt) if realtime else None
