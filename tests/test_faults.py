@@ -938,6 +938,22 @@ def test_idle_environments_are_forgotten_and_their_memory_comes_back(backend):
     assert session.counters["forgotten"] == 4000
 
 
+def test_an_environment_that_sends_only_rejected_samples_is_not_idle():
+    """Idle means sending nothing: a sample that is rejected (here a seq repeat) still says
+    the environment is there, and it is not forgotten."""
+    now = [0.0]
+    session = Session(Supervisor(load_model("hri_disassembly")), idle_timeout=10.0,
+                      clock=lambda: now[0])  # fmt: skip
+    ep = hri_episode("wrong-way", env="a")
+    (r,) = session.process([P.parse_state(ep[0])])
+    assert r.feedback is not None
+    now[0] = 8.0
+    (r,) = session.process([P.parse_state(ep[0])])  # seq 0 again
+    assert r.error.code == P.SEQ_REPEAT
+    assert session.forget_idle(now=15.0) == 0 and "a" in session.slots
+    assert session.forget_idle(now=18.5) == 1
+
+
 def test_past_max_envs_a_new_environment_is_refused():
     now = [0.0]
     session = Session(Supervisor(load_model("hri_disassembly")), max_envs=2, idle_timeout=1.0,

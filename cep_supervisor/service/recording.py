@@ -2,13 +2,16 @@
 msgpack payloads as they were on the wire, with their log times (docs/protocol.md).
 
 The recorder finishes a chunk at least every `flush_every` seconds and hands it to the
-operating system, so that a daemon killed without warning (`kill -9`, a power cut of the
-process) loses at most that last second; the file then has no summary, and the readers here
+operating system, so that a daemon killed without warning (`kill -9`, a crash) loses at most
+that last second; the file then has no summary, and the readers here
 read it record by record (`scan`) instead of by its index. A recording is untrusted input:
 `scan` reads every complete message it can find, skips what is damaged (a chunk whose CRC or
 compression is wrong, a record cut short, bytes that are no record) and says how much
 (`Damage`), bounds what it decompresses, and raises `RecordingError` (a one-line message)
 only for a file that is no MCAP recording at all.
+
+A flush is no fsync: what was handed to the operating system survives the process being
+killed, not a power loss or a crash of the operating system before it wrote the file out.
 """
 
 from __future__ import annotations

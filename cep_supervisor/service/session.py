@@ -380,9 +380,11 @@ class Session:
                     envs.add(key_env)
                     continue
                 if new_layout is not None:  # a new run of plain states
+                    ran = bool(plain or parsed)
                     self._flush(plain, parsed, layout, results, keep_samples, limits)
                     plain, parsed, envs = [], [], set()
-                    layout = self._layout(msg, limits)  # against the shapes they fixed
+                    # checked again against the shapes that run's tick may have fixed
+                    layout = new_layout if not ran or self._fits_engine(new_layout) else None
                     if layout is not None:
                         plain.append((i, envelope, msg))
                         envs.add(key_env)
@@ -466,12 +468,18 @@ class Session:
             layout = P.FieldLayout.of(msg, limits)
             if layout is None:
                 return None
+        if not self._fits_engine(layout):
+            return None
+        self._last_layout = layout
+        return layout
+
+    def _fits_engine(self, layout: P.FieldLayout) -> bool:
+        """Whether a layout's shapes are those the engine fixed for its fields."""
         for name, shape in layout.shapes.items():
             fixed = self.sup.field_shape(name)
             if fixed is not None and fixed != shape:
-                return None
-        self._last_layout = layout
-        return layout
+                return False
+        return True
 
     def process_batch(self, batch: P.BatchSample, events: bool = True, packed: bool = False):
         """Evaluate one batch message: its rows, one per environment, as one burst.
@@ -642,12 +650,14 @@ class Session:
 
     def _check(self, burst: _Burst):
         """The rejections of a burst (row -> error), its accepted rows, those of them with a
-        seq gap, and the last accepted seq of each row; nothing is changed. An environment
+        seq gap, and the last accepted seq of each row; nothing is changed but when each
+        environment was last heard from (a rejected sample counts too). An environment
         that starts a new episode with `reset` starts its seq afresh (docs/protocol.md)."""
         if burst.slots is None:
             burst.slots = np.array([self.slot(e) for e in burst.env], dtype=np.int64)
         slots, seq = burst.slots, burst.seq
         last = self._last_seq(slots)
+        self._seen[slots[slots >= 0]] = self._now  # it sent something, accepted or not
         known = last != _NO_SEQ
         if burst.reset.any():  # a restarting agent: reset and another episode than the last
             restart = burst.reset & (burst.episode != self._episode[np.maximum(slots, 0)])
