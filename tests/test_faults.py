@@ -18,6 +18,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import HEADER, clock_model, condition
+from gate_observer import GATE
 from mcap.reader import make_reader
 from test_daemon import batch_message
 from test_plain_states import binary
@@ -34,6 +36,7 @@ from cep_supervisor.service.client import (
     SupervisorUnavailable,
 )
 from cep_supervisor.service.recording import (
+    MAGIC,
     MODEL_METADATA,
     Damage,
     Recorder,
@@ -215,6 +218,104 @@ def test_the_daemon_answers_every_input_when_answering_one_fails(monkeypatch):
     assert errors[0]["code"] == P.INTERNAL and errors[0]["env"] == "boom"
 
 
+def _recorded_counts(path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for topic, _, _ in read_messages(path):
+        counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("failures", [1, 1000])
+def test_a_batch_whose_answer_fails_is_answered_once_and_recorded_once(
+    tmp_path, monkeypatch, failures
+):
+    """The batch's feedback fails to go out (injected: its publish raises, once or every
+    time) after the session committed its rows: the fallback sends the answer it made (or,
+    where that fails too, internal_error), never re-runs the batch (which would answer
+    seq_repeat for every row), and the recording holds the input once."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    port = free_port()
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+        DaemonOptions(record=str(tmp_path / "r.mcap"), record_flush=None),
+    )
+    real_put, left = d._put, [failures]
+
+    def put(key, payload):
+        if key == "cep/batch/g/feedback" and left[0] > 0:
+            left[0] -= 1
+            raise zenoh.ZError("injected")
+        real_put(key, payload)
+
+    monkeypatch.setattr(d, "_put", put)
+    d.start()
+    try:
+        with client(port) as c:
+            batch = batch_message([hri_episode("wrong-way", env=e)[0] for e in (1, 2)], [1, 2])
+            more = batch_message([hri_episode("wrong-way", env=e)[1] for e in (1, 2)], [1, 2])
+            if failures == 1:
+                fb = c.evaluate_batch("g", batch, timeout=10)
+                assert P.decode_native(fb["seq"]).tolist() == [0, 0]
+                fb = c.evaluate_batch("g", more, timeout=10)  # on from the committed seqs
+                assert P.decode_native(fb["seq"]).tolist() == [1, 1]
+            else:
+                with pytest.raises(SupervisorError) as err:
+                    c.evaluate_batch("g", batch, timeout=10)
+                assert err.value.code == P.INTERNAL
+    finally:
+        d.stop()
+    counts = _recorded_counts(tmp_path / "r.mcap")
+    if failures == 1:
+        assert counts["cep/batch/g/state"] == counts["cep/batch/g/feedback"] == 2
+        assert "cep/batch/g/errors" not in counts
+    else:
+        assert counts["cep/batch/g/state"] == 1 and "cep/batch/g/feedback" not in counts
+        errors = [P.unpack(p) for t, _, p in read_messages(tmp_path / "r.mcap")
+                  if t == "cep/batch/g/errors"]  # fmt: skip
+        assert [e["code"] for e in errors] == [P.INTERNAL]
+
+
+def test_a_burst_the_session_fails_on_is_internal_error_and_recorded_once(tmp_path, monkeypatch):
+    """The session fails on a whole burst (injected: process_states raises once): each of
+    its states reached the session, which may have committed it, so each gets
+    internal_error rather than being evaluated again, and each is recorded once."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions, _Item
+
+    d = Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+        DaemonOptions(record=str(tmp_path / "r.mcap"), record_flush=None),
+    )
+    real, calls = d.session.process_states, []
+
+    def process_states(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyError("injected")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(d.session, "process_states", process_states)
+    d.start()
+    try:
+        envs = ("a", "b", "c")
+        items = [_Item("state", f"cep/{e}/state",
+                       P.pack(binary(hri_episode("cooperative-left", env=e)[0])))
+                 for e in envs]  # fmt: skip
+        d._process_guarded(items)
+        assert all(item.answered for item in items) and len(calls) == 1
+    finally:
+        d.stop()
+    counts = _recorded_counts(tmp_path / "r.mcap")
+    for e in envs:
+        assert counts[f"cep/{e}/state"] == counts[f"cep/{e}/errors"] == 1
+        assert f"cep/{e}/feedback" not in counts
+    codes = {P.unpack(p)["code"] for t, _, p in read_messages(tmp_path / "r.mcap")
+             if t.endswith("/errors")}  # fmt: skip
+    assert codes == {P.INTERNAL}
+
+
 def test_replay_reports_a_deep_line_and_goes_on(tmp_path, capfd):
     states = hri_episode("cooperative-left")[:6]
     lines = [json.dumps(m).encode() for m in states]
@@ -234,80 +335,164 @@ def test_replay_reports_a_deep_line_and_goes_on(tmp_path, capfd):
 
 
 # --------------------------------------------------------------------------- 2. graceful stop
-def _flood(port: int, n: int, env="s"):
-    """n states of one environment (each its own tick), published as fast as Zenoh takes
-    them; the session that sent them, and a list its feedback subscriber fills."""
-    got = []
-    z = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]),
-                               default_listen=False))  # fmt: skip
-    z.declare_subscriber(f"cep/{env}/feedback", lambda s: got.append(1))
-    episode = hri_episode("cooperative-left", env=env)
-    step = len(episode)
-    time.sleep(0.3)
-    for k in range(n):
-        m = dict(episode[k % step], seq=k, episode=k // step)
-        z.put(f"cep/{env}/state", P.pack(m), congestion_control=zenoh.CongestionControl.BLOCK)
-    return z, got
-
-
-def _stopped_log(stderr: str) -> dict:
-    line = next(x for x in stderr.splitlines() if '"event": "stopped"' in x)
-    return json.loads(line[line.index("{") :])
-
-
 def _wait_up(port: int) -> None:
     with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
         c.wait_for_supervisor(timeout=30)
 
 
+GATE_MODEL = HEADER + clock_model(
+    '[observations.O]\nobserver = "gate_observer:held"',
+    condition("big", "o.X > 100", reward=1, penalty=-1),
+)
+
+
+def _gate_state(env, seq: int, v: float = 0.0) -> dict:
+    """A state of GATE_MODEL; v = GATE holds the daemon's tick (tests/gate_observer.py)."""
+    return {"v": 1, "env": env, "episode": 0, "step": seq, "seq": seq, "t": 0.1 * seq,
+            "fields": {"v": v}}  # fmt: skip
+
+
+class _Gated:
+    """A daemon process of GATE_MODEL whose tick the test holds and lets go, with its
+    log lines as they come."""
+
+    def __init__(self, tmp_path: Path, *args: str):
+        self.gate = tmp_path / "gate"
+        model = tmp_path / "gate.toml"
+        model.write_text(GATE_MODEL)
+        self.port = free_port()
+        here = str(Path(__file__).parent)
+        path = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
+        env = dict(os.environ, CEP_TEST_GATE=str(self.gate), PYTHONPATH=path)
+        cmd = [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", str(model),
+               "--id", "g", "--listen", f"tcp/127.0.0.1:{self.port}", *args]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+
+    def logged(self, event: str) -> list[dict]:
+        return [json.loads(x[x.index("{") :]) for x in list(self.lines)
+                if f'"event": "{event}"' in x]  # fmt: skip
+
+    def held(self) -> None:
+        until(lambda: Path(f"{self.gate}.held").exists(), what="the tick held")
+
+    def release(self) -> None:
+        self.gate.touch()
+
+    def wait(self) -> int:
+        code = self.proc.wait(timeout=120)
+        self._reader.join()
+        return code
+
+    def kill(self) -> None:
+        self.release()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _held_with_queue(g: _Gated, c: SupervisorClient, n: int, got: list) -> None:
+    """The daemon holds the tick of state 0 of env s, with states 1..n taken in behind it;
+    `got` fills with the seqs of env s's feedback."""
+    c.z.declare_subscriber(
+        "cep/s/feedback", lambda s: got.append(P.unpack(s.payload.to_bytes())["seq"])
+    )
+    c.status()  # (a query after the subscription, on the same link: the daemon knows of it)
+    c.put("cep/s/state", P.pack(_gate_state("s", 0, GATE)))
+    g.held()
+    for k in range(1, n + 1):
+        c.put("cep/s/state", P.pack(_gate_state("s", k)))
+    until(lambda: c.status()[0]["queue"] == n + 1, what="every state taken in")
+
+
 def test_sigterm_answers_everything_queued_then_exits_0(tmp_path):
-    port = free_port()
-    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
-                        "--record", str(tmp_path / "r.mcap"))  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    """SIGTERM while the engine is busy and 40 states wait behind it: the stop answers every
+    one, records every one, and exits 0."""
+    n, got = 40, []
+    g = _Gated(tmp_path, "--record", str(tmp_path / "r.mcap"))
     try:
-        _wait_up(port)
-        z, got = _flood(port, 3000)
-        proc.send_signal(signal.SIGTERM)  # with thousands queued (one tick each)
-        _, stderr = proc.communicate(timeout=120)
-        time.sleep(0.3)
-        z.close()
+        with client(g.port) as c:
+            _held_with_queue(g, c, n, got)
+            g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("stopping"), what="the stop")
+            g.release()
+            assert g.wait() == 0, "".join(g.lines)
+            until(lambda: len(got) == n + 1, what="every feedback")
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
-    stopping = [json.loads(x[x.index("{") :]) for x in stderr.splitlines() if '"stopping"' in x]
-    assert stopping[0]["queued"] > 100  # it had work left when the signal came
-    stopped = _stopped_log(stderr)
+        g.kill()
+    assert g.logged("stopping")[0]["queued"] == n + 1  # it had work left when the signal came
+    (stopped,) = g.logged("stopped")
     assert stopped["unanswered"] == 0
-    taken = stopped["counters"]["samples_in"]
-    assert stopped["counters"]["feedback_out"] == taken == len(got) > 0
-    recorded = {}
-    for topic, _, _ in read_messages(tmp_path / "r.mcap"):
-        recorded[topic] = recorded.get(topic, 0) + 1
-    assert recorded["cep/s/state"] == recorded["cep/s/feedback"] == taken
+    assert stopped["counters"]["feedback_out"] == stopped["counters"]["samples_in"] == n + 1
+    assert got == list(range(n + 1))
+    recorded = _recorded_counts(tmp_path / "r.mcap")
+    assert recorded["cep/s/state"] == recorded["cep/s/feedback"] == n + 1
 
 
-def test_a_stop_cut_short_says_how_many_were_not_answered():
-    port = free_port()
-    cmd = serve_command("--id", "t", "--listen", f"tcp/127.0.0.1:{port}",
-                        "--stop-timeout", "0.1")  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("cut", ["second-signal", "stop-timeout"])
+def test_a_stop_cut_short_says_how_many_were_not_answered(tmp_path, cut):
+    """A second SIGTERM (or --stop-timeout passing) while the engine is busy with 40 states
+    behind it: the tick under way is finished, the 40 are left, counted, and the exit
+    status is 3."""
+    n, got = 40, []
+    g = _Gated(tmp_path, *(["--stop-timeout", "0.2"] if cut == "stop-timeout" else []))
     try:
-        _wait_up(port)
-        z, got = _flood(port, 3000)
-        proc.send_signal(signal.SIGTERM)
-        _, stderr = proc.communicate(timeout=120)
-        z.close()
+        with client(g.port) as c:
+            _held_with_queue(g, c, n, got)
+            g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("stopping"), what="the stop")
+            if cut == "second-signal":
+                g.proc.send_signal(signal.SIGTERM)
+            until(lambda: g.logged("cut"), what="the stop cut short")
+            g.release()
+            assert g.wait() == 3, "".join(g.lines)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 3
-    stopped = _stopped_log(stderr)
-    assert stopped["unanswered"] > 0
-    assert f"stopped with {stopped['unanswered']} inputs not answered" in stderr
-    counters = stopped["counters"]
-    assert counters["feedback_out"] == counters["samples_in"] < 3000
+        g.kill()
+    (stopped,) = g.logged("stopped")
+    assert stopped["unanswered"] == n
+    assert f"stopped with {n} inputs not answered" in "".join(g.lines)
+    assert stopped["counters"]["feedback_out"] == stopped["counters"]["samples_in"] == 1
+
+
+def test_a_stop_waits_for_a_lock_step_answer_under_way(tmp_path):
+    """A stop while a lock-step query is being answered (in Zenoh's callback, not counted in
+    the queue) closes neither Zenoh nor the recording under it: the agent gets its feedback
+    and the recording holds it."""
+    g = _Gated(tmp_path, "--record", str(tmp_path / "r.mcap"))
+    answer: dict = {}
+
+    def ask(c):
+        try:
+            answer["feedback"] = c.evaluate(_gate_state("q", 0, GATE), timeout=60)
+        except Exception as exc:  # noqa: BLE001 - the test says what it was
+            answer["error"] = exc
+
+    try:
+        with client(g.port) as c:
+            asking = threading.Thread(target=ask, args=(c,))
+            asking.start()
+            g.held()
+            g.proc.send_signal(signal.SIGTERM)
+            # the stop says it waits for the answer under way, or (what it must not do) has
+            # closed the recording: only then is the answer let go on
+            mcap = tmp_path / "r.mcap"
+            until(lambda: any("callbacks" in e for e in g.logged("stopping"))
+                  or mcap.read_bytes().endswith(MAGIC), what="the stop")  # fmt: skip
+            g.release()
+            asking.join()
+            assert g.wait() == 0, "".join(g.lines)
+    finally:
+        g.kill()
+    assert "error" not in answer, answer
+    assert answer["feedback"]["seq"] == 0
+    recorded = _recorded_counts(tmp_path / "r.mcap")
+    assert recorded["cep/q/evaluate"] == recorded["cep/q/feedback"] == 1
 
 
 # --------------------------------------------------------------------------- 3. whose answers
@@ -332,6 +517,65 @@ def test_feedback_is_the_answer_to_exactly_the_seq_asked_for():
         with pytest.raises(SupervisorTimeout):
             c.feedback(3, 6, timeout=0.5)  # answered lock-step, not on the feedback key
         attacker.close()
+
+
+def test_answers_kept_for_later_do_not_outlive_a_restart():
+    """Answers of an episode that arrive after the agent restarted (reset, a new episode,
+    seq from 0 again) are not the answers to the new episode's seqs."""
+    with daemon() as (proc, port), client(port) as c:
+        ep = hri_episode("wrong-way", env=5)
+        c.watch(5)
+        c.status()  # (a query after the subscription, on the same link: the daemon knows of it)
+        for m in ep[:4]:  # seq 0..3 of episode 0
+            c.publish(m)
+        assert c.feedback(5, 0, timeout=5)["episode"] == 0
+        until(lambda: c._inbox["5"].qsize() == 3, what="episode 0's answers 1..3")
+        restart = [dict(m, episode=1, reset=(m["seq"] == 0)) for m in ep[:4]]
+        c.publish(restart[0])
+        assert c.feedback(5, 0, timeout=5)["episode"] == 1  # (1..3 of episode 0 came first)
+        for m in restart[1:]:
+            c.publish(m)
+            fb = c.feedback(5, m["seq"], timeout=5)
+            assert (fb["seq"], fb["episode"]) == (m["seq"], 1)
+
+
+def test_forged_far_future_answers_cannot_crowd_out_real_ones():
+    """Thousands of forged feedbacks with seqs far ahead do not take the room of a real
+    answer that arrives before the one asked for."""
+    attacker_port = free_port()
+    attacker = zenoh.open(make_config(ZenohOptions(listen=[f"tcp/127.0.0.1:{attacker_port}"])))
+    endpoints = [f"tcp/127.0.0.1:{attacker_port}"]
+    try:
+        with (
+            daemon() as (proc, port),
+            SupervisorClient(connect=[f"tcp/127.0.0.1:{port}", *endpoints]) as c,
+        ):
+            c.wait_for_supervisor(timeout=20)
+            ep = hri_episode("wrong-way", env=6)
+            c.watch(6)
+            c.status()  # (a query after the subscription, on the same link: the daemon knows)
+            real = c.evaluate(ep[0], timeout=5)  # seq 0: answered lock-step
+            until(lambda: _matching(attacker, "cep/6/feedback"), what="the client's subscription")
+            for k in range(5000):
+                attacker.put("cep/6/feedback", P.pack(dict(real, seq=10**6 + k)),
+                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            until(lambda: c._inbox["6"].qsize() == 5000, what="the forgeries")
+            c.publish(ep[1])  # seq 1, streamed
+            until(lambda: c._inbox["6"].qsize() == 5001, what="the answer to seq 1")
+            with pytest.raises(SupervisorTimeout):  # seq 0 was answered lock-step
+                c.feedback(6, 0, timeout=0.5)
+            assert c.feedback(6, 1, timeout=5)["seq"] == 1
+    finally:
+        attacker.close()
+
+
+def _matching(session: zenoh.Session, key: str) -> bool:
+    """Whether a put of `session` on `key` reaches a subscriber."""
+    publisher = session.declare_publisher(key)
+    try:
+        return publisher.matching_status.matching
+    finally:
+        publisher.undeclare()
 
 
 def test_evaluate_takes_replies_only_from_a_supervisor_it_knows():
@@ -417,7 +661,12 @@ def test_a_recording_cut_by_kill_9_replays_all_but_its_last_second(tmp_path):
         msgs = hri_episode("cooperative-left", env=1)
         for m in msgs:
             c.evaluate(m, timeout=5)
-        time.sleep(1.0)  # past the flush
+
+        def flushed() -> bool:  # every state and feedback is in the file (a flush since)
+            counts = _recorded_counts(record)
+            return counts.get("cep/1/evaluate") == counts.get("cep/1/feedback") == len(msgs)
+
+        until(flushed, what="the flush of every message")
         proc.kill()
         proc.wait()
     with open(record, "rb") as fh:  # no summary: mcap's indexed reader gives up
@@ -590,6 +839,43 @@ def test_a_recording_runs_no_code_unless_trusted(tmp_path):
     assert (tmp_path / "RAN").exists()
 
 
+def _recording_of(path: Path, model_text: str) -> Path:
+    r = Recorder(path, flush_every=None)
+    r.add_metadata(MODEL_METADATA, {"name": "m", "sha256": "", "text": model_text})
+    r.write("cep/0/state", P.pack({"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0,
+                                   "fields": {}}))  # fmt: skip
+    r.close()
+    return path
+
+
+def test_replay_exit_statuses_of_a_recorded_model(tmp_path, capsys, monkeypatch):
+    """A recorded model that does not compile (not for an observer) is status 1, one that
+    names an observer (untrusted) status 2 whatever its message says, and a fault in the
+    middle of the replay is no status 2 of a setup error (it is not caught as one)."""
+
+    def status(*args) -> int:
+        try:
+            return cli_main(list(args))
+        except SystemExit as exit_:
+            return exit_.code
+
+    broken = _recording_of(tmp_path / "broken.mcap", "[model]\nname = 'x'\nobserver = 1\n")
+    assert status("replay", str(broken)) == 1
+    err = capsys.readouterr().err
+    assert "error:" in err and "--trust-observers" not in err
+    observed = _recording_of(tmp_path / "observed.mcap", OBSERVED)
+    assert status("replay", str(observed)) == 2
+    assert "--trust-observers" in capsys.readouterr().err
+    good = _recording_of(tmp_path / "good.mcap", load_model("hri_disassembly").text)
+
+    def fails(*args, **kwargs):
+        raise ValueError("a bug in the middle of the replay")
+
+    monkeypatch.setattr(Session, "process", fails)
+    with pytest.raises(ValueError, match="a bug in the middle"):
+        cli_main(["replay", str(good), "--quiet"])
+
+
 # --------------------------------------------------------------------------- 6. bounded memory
 @pytest.mark.parametrize("backend", ["numpy", "compiled"])
 def test_supervisor_compact_keeps_the_rows_it_keeps(backend):
@@ -650,6 +936,22 @@ def test_idle_environments_are_forgotten_and_their_memory_comes_back(backend):
     (r,) = session.process([P.parse_state(dict(hri_episode("wrong-way", env="g7")[0], seq=0))])
     assert r.feedback is not None and r.error is None
     assert session.counters["forgotten"] == 4000
+
+
+def test_an_environment_that_sends_only_rejected_samples_is_not_idle():
+    """Idle means sending nothing: a sample that is rejected (here a seq repeat) still says
+    the environment is there, and it is not forgotten."""
+    now = [0.0]
+    session = Session(Supervisor(load_model("hri_disassembly")), idle_timeout=10.0,
+                      clock=lambda: now[0])  # fmt: skip
+    ep = hri_episode("wrong-way", env="a")
+    (r,) = session.process([P.parse_state(ep[0])])
+    assert r.feedback is not None
+    now[0] = 8.0
+    (r,) = session.process([P.parse_state(ep[0])])  # seq 0 again
+    assert r.error.code == P.SEQ_REPEAT
+    assert session.forget_idle(now=15.0) == 0 and "a" in session.slots
+    assert session.forget_idle(now=18.5) == 1
 
 
 def test_past_max_envs_a_new_environment_is_refused():
@@ -784,3 +1086,24 @@ def test_batch_payload_of_a_deep_batch_row_is_rejected_alone():
         P.parse_batch(P.unpack(P.pack(msg)), "g")
     assert err.value.code in (P.TOO_LARGE, P.BAD_SHAPE)
     assert msgpack.packb(err.value.message())
+
+
+@pytest.mark.parametrize(
+    "option, value, words",
+    [
+        ("--max-envs", "-1", "must be 0 or more, got -1"),
+        ("--max-envs", "1.5", "invalid int value"),
+        ("--env-idle-timeout", "-5", "must be finite seconds, 0 or more, got -5"),
+        ("--env-idle-timeout", "nan", "got nan"),
+        ("--stop-timeout", "-0.1", "got -0.1"),
+        ("--stop-timeout", "inf", "got inf"),
+        ("--record-flush", "NaN", "got NaN"),
+        ("--record-flush", "soon", "invalid float value"),
+    ],
+)
+def test_serve_refuses_a_negative_or_not_finite_limit(capsys, option, value, words):
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["serve", "--model", "hri_disassembly", option, value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert option in err and words in err

@@ -93,7 +93,8 @@ _TRIM = None
 
 
 class _Item:
-    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered")
+    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered",
+                 "recorded", "reached")  # fmt: skip
 
     def __init__(self, kind, key, payload, query=None):
         self.kind = kind  # "state", "batch", "evaluate"
@@ -101,8 +102,21 @@ class _Item:
         self.payload = payload
         self.query = query
         self.received = time.perf_counter_ns()
-        self.result = None  # the session's answer, once made
+        self.result = None  # the session's answer, once made (a Result, or a _BatchAnswer)
         self.answered = False  # its answer (feedback or error) went out
+        self.recorded = False  # it is in the recording
+        self.reached = False  # it was handed to the session, which may have committed it
+
+
+class _BatchAnswer:
+    """What the session made of a batch, and what of it is still to be sent: its rows'
+    errors (each taken off once sent), its feedback, its events."""
+
+    __slots__ = ("group", "batch", "errors", "message", "events")
+
+    def __init__(self, group, batch, message, errors, events):
+        self.group, self.batch, self.message, self.events = group, batch, message, events
+        self.errors = deque(errors)
 
 
 class Daemon:
@@ -147,6 +161,8 @@ class Daemon:
         self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
         self._in_bytes = 0  # their payloads' bytes (at most max_queue_bytes)
         self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
+        self._callbacks = 0  # Zenoh's callbacks under way (batches, queries): guarded by _room
+        self._closed = False  # a stop took in its last input: callbacks take nothing more
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
         self._zconf = make_config(zenoh_options)
@@ -226,7 +242,14 @@ class Daemon:
     def stop(self) -> int:
         """Stop taking input, answer everything taken in (however long that takes, with its
         progress in the log, unless `cut` or `stop_timeout` cuts it short), flush the
-        recording, close Zenoh. Returns how many inputs were left unanswered."""
+        recording, close Zenoh. Returns how many inputs were left unanswered.
+
+        What is taken in comes three ways: Zenoh's channel of states (the intake), batches
+        and queries in Zenoh's callbacks, which queue them or, a lock-step query, answer it
+        on the spot. Undeclared, Zenoh may still be running a callback, so the stop waits
+        until the intake is done, nothing is queued and no callback is under way, and then
+        closes the door (`_closed`) in the same step: from then on nothing more comes in,
+        and Zenoh and the recording are closed under no answer being made."""
         if self._stopping:
             return 0
         self._stopping = True
@@ -240,14 +263,25 @@ class Daemon:
         deadline = math.inf if timeout is None else started + timeout
         last_log = started
         log.info(json.dumps({"event": "stopping", "id": self.id, "queued": self._in_flight}))
+        said_answering = False
         while True:  # the intake queues what Zenoh's channel holds, the worker answers it
             intake_done = self._intake is None or not self._intake.is_alive()
-            if intake_done and not self._in_flight:
-                break
+            with self._room:
+                if intake_done and not self._in_flight and not self._callbacks:
+                    self._closed = True
+                    break
+                answering = self._callbacks
             now = time.monotonic()
             if self._cut.is_set() or now >= deadline:
+                why = "a second signal" if self._cut.is_set() else "stop_timeout"
+                log.warning(json.dumps({"event": "cut", "why": why, "queued": self._in_flight}))
+                with self._room:
+                    self._closed = True
                 self.cut()
                 break
+            if answering and not said_answering:  # (a lock-step answer under way, say)
+                said_answering = True
+                log.info(json.dumps({"event": "stopping", "callbacks": answering}))
             if now - last_log >= PROGRESS_S:
                 last_log = now
                 log.info(json.dumps({"event": "stopping", "queued": self._in_flight,
@@ -258,15 +292,18 @@ class Daemon:
         self._stop.set()
         if self._worker is not None:
             self._worker.join()
+        with self._room:  # (cut short: a callback still finishes the answer it is making)
+            self._room.wait_for(lambda: not self._callbacks)
+        with self._busy:  # nothing is evaluated or answered while it closes
+            for publisher in self._event_publishers.values():
+                publisher.undeclare()
+            if self._recorder is not None:
+                self._recorder.close()
+            if self._timeline is not None:
+                self._timeline.close()
+            if self.z is not None:
+                self.z.close()
         unanswered = self._in_flight + self._dropped
-        for publisher in self._event_publishers.values():
-            publisher.undeclare()
-        if self._recorder is not None:
-            self._recorder.close()
-        if self._timeline is not None:
-            self._timeline.close()
-        if self.z is not None:
-            self.z.close()
         stopped = {"event": "stopped", "id": self.id, "seconds": time.monotonic() - started,
                    "unanswered": unanswered, "counters": dict(self.counters)}  # fmt: skip
         if unanswered:
@@ -343,23 +380,49 @@ class Daemon:
             pass
         return count
 
+    def _enter(self, counted: bool = True) -> bool:
+        """A callback begins: False once a stop closed the door (an input then is counted
+        as unanswered, with `counted`)."""
+        with self._room:
+            if self._closed:
+                self._dropped += counted
+                return False
+            self._callbacks += 1
+            return True
+
+    def _leave(self) -> None:
+        with self._room:
+            self._callbacks -= 1
+            self._room.notify_all()
+
     def _on_batch(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
+        if not self._enter():
+            return
+        try:
+            payload = sample.payload.to_bytes()
+            self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
+        finally:
+            self._leave()
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        item = _Item("evaluate", str(query.key_expr), payload, query)
-        # lock-step agents wait for this answer: when nothing is queued before it, answer it
-        # right here rather than hand it to the worker thread (a thread hop costs ~0.5 ms)
-        if self._busy.acquire(blocking=False):
-            try:
-                if not self._in_flight:  # nothing queued or being taken off the queue
-                    self._process_guarded([item])
-                    return
-            finally:
-                self._busy.release()
-        self._enqueue([item], len(payload))
+        if not self._enter():
+            query.drop()
+            return
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            item = _Item("evaluate", str(query.key_expr), payload, query)
+            # lock-step agents wait for this answer: when nothing is queued before it, answer
+            # it right here rather than hand it to the worker (a thread hop costs ~0.5 ms)
+            if self._busy.acquire(blocking=False):
+                try:
+                    if not self._in_flight:  # nothing queued or being taken off the queue
+                        self._process_guarded([item])
+                        return
+                finally:
+                    self._busy.release()
+            self._enqueue([item], len(payload))
+        finally:
+            self._leave()
 
     def _enqueue(self, items: list[_Item], size: int) -> bool:
         """Queue inputs (of `size` bytes in all), waiting while max_queue of them or
@@ -385,8 +448,14 @@ class Daemon:
         return True
 
     def _on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, P.pack(self.status()))
-        query.drop()
+        if not self._enter(counted=False):
+            query.drop()
+            return
+        try:
+            query.reply(query.key_expr, P.pack(self.status()))
+            query.drop()
+        finally:
+            self._leave()
 
     @staticmethod
     def _finish(item: _Item) -> None:
@@ -463,18 +532,26 @@ class Daemon:
 
     def _process_guarded(self, items: list[_Item]) -> None:
         """`_process`, and where it fails, every input it did not answer answered on its own:
-        a result already made is sent, any other input processed alone, and one that fails
-        alone too gets an internal_error. No input costs another its answer."""
+        an answer already made is sent (what of it is left), an input that reached the
+        session without an answer gets an internal_error (the session may have committed it:
+        evaluated again it would be a seq_repeat), and any other input is processed alone
+        (an internal_error where that fails too). No input costs another its answer, and
+        none is recorded twice."""
         try:
             self._process(items)
-        except Exception:  # noqa: BLE001 - the daemon must outlive any one input
+        except Exception as failure:  # noqa: BLE001 - the daemon must outlive any one input
             log.exception("internal error while processing %d items", len(items))
             self.counters["internal_errors"] += 1
             for item in items:
                 if item.answered:
                     continue
+                if item.result is None and item.reached:
+                    self._answer_internal(item, failure)
+                    continue
                 try:
-                    if item.result is not None:
+                    if isinstance(item.result, _BatchAnswer):
+                        self._send_batch(item, item.result)
+                    elif item.result is not None:
                         self._send(item, self._env_of(item.key), item.result)
                     else:
                         self._process([item])
@@ -508,7 +585,9 @@ class Daemon:
     def _process(self, items: list[_Item]) -> None:
         pending: list[tuple[_Item, object]] = []  # (item, its decoded map)
         for item in items:
-            self._record(item.key, item.payload)
+            if not item.recorded:  # (an input processed again alone is recorded once)
+                item.recorded = True
+                self._record(item.key, item.payload)
             if item.kind == "batch":
                 self._flush(pending)
                 pending = []
@@ -531,6 +610,8 @@ class Daemon:
         if not pending:
             return
         env_keys = [self._env_of(item.key) for item, _ in pending]
+        for item, _ in pending:
+            item.reached = True
         results = self.session.process_states(
             [(env, msg) for env, (_, msg) in zip(env_keys, pending, strict=True)],
             self.limits,
@@ -545,6 +626,7 @@ class Daemon:
         """A state's answer: its warnings, then its feedback (and events) or its error."""
         for warning in result.warnings:
             self._error(env_key, warning, None)
+        result.warnings = []  # (sent: not again, should the rest be sent again)
         if result.error is not None:
             self._error(env_key, result.error, item)
             return
@@ -572,11 +654,20 @@ class Daemon:
             self._error(f"batch/{group}", err, item)
             return
         events_key = f"{self.opts.prefix}/batch/{group}/events"
-        message, errors, events = self.session.process_batch(
-            batch, events=self._events_wanted(events_key), packed=True
-        )
-        for err in errors:
-            self._error(f"batch/{group}", err, None)
+        wanted = self._events_wanted(events_key)
+        item.reached = True
+        message, errors, events = self.session.process_batch(batch, events=wanted, packed=True)
+        item.result = _BatchAnswer(group, batch, message, errors, events)
+        self._send_batch(item, item.result)
+
+    def _send_batch(self, item: _Item, answer: _BatchAnswer) -> None:
+        """A batch's answer: its rows' errors, its feedback, its events (what of it is not
+        sent yet: a fallback sends the rest, not the whole again)."""
+        group = answer.group
+        while answer.errors:
+            self._error(f"batch/{group}", answer.errors[0], None)
+            answer.errors.popleft()
+        message, events = answer.message, answer.events
         if message is not None:
             payload = P.pack_map(message)
             key = f"{self.opts.prefix}/batch/{group}/feedback"
@@ -585,14 +676,15 @@ class Daemon:
             self.latency_ns.append(time.perf_counter_ns() - item.received)
         item.answered = True
         if events:  # like the feedback, the events of a batch travel as one message
+            events_key = f"{self.opts.prefix}/batch/{group}/events"
             payload = P.pack({"v": P.VERSION, "group": group, "events": events})
             self._event_publishers[events_key].put(payload)
             self._record(events_key, payload)
         if self._timeline is not None and message is not None:
-            rows = {env: i for i, env in enumerate(batch.env)}
+            rows = {env: i for i, env in enumerate(answer.batch.env)}
             for row in P.batch_rows(message):
                 evs = [e for e in events if e["env"] == row["env"]]
-                self._timeline.submit(batch.sample(rows[row["env"]]), row, evs)
+                self._timeline.submit(answer.batch.sample(rows[row["env"]]), row, evs)
 
     def _events_wanted(self, key: str) -> bool:
         """Whether a batch's events are worth making: for the recording, the timeline, or a
