@@ -838,24 +838,8 @@ def _add_own_task_arguments(parser, default="") -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    # the agents' modes and presets: plain constants (numpy and dataclasses, no torch)
-    from .policies.modes import MODES as FEEDBACK_MODES
-    from .policies.presets import ACTION_RANGES, EVAL_SEEDS
-
-    parser = argparse.ArgumentParser(
-        prog="cep-supervisor",
-        description=__doc__.split("\n\n")[0].replace("\n", " "),
-        epilog="docs/language.md: the model language; docs/protocol.md: the wire protocol.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    _add_parser = sub.add_parser
-
-    def add_parser(*a, **k):  # every command's options show their defaults
-        return _add_parser(*a, formatter_class=_Help, **k)
-
-    sub.add_parser = add_parser
-
+def _add_check(sub) -> None:
+    """The `check` command's options."""
     p = sub.add_parser("check", help="compile a model and print its errors or a summary")
     p.add_argument("model", help="a model file, or the name of a built-in model")
     p.add_argument("-v", "--verbose", action="store_true", help="list the conditions too")
@@ -867,9 +851,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_check)
 
+
+def _add_models(sub) -> None:
+    """The `models` command's options."""
     p = sub.add_parser("models", help="list the built-in models")
     p.set_defaults(func=cmd_models)
 
+
+def _add_replay(sub) -> None:
+    """The `replay` command's options."""
     p = sub.add_parser("replay", help="run a recorded stream through the engine")
     p.add_argument(
         "--model",
@@ -899,6 +889,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_replay)
 
+
+def _add_recover(sub) -> None:
+    """The `recover` command's options."""
     p = sub.add_parser(
         "recover", help="copy every readable message of a damaged recording to a sound one"
     )
@@ -906,6 +899,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", help="the MCAP file to write")
     p.set_defaults(func=cmd_recover)
 
+
+def _add_deploy(sub) -> None:
+    """The `deploy` command's options."""
     p = sub.add_parser(
         "deploy",
         help="make the certificates and Zenoh configs of a secure deployment (TLS, access control)",
@@ -933,6 +929,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ca-key", metavar="CA-KEY.pem", help="the private key of --ca")
     p.set_defaults(func=cmd_deploy)
 
+
+def _add_serve(sub) -> None:
+    """The `serve` command's options."""
     p = sub.add_parser("serve", help="run the supervisor daemon over Zenoh")
     p.add_argument("--model", required=True, help="a model file or a built-in model name")
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
@@ -1015,6 +1014,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_serve)
 
+
+def _add_sim(sub) -> None:
+    """The `sim` command's options."""
     p = sub.add_parser("sim", help="run the MuJoCo simulation with the expert or a random policy")
     p.add_argument(
         "--policy",
@@ -1065,6 +1067,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_sim)
 
+
+def _add_skeleton(sub) -> None:
+    """The `skeleton` command's options."""
     p = sub.add_parser(
         "skeleton", help="the skeleton-tracking feed over Zenoh (noise, dropouts, ...)"
     )
@@ -1082,6 +1087,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="cep", help="key-expression prefix (default cep)")
     ZenohOptions.add_arguments(p)
     p.set_defaults(func=cmd_skeleton)
+
+
+def _add_train(sub) -> None:
+    """The `train` command's options."""
+    from .policies.modes import MODES as FEEDBACK_MODES
+    from .policies.presets import ACTION_RANGES, EVAL_SEEDS
 
     p = sub.add_parser("train", help="train SAC, DDPG or PPO with the supervisor's feedback")
     p.add_argument("--agent", choices=["sac", "ddpg", "ppo"], default="sac", help="the agent")
@@ -1143,6 +1154,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_train)
 
+
+def _add_eval(sub) -> None:
+    """The `eval` command's options."""
     p = sub.add_parser("eval", help="the success rate of a trained agent's checkpoint")
     p.add_argument("checkpoint", help="a checkpoint of `train` (best.pt or last.pt)")
     p.add_argument("--episodes", type=int, default=100, help="episodes to judge")
@@ -1152,6 +1166,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     p.set_defaults(func=cmd_eval)
 
+
+def _add_demo(sub) -> None:
+    """The `demo` command's options."""
     p = sub.add_parser(
         "demo", help="the main job: the daemon judging the simulated expert, recorded and drawn"
     )
@@ -1161,6 +1178,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="cep-demo", help="folder for demo.mcap and demo.rrd")
     _add_backend(p)
     p.set_defaults(func=cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cep-supervisor",
+        description=__doc__.split("\n\n")[0].replace("\n", " "),
+        epilog="docs/language.md: the model language; docs/protocol.md: the wire protocol.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_parser = sub.add_parser
+
+    def add_parser(*a, **k):  # every command's options show their defaults
+        return _add_parser(*a, formatter_class=_Help, **k)
+
+    sub.add_parser = add_parser
+
+    for add in (
+        _add_check,
+        _add_models,
+        _add_replay,
+        _add_recover,
+        _add_deploy,
+        _add_serve,
+        _add_sim,
+        _add_skeleton,
+        _add_train,
+        _add_eval,
+        _add_demo,
+    ):
+        add(sub)
     return parser
 
 

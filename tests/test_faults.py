@@ -498,24 +498,35 @@ def test_a_stop_waits_for_a_lock_step_answer_under_way(tmp_path):
 # --------------------------------------------------------------------------- 3. whose answers
 def test_feedback_is_the_answer_to_exactly_the_seq_asked_for():
     """A message on the feedback key with another seq (an earlier state's, or a forged one
-    far ahead) is not the answer to the seq asked for."""
-    with daemon() as (proc, port), client(port) as c:
-        attacker = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])))
-        msgs = hri_episode("wrong-way", env=3)
-        c.watch(3)
-        time.sleep(0.3)
-        for m in msgs[:6]:
-            c.publish(m)
-        c.feedback(3, 5, timeout=5)
-        forged = dict(c.evaluate(msgs[6], timeout=5), seq=10**6, reward=1000.0,
-                      terminate="success")  # fmt: skip
-        attacker.put("cep/3/feedback", P.pack(forged))
-        time.sleep(0.3)  # (the forgery has arrived: it is first in the client's inbox)
-        c.publish(msgs[7])
-        fb = c.feedback(3, 7, timeout=5)
-        assert fb["seq"] == 7 and fb["reward"] != 1000.0
-        with pytest.raises(SupervisorTimeout):
-            c.feedback(3, 6, timeout=0.5)  # answered lock-step, not on the feedback key
+    far ahead) is not the answer to the seq asked for. The attacker is a session the client
+    is connected to, so that its forgery does reach the client."""
+    attacker_port = free_port()
+    attacker = zenoh.open(make_config(ZenohOptions(listen=[f"tcp/127.0.0.1:{attacker_port}"])))
+    try:
+        with (
+            daemon() as (proc, port),
+            SupervisorClient(
+                connect=[f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{attacker_port}"]
+            ) as c,
+        ):
+            c.wait_for_supervisor(timeout=20)
+            msgs = hri_episode("wrong-way", env=3)
+            c.watch(3)
+            until(lambda: _matching(attacker, "cep/3/feedback"), what="the client's subscription")
+            for m in msgs[:6]:
+                c.publish(m)
+            c.feedback(3, 5, timeout=5)
+            forged = dict(c.evaluate(msgs[6], timeout=5), seq=10**6, reward=1000.0,
+                          terminate="success")  # fmt: skip
+            waiting = c._inbox["3"].qsize()
+            attacker.put("cep/3/feedback", P.pack(forged))
+            until(lambda: c._inbox["3"].qsize() == waiting + 1, what="the forgery")
+            c.publish(msgs[7])
+            fb = c.feedback(3, 7, timeout=5)
+            assert fb["seq"] == 7 and fb["reward"] != 1000.0
+            with pytest.raises(SupervisorTimeout):
+                c.feedback(3, 6, timeout=0.5)  # answered lock-step, not on the feedback key
+    finally:
         attacker.close()
 
 
