@@ -83,3 +83,21 @@ def test_the_core_imports_no_extra_at_module_level(path, name, is_package):
         return  # the viz and the secure extras; the core imports them only when asked for
     for target, line in imports(path, name, is_package, top_level_only=True):
         assert target.split(".")[0] not in EXTRAS, f"{path.relative_to(ROOT)}:{line}: {target}"
+
+
+def test_every_package_is_installed():
+    """A package missing from pyproject's list is left out of a wheel (a non-editable
+    install), though an editable one and the tests here would still find it."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    homes = {"cep_supervisor": ROOT / "cep_supervisor"}
+    homes.update({name: ROOT / path for name, path in config["package-dir"].items()})
+    found = set()
+    for top, home in homes.items():
+        for init in home.rglob("__init__.py"):
+            if "__pycache__" not in init.parts:
+                relative = init.parent.relative_to(home).parts
+                found.add(".".join((top, *relative)))
+    assert found - listed == set(), "packages missing from pyproject.toml's [tool.setuptools]"
