@@ -693,7 +693,6 @@ class Session:
         rows = burst.slots[accepted]
         self._last[rows] = burst.seq[accepted]
         self._episode[rows] = burst.episode[accepted]
-        self._seen[rows] = self._now
         for j in gaps.tolist():
             gap = _seq_problem(int(burst.seq[j]), int(last[j]), burst.env[j])
             results[burst.origin[j]].warnings.append(gap)
