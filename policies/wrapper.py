@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from cep_supervisor.adapters.vector_info import add_final_info
 from cep_supervisor.engine import Supervisor
 from cep_supervisor.engine.feedback import TERMINATE_NAMES, apply_correction
 from cep_supervisor.lang import Model, load_model
@@ -244,19 +245,9 @@ class SupervisorVectorEnv(VectorEnv):
         obs = self._obs.copy()
         done = np.flatnonzero(terminated | truncated)
         if len(done):
-            final_obs = np.full(self.num_envs, None, dtype=object)
-            fired = np.full(self.num_envs, None, dtype=object)
-            for i in done:
-                final_obs[i] = obs[i].copy()
-                fired[i] = fb.fired(i)
-            mask = np.zeros(self.num_envs, dtype=bool)
-            mask[done] = True
-            final_info = {k: v.copy() for k, v in infos.items()}
-            final_info["fired"] = fired
+            final_info = add_final_info(infos, obs, fb, done)
             final_info["success"] = self.verdict == 1  # the episode's first verdict
             final_info["failure"] = self.verdict == 2
-            infos["final_obs"], infos["_final_obs"] = final_obs, mask
-            infos["final_info"], infos["_final_info"] = final_info, mask.copy()
             self._reset_rows(done)
             obs = self._obs.copy()
             # the corrective feedback for the next action is the new episode's

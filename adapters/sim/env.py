@@ -30,6 +30,7 @@ from gymnasium.vector.utils import batch_space
 from cep_supervisor.engine.feedback import TERMINATE_NAMES, apply_correction
 from cep_supervisor.lang import Model, load_model
 
+from ..vector_info import add_final_info
 from .supervision import InProcessSupervisor
 from .task import OBS, OBSERVATION_SIZE, HriTask, SkeletonFeed, TaskConfig
 
@@ -301,17 +302,7 @@ class HriDisassemblyVectorEnv(VectorEnv):
         infos = self._infos(fb, executed, replaced)
         done = np.flatnonzero(terminated | truncated)
         if len(done):
-            final_obs = np.full(self.num_envs, None, dtype=object)
-            fired = np.full(self.num_envs, None, dtype=object)  # the last tick's conditions
-            for i in done:
-                final_obs[i] = obs[i].copy()
-                fired[i] = fb.fired(i)
-            mask = np.zeros(self.num_envs, dtype=bool)
-            mask[done] = True
-            final_info = {k: v.copy() for k, v in infos.items()}
-            final_info["fired"] = fired
-            infos["final_obs"], infos["_final_obs"] = final_obs, mask
-            infos["final_info"], infos["_final_info"] = final_info, mask.copy()
+            add_final_info(infos, obs, fb, done)
             self.core.reset(done, self.np_random, self._scenario)
             obs = self.task.observation()
             # the corrective feedback for the next action is the new episode's
