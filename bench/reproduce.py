@@ -132,6 +132,8 @@ def settings(run: Run) -> dict:
             if k not in ("out", "action_range", "overrides")}  # fmt: skip
     if run.eval_seeds == "by-step":  # the default, from before it could be chosen
         del kept["eval_seeds"]
+    if not run.eval_corrected:
+        del kept["eval_corrected"]
     kept["config"] = asdict(agent_config(run))
     return kept
 
@@ -194,6 +196,8 @@ def parse() -> argparse.Namespace:
     parser.add_argument("--eval-seeds", choices=EVAL_SEEDS, default="by-step",
                         help="other episodes at every evaluation (by-step), or the same ones "
                         "every time (fixed)")  # fmt: skip
+    parser.add_argument("--eval-corrected", action="store_true",
+                        help="also evaluate with the corrections executed (diagnosis)")  # fmt: skip
     parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
     parser.add_argument("--out", type=Path, help="default runs/reproduce (--quick: -quick)")
@@ -274,7 +278,8 @@ def main() -> None:
                           eval_episodes=args.eval_episodes,
                           action_range=args.action_range,
                           overrides=args.overrides[agent],
-                          eval_seeds=args.eval_seeds)  # fmt: skip
+                          eval_seeds=args.eval_seeds,
+                          eval_corrected=args.eval_corrected)  # fmt: skip
                 if finished(run):
                     continue
                 training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))

@@ -10,7 +10,7 @@ import torch.nn.functional as Fn
 
 from .networks import ObsNorm, QNetwork, mlp
 from .presets import DDPGConfig
-from .sac import soft_update
+from .sac import q_gap, soft_update
 from .terms import feedback_loss
 
 
@@ -90,6 +90,7 @@ class DDPG:
             "q_loss": q_loss.item(),
             "actor_loss": actor_loss.item(),
             **terms,
+            "q_gap": q_gap(lambda a: self.q(obs, a), batch, action.detach()),
         }
 
     def state_dict(self) -> dict:

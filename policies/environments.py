@@ -34,8 +34,10 @@ class HriEnvironments:
     model: Model | str = "hri_disassembly"
     label = "the HRI disassembly simulation"
 
-    def make(self, n: int, supervisor=None, training: bool = True):
-        return HriDisassemblyVectorEnv(n, model=self.model, supervisor=supervisor)
+    def make(self, n: int, supervisor=None, training: bool = True, corrective: bool = False):
+        return HriDisassemblyVectorEnv(
+            n, model=self.model, supervisor=supervisor, corrective=corrective
+        )
 
     def check(self) -> None:
         """The model compiles (a ModelError that lists its problems otherwise)."""
@@ -60,7 +62,8 @@ class GymEnvironments:
         self.reward = reward
         self.label = env_id
 
-    def make(self, n: int, supervisor=None, training: bool = True) -> SupervisorVectorEnv:
+    def make(self, n: int, supervisor=None, training: bool = True,
+             corrective: bool = False) -> SupervisorVectorEnv:  # fmt: skip
         if supervisor is not None:
             raise ValueError(
                 "a supervisor daemon over Zenoh judges the HRI simulation; a Gymnasium "
@@ -72,6 +75,7 @@ class GymEnvironments:
             self.model,
             fields=self.fields,
             reward=self.reward if training else "supervisor",
+            corrective=corrective,
         )
 
     def check(self) -> None:

@@ -103,6 +103,9 @@ class SAC:
             "actor_loss": actor_loss.item(),
             **terms,
             "alpha": alpha.item(),
+            "q_gap": q_gap(
+                lambda a: torch.min(self.q1(obs, a), self.q2(obs, a)), batch, mean.detach()
+            ),  # fmt: skip
         }
 
     def state_dict(self) -> dict:
@@ -123,6 +126,18 @@ class SAC:
         self.q2_target.load_state_dict(state["q2"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
+
+
+@torch.no_grad()
+def q_gap(q, batch: dict, policy_action: torch.Tensor) -> float | None:
+    """On the batch's samples with a correction executed, the critic's mean Q of the executed
+    action minus that of the policy's own deterministic action in the same state: positive
+    where the critic has learnt that the correction was the better action (None: no such
+    sample in the batch)."""
+    rows = (batch["corrected"] > 0).any(-1)
+    if not rows.any():
+        return None
+    return (q(batch["action"]) - q(policy_action))[rows].mean().item()
 
 
 @torch.no_grad()

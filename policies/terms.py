@@ -35,4 +35,20 @@ def feedback_loss(
     hint = hint_term(mean, batch, config.hint_scale) if use_hints else none
     imitation = imitation_term(mean, batch) if imitate else none
     total = config.hint_weight * hint + config.imitation_weight * imitation
-    return total, {"hint_loss": hint.item(), "imitation_loss": imitation.item()}
+    return total, {"hint_loss": hint.item(), "imitation_loss": imitation.item(),
+                   **correction_stats(mean, batch)}  # fmt: skip
+
+
+@torch.no_grad()
+def correction_stats(mean: torch.Tensor, batch: dict) -> dict[str, float | None]:
+    """For the learning curve, in every mode: the share of the batch's samples with a
+    correction executed, and on them the squared distance from the policy's mean action to
+    the executed correction (`to_correction`: whether the policy learnt what the corrections
+    knew, or only had them done for it). None where the batch holds no correction."""
+    corrected = batch["corrected"] > 0
+    rows = corrected.any(-1)
+    return {
+        "batch_corrected": rows.float().mean().item(),
+        "to_correction": ((mean - batch["action"]) ** 2)[corrected].mean().item()
+        if corrected.any() else None,
+    }  # fmt: skip

@@ -31,9 +31,11 @@ from .presets import ACTION_RANGES, EVAL_SEEDS, PRESETS
 from .sac import SAC
 
 AGENTS = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
+# docs/policies.md says what each column holds
 CSV_FIELDS = (
     "step", "episodes", "train_success", "eval_success", "eval_return", "p_correct",
-    "corrected", "sps", "loss",
+    "corrected", "sps", "loss", "corrected_share", "offered_share", "correction_gap",
+    "eval_offered", "eval_hint_agree", "eval_corrected_success", "eval_failures",
 )  # fmt: skip
 
 
@@ -54,6 +56,9 @@ class Run:
     # evaluation) or "fixed" (the same episodes every time, seeds from 10,000: the curve then
     # moves only where the policy does)
     eval_seeds: str = "by-step"  # one of presets.EVAL_SEEDS
+    # also play each evaluation's episodes with the corrections executed: how far the policy
+    # alone is from the behaviour the supervisor makes of it
+    eval_corrected: bool = False
     # a user's own task: a Gymnasium id (None: the HRI simulation), the model that judges it
     # (None: hri_disassembly), where its samples' fields come from (None: info["fields"]), and
     # what the agent is rewarded with ("supervisor", or "env": the environment's own reward)
@@ -166,13 +171,14 @@ def policy_of(agent, scale: Scale):
 
 
 def evaluate_episodes(agent, scale: Scale, episodes: int, seed: int, envs: int = 8,
-                      supervisor=None, environments=None):  # fmt: skip
+                      supervisor=None, environments=None, corrective: bool = False):  # fmt: skip
     """The episodes (scenario, verdict, return, what ended them) of the deterministic policy,
-    no corrections executed, on `environments` (`environments.py`; default: the HRI
-    simulation). Success is the supervisor's verdict, whatever the environment."""
+    no corrections executed (unless `corrective`), on `environments` (`environments.py`;
+    default: the HRI simulation). Success is the supervisor's verdict, whatever the
+    environment."""
     if environments is None:
         environments = environments_of(Run())
-    env = environments.make(envs, supervisor=supervisor, training=False)
+    env = environments.make(envs, supervisor=supervisor, training=False, corrective=corrective)
     try:
         return run_episodes(env, policy_of(agent, scale), episodes, seed=seed)
     finally:
@@ -215,6 +221,43 @@ def load(path: str | Path):
     agent = make_agent(run, n_obs, n_act)
     agent.load_state_dict(ckpt["state"])
     return agent, run, scale
+
+
+class Interval:
+    """What happened between two evaluations, for the learning curve's diagnostic columns:
+    the share of environment steps with a correction executed (`corrected_share`) and
+    offered, executed or not (`offered_share`); the mean distance, in [-1, 1] action units,
+    from the agent's proposed action to the executed one on the components a correction
+    replaced (`correction_gap`); and the mean of each quantity the agent's updates report
+    (`loss`)."""
+
+    def __init__(self):
+        self.steps = self.corrected = self.offered = 0
+        self.gap, self.replaced = 0.0, 0
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def acted(self, proposed_unit, executed_unit, replaced, offered) -> None:
+        self.steps += len(replaced)
+        self.corrected += int(replaced.any(axis=1).sum())
+        self.offered += int(np.asarray(offered).any(axis=1).sum())
+        self.gap += float(np.abs(executed_unit - proposed_unit)[replaced].sum())
+        self.replaced += int(np.count_nonzero(replaced))
+
+    def learnt(self, stats: dict[str, float]) -> None:
+        for key, value in stats.items():
+            if value is not None and np.isfinite(value):
+                self.sums[key] = self.sums.get(key, 0.0) + value
+                self.counts[key] = self.counts.get(key, 0) + 1
+
+    def row(self) -> dict:
+        steps = max(self.steps, 1)
+        return {
+            "corrected_share": round(self.corrected / steps, 4),
+            "offered_share": round(self.offered / steps, 4),
+            "correction_gap": round(self.gap / self.replaced, 4) if self.replaced else "",
+            "loss": ";".join(f"{k}={self.sums[k] / self.counts[k]:.4g}" for k in self.sums),
+        }
 
 
 @dataclass
@@ -265,7 +308,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     rollout: dict[str, list] = {}
     status = Status(run.steps)
     recent = status.recent
-    episodes, corrected_steps, step, loss, owed = 0, 0, 0, {}, 0.0
+    episodes, corrected_steps, step, owed = 0, 0, 0, 0.0
+    interval = Interval()
     best, success = -1.0, None
     next_eval = run.eval_every
     log = open(out / "learning_curve.csv", "w", newline="")
@@ -284,6 +328,9 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
             if agent.on_policy:  # its own sample, unclamped, where no correction replaced it
                 executed_unit = np.where(replaced, executed_unit, unit)
             corrected_steps += int(replaced.any(axis=1).sum())
+            interval.acted(proposed_unit=np.clip(unit, -1.0, 1.0),
+                           executed_unit=scale.to_unit(executed), replaced=replaced,
+                           offered=corrects)  # fmt: skip
             agent.observe(obs)
             if agent.on_policy:
                 logp, value = agent.log_prob_and_value(obs, executed_unit)
@@ -307,7 +354,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 if len(rollout["obs"]) == rollout_len:
                     batch = {k: np.array(v) for k, v in rollout.items()}
                     batch["last_value"] = agent.value(next_obs)
-                    loss = agent.update(batch, feedback.uses_hints, feedback.imitates)
+                    interval.learnt(agent.update(batch, feedback.uses_hints, feedback.imitates))
                     rollout = {}
             else:
                 buffer.add(obs, executed_unit, reward, real_next, terminated, hint, replaced)
@@ -315,7 +362,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     owed += config.updates_per_step * run.envs
                     while owed >= 1.0:
                         batch = buffer.sample(config.batch)
-                        loss = agent.update(batch, feedback.uses_hints, feedback.imitates)
+                        interval.learnt(agent.update(batch, feedback.uses_hints, feedback.imitates))
                         owed -= 1.0
             # ---- the feedback for the next action, and the episodes that ended
             hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
@@ -334,25 +381,31 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                 progress(status, None)
             if step >= next_eval or (eval_at_end and step >= run.steps):
                 next_eval += run.eval_every
-                success, ret = evaluate(
-                    agent,
-                    scale,
-                    run.eval_episodes,
-                    seed=10_000 + (step if run.eval_seeds == "by-step" else 0),
-                    envs=min(8, run.eval_episodes),
-                    environments=environments,
-                )
+                where = dict(seed=10_000 + (step if run.eval_seeds == "by-step" else 0),
+                             envs=min(8, run.eval_episodes), environments=environments)  # fmt: skip
+                alone = evaluate_episodes(agent, scale, run.eval_episodes, **where)
+                success = alone.rate()
+                helped = None
+                if run.eval_corrected:  # the same episodes, the corrections executed
+                    helped = evaluate_episodes(agent, scale, run.eval_episodes, corrective=True,
+                                               **where).rate()  # fmt: skip
+                agreement = alone.agreement()
                 row = {
                     "step": step,
                     "episodes": episodes,
                     "train_success": round(float(np.mean(recent)) if recent else 0.0, 4),
                     "eval_success": round(success, 4),
-                    "eval_return": round(ret, 2),
+                    "eval_return": round(float(np.mean([e.ret for e in alone.episodes])), 2),
                     "p_correct": round(feedback.decay.p, 3) if run.feedback == "decay" else "",
                     "corrected": corrected_steps,
                     "sps": round(status.steps_per_second, 1),
-                    "loss": ";".join(f"{k}={v:.4g}" for k, v in loss.items()),
+                    **interval.row(),
+                    "eval_offered": round(alone.offered / max(alone.ticks, 1), 4),
+                    "eval_hint_agree": "" if agreement is None else round(agreement, 4),
+                    "eval_corrected_success": "" if helped is None else round(helped, 4),
+                    "eval_failures": ";".join(f"{k}={v}" for k, v in alone.failures().items()),
                 }
+                interval = Interval()
                 writer.writerow(row)
                 log.flush()
                 save(out / "last.pt", run, agent, scale, step, success)

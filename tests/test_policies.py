@@ -397,13 +397,13 @@ def test_the_evaluations_take_other_episodes_each_time_or_the_same(
 ):
     import cep_supervisor.policies.train as train_module
 
-    seeds, original = [], train_module.evaluate
+    seeds, original = [], train_module.evaluate_episodes
 
     def spy(agent, scale, episodes, seed, envs, **kwargs):
         seeds.append(seed)
         return original(agent, scale, episodes, seed, envs, **kwargs)
 
-    monkeypatch.setattr(train_module, "evaluate", spy)
+    monkeypatch.setattr(train_module, "evaluate_episodes", spy)
     run = Run(agent="sac", feedback="evaluative", steps=512, envs=2, out=str(tmp_path),
               eval_every=256, eval_episodes=2, eval_seeds=eval_seeds)  # fmt: skip
     train(run)
@@ -651,3 +651,31 @@ def test_a_deterministic_action_draws_nothing_from_the_random_stream(make):
     if noise is not None:
         assert before[1][0] == after[1][0] and np.array_equal(before[1][1], after[1][1])
     np.testing.assert_array_equal(first, agent.act(obs, deterministic=True))
+
+
+def test_the_learning_curve_says_how_much_the_supervisor_corrected_and_what_the_policy_learnt(
+    tmp_path,
+):
+    """The diagnostic columns: corrections executed only where the mode executes them,
+    offered in every mode, and the evaluation with them executed only when asked for."""
+    import csv
+
+    rows = {}
+    for mode in ("evaluative", "corrective"):
+        out = tmp_path / mode
+        train(Run(agent="sac", feedback=mode, steps=1024, envs=2, out=str(out), eval_every=1024,
+                  eval_episodes=2, eval_corrected=mode == "corrective"))  # fmt: skip
+        with open(out / "learning_curve.csv", newline="") as f:
+            rows[mode] = list(csv.DictReader(f))[-1]
+    plain, corrected = rows["evaluative"], rows["corrective"]
+    assert float(plain["corrected_share"]) == 0.0 and plain["correction_gap"] == ""
+    assert float(plain["offered_share"]) > 0.0  # the supervisor offers corrections regardless
+    assert float(corrected["corrected_share"]) > 0.0
+    assert float(corrected["corrected_share"]) <= float(corrected["offered_share"])
+    assert float(corrected["correction_gap"]) > 0.0
+    assert plain["eval_corrected_success"] == "" and corrected["eval_corrected_success"] != ""
+    assert 0.0 <= float(corrected["eval_offered"]) <= 1.0
+    assert "to_correction=" in corrected["loss"] and "q_gap=" in corrected["loss"]
+    # two episodes that did not succeed are told by what ended them, or "truncated"
+    failed = sum(int(kv.split("=")[1]) for kv in plain["eval_failures"].split(";") if kv)
+    assert failed == round(2 * (1 - float(plain["eval_success"])))

@@ -36,7 +36,30 @@ class EpisodeResult:
 
 @dataclass
 class Summary:
+    """The counted episodes, and how the policy stood to the supervisor's corrective feedback
+    on their ticks: `offered` ticks had a correction for the policy's next action (executed or
+    not), `hinted` components a hint, and `agreed` of those the policy's next action already
+    pointed the hinted way (docs/results.md uses these to tell a policy that learnt the
+    corrections from one that was only rescued by them)."""
+
     episodes: list[EpisodeResult] = field(default_factory=list)
+    ticks: int = 0
+    offered: int = 0
+    hinted: int = 0
+    agreed: int = 0
+
+    def agreement(self) -> float | None:
+        """The share of hinted components on which the next action went the hinted way."""
+        return self.agreed / self.hinted if self.hinted else None
+
+    def failures(self) -> dict[str, int]:
+        """What ended the failed episodes, by kind of scenario ("cooperative: On time"), most
+        frequent first."""
+        counts: dict[str, int] = defaultdict(int)
+        for e in self.episodes:
+            if e.verdict != "success":
+                counts[f"{e.scenario.split('-')[0]}: {', '.join(e.ended_by) or e.verdict}"] += 1
+        return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
     def rate(self, verdict: str = "success") -> float:
         if not self.episodes:
@@ -85,8 +108,10 @@ def run_episodes(
     episode. The environment is the HRI one, or any with its info layout (`final_info`'s
     `success`, `failure`, `fired`, `step`, and optionally `safety_stop`)."""
     rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
     act = make_policy(policy, env, rng) if isinstance(policy, str) else policy
+    space = env.single_action_space
+    middle = (np.asarray(space.low) + np.asarray(space.high)) / 2.0
     n = env.num_envs
     labels = _labels(env, np.arange(n))
     terminal = terminal_conditions(env.core.model if hasattr(env, "core") else env.model)
@@ -95,7 +120,14 @@ def run_episodes(
     started = n  # episodes begun; only the first `episodes` of them are counted
     counting = np.arange(n) < episodes
     while len(summary.episodes) < episodes:
-        obs, reward, terminated, truncated, info = env.step(act(obs))
+        action = act(obs)
+        hint, offered = info["hint"][counting], info["corrects"][counting].any(axis=1)
+        went = np.sign(np.asarray(action, dtype=np.float64)[counting] - middle)
+        summary.ticks += int(counting.sum())
+        summary.offered += int(offered.sum())
+        summary.hinted += int(np.count_nonzero(hint))
+        summary.agreed += int(np.count_nonzero((hint != 0) & (went == hint)))
+        obs, reward, terminated, truncated, info = env.step(action)
         returns += reward
         done = np.flatnonzero(terminated | truncated)
         for i in done:
