@@ -1,27 +1,17 @@
-"""The paper's experiment (section 5.4, Fig. 6, Table 2) on our simulation: every agent x every
-feedback mode x several seeds, learning curves as mean and standard deviation, the step at
-which each curve stabilised, and repeated evaluations of the best checkpoint.
+"""The paper's claim on the reference task, by a protocol fixed before its runs: does corrective
+feedback make SAC, DDPG and PPO learn the HRI disassembly task faster and better than
+evaluative feedback alone? docs/results.md states the protocol and shows the result.
 
-"Stabilised": the mean evaluation-success curve (over seeds) is smoothed with a moving
-average of 3 evaluations; its final value is the mean of the last 3 smoothed points; the
-curve stabilised at the first evaluation step from which the smoothed curve stays within 5
-points of that final value. It has not stabilised within the budget ("-" in the table,
-"> budget" in docs/results.md) when its final value is under 50 % (it has not learned the
-task) or when it still moves at the end (the last 3 smoothed points span more than 5 points:
-a steady climb would otherwise "stabilise" at its third-last point).
+    python bench/reproduce.py              # the whole study: trains what is missing, then reports
+    python bench/reproduce.py --agents ppo # only PPO's runs now (the report waits for all)
+    python bench/reproduce.py --report     # the table and figure again from the kept runs
+    python bench/reproduce.py --quick      # the whole path, small, in about a minute
 
-The budget fits the four modes of the comparison in 2 hours on a 2-core machine with 2 jobs (all
-five: about 2 h 25 min): 40k environment steps for SAC and DDPG (one gradient update per environment
-step), 150k for PPO (on-policy, about 8x cheaper per step). A run that finished has a
-`result.json` in its folder (with the settings it ran with) and is not trained again while
-those settings are asked for, so an interrupted experiment goes on where it stopped; a run
-made with other settings is trained again.
-
-The best checkpoint of each agent and mode is evaluated on seeds that no evaluation during
-training used (those are 10,000 + step), so that the episodes it was picked on do not count.
-
-    python bench/reproduce.py                 # 3 agents x 5 modes x 5 seeds, about 145 min
-    python bench/reproduce.py --quick         # a smoke test of the whole path: a minute
+Every run is kept under its settings and the code's version (a fingerprint of what the code
+does: `code_version`), so a stopped study goes on where it stopped, and a run made by other
+code or other settings is trained again instead of being mixed into the table. A finished
+run's learning curve and final evaluation are copied to docs/results/runs/, which is what
+`--report` (and a fresh clone) makes the table from.
 """
 
 from __future__ import annotations
@@ -30,10 +20,12 @@ import argparse
 import csv
 import hashlib
 import json
+import shutil
+import tempfile
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -49,367 +41,542 @@ from rich.progress import (  # noqa: E402
     Progress,
     TextColumn,
     TimeElapsedColumn,
-    TimeRemainingColumn,
+    TimeRemainingColumn,  # noqa: E402
 )
 from rich.table import Table  # noqa: E402
 
-from cep_supervisor.policies.modes import MODES  # noqa: E402
-from cep_supervisor.policies.presets import ACTION_RANGES, EVAL_SEEDS  # noqa: E402
-from cep_supervisor.policies.train import (  # noqa: E402
-    Run,
-    agent_config,
-    checked_overrides,
-    evaluate_episodes,
-    load,
-    parse_overrides,
-    train,
+from cep_supervisor.policies.train import Run, evaluate_episodes, load, train  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+RECORD = ROOT / "docs" / "results"  # the kept runs (runs/), the table, the figure
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What is run and how it is measured: docs/results.md, "Protocol"."""
+
+    agents: tuple[str, ...] = ("sac", "ddpg", "ppo")
+    modes: tuple[str, ...] = ("evaluative", "corrective", "corrective-imitation")
+    baseline: str = "evaluative"
+    seeds: int = 5
+    budget: dict = field(default_factory=lambda: {"sac": 60_000, "ddpg": 60_000, "ppo": 200_000})
+    eval_every: dict = field(default_factory=lambda: {"sac": 2_500, "ddpg": 2_500, "ppo": 10_000})
+    eval_episodes: int = 50  # the same episodes at every evaluation (seeds 10,000 on)
+    final_episodes: int = 200  # of the last checkpoint, on episodes no evaluation played
+    final_seed: int = 1_000_000
+    envs: int = 4
+    level: float = 0.9  # measure B: this share of the baseline's mean final success
+    window: int = 3  # measure B: the moving average over this many evaluations
+    bootstrap: int = 10_000  # resamples of the seeds for the confidence intervals
+
+    def run(self, agent: str, mode: str, seed: int, out: Path) -> Run:
+        return Run(
+            agent=agent,
+            feedback=mode,
+            steps=self.budget[agent],
+            seed=seed,
+            envs=self.envs,
+            out=str(out / f"{agent}-{mode}-{seed}"),
+            eval_every=self.eval_every[agent],
+            eval_episodes=self.eval_episodes,
+            eval_seeds="fixed",
+        )
+
+
+STUDY = Protocol()
+QUICK = Protocol(
+    agents=("sac", "ppo"),
+    modes=("evaluative", "corrective"),
+    seeds=2,
+    budget={"sac": 1_536, "ppo": 4_096},
+    eval_every={"sac": 512, "ppo": 2_048},
+    eval_episodes=2,
+    final_episodes=4,
+    envs=2,
+    bootstrap=200,
 )
 
-AGENTS = ("sac", "ddpg", "ppo")
-STEPS = {"sac": 40_000, "ddpg": 40_000, "ppo": 150_000}
-EVAL_EVERY = {"sac": 2_500, "ddpg": 2_500, "ppo": 10_000}
-# seconds per environment step with two jobs on this machine: orders the jobs, longest first,
-# and weighs the progress bar
-COST = {"sac": 1 / 180, "ddpg": 1 / 230, "ppo": 1 / 1600}
-WINDOW, BAND, LEARNED = 3, 0.05, 0.5
-FINAL_SEED = 1_000_000  # the final evaluations' first seed: past every training evaluation's
-
-
 # the paper's Table 2 / section 5.4: steps to stabilise (evaluative, corrective), success
-PAPER = {"sac": ("120k", "60k", "97.3 %"), "ddpg": ("80k", "40k", "86.5 %"),
-         "ppo": ("> 200k", "60k", "94.8 %")}  # fmt: skip
-CURVES = ("eval_success", "train_success")  # the policy alone; training, corrections executed
+PAPER = {
+    "sac": ("120k", "60k", "97.3 %"),
+    "ddpg": ("80k", "40k", "86.5 %"),
+    "ppo": ("> 200k", "60k", "94.8 %"),
+}
+# seconds per environment step of a run with two at a time on a 2-core machine, evaluations
+# included: orders the jobs, longest first, and weighs the progress bar
+COST = {"sac": 1 / 120, "ddpg": 1 / 150, "ppo": 1 / 700}
 
 
-def curve(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(steps, {curve name: values}) of a learning_curve.csv."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    steps = np.array([int(r["step"]) for r in rows])
-    return steps, {k: np.array([float(r[k]) for r in rows]) for k in CURVES}
+# ----------------------------------------------------------------------- the code's version
+# A tiny training run of each agent and mode (and one evaluation episode): the fingerprint of
+# its learning curve and final weights changes when any code a run depends on changes what it
+# does (the simulation, the supervisor, the agent, the training loop), and not when code is
+# only moved or renamed. Kept per source tree, so it is made once for each version of the code.
+PROBE = {
+    "sac": {"learning_starts": 64, "batch": 32},
+    "ddpg": {"learning_starts": 64, "batch": 32},
+    "ppo": {"rollout": 128, "minibatch": 32, "epochs": 2},
+}
 
 
-def stabilised(steps: np.ndarray, mean: np.ndarray) -> int | None:
-    """The first step from which the smoothed mean stays within BAND of its final value;
-    None when the curve is too short to say, ends under LEARNED (it never learned) or still
-    moves over its last WINDOW smoothed points."""
-    if len(mean) < WINDOW:
-        return None
-    smooth = np.convolve(mean, np.ones(WINDOW) / WINDOW, mode="valid")
-    final = smooth[-WINDOW:].mean()
-    if final < LEARNED:
-        return None
-    if np.ptp(smooth[-WINDOW:]) > BAND:
-        return None  # still rising or falling at the end of the budget
-    inside = np.abs(smooth - final) <= BAND
-    for i in range(len(smooth)):
-        if inside[i:].all():
-            return int(steps[i + WINDOW - 1])
+def source_hash() -> str:
+    """The installed package's files (lang, engine, service, models, adapters, policies)."""
+    import cep_supervisor
+
+    digest = hashlib.sha256()
+    base = Path(cep_supervisor.__file__).parent
+    packages = [
+        base,
+        Path(cep_supervisor.adapters.__file__).parent,
+        Path(cep_supervisor.policies.__file__).parent,
+    ]
+    for package in packages:
+        for path in sorted(package.rglob("*")):
+            if path.is_file() and path.suffix in (".py", ".toml", ".lark", ".jsonl"):
+                digest.update(str(path.relative_to(package.parent)).encode())
+                digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def behaviour(agent: str, mode: str) -> str:
+    """The fingerprint of what a probe run of this agent and mode does."""
+    import cep_supervisor.policies.train  # noqa: F401  (so that its adapters are importable)
+
+    digest = hashlib.sha256()
+    with tempfile.TemporaryDirectory() as tmp:
+        train(
+            Run(
+                agent=agent,
+                feedback=mode,
+                steps=256,
+                envs=2,
+                seed=0,
+                out=tmp,
+                eval_every=256,
+                eval_episodes=1,
+                overrides=PROBE[agent],
+            )
+        )
+        with open(Path(tmp) / "learning_curve.csv", newline="") as f:
+            rows = [{k: v for k, v in row.items() if k != "sps"} for row in csv.DictReader(f)]
+        digest.update(json.dumps(rows, sort_keys=True).encode())
+        state = torch.load(Path(tmp) / "last.pt", weights_only=True)["state"]
+        for name, tensor in sorted(flatten(state).items()):
+            digest.update(name.encode())
+            digest.update(np.round(tensor.double().numpy(), 6).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def flatten(state: dict, prefix: str = "") -> dict[str, torch.Tensor]:
+    out = {}
+    for key, value in state.items():
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = torch.as_tensor(value)
+    return out
+
+
+def code_versions(cells, cache: Path, console: Console) -> dict[tuple[str, str], str]:
+    """{(agent, mode): fingerprint} for the cells asked for, made once per source tree."""
+    tree = source_hash()
+    kept = json.loads(cache.read_text()) if cache.exists() else {}
+    known = kept.get(tree, {})
+    missing = [c for c in cells if f"{c[0]}/{c[1]}" not in known]
+    if missing:
+        console.print(f"the code's version: {len(missing)} probe runs (once per source tree)")
+        for agent, mode in missing:
+            known[f"{agent}/{mode}"] = behaviour(agent, mode)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps({tree: known}, indent=1))
+    return {c: known[f"{c[0]}/{c[1]}"] for c in cells}
+
+
+# --------------------------------------------------------------------------------- the runs
+def key_of(run: Run, code: str, protocol: Protocol) -> dict:
+    """What a kept run must have been made with to count: its settings, the code's version,
+    and how its last checkpoint was evaluated."""
+    settings = {k: v for k, v in asdict(run).items() if k != "out"}
+    return {
+        "run": settings,
+        "code": code,
+        "final_episodes": protocol.final_episodes,
+        "final_seed": protocol.final_seed,
+    }
+
+
+def kept_result(name: str, key: dict, folders) -> dict | None:
+    """The result of a finished run with this key, in the first of `folders` that has it."""
+    for folder in folders:
+        path = folder / name / "result.json"
+        if path.exists():
+            result = json.loads(path.read_text())
+            if result.get("key") == key and (folder / name / "learning_curve.csv").exists():
+                return result | {"folder": str(folder / name)}
     return None
 
 
-def reached(steps: np.ndarray, mean: np.ndarray, level: float = LEARNED) -> int | None:
-    """The first step at which the smoothed mean reaches `level` (None: never): how fast a
-    curve gets to a working policy, whether or not it levels off within the budget."""
-    if len(mean) < WINDOW:
-        return None
-    smooth = np.convolve(mean, np.ones(WINDOW) / WINDOW, mode="valid")
-    hit = np.flatnonzero(smooth >= level)
-    return int(steps[hit[0] + WINDOW - 1]) if len(hit) else None
-
-
-def one_thread() -> None:
-    """The jobs share the cores: one torch thread each, not each job on every core."""
-    torch.set_num_threads(1)
-
-
-def settings(run: Run) -> dict:
-    """What a finished run must have been made with to be kept: the run's settings and its
-    agent's hyperparameters (so that changing a preset trains again)."""
-    # the action range as resolved (in the config), not as asked for: `--action-range space`
-    # for an agent whose preset says "space" is the same run
-    kept = {k: v for k, v in asdict(run).items()
-            if k not in ("out", "action_range", "overrides")}  # fmt: skip
-    if run.eval_seeds == "by-step":  # the default, from before it could be chosen
-        del kept["eval_seeds"]
-    if not run.eval_corrected:
-        del kept["eval_corrected"]
-    kept["config"] = asdict(agent_config(run))
-    return kept
-
-
-def finished(run: Run) -> bool:
-    """Whether `run.out` holds this run, finished with the same settings."""
-    done = Path(run.out) / "result.json"
-    return done.exists() and json.loads(done.read_text()).get("run") == settings(run)
-
-
-def train_one(run: Run) -> dict:
-    """One training run in a worker process; `result.json` marks it finished."""
+def train_and_evaluate(job: tuple) -> dict:
+    """One run in a worker: train it, then evaluate its last checkpoint on the final episodes;
+    `result.json` marks it finished."""
+    torch.set_num_threads(1)  # two runs share the two cores
+    run, key, protocol = job
     started = time.perf_counter()
-    result = train(run)
-    result["seconds"] = round(time.perf_counter() - started, 1)
-    result["run"] = settings(run)
-    (Path(run.out) / "result.json").write_text(json.dumps(result))
-    return result
+    train(run)
+    trained = time.perf_counter() - started
+    agent, _, scale = load(Path(run.out) / "last.pt")
+    summary = evaluate_episodes(
+        agent,
+        scale,
+        protocol.final_episodes,
+        seed=protocol.final_seed,
+        envs=min(8, protocol.final_episodes),
+    )
+    result = {
+        "key": key,
+        "final_success": summary.rate(),
+        "failures": summary.failures(),
+        "seconds": {
+            "training": round(trained, 1),
+            "final": round(time.perf_counter() - started - trained, 1),
+        },
+    }
+    (Path(run.out) / "result.json").write_text(json.dumps(result, indent=1))
+    return result | {"folder": run.out}
 
 
-def evaluate_best(checkpoint: Path, evaluations: int, episodes: int) -> dict:
-    """`evaluations` fresh evaluations of a checkpoint (unseen seeds): their success rates, and
-    what ended the failed episodes ("cooperative: On time" ...). Kept beside the checkpoint in
-    final_evals.json, so that a report can be made again without them."""
-    kept = checkpoint.parent / "final_evals.json"
-    key = {"evaluations": evaluations, "episodes": episodes, "first_seed": FINAL_SEED,
-           "checkpoint": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}  # fmt: skip
-    if kept.exists() and json.loads(kept.read_text())["key"] == key:
-        return json.loads(kept.read_text())
-    model, _, scale = load(checkpoint)
-    success, failures = [], Counter()
-    for k in range(evaluations):
-        summary = evaluate_episodes(model, scale, episodes, seed=FINAL_SEED + 1000 * k,
-                                    envs=min(8, episodes))  # fmt: skip
-        success.append(summary.rate())
-        failures.update(
-            f"{e.scenario.split('-')[0]}: {', '.join(e.ended_by) or e.verdict}"
-            for e in summary.episodes
-            if e.verdict != "success"
-        )
-    result = {"key": key, "success": success, "failures": dict(failures.most_common())}
-    kept.write_text(json.dumps(result))
-    return result
-
-
-def parse() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
-    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
-    parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--steps", type=int, help="for every agent (default: STEPS)")
-    parser.add_argument("--envs", type=int, default=4)
-    parser.add_argument("--action-range", choices=ACTION_RANGES,
-                        help="every agent's (default: each agent's preset's)")  # fmt: skip
-    parser.add_argument("--set", action="append", metavar="AGENT.NAME=VALUE",
-                        help="a hyperparameter over an agent's preset, e.g. "
-                        "ppo.imitation_weight=5 (repeatable)")  # fmt: skip
-    parser.add_argument("--eval-every", type=int, help="for every agent (default: EVAL_EVERY)")
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--eval-seeds", choices=EVAL_SEEDS, default="by-step",
-                        help="other episodes at every evaluation (by-step), or the same ones "
-                        "every time (fixed)")  # fmt: skip
-    parser.add_argument("--eval-corrected", action="store_true",
-                        help="also evaluate with the corrections executed (diagnosis)")  # fmt: skip
-    parser.add_argument("--final-evals", type=int, default=10, help="evaluations of the best")
-    parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
-    parser.add_argument("--out", type=Path, help="default runs/reproduce (--quick: -quick)")
-    parser.add_argument("--quick", action="store_true", help="a smoke test of the whole path")
-    args = parser.parse_args()
-    if args.quick:
-        args.agents, args.modes, args.seeds = ["sac", "ppo"], ["evaluative", "corrective"], 2
-        args.steps, args.eval_every, args.eval_episodes, args.final_evals = 2048, 1024, 2, 2
-        args.envs = 2
-    try:
-        args.overrides = agent_overrides(args.set)
-        for agent in args.agents:  # --action-range against an action_range override
-            agent_config(Run(agent=agent, action_range=args.action_range,
-                             overrides=args.overrides[agent]))  # fmt: skip
-    except ValueError as exc:
-        parser.error(str(exc))
-    if args.out is None:  # a smoke test, another range or other hyperparameters never mix
-        name = "reproduce-quick" if args.quick else "reproduce"  # into the real runs
-        if args.action_range is not None:
-            name += f"-{args.action_range}"
-        if args.eval_seeds != "by-step":
-            name += f"-{args.eval_seeds}-eval"
-        name += "".join(f"-{agent}.{key}={value}" for agent, kept in args.overrides.items()
-                        for key, value in sorted(kept.items()))  # fmt: skip
-        args.out = Path("runs") / name
-    return args
-
-
-def agent_overrides(items) -> dict[str, dict]:
-    """`--set AGENT.NAME=VALUE` as {agent: {name: value}}, each checked against the agent's
-    preset and given its type (a name it has not is an error here, not in a worker an hour
-    later; "1e-4" and "0.0001" are the same run)."""
-    flat = parse_overrides(items)
-    out = {agent: {} for agent in AGENTS}
-    for key, value in flat.items():
-        agent, dot, name = key.partition(".")
-        if not dot or agent not in AGENTS:
-            raise ValueError(f"--set {key}={value}: expected AGENT.NAME=VALUE, AGENT one of "
-                             f"{', '.join(AGENTS)}")  # fmt: skip
-        out[agent][name] = value
-    return {agent: checked_overrides(agent_config(Run(agent=agent)), overrides)
-            for agent, overrides in out.items()}  # fmt: skip
-
-
-def run_all(jobs: list, pool, console: Console, title: str) -> list:
-    """Run (function, argument, cost, label) jobs on the pool, longest first, with a progress
-    bar weighed by cost; the results in the order of `jobs`."""
+def run_jobs(jobs: list, jobs_at_once: int, console: Console) -> list[dict]:
+    """Train the jobs, the longest first, two at a time by default, with a progress bar; their
+    results in the order of `jobs`."""
+    columns = (
+        TextColumn("training"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+    )
+    cost = [job[0].steps * COST.get(job[0].agent, 1e-3) for job in jobs]
     results = [None] * len(jobs)
-    columns = (TextColumn(title), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-               TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())  # fmt: skip
-    with Progress(*columns, console=console) as progress:
-        bar = progress.add_task(title, total=sum(job[2] for job in jobs) or 1)
-        order = sorted(range(len(jobs)), key=lambda k: -jobs[k][2])
-        futures = {pool.submit(jobs[k][0], jobs[k][1]): k for k in order}
+    context = get_context("spawn")
+    with (
+        ProcessPoolExecutor(jobs_at_once, mp_context=context) as pool,
+        Progress(*columns, console=console) as progress,
+    ):
+        bar = progress.add_task("training", total=sum(cost) or 1)
+        order = sorted(range(len(jobs)), key=lambda k: -cost[k])
+        futures = {pool.submit(train_and_evaluate, jobs[k]): k for k in order}
         for future in as_completed(futures):
             k = futures[future]
-            results[k] = future.result()
-            shown = {key: v for key, v in results[k].items() if key not in ("run", "key")}
-            progress.console.print(f"{jobs[k][3]}: {shown}")  # not the settings it was keyed by
-            progress.advance(bar, jobs[k][2])
+            result = future.result()
+            run = jobs[k][0]
+            progress.console.print(
+                f"{run.agent} {run.feedback} seed {run.seed}: final success "
+                f"{result['final_success']:.1%} ({result['seconds']})"
+            )
+            progress.advance(bar, cost[k])
+            results[k] = result
     return results
+
+
+# ----------------------------------------------------------------------------- the measures
+def curve(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, evaluation success) of a run's learning_curve.csv."""
+    with open(Path(folder) / "learning_curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return (
+        np.array([int(r["step"]) for r in rows]),
+        np.array([float(r["eval_success"]) for r in rows]),
+    )
+
+
+def smoothed(steps: np.ndarray, success: np.ndarray, window: int):
+    """(steps, moving average of `window` evaluations ending at each of those steps)."""
+    if len(success) < window:
+        return steps[:0], success[:0]
+    return steps[window - 1 :], np.convolve(success, np.ones(window) / window, mode="valid")
+
+
+def first_reaching(smooth: tuple[np.ndarray, np.ndarray], level: float, budget: int) -> int:
+    """The first step at which a smoothed curve reaches `level`; the budget where it never
+    does."""
+    steps, values = smooth
+    hit = np.flatnonzero(values >= level - 1e-12)
+    return int(steps[hit[0]]) if len(hit) else budget
+
+
+def mean_interval(values, resamples: int, rng) -> tuple[float, float]:
+    """The 95 % percentile bootstrap interval of the mean of `values` (the seeds)."""
+    values = np.asarray(values, dtype=np.float64)
+    means = values[rng.integers(0, len(values), (resamples, len(values)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def speed_ratios(base: list, seeds: list, protocol: Protocol, budget: int, rng) -> np.ndarray:
+    """Measure B's ratio over resamples of both cells' seeds, the target level recomputed from
+    each resample of the baseline."""
+    ratios = np.empty(protocol.bootstrap)
+    for r in range(protocol.bootstrap):
+        b = [base[k] for k in rng.integers(0, len(base), len(base))]
+        m = [seeds[k] for k in rng.integers(0, len(seeds), len(seeds))]
+        level = protocol.level * np.mean([s["final_success"] for s in b])
+        reach = [[first_reaching(s["smooth"], level, budget) for s in group] for group in (b, m)]
+        ratios[r] = np.median(reach[1]) / np.median(reach[0])
+    return ratios
+
+
+def measures(cells: dict, protocol: Protocol) -> dict:
+    """Per (agent, mode): measure A, the last checkpoint's final success, mean over seeds;
+    measure B, the median over seeds of the first step at which a seed's smoothed evaluation
+    curve reaches `level` x the baseline's mean final success, over the baseline's median;
+    each with its 95 % bootstrap interval over the seeds. `cells[agent, mode]` is a list of
+    per-seed dicts with `final_success`, `failures`, `steps` and `success` (the curve)."""
+    rng = np.random.default_rng(0)
+    for seeds in cells.values():
+        for s in seeds:
+            s["smooth"] = smoothed(s["steps"], s["success"], protocol.window)
+    out = {}
+    for agent in protocol.agents:
+        base, budget = cells[agent, protocol.baseline], protocol.budget[agent]
+        target = protocol.level * np.mean([s["final_success"] for s in base])
+        base_median = np.median([first_reaching(s["smooth"], target, budget) for s in base])
+        for mode in protocol.modes:
+            seeds = cells[agent, mode]
+            final = np.array([s["final_success"] for s in seeds])
+            reached = [first_reaching(s["smooth"], target, budget) for s in seeds]
+            ratios = speed_ratios(base, seeds, protocol, budget, rng)
+            failures = sum((Counter(s["failures"]) for s in seeds), Counter())
+            out[agent, mode] = {
+                "final_mean": float(final.mean()),
+                "final_ci": mean_interval(final, protocol.bootstrap, rng),
+                "final_each": final.tolist(),
+                "target": float(target),
+                "reached_each": reached,
+                "reached_median": float(np.median(reached)),
+                "speed_ratio": float(np.median(reached) / base_median),
+                "speed_ci": (float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))),
+                "failures": dict(failures.most_common()),
+            }
+    return out
+
+
+# ------------------------------------------------------------------------------- the report
+def goal_met(row: dict, mode: str, protocol: Protocol) -> str:
+    if mode == protocol.baseline:
+        return ""
+    return "met" if row["final_mean"] >= 0.9 and row["speed_ratio"] <= 0.5 else "not met"
+
+
+def report(cells: dict, protocol: Protocol, out: Path, console: Console, notes: dict) -> None:
+    """The table (table.md, beside the paper's numbers, and on the console), the figure
+    (curves.png: mean and 95 % band of the evaluation curves, a panel per agent) and every
+    number (summary.json)."""
+    rows = measures(cells, protocol)
+    table = Table(title="the policy alone: final success (A) and speed against evaluative (B)")
+    for col in (
+        "agent",
+        "mode",
+        "A: final success",
+        "95 % CI",
+        "B: steps to level",
+        "B: ratio",
+        "95 % CI",
+        "goal",
+    ):
+        table.add_column(col)
+    md = [
+        "| agent | mode | A: final success, mean over seeds [95 % CI] | each seed | "
+        "B: median steps to the level | B: ratio to evaluative [95 % CI] | goal | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for (agent, mode), row in rows.items():
+        a_ci, b_ci = row["final_ci"], row["speed_ci"]
+        cells_text = (
+            f"{row['final_mean']:.1%}",
+            f"[{a_ci[0]:.1%}, {a_ci[1]:.1%}]",
+            f"{row['reached_median']:,.0f}",
+            f"{row['speed_ratio']:.2f}",
+            f"[{b_ci[0]:.2f}, {b_ci[1]:.2f}]",
+            goal_met(row, mode, protocol),
+        )
+        table.add_row(agent, mode, *cells_text)
+        paper = PAPER.get(agent, ("", "", ""))
+        says = {
+            "evaluative": f"stabilised {paper[0]}",
+            "corrective": f"stabilised {paper[1]}, success {paper[2]}",
+        }.get(mode, "")
+        each = ", ".join(f"{v:.0%}" for v in row["final_each"])
+        md.append(
+            f"| {agent.upper()} | {mode} | {cells_text[0]} {cells_text[1]} | {each} | "
+            f"{cells_text[2]} | {cells_text[3]} {cells_text[4]} | {cells_text[5]} | "
+            f"{says} |"
+        )
+    md += [
+        "",
+        "The level of measure B, per agent: "
+        + ", ".join(
+            f"{agent.upper()} {rows[agent, protocol.baseline]['target']:.1%}"
+            for agent in protocol.agents
+        )
+        + ".",
+        "",
+        "What ended the failed final episodes (all seeds):",
+        "",
+    ]
+    md += [
+        f"- {agent.upper()} {mode}: "
+        + (", ".join(f"{why} {n}" for why, n in row["failures"].items()) or "none")
+        for (agent, mode), row in rows.items()
+    ]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    figure(cells, protocol, out / "curves.png")
+    summary = {
+        "protocol": asdict(protocol),
+        "notes": notes,
+        "rows": [{"agent": a, "mode": m, **row} for (a, m), row in rows.items()],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    console.print(table)
+    console.print(f"{out / 'table.md'}, {out / 'curves.png'}, {out / 'summary.json'}")
+
+
+def figure(cells: dict, protocol: Protocol, path: Path) -> None:
+    """Mean evaluation success over the seeds and its 95 % bootstrap band, per agent."""
+    rng = np.random.default_rng(0)
+    fig, axes = plt.subplots(
+        1, len(protocol.agents), figsize=(5 * len(protocol.agents), 3.8), squeeze=False
+    )
+    for k, agent in enumerate(protocol.agents):
+        ax = axes[0, k]
+        for mode in protocol.modes:
+            seeds = cells[agent, mode]
+            n = min(len(s["steps"]) for s in seeds)
+            values = np.array([s["success"][:n] for s in seeds])
+            picks = rng.integers(0, len(values), (1000, len(values)))
+            band = np.percentile(values[picks].mean(axis=1), [2.5, 97.5], axis=0)
+            steps = seeds[0]["steps"][:n]
+            ax.plot(steps, 100 * values.mean(axis=0), label=mode)
+            ax.fill_between(steps, 100 * band[0], 100 * band[1], alpha=0.15)
+        ax.set_title(f"{agent.upper()} ({len(cells[agent, protocol.baseline])} seeds)")
+        ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        ax.set_ylim(0, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    axes[0, 0].set_ylabel("evaluation success (%), the policy alone")
+    fig.suptitle("mean over seeds, 95 % bootstrap band")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------- command
+def parse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the whole path, small (a minute)")
+    parser.add_argument(
+        "--report", action="store_true", help="no training: the table and figure from the kept runs"
+    )
+    parser.add_argument(
+        "--agents",
+        nargs="+",
+        choices=STUDY.agents,
+        help="train only these agents' runs now (default: all)",
+    )
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained at a time")
+    parser.add_argument(
+        "--out", type=Path, help="where runs are trained (default runs/reproduce, or -quick)"
+    )
+    args = parser.parse_args()
+    args.protocol = QUICK if args.quick else STUDY
+    if args.out is None:
+        args.out = ROOT / "runs" / ("reproduce-quick" if args.quick else "reproduce")
+    # what is kept (the record a report is made from): docs/results for the study
+    args.record = args.out / "record" if args.quick else RECORD
+    return args
 
 
 def main() -> None:
     args = parse()
-    console = Console()
-    started = time.perf_counter()
-    folders, training = {}, []
-    for agent in args.agents:
-        steps = args.steps or STEPS[agent]
-        for mode in args.modes:
-            folders[agent, mode] = []
-            for seed in range(args.seeds):
-                out = args.out / f"{agent}-{mode}-{seed}"
-                folders[agent, mode].append(out)
-                run = Run(agent=agent, feedback=mode, steps=steps, seed=seed, envs=args.envs,
-                          out=str(out), eval_every=args.eval_every or EVAL_EVERY[agent],
-                          eval_episodes=args.eval_episodes,
-                          action_range=args.action_range,
-                          overrides=args.overrides[agent],
-                          eval_seeds=args.eval_seeds,
-                          eval_corrected=args.eval_corrected)  # fmt: skip
-                if finished(run):
-                    continue
-                training.append((train_one, run, steps * COST[agent], f"{agent} {mode} {seed}"))
-    context = get_context("spawn")
-    with ProcessPoolExecutor(args.jobs, mp_context=context, initializer=one_thread) as pool:
-        if training:
-            run_all(training, pool, console, f"training ({len(training)} runs)")
-        curves = {key: [curve(r / "learning_curve.csv") for r in runs]
-                  for key, runs in folders.items()}  # fmt: skip
-        best_seed = {key: int(np.argmax([c[1]["eval_success"].max() for c in cs]))
-                     for key, cs in curves.items()}  # fmt: skip
-        finals = run_all(
-            [(evaluate_best_job, (folders[key][best_seed[key]] / "best.pt", args.final_evals,
-              args.eval_episodes), 1.0, f"best of {key[0]} {key[1]}") for key in folders],
-            pool, console, "evaluating the best checkpoints",
-        )  # fmt: skip
-    worker_seconds = sum(
-        json.loads((r / "result.json").read_text())["seconds"]
-        for runs in folders.values()
-        for r in runs
+    protocol, console, started = args.protocol, Console(), time.perf_counter()
+    names = {
+        (a, m, s): f"{a}-{m}-{s}"
+        for a in protocol.agents
+        for m in protocol.modes
+        for s in range(protocol.seeds)
+    }
+    kept_runs = args.record / "runs"
+    if args.report:
+        results = {cell: kept_any(cell, kept_runs / name, protocol) for cell, name in names.items()}
+        notes = {"made_from": "the kept runs"}
+    else:
+        training = [c for c in names if args.agents is None or c[0] in args.agents]
+        codes = code_versions(
+            sorted({c[:2] for c in names}), args.out / "code-versions.json", console
+        )
+        results, jobs, cells_of_jobs = {}, [], []
+        for cell, name in names.items():
+            run = protocol.run(*cell, args.out)
+            key = key_of(run, codes[cell[:2]], protocol)
+            results[cell] = kept_result(name, key, (args.out, kept_runs))
+            if results[cell] is None and cell in training:
+                jobs.append((run, key, protocol))
+                cells_of_jobs.append(cell)
+        kept = sum(r is not None for r in results.values())
+        console.print(f"{kept} runs kept, {len(jobs)} to train")
+        if jobs:
+            results.update(zip(cells_of_jobs, run_jobs(jobs, args.jobs, console), strict=True))
+        for cell, result in results.items():
+            if result is not None:
+                keep(Path(result["folder"]), kept_runs / names[cell])
+        notes = {
+            "code_versions": {f"{a}/{m}": v for (a, m), v in codes.items()},
+            "this_invocation_s": round(time.perf_counter() - started, 1),
+        }
+    missing = [names[c] for c, r in results.items() if r is None]
+    if missing:
+        more = ", ..." if len(missing) > 6 else ""
+        console.print(
+            f"{len(missing)} runs not finished yet ({', '.join(missing[:6])}{more}): "
+            "no report until all are"
+        )
+        raise SystemExit(0 if not args.report else 1)
+    cells = {}
+    for (agent, mode, _seed), result in results.items():
+        steps, success = curve(Path(result["folder"]))
+        cells.setdefault((agent, mode), []).append(
+            {
+                "final_success": result["final_success"],
+                "failures": result["failures"],
+                "steps": steps,
+                "success": success,
+            }
+        )
+    notes["training_s"] = round(
+        sum(r["seconds"]["training"] + r["seconds"]["final"] for r in results.values()), 1
     )
-    report(args, curves, best_seed, dict(zip(folders, finals, strict=True)), console,
-           {"this_invocation": round(time.perf_counter() - started, 1),
-            "training_in_workers": round(worker_seconds, 1)})  # fmt: skip
+    report(cells, protocol, args.record, console, notes)
 
 
-def evaluate_best_job(job: tuple) -> dict:
-    return evaluate_best(*job)
+def kept_any(cell: tuple, folder: Path, protocol: Protocol) -> dict | None:
+    """A kept run for --report: made with the protocol's settings, by whichever code (the
+    report's notes say which versions)."""
+    path = folder / "result.json"
+    if not path.exists():
+        return None
+    result = json.loads(path.read_text())
+    wanted = key_of(protocol.run(*cell, folder.parent), result["key"].get("code"), protocol)
+    return result | {"folder": str(folder)} if result["key"] == wanted else None
 
 
-def mean_curves(cs: list) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """The seeds' curves cut to the shortest: (steps, {name: (mean, sample sd)})."""
-    n = min(len(c[0]) for c in cs)
-    out = {}
-    for name in CURVES:
-        values = np.array([c[1][name][:n] for c in cs])
-        out[name] = values.mean(axis=0), values.std(axis=0, ddof=min(1, len(cs) - 1))
-    return cs[0][0][:n], out
-
-
-def sample_sd(values) -> float:
-    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-
-
-def report(args, curves, best_seed, finals, console: Console, seconds: dict) -> None:
-    """The table (also as table.md, beside the paper's numbers), curves.png (the policy alone,
-    and the training curve the paper's Fig. 6 shows), curves.csv and summary.json."""
-    table = Table(title="agent x feedback mode: evaluation success (the policy alone)")
-    for col in (
-        "agent",
-        "mode",
-        "seeds",
-        "final (mean ± sd)",
-        "stabilised at",
-        "training curve stabilised at",
-        "eval first at 50 %",
-        "best checkpoint, evaluated",
-        "best seed",
-    ):
-        table.add_column(col)  # fmt: skip
-    summary, rows = [], []
-    md = ["| agent | mode | final eval success, mean ± sd over seeds | stabilised (eval) | "
-          "stabilised (training curve) | eval first at 50 % | best checkpoint, "
-          f"{args.final_evals} evaluations | paper |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-    fig, axes = plt.subplots(
-        2, len(args.agents), figsize=(5 * len(args.agents), 7.5), squeeze=False, sharex="col"
-    )
-    for (agent, mode), cs in curves.items():
-        steps, stats = mean_curves(cs)
-        mean, sd = stats["eval_success"]
-        at = {name: stabilised(steps, m) for name, (m, _) in stats.items()}
-        at["half"] = reached(steps, mean)
-        for row, name in enumerate(CURVES):
-            m, d = stats[name]
-            ax = axes[row, args.agents.index(agent)]
-            ax.plot(steps, 100 * m, label=mode)
-            # a success rate's band stays within 0..100 %
-            low, high = np.clip(100 * (m - d), 0, 100), np.clip(100 * (m + d), 0, 100)
-            ax.fill_between(steps, low, high, alpha=0.15)
-        rows += [(agent, mode, int(s), round(float(m), 4), round(float(d), 4))
-                 for s, m, d in zip(steps, mean, sd, strict=True)]  # fmt: skip
-        best = finals[agent, mode]["success"]
-        summary.append({
-            "agent": agent, "mode": mode, "seeds": len(cs), "steps": int(steps[-1]),
-            "final_mean": float(mean[-1]), "final_sd": float(sd[-1]),
-            "stabilised": at["eval_success"], "stabilised_training": at["train_success"],
-            "first_at_half": at["half"],
-            "best_eval_mean": float(np.mean(best)), "best_eval_sd": sample_sd(best),
-            "best_evals": best, "best_seed": best_seed[agent, mode],
-            "best_failures": finals[agent, mode]["failures"],
-        })  # fmt: skip
-        when = {k: "-" if v is None else f"{v:,}" for k, v in at.items()}
-        cells = (f"{mean[-1]:.1%} ± {sd[-1]:.1%}", when["eval_success"], when["train_success"],
-                 when["half"], f"{np.mean(best):.1%} ± {sample_sd(best):.1%}")  # fmt: skip
-        table.add_row(agent, mode, str(len(cs)), *cells, str(best_seed[agent, mode]))
-        paper = PAPER[agent]
-        paper_says = {"evaluative": f"stabilised {paper[0]}",
-                      "corrective": f"stabilised {paper[1]}, success {paper[2]}"}  # fmt: skip
-        paper_says = paper_says.get(mode, "")
-        md.append(f"| {agent.upper()} | {mode} | " + " | ".join(cells) + f" | {paper_says} |")
-    for k, agent in enumerate(args.agents):
-        axes[0, k].set_title(agent.upper())
-        axes[1, k].set_xlabel("environment steps")
-        for row in range(2):  # steps in thousands: a single agent's narrow plot stays legible
-            axes[row, k].xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
-            axes[row, k].set_ylim(0, 102)
-            axes[row, k].grid(alpha=0.3)
-            axes[row, k].legend(fontsize=8)
-    axes[0, 0].set_ylabel("evaluation success (%), the policy alone")
-    axes[1, 0].set_ylabel("training success (%), last 50 episodes")
-    fig.suptitle("mean ± sd over seeds")
-    fig.tight_layout()
-    args.out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out / "curves.png", dpi=110)
-    with open(args.out / "curves.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(("agent", "mode", "step", "eval_mean", "eval_sd"))
-        writer.writerows(rows)
-    md += ["", "What ended the failed episodes of each best checkpoint (all its evaluations):", ""]
-    md += [f"- {row['agent'].upper()} {row['mode']}: " + (", ".join(
-        f"{why} {count}" for why, count in row["best_failures"].items()) or "none")
-        for row in summary]  # fmt: skip
-    (args.out / "table.md").write_text("\n".join(md) + "\n")
-    (args.out / "summary.json").write_text(
-        json.dumps({"seconds": seconds, "rows": summary}, indent=1)
-    )
-    console.print(table)
-    console.print(f"{seconds}; {args.out / 'curves.png'}, {args.out / 'table.md'}, "
-                  f"{args.out / 'summary.json'}")  # fmt: skip
+def keep(folder: Path, kept: Path) -> None:
+    """A finished run's learning curve and result, copied to the record."""
+    if folder.resolve() == kept.resolve():
+        return
+    kept.mkdir(parents=True, exist_ok=True)
+    for name in ("learning_curve.csv", "result.json"):
+        shutil.copyfile(folder / name, kept / name)
 
 
 if __name__ == "__main__":
