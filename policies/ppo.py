@@ -115,13 +115,17 @@ class PPO:
                 loss = loss + extra
                 self.opt.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(
-                    [*self.actor.parameters(), self.log_std, *self.critic.parameters()],
-                    c.max_grad_norm,
+                # each network's gradient clipped on its own: clipped together, the critic's
+                # (its norm tracks the returns' scale: 50 to 300 on the HRI task) set the scale
+                # and shrank the actor's step with it (docs/policies.md, PPO)
+                actor_norm = nn.utils.clip_grad_norm_(
+                    [*self.actor.parameters(), self.log_std], c.max_grad_norm
                 )
+                critic_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), c.max_grad_norm)
                 self.opt.step()
                 stats["policy_loss"] = policy_loss.item()
                 stats["value_loss"] = value_loss.item()
+                stats["actor_grad"], stats["critic_grad"] = actor_norm.item(), critic_norm.item()
                 stats.update(terms)
         if self._seen:
             self.norm.update(torch.cat(self._seen))

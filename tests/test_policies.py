@@ -211,6 +211,26 @@ def test_ppo_stays_finite_when_an_executed_action_was_improbable():
     assert np.isfinite(agent.act(obs, deterministic=True)).all()
 
 
+def test_ppo_actor_step_does_not_depend_on_the_scale_of_the_returns():
+    """Advantages are normalised, so the actor's update is the same for returns 100 times
+    larger; only the critic's loss grows. Clipped together, the critic's gradient norm would
+    set the clip and shrink the actor's step with the returns' scale."""
+    actors = []
+    for scale in (1.0, 100.0):
+        agent = PPO(N_OBS, N_ACT, replace(CPU["ppo"], epochs=2, minibatch=64), seed=0)
+        obs = np.random.default_rng(0).uniform(-1, 1, (256, N_OBS)).astype(np.float32)
+        agent.observe(obs)
+        action = agent.act(obs)
+        rollout = one_step_rollout(agent, obs, action, np.linspace(-50, 20, 256))
+        rollout["reward"] *= scale
+        rollout["value"] *= scale  # so that the advantages scale with it, exactly
+        stats = agent.update(rollout)
+        actors.append(agent.state_dict()["actor"])
+        assert stats["critic_grad"] > stats["actor_grad"]  # norms before their clips
+    for name, weight in actors[0].items():
+        torch.testing.assert_close(weight, actors[1][name], rtol=1e-4, atol=1e-6)
+
+
 def test_ppo_takes_its_ratio_over_the_components_it_chose():
     """A component the supervisor replaced was not drawn from the policy: it has no place in
     the ratio. With every component corrected (and no imitation term) the surrogate has
