@@ -17,6 +17,13 @@ loop where a reader sees them.
   correction on the components it replaced. Ours, not the paper's: with corrections executed a
   wrong action costs the agent little (the supervisor rescues the episode), so the critic alone
   does not teach the actor what the correction knew.
+- `intervention`: corrective-imitation, with each correction held: once the supervisor
+  corrects a component, the correction is executed on it for the next `hold` ticks (the
+  supervisor takes the component over, as a person intervening would), and the actor imitates
+  every tick of it. Ours: a correction that is executed puts the trend right at once, so the
+  supervisor stops correcting the next tick, and a trend rule with a consistency threshold
+  (the reference model's `for = 10`) gives one corrected tick in 10 to 20, too few to change
+  an episode (docs/results.md, the diagnosis).
 """
 
 from __future__ import annotations
@@ -26,7 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MODES = ("evaluative", "corrective", "hint-gradient", "decay", "corrective-imitation")
+MODES = (
+    "evaluative",
+    "corrective",
+    "hint-gradient",
+    "decay",
+    "corrective-imitation",
+    "intervention",
+)
 
 
 @dataclass
@@ -53,15 +67,23 @@ class DecaySchedule:
 class Feedback:
     """One mode: which corrections to execute, and whether hints enter the actor's loss."""
 
-    def __init__(self, mode: str, low, high, rng: np.random.Generator, decay=None):
+    def __init__(self, mode: str, low, high, rng: np.random.Generator, decay=None,
+                 hold: int = 10):  # fmt: skip
+        """hold: for `intervention`, the ticks a correction is executed for once given."""
         if mode not in MODES:
             raise ValueError(f"unknown feedback mode {mode!r}; one of {', '.join(MODES)}")
+        if hold < 1:
+            raise ValueError(f"hold={hold}: a correction is held for at least 1 tick")
         self.mode = mode
         self.low, self.high = np.asarray(low), np.asarray(high)
         self.rng = rng
         self.decay = decay or DecaySchedule()
         self.uses_hints = mode == "hint-gradient"
-        self.imitates = mode == "corrective-imitation"  # the executed corrections
+        # the executed corrections
+        self.imitates = mode in ("corrective-imitation", "intervention")
+        self.hold = hold
+        self._left: np.ndarray | None = None  # per environment and component: ticks held yet
+        self._held: np.ndarray | None = None  # the correction held
 
     def executed(self, action: np.ndarray, correction: np.ndarray, corrects: np.ndarray):
         """(the action to execute, the mask of the components replaced)."""
@@ -70,8 +92,19 @@ class Feedback:
             replace = np.zeros_like(replace)
         elif self.mode == "decay":
             replace = replace & (self.rng.random(replace.shape[0]) < self.decay.p)[:, None]
+        elif self.mode == "intervention":
+            if self._left is None:
+                self._left = np.zeros(replace.shape, dtype=np.int64)
+                self._held = np.zeros(replace.shape)
+            self._left[replace] = self.hold  # a new correction starts (or renews) a hold
+            self._held[replace] = correction[replace]
+            replace, correction = self._left > 0, self._held
+            self._left = np.maximum(self._left - 1, 0)
         out = np.where(replace, correction, action)
         return np.clip(out, self.low, self.high), replace
 
-    def episodes_ended(self, successes) -> None:
+    def episodes_ended(self, successes, rows=None) -> None:
+        """The episodes of `rows` ended (their successes): a new episode holds nothing."""
         self.decay.record(successes)
+        if self._left is not None and rows is not None:
+            self._left[rows] = 0

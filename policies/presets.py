@@ -40,7 +40,8 @@ class SACConfig:
     updates_per_step: float = 1.0  # gradient updates per environment step
     hint_weight: float = 1.0  # the hint-gradient term's weight
     hint_scale: float = 0.5  # e in a + h * e, in [-1, 1] action units
-    imitation_weight: float = 1.0  # the imitation term's (mode corrective-imitation)
+    imitation_weight: float = 1.0  # the imitation term's (corrective-imitation, intervention)
+    hold: int = 10  # ticks an intervention holds a correction (the reference model's `for`)
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,7 @@ class DDPGConfig:
     hint_weight: float = 1.0
     hint_scale: float = 0.5
     imitation_weight: float = 1.0
+    hold: int = 10
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,7 @@ class PPOConfig:
     hint_weight: float = 1.0
     hint_scale: float = 0.5
     imitation_weight: float = 1.0
+    hold: int = 10
 
 
 PAPER = {"sac": SACConfig(), "ddpg": DDPGConfig(), "ppo": PPOConfig()}

@@ -300,7 +300,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     agent = make_agent(run, n_obs, n_act)
     config = agent.config
     scale = Scale.of(env, config.action_range)
-    feedback = Feedback(run.feedback, space.low, space.high, rng)
+    feedback = Feedback(run.feedback, space.low, space.high, rng,
+                        hold=getattr(config, "hold", 10))  # fmt: skip
     obs, info = env.reset(seed=run.seed)
     hint, correction, corrects = info["hint"], info["correction"], info["corrects"]
     buffer = None if agent.on_policy else ReplayBuffer(config.buffer, n_obs, n_act, rng)
@@ -372,7 +373,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
                     ended(np.flatnonzero(done))
                 wins = info["final_info"]["success"][done]
                 recent.extend(wins)
-                feedback.episodes_ended(wins)
+                feedback.episodes_ended(wins, rows=np.flatnonzero(done))
                 episodes += int(done.sum())
             obs = next_obs
             step += run.envs

@@ -312,8 +312,32 @@ def test_each_mode_executes_what_it_says():
     assert Feedback("hint-gradient", low, high, rng).uses_hints
     assert Feedback("corrective-imitation", low, high, rng).imitates
     assert not any(Feedback(m, low, high, rng).imitates for m in MODES[:4])
+    executed, replaced = Feedback("intervention", low, high, rng).executed(action, correction,
+                                                                           corrects)  # fmt: skip
+    np.testing.assert_array_equal(executed, [[0.01, -0.015], [0.01, 0.01]])
     with pytest.raises(ValueError, match="unknown feedback mode"):
         Feedback("sometimes", low, high, rng)
+
+
+def test_an_intervention_holds_a_correction_for_its_ticks_and_is_imitated():
+    low, high = np.array([-0.02, -0.02]), np.array([0.02, 0.02])
+    fb = Feedback("intervention", low, high, np.random.default_rng(0), hold=3)
+    assert fb.imitates and not fb.uses_hints
+    action = np.full((2, 2), 0.01)
+    nothing = np.zeros((2, 2), dtype=bool)
+    correction = np.array([[0.0, -0.015], [0.0, 0.0]])
+    given = np.array([[False, True], [False, False]])
+    seen = [fb.executed(action, correction, given)]  # the correction, given once
+    seen += [fb.executed(action, np.zeros((2, 2)), nothing) for _ in range(3)]
+    held = [replaced[0, 1] for _, replaced in seen]
+    assert held == [True, True, True, False]  # executed for 3 ticks, then the agent's again
+    assert all(executed[0, 1] == -0.015 for executed, _ in seen[:3])
+    assert seen[3][0][0, 1] == 0.01 and not any(replaced[1].any() for _, replaced in seen)
+    fb.executed(action, correction, given)
+    fb.episodes_ended([False], rows=np.array([0]))  # a new episode holds nothing
+    assert not fb.executed(action, np.zeros((2, 2)), nothing)[1].any()
+    with pytest.raises(ValueError, match="hold=0"):
+        Feedback("intervention", low, high, np.random.default_rng(0), hold=0)
 
 
 def test_decay_corrects_less_as_the_agent_succeeds():
