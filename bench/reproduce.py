@@ -56,7 +56,7 @@ class Protocol:
     """What is run and how it is measured: docs/results.md, "Protocol"."""
 
     agents: tuple[str, ...] = ("sac", "ddpg", "ppo")
-    modes: tuple[str, ...] = ("evaluative", "corrective", "corrective-imitation")
+    modes: tuple[str, ...] = ("evaluative", "corrective", "corrective-imitation", "intervention")
     baseline: str = "evaluative"
     seeds: int = 5
     budget: dict = field(default_factory=lambda: {"sac": 60_000, "ddpg": 60_000, "ppo": 200_000})
