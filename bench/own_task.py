@@ -170,7 +170,7 @@ def teacher(episodes: int) -> dict[str, float]:
     """The success rate of an agent that always proposes 0, with the model's corrections
     executed and without: how good a controller the corrections alone are."""
     from cep_supervisor.adapters.sim.agent import run_episodes
-    from cep_supervisor.policies.envcheck import load_fields_function
+    from cep_supervisor.policies.usercode import load_fields_function
     from cep_supervisor.policies.wrapper import SupervisorVectorEnv
 
     out = {}

@@ -703,6 +703,7 @@ def _own_task(args, kept=None) -> dict:
         "model": absolute(args.model),
         "fields": fields,
         "reward": getattr(args, "reward", None),
+        "workdir": None,  # the checkpoint's: where its own modules are found (usercode.py)
     }
     base = kept if kept is not None else Run()
     own = {k: getattr(base, k) if v is None else v for k, v in own.items()}
@@ -814,6 +815,8 @@ def cmd_eval(args) -> int:
     except OSError as exc:
         print(f"error: cannot read the checkpoint: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:  # its environment cannot be made here (policies/usercode.py)
+        raise SystemExit(f"error: {exc}") from None
     run = replace(run, **_own_task(args, kept=run))
     success, ret = evaluate(
         agent, scale, args.episodes, args.seed, envs=args.envs, environments=environments_of(run)
@@ -827,7 +830,8 @@ def cmd_eval(args) -> int:
 
 def _add_own_task_arguments(parser, default="") -> None:
     g = parser.add_argument_group(f"a Gymnasium environment of your own {default}".strip())
-    g.add_argument("--env", help="a Gymnasium id, e.g. Reacher-v5 (default: the HRI simulation)")
+    g.add_argument("--env", help="a Gymnasium id, e.g. Reacher-v5, or MODULE:ID to import MODULE "
+                   f"first {default or '(default: the HRI simulation)'}")  # fmt: skip
     g.add_argument("--model", help="the model that judges it, a file or a built-in name "
                    "(examples/reacher)")  # fmt: skip
     g.add_argument(

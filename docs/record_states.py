@@ -13,10 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 
-import gymnasium as gym
 import numpy as np
 
-from cep_supervisor.policies.envcheck import load_fields_function, sample_fields
+from cep_supervisor.policies.envcheck import sample_fields
+from cep_supervisor.policies.environments import make_env
+from cep_supervisor.policies.usercode import load_fields_function
 
 
 def main(argv=None) -> int:
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="the JSON Lines file to write")
     args = p.parse_args(argv)
     function = load_fields_function(args.fields) if args.fields else None
-    env = gym.make(args.env)
+    env = make_env(args.env)
     rng = np.random.default_rng(args.seed)
     if args.checkpoint:
         from cep_supervisor.policies.train import load, policy_of

@@ -1,6 +1,6 @@
 """Whether a user's Gymnasium environment fits a model, checked before anything is trained: its
 action space against the model's `[action]`, and its samples' fields (from `info["fields"]`
-or the user's fields function, `MODULE:FUNCTION`) against the fields the model reads.
+or the user's fields function, which `usercode.py` finds) against the fields the model reads.
 
 Each problem is a `ValueError` whose message says what is wrong and where (docs/your-own-task.md
 shows the contract from the user's side).
@@ -8,52 +8,14 @@ shows the contract from the user's side).
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import sys
-from collections.abc import Callable, Mapping
-from pathlib import Path
+from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
 
 from cep_supervisor.lang import Model
 
-FieldsFunction = Callable[[gym.Env, object, dict], Mapping]
-
-
-def load_fields_function(ref: str) -> FieldsFunction:
-    """`MODULE:FUNCTION`: MODULE importable from the working directory (or installed), or a path
-    to a `.py` file; FUNCTION is called as `FUNCTION(env, obs, info)`."""
-    module_ref, sep, name = ref.rpartition(":")
-    if not sep or not module_ref or not name:
-        raise ValueError(
-            f"--fields {ref!r}: expected MODULE:FUNCTION, e.g. my_fields:fields or "
-            "path/to/my_fields.py:fields"
-        )
-    if module_ref.endswith(".py") or "/" in module_ref or "\\" in module_ref:
-        path = Path(module_ref)
-        if not path.is_file():
-            raise ValueError(f"--fields {ref!r}: no such file {path}")
-        spec = importlib.util.spec_from_file_location(f"_cep_fields_{path.stem}", path)
-        module = importlib.util.module_from_spec(spec)
-        try:
-            spec.loader.exec_module(module)
-        except Exception as exc:
-            raise ValueError(f"--fields {ref!r}: {path} failed to import: {exc!r}") from None
-    else:
-        if "" not in sys.path and str(Path.cwd()) not in sys.path:
-            sys.path.insert(0, str(Path.cwd()))  # "importable from the working directory"
-        try:
-            module = importlib.import_module(module_ref)
-        except ImportError as exc:
-            raise ValueError(f"--fields {ref!r}: cannot import {module_ref!r}: {exc}") from None
-        except Exception as exc:
-            raise ValueError(f"--fields {ref!r}: {module_ref} failed to import: {exc!r}") from None
-    function = getattr(module, name, None)
-    if not callable(function):
-        raise ValueError(f"--fields {ref!r}: {module_ref} has no function {name!r}")
-    return function
+from .usercode import FieldsFunction
 
 
 def model_fields(model: Model) -> dict[str, tuple | None]:

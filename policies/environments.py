@@ -3,12 +3,15 @@ environment, so that `train.py` keeps one loop for both: making the vector envir
 training and for evaluation), and checking a user's environment against its model before
 anything is trained. Both kinds of vector environment have the same info layout (hint,
 correction, corrects, final_obs, final_info with the supervisor's verdict), and evaluation
-counts the supervisor's verdicts on either (`adapters/sim/agent.run_episodes`).
+counts the supervisor's verdicts on either (`adapters/sim/agent.run_episodes`). A user's own
+code (the environment's module, the fields function) is found by `usercode.py`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -17,13 +20,8 @@ from cep_supervisor.adapters.sim.env import HriDisassemblyVectorEnv
 from cep_supervisor.engine.kernels import EvaluationError
 from cep_supervisor.lang import Model, load_model
 
-from .envcheck import (
-    check_action_space,
-    check_fields,
-    check_observation_space,
-    load_fields_function,
-    sample_fields,
-)
+from .envcheck import check_action_space, check_fields, check_observation_space, sample_fields
+from .usercode import absolute_fields_ref, import_env_module, load_fields_function
 from .wrapper import REWARDS, SupervisorVectorEnv
 
 
@@ -49,16 +47,18 @@ class GymEnvironments:
     """A Gymnasium environment by id, judged by a model, its fields from `info["fields"]` or
     a fields function. Training rewards with the supervisor's feedback (`reward="supervisor"`)
     or with the environment's own (`"env"`, the baseline); evaluation always ends episodes at
-    the supervisor's verdict and counts it."""
+    the supervisor's verdict and counts it. `workdir`: where the run's modules were imported
+    from (`usercode.py`)."""
 
     def __init__(self, env_id: str, model: Model | str, fields: str | None = None,
-                 reward: str = "supervisor"):  # fmt: skip
+                 reward: str = "supervisor", workdir: str | None = None):  # fmt: skip
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; one of {', '.join(REWARDS)}")
         self.env_id = env_id
         self.model = load_model(model) if isinstance(model, str) else model
         self.fields_ref = fields
-        self.fields = load_fields_function(fields) if fields else None
+        import_env_module(env_id, workdir)
+        self.fields = load_fields_function(fields, workdir) if fields else None
         self.reward = reward
         self.label = env_id
 
@@ -83,7 +83,7 @@ class GymEnvironments:
         samples against the model, and the engine evaluating them. A ValueError that says what
         is wrong and where, before anything is trained."""
         where = f"environment {self.env_id!r}"
-        env = make_env(self.env_id)
+        env = make_env(self.env_id)  # its module imported already
         try:
             check_observation_space(env.observation_space, where)
             check_action_space(self.model, env.action_space, where)
@@ -118,14 +118,49 @@ class GymEnvironments:
             env.close()
 
 
-def make_env(env_id: str) -> gym.Env:
-    """`gymnasium.make(env_id)`, its failures as one ValueError that names the id."""
+def make_env(env_id: str, workdir: str | None = None) -> gym.Env:
+    """`gymnasium.make(env_id)`, the module of a `module:Id` found by `usercode.py`; its
+    failures as one ValueError that names the id."""
+    import_env_module(env_id, workdir)
     try:
         return gym.make(env_id)
     except gym.error.Error as exc:  # no such id, version, or a missing dependency
         raise ValueError(f"environment {env_id!r}: {exc}") from None
     except ImportError as exc:
         raise ValueError(f"environment {env_id!r} needs a package not installed: {exc}") from None
+
+
+def located(run):
+    """A `train.Run` with what finds its own code again from any directory: the working
+    directory its modules are imported from (`workdir`), a fields file's and a model file's
+    absolute paths; a Gymnasium id and a module-form fields function stay as given."""
+    if run.env is None:
+        return run
+    model = run.model
+    if model and Path(model).is_file():
+        model = str(Path(model).resolve())
+    return replace(
+        run,
+        workdir=run.workdir or os.getcwd(),
+        fields=absolute_fields_ref(run.fields),
+        model=model,
+    )
+
+
+def task_spaces(run) -> tuple[gym.Space, gym.Space]:
+    """The observation and action spaces of a run's environment, which size its agent; made
+    without its model or fields function, which `eval` may give anew."""
+    if run.env is None:
+        env = HriEnvironments(run.model or "hri_disassembly").make(1)
+        try:
+            return env.single_observation_space, env.single_action_space
+        finally:
+            env.close()
+    env = make_env(run.env, run.workdir)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
 
 
 def environments_of(run) -> HriEnvironments | GymEnvironments:
@@ -138,7 +173,7 @@ def environments_of(run) -> HriEnvironments | GymEnvironments:
         return HriEnvironments(run.model or "hri_disassembly")
     if run.model is None:
         raise ValueError(f"environment {run.env!r}: give the model that judges it (--model)")
-    return GymEnvironments(run.env, run.model, run.fields, run.reward)
+    return GymEnvironments(run.env, run.model, run.fields, run.reward, run.workdir)
 
 
 def spaces_of(env) -> tuple[int, int]:

@@ -24,7 +24,7 @@ from cep_supervisor.adapters.sim.agent import run_episodes
 
 from .buffer import ReplayBuffer
 from .ddpg import DDPG
-from .environments import environments_of, spaces_of
+from .environments import environments_of, located, spaces_of, task_spaces
 from .modes import MODES, Feedback
 from .ppo import PPO
 from .presets import ACTION_RANGES, EVAL_SEEDS, PRESETS
@@ -66,6 +66,10 @@ class Run:
     model: str | None = None
     fields: str | None = None
     reward: str = "supervisor"
+    # set by `train`, not a choice: the working directory the run's own modules (the env id's
+    # `module:`, a module-form fields function) were imported from, so that `eval` finds them
+    # again from any directory (usercode.py)
+    workdir: str | None = None
 
 
 def agent_config(run: Run):
@@ -207,17 +211,19 @@ def save(path: Path, run: Run, agent, scale: Scale, step: int, eval_success: flo
 
 def load(path: str | Path):
     """(agent, Run, Scale) of a checkpoint: the scale its agent's actions were trained in
-    (checkpoints from before it was kept were trained in the action space's bounds)."""
+    (checkpoints from before it was kept were trained in the action space's bounds). Its
+    environment is made to size the agent, not its model or fields function (`eval` may give
+    others); one that cannot be made is a ValueError that says why."""
     ckpt = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs
     run = Run(**ckpt["run"])
     if "scale" not in ckpt:  # so that its agent's config says so too
         run = replace(run, action_range="space")
-    env = environments_of(run).make(1)
-    try:
-        n_obs, n_act = spaces_of(env)
-        scale = Scale.from_state_dict(ckpt["scale"]) if "scale" in ckpt else Scale.of(env, "space")
-    finally:
-        env.close()
+    observations, actions = task_spaces(run)
+    n_obs, n_act = int(np.prod(observations.shape)), actions.shape[0]
+    if "scale" in ckpt:
+        scale = Scale.from_state_dict(ckpt["scale"])
+    else:
+        scale = Scale(actions.low, actions.high)
     agent = make_agent(run, n_obs, n_act)
     agent.load_state_dict(ckpt["state"])
     return agent, run, scale
@@ -288,6 +294,7 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
         raise ValueError(f"unknown feedback mode {run.feedback!r}; one of {', '.join(MODES)}")
     if run.eval_seeds not in EVAL_SEEDS:
         raise ValueError(f"unknown eval_seeds {run.eval_seeds!r}; one of {', '.join(EVAL_SEEDS)}")
+    run = located(run)  # what the checkpoints need to find its own code from anywhere
     environments = environments_of(run)
     environments.check()  # a user's environment against its model, before anything is made
     out = Path(run.out)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import csv
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -13,9 +15,10 @@ import numpy as np
 import pytest
 
 from cep_supervisor import Supervisor, compile_model, load_model
-from cep_supervisor.policies.envcheck import load_fields_function, model_fields
+from cep_supervisor.policies.envcheck import model_fields
 from cep_supervisor.policies.environments import GymEnvironments, environments_of
 from cep_supervisor.policies.train import Run, load, train
+from cep_supervisor.policies.usercode import load_fields_function
 from cep_supervisor.policies.wrapper import SupervisorVectorEnv, SupervisorWrapper
 
 FIELDS = "cep_supervisor.models.examples.reacher_fields:fields"
@@ -137,7 +140,8 @@ def test_env_reward_baseline_keeps_the_environments_reward_and_ends(monkeypatch)
     (("joints = [2]", "joints = [3]"), "Reacher-v5", FIELDS,
      "at reset: field 'joints' has shape \\[2\\], the model .* declares \\[3\\]"),
     (("target = [3]", "goal = [3]"), "Reacher-v5", FIELDS, None),  # an unknown field: the model
-    (None, "Reacher-v5", "no_such_module:fields", "cannot import 'no_such_module'"),
+    (None, "Reacher-v5", "no_such_module:fields", "no module 'no_such_module' in .* run from "
+                                                  "the directory that holds no_such_module.py"),
     (None, "Reacher-v5", "cep_supervisor.models.examples.reacher_fields:nope", "no function"),
     (None, "Reacher-v5", "fields", "expected MODULE:FUNCTION"),
 ])  # fmt: skip
@@ -214,6 +218,102 @@ def test_the_env_reward_baseline_through_the_command_line(tmp_path, capsys):
     assert run.reward == "env"
     with pytest.raises(SystemExit, match="--reward env is for a Gymnasium environment"):
         main(["train", "--reward", "env", "--out", str(tmp_path / "hri")])
+
+
+# ------------------------------------------------- the user's own code, from another directory
+#: the command as its console script runs it: `-P` keeps the working directory off the import
+#: path, as `cep-supervisor` (a script in the venv's bin/) has it
+COMMAND = [sys.executable, "-P", "-m", "cep_supervisor.cli"]
+#: a module of the user's that registers an environment (Reacher-v5's class under its own id)
+REGISTERS = (
+    "import gymnasium\n"
+    'gymnasium.register("Waypoints-v0", entry_point="gymnasium.envs.mujoco.reacher_v5:ReacherEnv",'
+    " max_episode_steps=50)\n"
+)
+FIELDS_MODULE = "from cep_supervisor.models.examples.reacher_fields import fields  # noqa: F401\n"
+TINY_RUN = ["--model", MODEL, "--steps", "8", "--envs", "1", "--eval-every", "8",
+            "--eval-episodes", "1", "-q", "--out", "run"]  # fmt: skip
+
+
+def command(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """`cep-supervisor ARGS` in `cwd`, stdout and stderr together."""
+    return subprocess.run([*COMMAND, *args], cwd=cwd, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=300)  # fmt: skip
+
+
+def error_of(args: list[str], cwd: Path, monkeypatch) -> str:
+    """The one line `cep-supervisor ARGS` run in `cwd` exits with (in this process, its import
+    path given back afterwards)."""
+    from cep_supervisor.cli import main
+
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    message = str(exc.value.code)
+    assert message.startswith("error: ") and "\n" not in message, message
+    return message
+
+
+def test_eval_finds_a_module_form_fields_function_from_another_directory(tmp_path, monkeypatch,
+                                                                        capsys):  # fmt: skip
+    """A run trained with `--fields MODULE:FUNCTION`, MODULE in the working directory, is
+    evaluated from another directory; when the module has moved, eval says what to do in one
+    line, and `--fields path/file.py:FUNCTION` takes the checkpoint's place."""
+    task = tmp_path / "pusher"
+    task.mkdir()
+    (task / "pusher_fields.py").write_text(FIELDS_MODULE)
+    done = command("train", "--env", "Reacher-v5", "--fields", "pusher_fields:fields",
+                   *TINY_RUN, cwd=task)  # fmt: skip
+    assert done.returncode == 0, done.stdout
+    checkpoint = str(task / "run" / "last.pt")
+    evaluation = ["eval", checkpoint, "--episodes", "1", "--envs", "1"]
+    done = command(*evaluation, cwd=tmp_path)
+    assert done.returncode == 0 and "success" in done.stdout, done.stdout
+    (task / "pusher_fields.py").rename(task / "moved_fields.py")
+    message = error_of(evaluation, tmp_path, monkeypatch)
+    assert f"no module 'pusher_fields' in {tmp_path} or {task}" in message
+    assert "give its file (--fields path/to/pusher_fields.py:fields)" in message
+    from cep_supervisor.cli import main
+
+    assert main([*evaluation, "--fields", "pusher/moved_fields.py:fields"]) == 0
+    assert "success" in capsys.readouterr().out
+
+
+def test_train_imports_the_environments_module_from_the_working_directory(tmp_path, monkeypatch):
+    """`--env MODULE:ID` with MODULE in the working directory and the fields function in its
+    file form there too: trained, then evaluated from another directory; a module that is
+    nowhere is one line that says what to do."""
+    task = tmp_path / "waypoints"
+    task.mkdir()
+    (task / "waypoints_env.py").write_text(REGISTERS)
+    (task / "waypoints_fields.py").write_text(FIELDS_MODULE)
+    own = ["--env", "waypoints_env:Waypoints-v0", "--fields", "waypoints_fields.py:fields"]
+    done = command("train", *own, *TINY_RUN, cwd=task)
+    assert done.returncode == 0, done.stdout
+    _, run, _ = load(task / "run" / "last.pt")
+    assert run.env == "waypoints_env:Waypoints-v0"  # as given, and where it was found
+    assert (run.fields, run.workdir) == (f"{task / 'waypoints_fields.py'}:fields", str(task))
+    done = command("eval", str(task / "run" / "last.pt"), "--episodes", "1", "--envs", "1",
+                   cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0 and "success" in done.stdout, done.stdout
+    message = error_of(["train", "--env", "nowhere_env:Waypoints-v0", *TINY_RUN], task,
+                       monkeypatch)  # fmt: skip
+    assert message == (
+        f"error: environment 'nowhere_env:Waypoints-v0': no module 'nowhere_env' in {task} nor "
+        "among the installed packages: run from the directory that holds nowhere_env.py, or "
+        "install the package that has it"
+    )
+
+
+def test_evals_environment_options_say_the_checkpoints_is_the_default():
+    from cep_supervisor.cli import build_parser
+
+    commands = build_parser()._subparsers._group_actions[0].choices
+    for name, default in (("eval", "the checkpoint's"), ("train", "the HRI simulation")):
+        (env,) = [a for a in commands[name]._actions if a.dest == "env"]
+        assert env.help.endswith(f"(default: {default})"), env.help
+        assert "MODULE:ID" in env.help
 
 
 # ------------------------------------------------------------------------- Stable-Baselines3
