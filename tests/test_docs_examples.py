@@ -1,4 +1,5 @@
-"""Every example of docs/language.md and docs/protocol.md, run as a user would run it.
+"""Every example of docs/language.md and docs/protocol.md, and every console block of docs/ and
+README.md, run as a user would run it.
 
 The markup (an info string after the fence's language, in the `key="value"` form that GitHub
 ignores and MkDocs reads as a title):
@@ -23,7 +24,14 @@ ignores and MkDocs reads as a title):
     ```python title="gripper.py"              without an output block: a module that a model
                                               of the page names as its `observer`
     ```console                                `$ cep-supervisor ...` commands, run in that
-                                              folder, each followed by what it prints
+                                              folder, each followed by what it prints (on
+                                              every page: the other pages' commands may also
+                                              be `$ python ...`, a file of the repository's by
+                                              its path in it, and start with NAME=VALUE
+                                              settings of the environment; a line ending in
+                                              a backslash goes on in the next)
+    ```json file="fb.jsonl"                   the first values in a file that the console
+                                              block above it wrote
     ```text                                   anything else: not an example, not run
 
 Expected JSON (feedback, events, output) is a sequence of JSON values, one a line or spread
@@ -36,7 +44,14 @@ by line, where `...` in a line stands for any text (e.g. a rate in samples/s).
 A fenced block of any other language, or a toml/jsonl/json/python/console block without one
 of these roles, fails `test_markup`: every example on the two pages is run. Models and
 streams go through `cep_supervisor.cli.main` in process; console commands and programs run in
-a subprocess, as a user runs them.
+a subprocess, as a user runs them (`cep-supervisor` as its console script runs: without the
+working directory on the import path). On the other pages only the console blocks (and the
+files they write) are examples: a block of commands whose output is not shown is ```sh.
+
+`CEP_DOCS_REWRITE=1 pytest tests/test_docs_examples.py -k console` writes what each command
+printed into the console blocks that differ (keeping every line that still fits, `...` and
+all, and `...` for the checkout's and the folder's paths) and fails them, for a review of the
+diff; without it a block that differs fails.
 
 XFAIL lists the examples (by page and title) that document behaviour which is being built:
 strict, so that each one turns into a failure the day its feature lands and its entry must go.
@@ -61,7 +76,16 @@ from cep_supervisor.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = ("language.md", "protocol.md")
+PAGES = ("language.md", "protocol.md")  # the references: every example on them is run
+#: every page whose console blocks are run (names relative to docs/)
+CONSOLE_PAGES = (
+    PAGES
+    + tuple(sorted(p.name for p in DOCS.glob("*.md") if p.name not in PAGES))
+    + ("../README.md",)
+)
+REWRITE = os.environ.get("CEP_DOCS_REWRITE") == "1"
+#: `cep-supervisor` as its console script runs it: the working directory not on the import path
+CEP_SUPERVISOR = [sys.executable, "-P", "-m", "cep_supervisor.cli"]
 
 #: Examples of behaviour that is being built, by "page:title", and why they fail today.
 XFAIL: dict[str, str] = {}
@@ -84,7 +108,7 @@ class Block:
         return f"{self.page}:{self.attrs.get('title')}"
 
     def where(self) -> str:
-        return f"docs/{self.page}:{self.line}"
+        return f"{os.path.normpath('docs/' + self.page)}:{self.line}"
 
 
 @dataclass
@@ -124,13 +148,14 @@ def read_page(name: str) -> Page:
     return page
 
 
-_PAGES = {name: read_page(name) for name in PAGES if (DOCS / name).exists()}
+_PAGES = {name: read_page(name) for name in CONSOLE_PAGES if (DOCS / name).exists()}
 
 
-def blocks(predicate) -> list:
-    """pytest params of the blocks for which predicate holds, xfail where XFAIL says."""
+def blocks(predicate, pages=PAGES) -> list:
+    """pytest params of the blocks of `pages` for which predicate holds, xfail where XFAIL
+    says."""
     out = []
-    for page in _PAGES.values():
+    for page in (_PAGES[name] for name in pages if name in _PAGES):
         for b in page.blocks:
             if predicate(b):
                 marks = []
@@ -212,12 +237,18 @@ def assert_json_matches(expected_block: Block, actual: list, what: str) -> None:
     assert not problems, f"{expected_block.where()}:\n" + "\n".join(problems[:20])
 
 
-def assert_text_matches(expected: list[str], actual: list[str], where: str) -> None:
+def lines_fit(expected: list[str], actual: list[str]) -> bool:
+    """As many lines, each as expected, where `...` in a line stands for any text."""
+
     def fits(want: str, got: str) -> bool:
         pattern = ".*".join(re.escape(part) for part in want.split("..."))
         return re.fullmatch(pattern, got) is not None
 
-    ok = len(expected) == len(actual) and all(map(fits, expected, actual))
+    return len(expected) == len(actual) and all(map(fits, expected, actual))
+
+
+def assert_text_matches(expected: list[str], actual: list[str], where: str) -> None:
+    ok = lines_fit(expected, actual)
     assert ok, f"{where}: expected\n" + "\n".join(expected) + "\ngot\n" + "\n".join(actual)
 
 
@@ -247,7 +278,7 @@ def test_markup(name):
     titled = page.titled()
     problems = []
     for b in page.blocks:
-        roles = set(b.attrs) & {"title", "excerpt", "feedback", "events", "output"}
+        roles = set(b.attrs) & {"title", "excerpt", "feedback", "events", "output", "file"}
         if b.lang == "text" and not roles:
             continue
         if b.lang not in CHECKED and b.lang != "text":
@@ -344,8 +375,8 @@ def test_stream_replays_to_the_feedback_shown(block, tmp_path, capsys, monkeypat
         assert_json_matches(expected, got, "events")
 
 
-def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, COLUMNS="200", PYTHONUNBUFFERED="1")
+def _run(cmd: list[str], cwd: Path, settings: dict | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, COLUMNS="200", PYTHONUNBUFFERED="1", **(settings or {}))
     return subprocess.run(
         cmd,
         cwd=cwd,
@@ -357,22 +388,124 @@ def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("block", blocks(lambda b: b.lang == "console"))
-def test_console_session(block, tmp_path):
-    """Each `$ cep-supervisor ...` command prints what the page shows after it (stdout and
-    stderr together), run as a user runs it, in the page's folder."""
-    write_files(_PAGES[block.page], tmp_path)
-    sessions: list[tuple[str, list[str]]] = []
-    for line in block.text.splitlines():
+@pytest.mark.parametrize("name", [n for n in CONSOLE_PAGES if n not in PAGES])
+def test_console_markup(name):
+    """On the pages that are not references, each console block is commands the tests run,
+    and each file it writes that the page shows follows it."""
+    page = _PAGES[name]
+    problems, console_seen = [], False
+    for b in page.blocks:
+        if b.lang == "console":
+            console_seen = True
+            commands = console_commands(b.text)
+            if not commands or not b.text.lstrip().startswith("$ "):
+                problems.append(f"{b.where()}: a console block starts with a $ command")
+            for command, _, _ in commands:
+                try:
+                    argv_of(command, ROOT)
+                except AssertionError as exc:
+                    problems.append(f"{b.where()}: {exc}")
+        elif "file" in b.attrs and not console_seen:
+            problems.append(f"{b.where()}: the file of no console block above it")
+    assert not problems, "\n".join(problems)
+
+
+def console_commands(text: str) -> list[tuple[str, list[str], list[str]]]:
+    """The `$ ` commands of a console block: (the command, its lines as written, the lines it
+    prints); a line that ends in a backslash goes on in the next."""
+    sessions: list[tuple[str, list[str], list[str]]] = []
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i]
         if line.startswith("$ "):
-            sessions.append((line[2:], []))
+            written = [line]
+            while written[-1].endswith("\\") and i + 1 < len(lines):
+                i += 1
+                written.append(lines[i])
+            command = " ".join(w.removesuffix("\\").strip() for w in written)[2:]
+            sessions.append((command, written, []))
         elif sessions:
-            sessions[-1][1].append(line.rstrip())
-    for command, expected in sessions:
-        args = shlex.split(command)
-        proc = _run([sys.executable, "-m", "cep_supervisor.cli", *args[1:]], tmp_path)
+            sessions[-1][2].append(line.rstrip())
+        i += 1
+    return sessions
+
+
+def argv_of(command: str, folder: Path) -> tuple[list[str], dict]:
+    """The argv and environment settings a console command runs with in `folder`."""
+    words = shlex.split(command, comments=True)
+    settings = {}
+    while words and re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", words[0]):
+        name, _, value = words.pop(0).partition("=")
+        settings[name] = value
+    program, args = (words[0], words[1:]) if words else ("", [])
+    if program == "cep-supervisor":
+        return [*CEP_SUPERVISOR, *args], settings
+    if program == "python" and args:
+        script = args[0]
+        if not (folder / script).exists() and (ROOT / script).is_file():
+            args = [str(ROOT / script), *args[1:]]  # a file of the repository's, as in a clone
+        return [sys.executable, *args], settings
+    raise AssertionError(f"a console command this test cannot run: {command!r}")
+
+
+def rewritten(expected: list[str], got: list[str], folder: Path) -> list[str]:
+    """What a command printed, as a page shows it: each expected line that still fits kept."""
+
+    def shown(line: str) -> str:
+        return line.replace(str(folder), "...").replace(str(ROOT), "...")
+
+    out = []
+    for i, line in enumerate(got):
+        keep = i < len(expected) and lines_fit([expected[i]], [line])
+        out.append(expected[i] if keep else shown(line))
+    return out
+
+
+def rewrite_block(block: Block, text: str) -> None:
+    path = DOCS / block.page
+    page = path.read_text(encoding="utf-8")
+    assert page.count(block.text) == 1, f"{block.where()}: the block's text is not unique"
+    path.write_text(page.replace(block.text, text, 1), encoding="utf-8")
+
+
+@pytest.mark.parametrize("block", blocks(lambda b: b.lang == "console", CONSOLE_PAGES))
+def test_console_session(block, tmp_path):
+    """Each `$ ...` command prints what the page shows after it (stdout and stderr together),
+    run as a user runs it, in a folder holding the page's files; then the files the page
+    shows of what the commands wrote hold what they show."""
+    page = _PAGES[block.page]
+    write_files(page, tmp_path)
+    new_text, differs = [], []
+    for command, written, expected in console_commands(block.text):
+        argv, settings = argv_of(command, tmp_path)
+        proc = _run(argv, tmp_path, settings)
         got = [line.rstrip() for line in proc.stdout.splitlines()]
-        assert_text_matches(expected, got, f"{block.where()}: $ {command}")
+        if not lines_fit(expected, got):
+            differs.append(f"$ {command}\nexpected\n" + "\n".join(expected) + "\ngot\n" +
+                           "\n".join(got))  # fmt: skip
+        new_text += written + rewritten(expected, got, tmp_path)
+    if differs and REWRITE:
+        rewrite_block(block, "\n".join(new_text) + "\n")
+        pytest.fail(f"{block.where()}: rewritten with what the commands printed: review the diff")
+    assert not differs, f"{block.where()}:\n" + "\n".join(differs)
+    for shown in files_shown(page, block):
+        values = jsonl(tmp_path / shown.attrs["file"])
+        expected = json_values(shown.text, shown.where())
+        assert_json_matches(shown, values[: len(expected)], shown.attrs["file"])
+
+
+def files_shown(page: Page, console: Block) -> list[Block]:
+    """The blocks that show a file the console block wrote: those after it, up to the next."""
+    out, after = [], False
+    for b in page.blocks:
+        if b is console:
+            after = True
+        elif after and b.lang == "console":
+            break
+        elif after and "file" in b.attrs:
+            out.append(b)
+    return out
 
 
 @pytest.mark.parametrize("block", blocks(lambda b: is_program(_PAGES[b.page], b)))
@@ -394,3 +527,28 @@ def test_program_prints_what_the_page_shows(block, tmp_path):
             assert_text_matches(want, done.stdout.splitlines(), expected.where())
         else:
             assert_json_matches(expected, json_values(done.stdout, title), "output")
+
+
+def test_the_readme_installs_what_train_and_eval_need(monkeypatch):
+    """README's install line for training from a clone names every extra that `train` and
+    `eval` ask for."""
+    import cep_supervisor.cli as cli
+
+    class Asked(Exception):
+        pass
+
+    def asked(command, *extras):
+        raise Asked(extras)
+
+    monkeypatch.setattr(cli, "require", asked)
+    needed = set()
+    for command in (["train"], ["eval", "last.pt"]):
+        with pytest.raises(Asked) as exc:
+            cli.main(command)
+        needed |= set(exc.value.args[0])
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    lines = [line for line in readme.splitlines() if "pip install" in line and "[train" in line]
+    assert lines, "README has no install line with the train extra"
+    extras = set(re.search(r"\.\[([a-z,]+)\]", lines[0])[1].split(","))
+    assert needed and needed <= extras, f"README installs {extras}, train and eval need {needed}"
+    assert "torch==" in lines[0]  # the pinned build first, so the extra pulls no other

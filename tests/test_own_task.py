@@ -164,6 +164,29 @@ def test_a_bad_environment_is_a_clear_error_before_training(tmp_path, change, en
     assert not (tmp_path / "run").exists()  # nothing trained, nothing written
 
 
+def test_the_mismatches_the_page_shows_are_the_messages_given(tmp_path, monkeypatch):
+    """docs/your-own-task.md's example messages, each line the check's message for its case
+    (`...` standing for any text)."""
+    page = (Path(__file__).parents[1] / "docs" / "your-own-task.md").read_text()
+    shown = re.search(r"```text\n(error: environment .*?)```", page, re.S)[1].splitlines()
+    monkeypatch.chdir(tmp_path)
+    for name, change in (("model.toml", ("high = [1.0, 1.0]", "high = [1.0, 2.5]")),
+                         ("joints.toml", ("joints = [2]", "joints = [3]"))):  # fmt: skip
+        Path(name).write_text(MODEL_TEXT.replace(*change))
+    cases = [("Pusher-v5", MODEL, FIELDS), ("Reacher-v5", "model.toml", FIELDS),
+             ("Reacher-v5", MODEL, None), ("Reacher-v5", "hri_disassembly", FIELDS),
+             ("Reacher-v5", "joints.toml", FIELDS), ("NoSuch-v0", MODEL, FIELDS)]  # fmt: skip
+    given = []
+    for env_id, model, fields in cases:
+        with pytest.raises(ValueError) as exc:
+            environments_of(Run(env=env_id, model=model, fields=fields)).check()
+        given.append(f"error: {exc.value}".replace("joints.toml", "model.toml"))
+    assert len(shown) == len(given)
+    for want, got in zip(shown, given, strict=True):
+        pattern = ".*".join(re.escape(part) for part in want.split("..."))
+        assert re.fullmatch(pattern, got), f"the page shows\n{want}\nthe check says\n{got}"
+
+
 def test_a_fields_function_from_a_file_and_its_mistakes(tmp_path):
     good = tmp_path / "my_fields.py"
     good.write_text(
