@@ -390,6 +390,37 @@ def test_an_unknown_action_range_is_a_clear_error(tmp_path):
         train(Run(agent="sac", action_range="fast", steps=8, envs=2, out=str(tmp_path)))
 
 
+def test_steps_count_every_environment_and_best_is_the_latest_of_tied_evaluations(
+    tmp_path, monkeypatch
+):
+    """`--steps 64 --envs 4` is 16 ticks of the 4 environments, evaluated every 16 steps
+    (docs/policies.md); where every evaluation ties, best.pt is the latest of them, last.pt's.
+    They tie here by construction: no update before SAC's first 1,000 steps, so the same
+    policy plays the same episodes (`eval_seeds="fixed"`) at every evaluation."""
+    from cep_supervisor.policies.wrapper import SupervisorVectorEnv
+
+    ticks, step = [], SupervisorVectorEnv.step
+
+    def counted(self, action):
+        if len(action) == 4:  # the training environments (the evaluations step 2)
+            ticks.append(len(action))
+        return step(self, action)
+
+    monkeypatch.setattr(SupervisorVectorEnv, "step", counted)
+    reacher = {"env": "Reacher-v5", "model": "examples/reacher",  # episodes of 50 ticks
+               "fields": "cep_supervisor.models.examples.reacher_fields:fields"}  # fmt: skip
+    run = Run(agent="sac", feedback="evaluative", steps=64, envs=4, out=str(tmp_path),
+              eval_every=16, eval_episodes=2, eval_seeds="fixed", **reacher)  # fmt: skip
+    assert train(run)["steps"] == 64
+    assert len(ticks) == 16
+    with open(tmp_path / "learning_curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(row["step"]) for row in rows] == [16, 32, 48, 64]
+    assert len({row["eval_success"] for row in rows}) == 1  # every evaluation ties
+    best, last = (torch.load(tmp_path / n, weights_only=True) for n in ("best.pt", "last.pt"))
+    assert best["step"] == last["step"] == 64
+
+
 @pytest.mark.parametrize("eval_seeds, expected", [("by-step", [10_256, 10_512]),
                                                    ("fixed", [10_000, 10_000])])  # fmt: skip
 def test_the_evaluations_take_other_episodes_each_time_or_the_same(
