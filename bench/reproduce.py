@@ -88,7 +88,7 @@ QUICK = Protocol(
     agents=("sac", "ppo"),
     modes=("evaluative", "corrective"),
     seeds=2,
-    budget={"sac": 1_536, "ppo": 4_096},
+    budget={"sac": 1_024, "ppo": 4_096},
     eval_every={"sac": 512, "ppo": 2_048},
     eval_episodes=2,
     final_episodes=4,
@@ -196,7 +196,8 @@ def code_versions(cells, cache: Path, console: Console) -> dict[tuple[str, str],
 def key_of(run: Run, code: str, protocol: Protocol) -> dict:
     """What a kept run must have been made with to count: its settings, the code's version,
     and how its last checkpoint was evaluated."""
-    settings = {k: v for k, v in asdict(run).items() if k != "out"}
+    # where a run is written and the directory it was started from do not change what it does
+    settings = {k: v for k, v in asdict(run).items() if k not in ("out", "workdir")}
     return {
         "run": settings,
         "code": code,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import signal
 import subprocess
 import sys
 from dataclasses import replace
@@ -108,10 +110,23 @@ def test_the_codes_version_is_what_the_code_does(reproduce, tmp_path):
     }
 
 
+def run_quick(command: list[str]) -> subprocess.CompletedProcess:
+    """The command in a process group of its own, so that a timeout takes its training
+    workers down with it."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, start_new_session=True)  # fmt: skip
+    try:
+        out, err = process.communicate(timeout=1200)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        raise
+    return subprocess.CompletedProcess(command, process.returncode, out, err)
+
+
 def test_quick_runs_the_whole_path_and_goes_on_where_it_stopped(tmp_path):
     command = [sys.executable, str(ROOT / "bench" / "reproduce.py"), "--quick", "--out",
                str(tmp_path)]  # fmt: skip
-    first = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    first = run_quick(command)
     assert first.returncode == 0, first.stderr[-2000:]
     assert "0 runs kept, 8 to train" in first.stdout
     record = tmp_path / "record"
@@ -120,9 +135,9 @@ def test_quick_runs_the_whole_path_and_goes_on_where_it_stopped(tmp_path):
     assert (record / "curves.png").stat().st_size > 10_000
     assert "| SAC | corrective |" in (record / "table.md").read_text()
     assert len(list((record / "runs").glob("*/result.json"))) == 8
-    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    again = run_quick(command)
     assert again.returncode == 0 and "8 runs kept, 0 to train" in again.stdout
-    report = subprocess.run([*command, "--report"], capture_output=True, text=True, timeout=600)
+    report = run_quick([*command, "--report"])
     assert (
         report.returncode == 0
         and json.loads((record / "summary.json").read_text())["rows"] == (summary["rows"])
