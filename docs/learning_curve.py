@@ -2,7 +2,7 @@
 evaluation success (the deterministic policy alone) and training success against steps.
 
     python docs/learning_curve.py runs/sac-corrective-1/learning_curve.csv [...] \
-        [--out docs/learning-curve-sac-corrective.png]
+        [--out curve.png]
 """
 
 from __future__ import annotations
