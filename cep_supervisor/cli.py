@@ -80,6 +80,10 @@ def cmd_check(args) -> int:
     if args.verbose:
         for sol in model.solutions:
             console.print(f"  {sol.name}: " + ", ".join(c.name for c in sol.conditions))
+    if args.topics:  # a ROS 2 topic map against the model
+        from .adapters.ros2.commands import check_topics
+
+        return check_topics(args, model)
     return 0
 
 
@@ -163,8 +167,11 @@ def _recorded_model(source: Path, trust: bool):
 
 
 def cmd_replay(args) -> int:
+    from .adapters.ros2.commands import cmd_replay_bag, is_bag_replay
     from .service.recording import RecordingError
 
+    if is_bag_replay(args):  # a ROS 2 bag (--topics)
+        return cmd_replay_bag(args)
     source = Path(args.input)
     if not source.exists():
         print(f"error: no such file {source}", file=sys.stderr)
@@ -462,6 +469,7 @@ def cmd_sim(args) -> int:
     """Run the MuJoCo simulation with a reference controller and count the verdicts."""
     require("sim", "sim", *(("robot",) if args.link else ()))
     from .adapters.camera_skeleton.relay import ZenohSkeleton
+    from .adapters.ros2.commands import sim_supervisor
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
     from .adapters.sim.task import TaskConfig
@@ -475,6 +483,7 @@ def cmd_sim(args) -> int:
     model = _load(args.model)
     console = Console(stderr=True)
     supervisor = _zenoh_supervisor(args, group=args.batch_group)
+    supervisor = sim_supervisor(args, model, supervisor)  # --ros2, --bag
     config = TaskConfig(skeleton=_fault_config(args), self_filter=_self_filter(args))
     physics = None
     if args.link:
@@ -848,6 +857,7 @@ def _add_check(sub) -> None:
         action="store_true",
         help="compile the model for the compiled executor now (cached for later starts)",
     )
+    p.add_argument("--topics", metavar="MAP", help="check a ROS 2 topic map against it too")
     _add_backend(p)
     p.set_defaults(func=cmd_check)
 
@@ -880,6 +890,7 @@ def _add_replay(sub) -> None:
         "(default: the model's [model] view, else its 3-D fields)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no per-line errors")
+    _ros2_commands().add_replay_arguments(p)
     p.add_argument(
         "--trust-observers",
         action="store_true",
@@ -1063,6 +1074,7 @@ def _add_sim(sub) -> None:
     p.add_argument("--can-interface", default="virtual", help="python-can interface (virtual)")
     p.add_argument("--can-channel", default="cep-iiwa", help="python-can channel")
     _add_fault_arguments(p)
+    _ros2_commands().add_sim_arguments(p)
     ZenohOptions.add_arguments(p)
     _add_backend(p)
     p.set_defaults(func=cmd_sim)
@@ -1206,9 +1218,17 @@ def build_parser() -> argparse.ArgumentParser:
         _add_train,
         _add_eval,
         _add_demo,
+        _ros2_commands().add_parser,
     ):
         add(sub)
     return parser
+
+
+def _ros2_commands():
+    """The ROS 2 commands' module (adapters/ros2/commands.py; it imports no ROS 2 package)."""
+    from .adapters.ros2 import commands
+
+    return commands
 
 
 class _Help(argparse.HelpFormatter):

@@ -11,7 +11,15 @@ from functools import lru_cache
 from importlib import resources
 
 import lark
-from lark import Lark, Token, Transformer, v_args
+
+if int(lark.__version__.split(".")[0]) < 1:  # `lark-parser` 0.x, installed over lark
+    raise ImportError(
+        f"the lark module here is lark-parser {lark.__version__} (the package's old name, which "
+        "the ROS 2 wheels require), installed over the lark>=1.1 the model language needs: "
+        "pip install --force-reinstall --no-deps 'lark>=1.1' (docs/ros2.md, \"Install\")"
+    )
+
+from lark import Lark, Token, Transformer, v_args  # noqa: E402
 
 RELATIONS = (
     "before",

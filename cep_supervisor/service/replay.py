@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,9 +147,10 @@ def mcap_state_count(path: Path) -> int | None:
 
 def replay(
     model: Model,
-    source: Path,
+    source: Path | None,
     out=None,
     *,
+    items: Iterable[tuple[int, object, int | None]] | None = None,
     events_out=None,
     realtime: bool = False,
     on_error=None,
@@ -163,7 +164,9 @@ def replay(
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
     and with `rrd` the Rerun timeline of what was judged (timeline.py). Without
     `trust_model` (a model read from the recording itself), the model's own timeline view
-    may only be an installed one."""
+    may only be an installed one. `items` replays a stream of states from elsewhere (a
+    ROS 2 bag's samples) instead of reading `source`: (number, StateSample or ProtocolError,
+    log time in ns or None) each, numbered as `on_error` reports them."""
     session = Session(Supervisor(model, n_envs=1, backend=backend))
     timeline = None
     if rrd is not None:
@@ -215,7 +218,9 @@ def replay(
             timeline.log(result.sample, fb, result.events)
 
     chunk: list[tuple[int, object]] = []  # (line, state or why the line is none), in order
-    if source.suffix.lower() == ".mcap":
+    if items is not None:
+        pass
+    elif source.suffix.lower() == ".mcap":
         items = read_mcap(source, prefix, stats.damage)
     else:
         items = read_jsonl(source)
