@@ -17,6 +17,19 @@ from cep_supervisor import Supervisor, compile_model
 # every Supervisor a test (or a daemon it starts) makes, unless it names its executor
 os.environ.setdefault("CEP_SUPERVISOR_BACKEND", "numpy")
 
+
+def _keep_dds_on_loopback() -> None:
+    """Every ROS 2 process of the tests (rclpy here, the nodes they start) keeps DDS on this
+    machine: discovery on localhost only and the loopback-only Fast DDS profile, set before
+    rclpy starts; a ROS domain of this test process's own, so that parallel workers (and
+    other test runs on the machine) do not see each other's topics."""
+    from cep_supervisor.adapters.ros2.dds import use_loopback
+
+    use_loopback(domain_id=1 + os.getpid() % 100)
+
+
+_keep_dds_on_loopback()
+
 HEADER = """
 [model]
 name = "test"

@@ -23,7 +23,7 @@ ALLOWED = {
         "cep_supervisor.service",
     },
 }
-EXTRAS = {"mujoco", "gymnasium", "torch", "rerun", "can", "cryptography"}
+EXTRAS = {"mujoco", "gymnasium", "torch", "rerun", "can", "cryptography", "rclpy", "rosbags"}
 
 
 def modules():

@@ -47,6 +47,17 @@ def open_reader(path: Path):
     return reader
 
 
+def with_bag_types(reader):
+    """The standard message definitions and those the bag carries (the bag's win: they are
+    what its messages were written by)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.EMPTY)
+    store.register(dict(typestore().fielddefs))
+    store.register(dict(reader.typestore.fielddefs))
+    return store
+
+
 def check_bag(reader, tmap: TopicMap, model: Model) -> list[str]:
     """What keeps this map from replaying this bag: a topic the model needs that the bag does
     not have, or has with another type. Returns warnings (a topic of a field the model does
@@ -60,7 +71,10 @@ def check_bag(reader, tmap: TopicMap, model: Model) -> list[str]:
         users = [s.name for s in tmap.sources() if s.topic == topic]
         if topic == tmap.trigger:
             users.append("the trigger")
-        where = tmap.where(next((s.key for s in tmap.sources() if s.topic == topic), ("sampling",)))
+        if topic == tmap.episodes.topic:
+            users.append("the episodes")
+        keys = [s.key + ("topic",) for s in tmap.sources() if s.topic == topic]
+        where = tmap.where(keys[0] if keys else ("sampling", "trigger"))
         if topic not in have:
             line = f"{where}: the bag has no topic {topic} ({', '.join(users)})"
             if needed & set(users) or "the trigger" in users:
@@ -126,6 +140,12 @@ def bag_samples(
                 yield number, sample, log_time
     for sample in former.flush():
         yield number, sample, stats.times.setdefault(sample.seq, 0)
+    expected = sum(c.msgcount for c in connections)
+    if stats.damaged is None and stats.messages < expected:  # the reader skipped some
+        stats.damaged = (
+            f"at the end: {expected - stats.messages} of the {expected} messages of the "
+            "mapped topics the bag's index counts could not be read"
+        )
 
 
 # ------------------------------------------------------------------------------ writing

@@ -32,13 +32,13 @@ def require(command: str, *modules: str) -> None:
         raise SystemExit(2)
 
 
-def load_map(name: str):
+def load_map(name: str, store=None):
     """The topic map, or an error exit: its problems with line and column (status 1), or a
     file that is not there (status 2)."""
     from .topicmap import load_topic_map
 
     try:
-        return load_topic_map(name)
+        return load_topic_map(name, store)
     except ModelError as exc:
         for diag in exc.diagnostics:
             print(diag, file=sys.stderr)
@@ -48,11 +48,11 @@ def load_map(name: str):
         raise SystemExit(2) from None
 
 
-def checked_map(name: str, model):
+def checked_map(name: str, model, store=None):
     """The topic map checked against the model (errors: status 1)."""
     from .topicmap import check_against
 
-    tmap = load_map(name)
+    tmap = load_map(name, store)
     errors, warnings = check_against(tmap, model)
     for diag in errors:
         print(diag, file=sys.stderr)
@@ -228,7 +228,15 @@ def cmd_replay_bag(args) -> int:
     from cep_supervisor.cli import require as need
     from cep_supervisor.service.replay import ReplaySetupError, replay
 
-    from .bag import BagError, BagStats, bag_samples, check_bag, open_reader, write_out_bag
+    from .bag import (
+        BagError,
+        BagStats,
+        bag_samples,
+        check_bag,
+        open_reader,
+        with_bag_types,
+        write_out_bag,
+    )
     from .former import Problems
 
     require("replay --topics", "rosbags")
@@ -242,12 +250,16 @@ def cmd_replay_bag(args) -> int:
     if args.rrd:
         need("replay --rrd", "viz")
     model = _load(args.model)
-    tmap = checked_map(args.topics, model)
     try:
         reader = open_reader(source)
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    try:  # the bag's own message definitions beside the standard ones
+        tmap = checked_map(args.topics, model, store=with_bag_types(reader))
+    except SystemExit:
+        reader.close()
+        raise
     stats, problems = BagStats(), Problems()
     collected: list[tuple[int, dict]] = []
     out_file = open(args.out, "w", encoding="utf-8") if args.out else None

@@ -27,7 +27,7 @@ def loopback_environment(domain_id: int | None = None) -> dict[str, str]:
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
         "FASTDDS_DEFAULT_PROFILES_FILE": profile,
-        "FASTRTPS_DEFAULT_PROFILES_FILE": profile,  # the name before Fast DDS 2.x
+        "FASTRTPS_DEFAULT_PROFILES_FILE": "",  # (its old name: unset, so none contradicts it)
         "ROS_LOCALHOST_ONLY": "",  # (deprecated by the discovery range; must not contradict it)
     }
     if domain_id is not None:

@@ -113,6 +113,8 @@ class SampleFormer:
             t = received
             if self.tmap.stamp == "header" and hasattr(msg, "header"):
                 t = stamp_of(msg)
+            elif self.tmap.stamp == "header" and hasattr(msg, "stamp"):  # a Header itself
+                t = msg.stamp.sec + msg.stamp.nanosec * 1e-9
             if self.pending is not None:  # the one before waited in vain
                 out.append(self._form_pending(timed_out=True))
             if self.tmap.sync:

@@ -46,7 +46,7 @@ class Ros2Supervisor:
             topic: self.node.create_publisher(message_class(msgtype), topic, qos("reliable", 10))
             for topic, msgtype in self.writer.topics.items()
         }
-        self.answers: dict[int, dict] = {}
+        self.answers: list[dict] = []
         self._sub = self.node.create_subscription(
             String, f"{tmap.namespace}/feedback", self._on_feedback, qos("reliable", 100)
         )
@@ -60,12 +60,11 @@ class Ros2Supervisor:
             from std_srvs.srv import Trigger
 
             self._reset = self.node.create_client(Trigger, tmap.episodes.service)
-        self.seq = 0
+        self.ticks = 0
         self._wait_for_node()
 
     def _on_feedback(self, msg) -> None:
-        fb = json.loads(msg.data)
-        self.answers[fb["seq"]] = fb
+        self.answers.append(json.loads(msg.data))
 
     def _spin_until(self, done, what: str) -> None:
         deadline = time.monotonic() + self.timeout
@@ -98,12 +97,16 @@ class Ros2Supervisor:
             self._spin_until(future.done, f"no answer from {self.tmap.episodes.service}")
         fields = {k: v[0] for k, v in task.fields().items()}
         msgs = self.writer.messages(fields, float(task.t[0]), action=task.action[0])
+        self.answers.clear()
         for topic, msg in msgs.items():
             self.publishers[topic].publish(msg)
-        seq = self.seq
-        self._spin_until(lambda: seq in self.answers, f"no feedback for seq {seq}")
-        self.seq += 1
-        return P.FeedbackColumns(messages=[self.answers.pop(seq)])
+        self._spin_until(lambda: self.answers, f"no feedback for tick {self.ticks}")
+        self.ticks += 1
+        answer = self.answers.pop(0)
+        if self.answers:  # lock-step: one answer per tick, and no other
+            raise RuntimeError(f"{len(self.answers) + 1} answers to one tick: is another robot "
+                               "publishing these topics?")  # fmt: skip
+        return P.FeedbackColumns(messages=[answer])
 
     def close(self) -> None:
         self.executor.shutdown()

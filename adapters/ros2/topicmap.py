@@ -131,8 +131,9 @@ class TopicMap:
 
 
 class _Loader:
-    def __init__(self, text: str, source: str):
+    def __init__(self, text: str, source: str, store=None):
         self.text, self.source = text, source
+        self.store = store or typestore()
         self.map = SourceMap(text)
         self.diags: list[Diagnostic] = []
 
@@ -171,7 +172,7 @@ class _Loader:
         name = self.get(table, "type", (str,), where, required=required)
         if name is None:
             return None
-        if name not in typestore().fielddefs:
+        if name not in self.store.fielddefs:
             close = [
                 t for t in typestore().fielddefs if t.rsplit("/", 1)[-1] == name.split("/")[-1]
             ]
@@ -210,7 +211,7 @@ class _Loader:
             src.qos = "sensor_data"
         if src.type and path is not None:
             try:
-                src.path = compile_path(typestore(), src.type, path)
+                src.path = compile_path(self.store, src.type, path)
             except PathError as exc:
                 self.error(where + ("path",), f"path {path!r}: {exc}")
         return src
@@ -341,15 +342,16 @@ def shipped_maps() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
-def load_topic_map(name_or_path: str | Path) -> TopicMap:
+def load_topic_map(name_or_path: str | Path, store=None) -> TopicMap:
     """Read and check a topic map; ModelError (line and column of each problem) if it is
-    wrong."""
+    wrong. `store`: the message definitions known (default: the standard set; a bag's
+    replay adds the bag's own)."""
     path = resolve_map_path(name_or_path)
-    return _Loader(path.read_text(encoding="utf-8"), str(path)).run()
+    return _Loader(path.read_text(encoding="utf-8"), str(path), store).run()
 
 
-def parse_topic_map(text: str, source: str = "<string>") -> TopicMap:
-    return _Loader(text, source).run()
+def parse_topic_map(text: str, source: str = "<string>", store=None) -> TopicMap:
+    return _Loader(text, source, store).run()
 
 
 def check_against(tmap: TopicMap, model: Model) -> tuple[list[Diagnostic], list[str]]:
@@ -368,10 +370,14 @@ def check_against(tmap: TopicMap, model: Model) -> tuple[list[Diagnostic], list[
 
     read = set(build_plan(model).fields_read)
     declared = dict(model.fields or {})
+    first = ("fields", next(iter(tmap.fields))) if tmap.fields else ()
     for name in sorted(read - set(tmap.fields)):
         shape = declared.get(name)
         what = f" (shape {list(shape)})" if shape is not None else ""
-        error(("fields",), f"the model reads field {name!r}{what}, which the map does not map")
+        error(first, f"the model reads field {name!r}{what}, which the map does not map")
+    for name in sorted(set(declared) - read - set(tmap.fields)):
+        warnings.append(f"{tmap.source}: field {name!r} of the model is not mapped (it is not "
+                        "read either: its samples leave it out)")  # fmt: skip
     for name, src in tmap.fields.items():
         if name not in read and name not in declared:
             warnings.append(
