@@ -1,10 +1,13 @@
-"""Every example of docs/language.md and docs/protocol.md, run as a user would run it.
+"""Every example of docs/language.md, docs/protocol.md and docs/ros2.md, run as a user would
+run it.
 
 The markup (an info string after the fence's language, in the `key="value"` form that GitHub
 ignores and MkDocs reads as a title):
 
     ```toml title="reach.toml"                a model: `cep-supervisor check` must accept it
     ```toml title="broken.toml" expect="error"  a model that `check` must reject (exit 1)
+    ```toml title="m.topics.toml" map="m.toml" a ROS 2 topic map: `cep-supervisor check m.toml
+                                              --topics m.topics.toml` must accept it
     ```toml excerpt="PATH"                    lines that appear, contiguous and verbatim, in
                                               PATH (relative to the repository root)
     ```jsonl title="reach.jsonl" model="reach.toml"
@@ -61,7 +64,7 @@ from cep_supervisor.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = ("language.md", "protocol.md")
+PAGES = ("language.md", "protocol.md", "ros2.md")
 
 #: Examples of behaviour that is being built, by "page:title", and why they fail today.
 XFAIL: dict[str, str] = {}
@@ -262,7 +265,7 @@ def test_markup(name):
                 problems.append(f"{b.where()}: {role} of {b.attrs[role]!r}, no such stream")
         if "output" in b.attrs and titled.get(b.attrs["output"], b).lang != "python":
             problems.append(f"{b.where()}: output of {b.attrs['output']!r}, no such program")
-        for ref in ("model", "daemon"):
+        for ref in ("model", "daemon", "map"):
             if ref in b.attrs and titled.get(b.attrs[ref], b).lang != "toml":
                 problems.append(f"{b.where()}: {ref} {b.attrs[ref]!r} is no model on the page")
         if (
@@ -302,6 +305,13 @@ def test_model_checks(block, tmp_path, capsys, monkeypatch):
     write_files(_PAGES[block.page], tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))  # the page's observer modules
     path = str(tmp_path / block.attrs["title"])
+    if "map" in block.attrs:  # a topic map, checked against its model
+        try:
+            rc = cli_main(["check", str(tmp_path / block.attrs["map"]), "--topics", path])
+        except SystemExit:
+            pytest.fail(f"{block.where()}: check rejects the map:\n{capsys.readouterr().err}")
+        assert rc == 0
+        return
     if block.attrs.get("expect") == "error":
         with pytest.raises(SystemExit) as exc:
             cli_main(["check", path])

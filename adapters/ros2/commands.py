@@ -5,7 +5,6 @@ command line (cep_supervisor/cli.py) only registers and dispatches them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -147,7 +146,7 @@ def cmd_ros2(args) -> int:
     model = _load(args.model)
     tmap = checked_map(args.topics, model)
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
 
     from .node import InProcessJudge, SupervisorNode
 
@@ -158,7 +157,7 @@ def cmd_ros2(args) -> int:
     except ImportError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     executor.add_node(node.node)
     print(
         f"{args.name}: judging {', '.join(tmap.topics())} by {model.name} ({judge.name}); "
@@ -169,9 +168,7 @@ def cmd_ros2(args) -> int:
     until = None if args.duration is None else time.monotonic() + args.duration
     try:
         while rclpy.ok() and (until is None or time.monotonic() < until):
-            executor.spin_once(
-                timeout_sec=0.1 if until is None else min(0.1, until - time.monotonic())
-            )
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -181,6 +178,19 @@ def cmd_ros2(args) -> int:
         rclpy.try_shutdown()
     print(json.dumps(counts), file=sys.stderr)
     return 0
+
+
+def make_executor(context=None):
+    """rclpy's EventsExecutor where there is one (far less work per callback than the
+    single-threaded executor's wait sets), else the single-threaded executor."""
+    try:
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    except ImportError:
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
 
 
 def _zenoh_judge(args):
@@ -374,6 +384,3 @@ def sim_supervisor(args, model, supervisor):
         inner = supervisor or InProcessSupervisor(model, 1)
         supervisor = BagWriter(inner, checked_map(args.topics, model), Path(args.bag), CONTROL_DT)
     return supervisor
-
-
-__all__ = ["add_parser", "argparse"]
