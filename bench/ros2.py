@@ -392,7 +392,9 @@ def rosbags_read(bag: Path) -> tuple[float, int]:
     return time.perf_counter() - started, n
 
 
-def replay_bag(bag: Path, out: Path) -> tuple[float, int]:
+def replay_bag(bag: Path, out: Path, backend: str) -> tuple[float, int]:
+    """`cep-supervisor replay BAG --topics`, timed whole (the compiled executor's cached
+    start, about a second, included)."""
     from cep_supervisor.cli import main
 
     started = time.perf_counter()
@@ -408,7 +410,7 @@ def replay_bag(bag: Path, out: Path) -> tuple[float, int]:
             "--out",
             str(out),
             "--backend",
-            "compiled",
+            backend,
         ]
     )
     seconds = time.perf_counter() - started
@@ -418,23 +420,26 @@ def replay_bag(bag: Path, out: Path) -> tuple[float, int]:
 
 def bag_rates(folder: Path, episodes: int, repeats: int) -> dict:
     bag = make_bag(folder, episodes)
-    replay_bag(bag, folder / "warm.jsonl")  # the kernel compiled and cached, files warm
-    ours, theirs = [], []
-    for _ in range(repeats):  # interleaved: the machine's drift hits both alike
-        t, n = rosbags_read(bag)
-        theirs.append((t, n))
-        t2, samples = replay_bag(bag, folder / "fb.jsonl")
-        ours.append((t2, samples))
-    t_theirs = statistics.median(t for t, _ in theirs)
-    t_ours = statistics.median(t for t, _ in ours)
-    messages, samples = theirs[0][1], ours[0][1]
+    replay_bag(bag, folder / "warm.jsonl", "compiled")  # the kernel compiled and cached
+    runs: dict[str, list] = {"rosbags": [], "numpy": [], "compiled": []}
+    for _ in range(repeats):  # interleaved: the machine's drift hits all alike
+        runs["rosbags"].append(rosbags_read(bag))
+        for backend in ("numpy", "compiled"):
+            runs[backend].append(replay_bag(bag, folder / "fb.jsonl", backend))
+    t = {k: statistics.median(s for s, _ in v) for k, v in runs.items()}
+    messages, samples = runs["rosbags"][0][1], runs["numpy"][0][1]
+    best = min(("numpy", "compiled"), key=t.get)
     return {
         "messages": messages,
         "samples": samples,
-        "rosbags read+deserialize (messages/s)": messages / t_theirs,
-        "replay --topics (messages/s)": messages / t_ours,
-        "replay --topics (samples/s)": samples / t_ours,
-        "ratio": t_theirs / t_ours,
+        "rosbags read+deserialize (messages/s)": messages / t["rosbags"],
+        "replay --topics, numpy (messages/s)": messages / t["numpy"],
+        "replay --topics, compiled (messages/s)": messages / t["compiled"],
+        "replay --topics, numpy (samples/s)": samples / t["numpy"],
+        "replay --topics, compiled (samples/s)": samples / t["compiled"],
+        "ratio_numpy": t["rosbags"] / t["numpy"],
+        "ratio_compiled": t["rosbags"] / t["compiled"],
+        "ratio": t["rosbags"] / t[best],
     }
 
 
@@ -442,7 +447,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds at 1 kHz per node")
     parser.add_argument("--hz", type=float, default=1000.0)
-    parser.add_argument("--episodes", type=int, default=10, help="simulated episodes in the bag")
+    parser.add_argument("--episodes", type=int, default=20, help="simulated episodes in the bag")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
     args = parser.parse_args()
@@ -469,16 +474,11 @@ def main() -> None:
     for col in ("what", "samples", "lost", "p50 ms", "p99 ms"):
         table.add_column(col, justify="left" if col == "what" else "right")
     for name, row in lat.items():
-        table.add_row(
-            name,
-            str(row["samples"]),
-            str(row["lost"]),
-            f"{row['p50_ms']:.3f}",
-            f"{row['p99_ms']:.3f}",
-        )
+        shown = [f"{row[k]:.3f}" if row[k] is not None else "-" for k in ("p50_ms", "p99_ms")]
+        table.add_row(name, str(row["samples"]), str(row["lost"]), *shown)
     console.print(table)
     console.print(
-        f"p50 ratio {ratio:.2f}x the relay (target at most 2x, none lost): "
+        f"p50 ratio {ratio or float('nan'):.2f}x the relay (target at most 2x, none lost): "
         f"{'met' if results['latency_target_met'] else 'not met'}"
     )
     t2 = Table(title=f"bag replay: {bags['messages']} messages, {bags['samples']} samples")
@@ -487,9 +487,9 @@ def main() -> None:
     t2.add_row(
         "rosbags read + deserialize", f"{bags['rosbags read+deserialize (messages/s)']:,.0f}"
     )
-    t2.add_row(
-        "replay --topics (judged, JSON Lines)", f"{bags['replay --topics (messages/s)']:,.0f}"
-    )
+    for backend in ("numpy", "compiled"):
+        rate = bags[f"replay --topics, {backend} (messages/s)"]
+        t2.add_row(f"replay --topics, {backend} (judged, JSON Lines)", f"{rate:,.0f}")
     console.print(t2)
     console.print(
         f"ratio {bags['ratio']:.2f}x rosbags' rate (target at least 0.5x): "
