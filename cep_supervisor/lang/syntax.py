@@ -11,15 +11,7 @@ from functools import lru_cache
 from importlib import resources
 
 import lark
-
-if int(lark.__version__.split(".")[0]) < 1:  # `lark-parser` 0.x, installed over lark
-    raise ImportError(
-        f"the lark module here is lark-parser {lark.__version__} (the package's old name, which "
-        "the ROS 2 wheels require), installed over the lark>=1.1 the model language needs: "
-        "pip install --force-reinstall --no-deps 'lark>=1.1' (docs/ros2.md, \"Install\")"
-    )
-
-from lark import Lark, Token, Transformer, v_args  # noqa: E402
+from lark import Lark, Token, Transformer, v_args
 
 RELATIONS = (
     "before",
@@ -183,7 +175,24 @@ def _cmp(tok: Token) -> str:
     return _UNICODE_CMP.get(str(tok), str(tok))
 
 
-@v_args(meta=True)
+def _meta_and_children(cls):
+    """Each rule's callback below takes (meta, children). lark 1.x passes them in that order
+    under v_args(meta=True), lark-parser 0.x (lark's old name, which the ROS 2 wheels require
+    and which installs over lark's module) in the other; a tree carries both in either."""
+    for name, method in list(vars(cls).items()):
+        if callable(method) and not name.startswith("_"):
+            setattr(cls, name, _from_tree(method))
+    return v_args(tree=True)(cls)
+
+
+def _from_tree(method):
+    def callback(self, tree):
+        return method(self, tree.meta, tree.children)
+
+    return callback
+
+
+@_meta_and_children
 class _Build(Transformer):
     def number(self, meta, children):
         tok = children[0]
