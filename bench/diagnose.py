@@ -4,6 +4,7 @@ averaged over seeds, early and late in training.
 
     python bench/diagnose.py runs/diagnosis            # a folder of <agent>-<mode>-<seed> runs
     python bench/diagnose.py runs/diagnosis --json
+    python bench/diagnose.py runs/diagnosis --markdown   # the late columns, as docs/results.md
 
 Columns: the evaluation's success of the policy alone and with the corrections executed on the
 same episodes (`eval_corrected_success`, where the runs were made with it), the share of
@@ -87,14 +88,40 @@ def summarise(folder: Path) -> dict:
     return out
 
 
+def markdown(cells: dict) -> str:
+    """Late in training, one row per agent and mode (shares in %)."""
+    names = list(COLUMNS)
+    lines = [
+        "| agent / mode | seeds | " + " | ".join(names) + " |",
+        "| --- | --- |" + " --- |" * len(names),
+    ]
+    for label, cell in cells.items():
+        late = cell["late"]
+        shown = []
+        for name in names:
+            x = late[name]
+            if x is None:
+                shown.append("-")
+            elif name in ("q gap", "to correction"):
+                shown.append(f"{x:.2f}")
+            else:
+                shown.append(f"{100 * x:.0f} %")
+        lines.append(f"| {label} | {cell['seeds']} | " + " | ".join(shown) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--markdown", action="store_true", help="late in training, a table")
     args = parser.parse_args()
     cells = summarise(args.folder)
     if args.json:
         print(json.dumps(cells, indent=1))
+        return
+    if args.markdown:
+        print(markdown(cells))
         return
     table = Table(title=f"{args.folder}: early / late in training, mean over seeds")
     table.add_column("agent/mode")
