@@ -615,6 +615,21 @@ def test_an_endpoint_in_use_is_a_clear_error():
     assert "Address already in use" in second.stderr
 
 
+def test_a_serve_that_cannot_start_leaves_no_recording(tmp_path):
+    """A daemon that fails to start (its endpoint taken) writes no recording: an empty
+    run.mcap left behind would read as a recording of nothing."""
+    record = tmp_path / "run.mcap"
+    with daemon() as (proc, port), client(port):
+        second = subprocess.run(
+            serve_command("--listen", f"tcp/127.0.0.1:{port}", "--record", str(record)),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert second.returncode == 2 and "Address already in use" in second.stderr
+    assert not record.exists()
+
+
 def test_a_queue_of_no_room_is_refused():
     """`--max-queue 0` would be Python's unbounded queue: refused rather than taken."""
     run = subprocess.run(

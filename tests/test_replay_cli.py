@@ -192,6 +192,15 @@ def test_protocol_errors_name_the_field():
         assert exc.value.code == code and word in exc.value.detail
 
 
+@pytest.mark.parametrize("payload", [b"\xc1\x00", b"\x91" * 5000 + b"\x01", b"\x92\x01"])
+def test_a_payload_that_is_not_msgpack_says_what_is_wrong(payload):
+    with pytest.raises(P.ProtocolError) as err:
+        P.unpack(payload)
+    assert err.value.code == P.NOT_MSGPACK
+    said = err.value.detail.partition("payload is not msgpack:")[2].strip()
+    assert len(said) > 5, f"the detail says nothing: {err.value.detail!r}"
+
+
 def test_binary_array_form_decodes():
     import numpy as np
 

@@ -166,15 +166,7 @@ class Daemon:
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
         self._zconf = make_config(zenoh_options)
-        self._recorder = (
-            Recorder(self.opts.record, flush_every=self.opts.record_flush)
-            if self.opts.record
-            else None
-        )
-        if self._recorder is not None:  # a recording says which model judged it
-            self._recorder.add_metadata(
-                MODEL_METADATA, {"name": model.name, "sha256": model.sha256, "text": model.text}
-            )
+        self._recorder = None  # made once Zenoh is up: a daemon that fails to start writes none
         self._timeline = None
         if self.opts.rerun or self.opts.rerun_url:
             from .timeline import BackgroundTimeline, Timeline, load_view  # Rerun: if asked for
@@ -193,12 +185,17 @@ class Daemon:
     # ------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         p = self.opts.prefix
-        try:
-            self.z = zenoh.open(self._zconf)
-        except Exception:
-            if self._recorder is not None:
-                self._recorder.close()
-            raise
+        self.z = zenoh.open(self._zconf)
+        if self.opts.record:
+            try:
+                self._recorder = Recorder(self.opts.record, flush_every=self.opts.record_flush)
+            except OSError:
+                self.z.close()
+                raise
+            self._recorder.add_metadata(  # a recording says which model judged it
+                MODEL_METADATA,
+                {"name": self.model.name, "sha256": self.model.sha256, "text": self.model.text},
+            )
         states = self.z.declare_subscriber(
             f"{p}/{self.opts.envs}/state", zenoh.handlers.FifoChannel(self.channel_size)
         )

@@ -474,8 +474,15 @@ def unpack(payload: bytes, limits: Limits | None = None):
         )
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several unrelated types
-        raise ProtocolError(NOT_MSGPACK, f"payload is not msgpack: {exc}") from None
+    except Exception as exc:  # msgpack raises several unrelated types, some saying nothing
+        said = str(exc) or _MSGPACK_FAULTS.get(type(exc).__name__, type(exc).__name__)
+        raise ProtocolError(NOT_MSGPACK, f"payload is not msgpack: {said}") from None
+
+
+_MSGPACK_FAULTS = {  # what msgpack's exceptions that carry no message mean
+    "FormatError": "a byte that starts no msgpack value (0xc1 is never used)",
+    "StackError": "arrays or maps nested deeper than msgpack reads",
+}
 
 
 def pack(obj) -> bytes:
