@@ -209,11 +209,13 @@ def _without_counters(msg: dict) -> bytes:
 
 
 def in_process(envs: int, ticks: int, backend: str) -> dict[str, float]:
-    """The daemon's own work per streamed sample, without Zenoh: unpacking, checking,
+    """The daemon's own work per streamed sample, without Zenoh: decoding, checking,
     evaluating `envs` environments' states per call and packing each feedback, for states in
-    the plain form (binary fields: batch columns) and the same states with their fields as
-    lists (the full check of each), the two alternating call by call. Median us per sample."""
+    the plain form (decoded typed, binary fields joined into batch columns) and the same
+    states with their fields as lists (the full check of each), the two alternating call by
+    call. Median us per sample."""
     from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.service.intake import decode_states
     from cep_supervisor.service.session import Session
 
     streams = [Restamped(f"s{e}", e) for e in range(envs)]
@@ -231,8 +233,8 @@ def in_process(envs: int, ticks: int, backend: str) -> dict[str, float]:
     for k in range(ticks):
         for name, payloads in (("p", plain[k]), ("l", lists[k])):
             t0 = time.perf_counter()
-            entries = [(env, P.unpack(b)) for env, b in zip(keys, payloads, strict=True)]
-            for result in sessions[name].process_states(entries):
+            columns = decode_states(list(zip(keys, payloads, strict=True)))
+            for result in sessions[name].admit(columns).results:
                 P.pack(result.feedback)
             times[name].append(time.perf_counter() - t0)
     return {name: float(np.median(ts[ticks // 5 :])) / envs * 1e6 for name, ts in times.items()}

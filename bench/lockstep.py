@@ -3,14 +3,16 @@
 `bench/daemon.py` measures the round trip; this script takes it apart:
 
 - a bare queryable that does a fixed amount of numpy work on 1-element arrays in its callback
-  (calibrated once at its start to the daemon's `process_states` median; the table shows what
-  it took), against one that only echoes: what a long callback costs the round trip beyond its
-  own work, and whether the same work takes longer inside the callback than in a loop;
+  (calibrated once at its start to the median of the daemon's answer to a state; the table
+  shows what it took), against one that only echoes: what a long callback costs the round
+  trip beyond its own work, and whether the same work takes longer inside the callback than
+  in a loop;
 - the daemon itself in this process, with timers around the parts of its answer (the whole
-  callback, `process_states`, the engine's tick, `drop`), a lock-step client in another
-  process;
-- the same states through `process_states` in one loop, back to back and after a pause of
-  0.5 ms before each (about what the daemon waits between queries), sleeping or busy.
+  callback, its answer to the state (`_states`: decoded, admitted, sent), the engine's tick,
+  `drop`), a lock-step client in another process;
+- the same states through the intake and the session in one loop, back to back and after a
+  pause of 0.5 ms before each (about what the daemon waits between queries), sleeping or
+  busy.
 
     python bench/lockstep.py [--queries 2000]
 """
@@ -36,6 +38,7 @@ from daemon import ECHO, end_python, free_port, session_to, start_python, states
 import cep_supervisor  # noqa: E402
 from cep_supervisor.service import protocol as P  # noqa: E402
 from cep_supervisor.service.daemon import Daemon, DaemonOptions  # noqa: E402
+from cep_supervisor.service.intake import decode_states  # noqa: E402
 from cep_supervisor.service.session import Session  # noqa: E402
 from cep_supervisor.service.transport import ZenohOptions  # noqa: E402
 
@@ -143,9 +146,9 @@ def daemon_parts(n: int) -> dict[str, float]:
     port = free_port()
     d = Daemon(model, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
                DaemonOptions(supervisor_id="lockstep"))  # fmt: skip
-    parts: dict[str, list] = {k: [] for k in ("callback", "process_states", "engine tick", "drop")}
+    parts: dict[str, list] = {k: [] for k in ("callback", "answer", "engine tick", "drop")}
     timed(d, "_on_evaluate", parts["callback"])  # before start(), which declares it
-    timed(d.session, "process_states", parts["process_states"])
+    timed(d, "_states", parts["answer"])  # decoding, admitting and sending the answer
     timed(d.session.sup, "step", parts["engine tick"])
     timed(d, "_finish", parts["drop"])
     d.start()
@@ -165,7 +168,8 @@ def daemon_parts(n: int) -> dict[str, float]:
 
 
 def in_a_loop(n: int, pause_s: float = 0.0, busy: bool = False) -> float:
-    """The median time (us) of `process_states` on the lock-step states in one loop, each
+    """The median time (us) of the session's answer to the lock-step states (decoded and
+    admitted) in one loop, each
     after a pause of `pause_s` (sleeping, or a busy wait): the rhythm a lock-step daemon
     sees, without Zenoh or threads."""
     model = cep_supervisor.load_model("hri_disassembly")
@@ -180,9 +184,9 @@ def in_a_loop(n: int, pause_s: float = 0.0, busy: bool = False) -> float:
                 pass
         elif pause_s:
             time.sleep(pause_s)
-        state = P.unpack(payload)
         t = time.perf_counter_ns()
-        session.process_states([("lock", state)])
+        for result in session.admit(decode_states([("lock", payload)])).results:
+            P.pack(result.feedback)
         took.append(time.perf_counter_ns() - t)
     return float(np.median(np.array(took[100:]) / 1e3))
 
@@ -203,10 +207,10 @@ def main() -> None:
         loops["back to back"].append(in_a_loop(args.queries))
         loops["after a 0.5 ms sleep"].append(in_a_loop(args.queries, 0.0005))
         loops["after a 0.5 ms busy wait"].append(in_a_loop(args.queries, 0.0005, busy=True))
-    syn = synthetic(args.queries, work_us=parts["process_states"])
+    syn = synthetic(args.queries, work_us=parts["answer"])
     table = Table(
         title="a bare queryable with fixed numpy work in its callback, calibrated to "
-        f"{parts['process_states']:.0f} us (medians, us)"
+        f"{parts['answer']:.0f} us (medians, us)"
     )
     for col in ("", "round trip", "beyond the echo", "the work in the callback", "in a loop"):
         table.add_column(col, justify="right")
@@ -222,10 +226,10 @@ def main() -> None:
     table = Table(title=f"the daemon's lock-step answer, {args.queries} queries (medians, us)")
     for col in ("part", "inside the Zenoh callback"):
         table.add_column(col, justify="right")
-    for name in ("client round trip", "callback", "process_states", "engine tick", "drop"):
+    for name in ("client round trip", "callback", "answer", "engine tick", "drop"):
         table.add_row(name, f"{parts[name]:.0f}")
     console.print(table)
-    table = Table(title="process_states on the same states in one loop, no Zenoh (medians, us)")
+    table = Table(title="the answer to the same states in one loop, no Zenoh (medians, us)")
     for col in ("", "loop 1", "loop 2"):
         table.add_column(col, justify="right")
     base = loops["back to back"]

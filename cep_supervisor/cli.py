@@ -411,17 +411,13 @@ _seconds.__name__ = "float"
 
 def cmd_serve(args) -> int:
     """Run the supervisor daemon until SIGINT/SIGTERM."""
-    import logging
-
     import zenoh
 
     from .service import protocol as P
     from .service.daemon import Daemon, DaemonOptions
+    from .service.logs import log_json
 
-    logging.basicConfig(
-        level=getattr(logging, args.log_level.upper()),
-        format="%(asctime)s %(levelname)s %(name)s %(message)s",
-    )
+    log_json(args.log_level)
     if args.rerun or args.rerun_url:
         require("serve --rerun", "viz")
     model = _load(args.model)

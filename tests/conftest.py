@@ -156,3 +156,21 @@ def backend(request, monkeypatch):
 def driver(request):
     """The Driver class, on each executor."""
     return Driver if request.param == "numpy" else CompiledDriver
+
+
+def admit(session, entries) -> list:
+    """The session's Result of each state: `entries` are maps (checked as JSON Lines are) or
+    (key env, map or msgpack bytes) pairs (as the daemon takes them)."""
+    from cep_supervisor.service.intake import decode_states
+
+    pairs = [e if isinstance(e, tuple) else (None, e) for e in entries]
+    return session.admit(decode_states(pairs)).results
+
+
+def admit_batch(session, msg, group: str = "g", packed: bool = False):
+    """(the batch's feedback map or None, its rows' errors and warnings, its events), as the
+    daemon makes them of one batch message (a map, msgpack bytes, or its Columns)."""
+    from cep_supervisor.service.intake import Columns, decode_batch
+
+    answer = session.admit(msg if isinstance(msg, Columns) else decode_batch(msg, group))
+    return answer.batch_message(packed), answer.reported(), answer.batch_events()

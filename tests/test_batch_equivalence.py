@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import TARGET_LEFT_WORKER, TCP_START, skeleton
-from cep_supervisor.service import protocol as P
+from cep_supervisor.service import documents as D
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
 
@@ -54,7 +54,7 @@ def random_streams(seed: int, n: int, ticks: int):
 
 
 def digest(fb, i):
-    msg = P.feedback_message(fb, i)
+    msg = D.feedback_map(fb, i)
     del msg["env"]
     return msg
 
@@ -217,7 +217,7 @@ def test_a_feedback_keeps_what_it_says_after_later_ticks():
     def said(fb):
         return (
             fb.active_lists(),
-            [P.feedback_message(fb, i) for i in (0, 1)],
+            [D.feedback_map(fb, i) for i in (0, 1)],
             [events_of(fb, i) for i in (0, 1)],
         )
 
@@ -247,5 +247,5 @@ def test_batch_event_messages_are_the_events_as_messages(seed, n):
         fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
         fb = sup.step(fields, step=[r[1] for r in rows], episode=[r[2] for r in rows])
         for skip in ((), ("update",)):
-            want = [P.event_message(e, ids[e.env]) for e in fb.events(skip)]
-            assert P.event_messages(fb, ids, skip) == want, (k, skip)
+            want = [D.event_map(e, ids[e.env]) for e in fb.events(skip)]
+            assert [e for row in D.event_maps(fb, ids, skip) for e in row] == want, (k, skip)

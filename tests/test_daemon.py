@@ -13,13 +13,15 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import admit, admit_batch
 from test_plain_states import binary
 from zenoh_helpers import client, daemon, free_port, serve_command
 
 from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.client import SupervisorClient, SupervisorError, SupervisorTimeout
-from cep_supervisor.service.protocol import batch_rows
+from cep_supervisor.service.documents import batch_rows
+from cep_supervisor.service.intake import decode_batch
 from cep_supervisor.service.recording import decoded
 from cep_supervisor.service.transport import ZenohOptions, make_config
 
@@ -30,7 +32,7 @@ def expected_feedback(messages):
     from cep_supervisor.service.session import Session
 
     session = Session(Supervisor(load_model("hri_disassembly")))
-    results = session.process([P.parse_state(m) for m in messages])
+    results = admit(session, messages)
     return {(r.sample.env, r.sample.seq): r.feedback for r in results}
 
 
@@ -234,9 +236,8 @@ def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
     finally:
         recording.stop()
     states = [hri_episode("cooperative-left", env=i)[0] for i in range(3)]
-    batch = P.parse_batch(P.unpack(P.pack(batch_message(states, [0, 1, 2]))), "g")
-    assert Session(Supervisor(model)).process_batch(batch)[2]  # the first tick's starts
-    assert Session(Supervisor(model)).process_batch(batch, events=False)[2] == []
+    batch = P.pack(batch_message(states, [0, 1, 2]))
+    assert admit_batch(Session(Supervisor(model)), batch)[2]  # the first tick's starts
 
 
 def test_restart_mid_stream_times_out_then_goes_on():
@@ -535,22 +536,22 @@ def test_a_group_sending_the_same_environments_keeps_every_check():
 
     def batch(k, env_ids, group="g", **over):
         msg = dict(batch_message([e[k] for e in episodes], env_ids), **over)
-        return P.parse_batch(P.unpack(P.pack(msg)), group)
+        return decode_batch(P.unpack(P.pack(msg)), group)
 
     # an id that is not an int or a string is a row error, not a crash of the session
-    message, errors, _ = session.process_batch(batch(0, [[1], 1, 2]))
+    message, errors, _ = admit_batch(session, batch(0, [[1], 1, 2]))
     assert message["env"] == [1, 2] and [e.code for e in errors] == [P.BAD_TYPE]
-    message, errors, _ = session.process_batch(batch(1, [[1], 1, 2]))
+    message, errors, _ = admit_batch(session, batch(1, [[1], 1, 2]))
     assert message["env"] == [1, 2]
     assert [e.code for e in errors] == [P.BAD_TYPE]
     # the remembered list answers like a looked-up one, and a bad row stays a row error
-    ok = session.process_batch(batch(0, [10, 11, 12], group="h"))[0]
+    ok = admit_batch(session, batch(0, [10, 11, 12], group="h"))[0]
     assert ok["env"] == [10, 11, 12]
-    message, errors, _ = session.process_batch(batch(1, [10, 11, 12], group="h", seq=[1, None, 1]))
+    message, errors, _ = admit_batch(session, batch(1, [10, 11, 12], group="h", seq=[1, None, 1]))
     assert message["env"] == [10, 12] and [e.code for e in errors] == [P.NON_FINITE]
     # an environment twice in a batch is rejected on every batch, not only the first
     for k in (2, 3):
-        message, errors, _ = session.process_batch(batch(k, [20, 20, 21], group="d"))
+        message, errors, _ = admit_batch(session, batch(k, [20, 20, 21], group="d"))
         assert message["env"] == [20, 21]
         assert [e.code for e in errors] == [P.BAD_SHAPE], errors
 
@@ -564,8 +565,8 @@ def test_a_batch_without_detail_gets_the_same_numbers_without_the_lists():
     fired = 0
     for k in range(min(map(len, episodes))):  # the whole wrong-way episode, to its failure
         msg = batch_message([e[k] for e in episodes], [0, 1])
-        a = full.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
-        b = lean.process_batch(P.parse_batch(P.unpack(P.pack(dict(msg, detail=False))), "g"))
+        a = admit_batch(full, P.pack(msg))
+        b = admit_batch(lean, P.pack(dict(msg, detail=False)))
         assert "fired" not in b[0] and "active" not in b[0]
         assert {k: v for k, v in a[0].items() if k not in ("fired", "active")} == b[0]
         assert a[2] == b[2]  # the events are not detail: they come either way
@@ -574,7 +575,7 @@ def test_a_batch_without_detail_gets_the_same_numbers_without_the_lists():
         assert [r["seq"] for r in rows] == [e[k]["seq"] for e in episodes]
     assert fired > 0
     with pytest.raises(P.ProtocolError) as err:
-        P.parse_batch(dict(batch_message([e[0] for e in episodes], [0, 1]), detail="no"), "g")
+        decode_batch(dict(batch_message([e[0] for e in episodes], [0, 1]), detail="no"), "g")
     assert err.value.code == P.BAD_TYPE and "detail" in err.value.detail
 
 
@@ -591,8 +592,8 @@ def test_a_packed_batch_answer_is_the_bytes_of_the_list_answer(n):
     distinct = set()
     for k in range(min(map(len, episodes))):
         msg = batch_message([e[k] for e in episodes], list(range(n)))
-        a = lists.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))[0]
-        b = packed.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"), packed=True)[0]
+        a = admit_batch(lists, P.pack(msg))[0]
+        b = admit_batch(packed, P.pack(msg), packed=True)[0]
         assert isinstance(b["fired"], P.Packed) and isinstance(b["active"], P.Packed)
         assert P.pack_map(b) == P.pack(a)
         assert batch_rows(b) == batch_rows(a)

@@ -150,6 +150,7 @@ def test_a_correction_to_zero_replaces_the_action_and_says_so(driver):
     """magnitude = 0 corrects the component to 0: `corrected` tells it from a hint without a
     magnitude (the action kept), in the engine and on the wire, and a client over the wire
     executes it the same."""
+    from cep_supervisor.service import documents as D
     from cep_supervisor.service import protocol as P
 
     d = driver(solution(corrections=CORR.replace("for = 3", "for = 1").replace("0.5", "0")))
@@ -157,14 +158,14 @@ def test_a_correction_to_zero_replaces_the_action_and_says_so(driver):
     assert fb.hint[0].tolist() == [0, -1] and fb.correction[0].tolist() == [0.0, 0.0]
     assert fb.corrected[0].tolist() == [False, True]
     assert fb.apply(np.array([[0.3, 0.9]]), -1, 1).tolist() == [[0.3, 0.0]]
-    message = P.unpack(P.pack(P.feedback_message(fb, 0, seq=0)))
+    message = P.unpack(P.pack(D.feedback_map(fb, 0, seq=0)))
     assert message["corrected"] == [False, True]
     assert str(message["correction"][1]) == "0.0"  # not -0.0
-    wire = P.FeedbackColumns(messages=[message])
+    wire = D.FeedbackColumns(messages=[message])
     assert wire.corrected.tolist() == [[False, True]]
-    batch = P.unpack(P.pack_map(P.batch_feedback([(fb, [7], [0])], "g", True, True)))
-    assert P.FeedbackColumns(batch=batch).corrected.tolist() == [[False, True]]
-    assert P.batch_rows(batch)[0]["corrected"] == [False, True]
+    batch = P.unpack(P.pack_map(D.batch_map([(fb, [7], [0])], "g", True, True)))
+    assert D.FeedbackColumns(batch=batch).corrected.tolist() == [[False, True]]
+    assert D.batch_rows(batch)[0]["corrected"] == [False, True]
 
 
 def test_executed_action_is_clipped(driver):
@@ -401,17 +402,16 @@ def test_a_graded_once_and_terminate_count_only_where_it_fired(driver):
 def test_graded_values_reach_the_wire_row_by_row():
     from conftest import Driver
 
+    from cep_supervisor.service import documents as D
     from cep_supervisor.service import protocol as P
 
     d = Driver(solution(cond("graded", "o.P > 1", reward="10 * o.P")), n_envs=20)
     fb = d.sup.step({"p": np.arange(20.0), "g": np.ones(20)}, step=np.zeros(20))
-    messages = P.feedback_messages(fb, list(range(20)), list(range(20)))
+    messages = D.feedback_maps(fb, list(range(20)), list(range(20)))
     assert [m["reward"] for m in messages] == [0.0, 0.0] + [10.0 * p for p in range(2, 20)]
     assert messages[5]["fired"][0]["value"] == 50.0
-    batch = P.unpack(
-        P.pack_map(P.batch_feedback([(fb, list(range(20)), range(20))], "g", True, True))
-    )
-    assert [row["fired"] for row in P.batch_rows(batch)] == [m["fired"] for m in messages]
+    batch = P.unpack(P.pack_map(D.batch_map([(fb, list(range(20)), range(20))], "g", True, True)))
+    assert [row["fired"] for row in D.batch_rows(batch)] == [m["fired"] for m in messages]
 
 
 @pytest.mark.parametrize(

@@ -19,7 +19,7 @@ from random_models import random_model, random_stream
 
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
-from cep_supervisor.service import protocol as P
+from cep_supervisor.service import documents as D
 
 MODELS = int(os.environ.get("CEP_TEST_MODELS", "6"))
 
@@ -38,7 +38,7 @@ def close(a, b) -> bool:
 def answers(fb, rows: int) -> list:
     """Everything a tick answers: each row's feedback map and the events."""
     events = [(e.env, e.kind, e.element, e.name, e.episode, e.step, e.t) for e in fb.events()]
-    return [P.feedback_message(fb, j) for j in range(rows)] + [events]
+    return [D.feedback_map(fb, j) for j in range(rows)] + [events]
 
 
 def run_both(model, stream, n: int, switch: bool = False):

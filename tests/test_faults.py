@@ -18,7 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import HEADER, clock_model, condition
+from conftest import HEADER, admit, admit_batch, clock_model, condition
 from gate_observer import GATE
 from mcap.reader import make_reader
 from test_daemon import batch_message
@@ -28,6 +28,7 @@ from zenoh_helpers import client, daemon, free_port, serve_command
 from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.cli import main as cli_main
+from cep_supervisor.service import documents as D
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.client import (
     SupervisorClient,
@@ -35,6 +36,7 @@ from cep_supervisor.service.client import (
     SupervisorTimeout,
     SupervisorUnavailable,
 )
+from cep_supervisor.service.intake import decode_batch
 from cep_supervisor.service.recording import (
     MAGIC,
     MODEL_METADATA,
@@ -76,7 +78,7 @@ def test_a_deeply_nested_field_is_too_large_and_costs_nobody_their_feedback(dept
     deep = P.unpack(P.pack(deep_state("deep", 0, depth)))
     entries.insert(4, ("deep", deep))
     session = Session(Supervisor(load_model("hri_disassembly")))
-    results = session.process_states(entries)
+    results = admit(session, entries)
     assert [r.feedback is not None for r in results] == [True] * 4 + [False] + [True] * 4
     assert results[4].error.code == P.TOO_LARGE and "nested deeper" in results[4].error.detail
     with pytest.raises(P.ProtocolError) as err:  # the full check says the same
@@ -94,7 +96,7 @@ def test_deep_values_elsewhere_are_errors_with_short_messages():
     ]:
         msg = P.unpack(P.pack(bad))
         with pytest.raises(P.ProtocolError) as err:
-            P.parse_keyed_state(msg, "1")
+            P.parse_state(msg, key="1")
         assert err.value.code == code
         assert len(err.value.detail) < 300
         P.pack(err.value.message())
@@ -105,22 +107,16 @@ def test_whatever_fails_inside_a_burst_is_the_one_sample_s_error(monkeypatch):
     is that row's internal_error; every other row of the burst gets its feedback."""
     states = [binary(hri_episode("cooperative-left", env=e)[0]) for e in ("a", "boom", "c")]
     entries = [(str(m["env"]), P.unpack(P.pack(m))) for m in states]
-    real_one, real_all = P.feedback_message, P.feedback_messages
+    real = D.feedback_maps
 
-    def one(fb, i, seq=None, env=None):
-        if env == "boom":
-            raise KeyError("injected")
-        return real_one(fb, i, seq, env)
-
-    def every(fb, seq, env):
+    def maps(fb, seq, env, detail=True):  # the whole tick's, then (failing) row by row
         if "boom" in env:
             raise KeyError("injected")
-        return real_all(fb, seq, env)
+        return real(fb, seq, env, detail)
 
-    monkeypatch.setattr(P, "feedback_message", one)
-    monkeypatch.setattr(P, "feedback_messages", every)
+    monkeypatch.setattr(D, "feedback_maps", maps)
     session = Session(Supervisor(load_model("hri_disassembly")))
-    results = session.process_states(entries)
+    results = admit(session, entries)
     assert [r.feedback["env"] if r.feedback else r.error.code for r in results] == [
         "a",
         P.INTERNAL,
@@ -128,20 +124,18 @@ def test_whatever_fails_inside_a_burst_is_the_one_sample_s_error(monkeypatch):
     ]
     # a check that fails on one sample (its action's shape, here) finds it by halves
     calls = []
-    real_problem = Session._action_problem
+    real_problems = Session._shape_problems
 
-    def problem(self, action):
+    def problems(self, columns, rows):
         calls.append(1)
-        if action is not None and len(action) == 1:
+        if (columns.action_size[rows] == 1).any():
             raise RuntimeError("injected")
-        return real_problem(self, action)
+        return real_problems(self, columns, rows)
 
-    monkeypatch.setattr(Session, "_action_problem", problem)
+    monkeypatch.setattr(Session, "_shape_problems", problems)
     more = [hri_episode("cooperative-left", env=e)[0] for e in range(4)]
     more[2] = dict(more[2], action=[0.5])
-    results = Session(Supervisor(load_model("hri_disassembly"))).process(
-        [P.parse_state(m) for m in more]
-    )
+    results = admit(Session(Supervisor(load_model("hri_disassembly"))), more)
     assert [r.error.code if r.error else "ok" for r in results] == ["ok", "ok", P.INTERNAL, "ok"]
 
 
@@ -278,7 +272,7 @@ def test_a_batch_whose_answer_fails_is_answered_once_and_recorded_once(
 
 
 def test_a_burst_the_session_fails_on_is_internal_error_and_recorded_once(tmp_path, monkeypatch):
-    """The session fails on a whole burst (injected: process_states raises once): each of
+    """The session fails on a whole burst (injected: admit raises once): each of
     its states reached the session, which may have committed it, so each gets
     internal_error rather than being evaluated again, and each is recorded once."""
     from cep_supervisor.service.daemon import Daemon, DaemonOptions, _Item
@@ -288,15 +282,15 @@ def test_a_burst_the_session_fails_on_is_internal_error_and_recorded_once(tmp_pa
         ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
         DaemonOptions(record=str(tmp_path / "r.mcap"), record_flush=None),
     )
-    real, calls = d.session.process_states, []
+    real, calls = d.session.admit, []
 
-    def process_states(*args, **kwargs):
+    def admit_once(*args, **kwargs):
         calls.append(1)
         if len(calls) == 1:
             raise KeyError("injected")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(d.session, "process_states", process_states)
+    monkeypatch.setattr(d.session, "admit", admit_once)
     d.start()
     try:
         envs = ("a", "b", "c")
@@ -652,16 +646,16 @@ def test_an_agent_that_restarts_starts_its_seq_again():
     seq (2**53, forged or a bug) no longer locks the environment out."""
     session = Session(Supervisor(load_model("hri_disassembly")))
     ep = hri_episode("wrong-way", env=3)
-    (r,) = session.process([P.parse_state(dict(ep[0], seq=2**53))])
+    (r,) = admit(session, [dict(ep[0], seq=2**53)])
     assert r.feedback is not None
-    (r,) = session.process([P.parse_state(dict(ep[1], seq=1))])
+    (r,) = admit(session, [dict(ep[1], seq=1)])
     assert r.error.code == P.SEQ_REPEAT  # within the episode, the rule holds
-    (r,) = session.process([P.parse_state(dict(ep[1], seq=1, reset=True))])
+    (r,) = admit(session, [dict(ep[1], seq=1, reset=True)])
     assert r.error.code == P.SEQ_REPEAT  # a reset of the same episode is no restart
     restart = dict(ep[0], seq=0, episode=1, reset=True)
-    (r,) = session.process([P.parse_state(restart)])
+    (r,) = admit(session, [restart])
     assert r.feedback is not None and r.warnings == [] and r.feedback["episode"] == 1
-    (r,) = session.process([P.parse_state(dict(ep[1], seq=1, episode=1))])
+    (r,) = admit(session, [dict(ep[1], seq=1, episode=1)])
     assert r.feedback is not None and r.warnings == []
 
 
@@ -882,7 +876,7 @@ def test_replay_exit_statuses_of_a_recorded_model(tmp_path, capsys, monkeypatch)
     def fails(*args, **kwargs):
         raise ValueError("a bug in the middle of the replay")
 
-    monkeypatch.setattr(Session, "process", fails)
+    monkeypatch.setattr(Session, "admit", fails)
     with pytest.raises(ValueError, match="a bug in the middle"):
         cli_main(["replay", str(good), "--quiet"])
 
@@ -929,22 +923,21 @@ def test_idle_environments_are_forgotten_and_their_memory_comes_back(backend):
     session = Session(sup, idle_timeout=10.0, clock=lambda: now[0])
     group = [f"g{i}" for i in range(4000)]
     first = [dict(hri_episode("cooperative-left", env=e)[0]) for e in group[:1]] * 4000
-    batch = P.parse_batch(P.unpack(P.pack(batch_message(first, group))), "g")
-    message, errors, _ = session.process_batch(batch)
+    message, errors, _ = admit_batch(session, P.pack(batch_message(first, group)))
     assert len(message["env"]) == 4000 and not errors
-    session.process([P.parse_state(hri_episode("wrong-way", env="alone")[0])])
+    admit(session, [hri_episode("wrong-way", env="alone")[0]])
     full = session.state_bytes()
     now[0] = 5.0
-    (r,) = session.process([P.parse_state(hri_episode("wrong-way", env="alone")[1])])
+    (r,) = admit(session, [hri_episode("wrong-way", env="alone")[1]])
     assert r.feedback is not None
     now[0] = 12.0  # the group idle for 12 s, "alone" for 7
     assert session.forget_idle() == 4000
     assert session.environments() == 1 and session.state_bytes() < full / 100
     assert list(session.slots) == ["alone"]
-    (r,) = session.process([P.parse_state(hri_episode("wrong-way", env="alone")[2])])
+    (r,) = admit(session, [hri_episode("wrong-way", env="alone")[2]])
     assert r.feedback is not None and r.warnings == []  # its state was kept across
     # a forgotten environment starts afresh: its seq too
-    (r,) = session.process([P.parse_state(dict(hri_episode("wrong-way", env="g7")[0], seq=0))])
+    (r,) = admit(session, [dict(hri_episode("wrong-way", env="g7")[0], seq=0)])
     assert r.feedback is not None and r.error is None
     assert session.counters["forgotten"] == 4000
 
@@ -956,10 +949,10 @@ def test_an_environment_that_sends_only_rejected_samples_is_not_idle():
     session = Session(Supervisor(load_model("hri_disassembly")), idle_timeout=10.0,
                       clock=lambda: now[0])  # fmt: skip
     ep = hri_episode("wrong-way", env="a")
-    (r,) = session.process([P.parse_state(ep[0])])
+    (r,) = admit(session, [ep[0]])
     assert r.feedback is not None
     now[0] = 8.0
-    (r,) = session.process([P.parse_state(ep[0])])  # seq 0 again
+    (r,) = admit(session, [ep[0]])  # seq 0 again
     assert r.error.code == P.SEQ_REPEAT
     assert session.forget_idle(now=15.0) == 0 and "a" in session.slots
     assert session.forget_idle(now=18.5) == 1
@@ -969,16 +962,16 @@ def test_past_max_envs_a_new_environment_is_refused():
     now = [0.0]
     session = Session(Supervisor(load_model("hri_disassembly")), max_envs=2, idle_timeout=1.0,
                       clock=lambda: now[0])  # fmt: skip
-    states = [P.parse_state(hri_episode("wrong-way", env=e)[0]) for e in ("a", "b", "c")]
-    results = session.process(states)
+    states = [hri_episode("wrong-way", env=e)[0] for e in ("a", "b", "c")]
+    results = admit(session, states)
     assert [r.error.code if r.error else "ok" for r in results] == ["ok", "ok", P.TOO_MANY_ENVS]
     assert "limit of 2 environments" in results[2].error.detail
     msg = batch_message([hri_episode("wrong-way", env=e)[1] for e in ("a", "c")], ["a", "c"])
-    _, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    _, errors, _ = admit_batch(session, P.pack(msg))
     assert [e.code for e in errors] == [P.TOO_MANY_ENVS]
     now[0] = 5.0
     assert session.forget_idle() == 2
-    (r,) = session.process([states[2]])
+    (r,) = admit(session, [states[2]])
     assert r.feedback is not None
 
 
@@ -1094,7 +1087,7 @@ def test_batch_payload_of_a_deep_batch_row_is_rejected_alone():
     msg = batch_message(states, [0, 1, 2])
     msg["fields"]["extra"] = [nested(40), 1.0, 2.0]
     with pytest.raises(P.ProtocolError) as err:
-        P.parse_batch(P.unpack(P.pack(msg)), "g")
+        decode_batch(P.pack(msg), "g")
     assert err.value.code in (P.TOO_LARGE, P.BAD_SHAPE)
     assert msgpack.packb(err.value.message())
 

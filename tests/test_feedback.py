@@ -9,7 +9,7 @@ from conftest import HEADER, clock_model, condition
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.engine.feedback import _distinct, _expand
-from cep_supervisor.service import protocol as P
+from cep_supervisor.service import documents as D
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
 
@@ -38,9 +38,9 @@ def test_batch_lists_equal_the_per_row_views():
         assert fb.active_lists() == [fb.active(i) for i in range(3)]
         for distinct, index in (fb.fired_table(), fb.active_table()):
             assert index.shape == (3,) and 0 <= index.min() and index.max() < len(distinct)
-        json.dumps(P.feedback_message(fb, 0))  # plain Python types, ready for the wire
-        assert P.feedback_messages(fb, [None] * 3, [0, 1, 2]) == [
-            P.feedback_message(fb, i) for i in range(3)
+        json.dumps(D.feedback_map(fb, 0))  # plain Python types, ready for the wire
+        assert D.feedback_maps(fb, [None] * 3, [0, 1, 2]) == [
+            D.feedback_map(fb, i) for i in range(3)
         ]
 
 

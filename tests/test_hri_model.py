@@ -1,10 +1,10 @@
 """The reference HRI model on scripted episodes: the exact sequence of what fires."""
 
 import pytest
+from conftest import admit
 
 from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
-from cep_supervisor.service import protocol as P
 from cep_supervisor.service.session import Session
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
@@ -14,7 +14,7 @@ BEHIND = "HumanBehindRobot/Wait:Static:+1"
 
 def run(scenario):
     session = Session(Supervisor(load_model("hri_disassembly")))
-    return session.process([P.parse_state(m) for m in hri_episode(scenario)])
+    return admit(session, hri_episode(scenario))
 
 
 def segments(results):

@@ -1,6 +1,7 @@
-"""`Session.process_states`, which evaluates plain states as batch columns, answers every state
-exactly as the full check does (`parse_keyed_state`, then `process`, one state at a time):
-the same feedback bytes, errors, warnings, events and counters, whatever the mix of forms."""
+"""The intake's plain form (msgpack bytes decoded by msgspec, a run's fields joined into batch
+columns) answers every state exactly as the full check does (`parse_state` on the decoded
+map, one state at a time): the same feedback bytes, errors, warnings, events and counters,
+whatever the mix of forms."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from conftest import HEADER, clock_model, condition
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
 from cep_supervisor.service import protocol as P
+from cep_supervisor.service.intake import decode_states
 from cep_supervisor.service.session import Result, Session
 
 
@@ -37,21 +39,18 @@ def described(result: Result) -> tuple:
 def reference(
     entries: list[tuple[str, object]], limits: P.Limits | None = None, s: Session | None = None
 ) -> tuple[list[tuple], Counter]:
-    """The full check of every state, one at a time."""
+    """The full check of every state (its decoded map), one at a time."""
     s = s or session()
     out = []
     for key_env, msg in entries:
-        try:
-            sample = P.parse_keyed_state(msg, key_env, limits)
-        except P.ProtocolError as e:
-            e.env = key_env if e.env is None else e.env
-            s.counters["samples_in"] += 1
-            s.counters[f"rejected:{e.code}"] += 1
-            out.append(described(Result(None, error=e)))
-            continue
-        (result,) = s.process([sample])
+        (result,) = s.admit(decode_states([(key_env, msg)], limits)).results
         out.append(described(result))
     return out, s.counters
+
+
+def answered(s: Session, entries, limits=None) -> list[Result]:
+    """The states as the daemon takes them in: msgpack bytes, one run."""
+    return s.admit(decode_states([(k, P.pack(m)) for k, m in entries], limits)).results
 
 
 def variant(msg: dict, rng: np.random.Generator) -> dict:
@@ -118,12 +117,12 @@ def test_plain_states_are_answered_as_the_full_check_answers_them(seed, order, m
     expected, expected_counters = reference(entries)
 
     full_checks = []
-    parse = P.parse_keyed_state
-    monkeypatch.setattr(P, "parse_keyed_state", lambda *a: full_checks.append(1) or parse(*a))
+    parse = P.parse_state
+    monkeypatch.setattr(P, "parse_state", lambda *a: full_checks.append(1) or parse(*a))
     s, got, k = session(), [], 0
     while k < len(entries):  # in micro-batches of any size, as the daemon's queue gives them
         size = int(rng.integers(1, 80))
-        got += [described(r) for r in s.process_states(entries[k : k + size])]
+        got += [described(r) for r in answered(s, entries[k : k + size])]
         k += size
     assert got == expected
     assert s.counters == expected_counters
@@ -135,23 +134,23 @@ def test_plain_states_of_one_environment_take_one_tick_each():
     """Two states of one environment in a call are two ticks, in order; the second is not a
     repeat of the first."""
     msgs = [binary(m) for m in hri_episode("cooperative-left", env=3)[:4]]
-    results = session().process_states([("3", m) for m in msgs])
+    results = answered(session(), [("3", m) for m in msgs])
     assert [r.feedback["seq"] for r in results] == [0, 1, 2, 3]
     assert all(r.error is None and not r.warnings for r in results)
 
 
 def test_a_state_on_another_environment_key_is_rejected():
     msg = binary(hri_episode("cooperative-left", env=3)[0])
-    (result,) = session().process_states([("4", msg)])
+    (result,) = answered(session(), [("4", msg)])
     assert result.error.code == P.BAD_TYPE and "not the env '4' of the key" in result.error.detail
 
 
 def in_calls(entries, sizes, limits=None, s: Session | None = None):
-    """process_states over `entries` in calls of the given sizes."""
+    """The states, as msgpack bytes, in calls of the given sizes."""
     s = s or session()
     got, k = [], 0
     for size in sizes:
-        got += [described(r) for r in s.process_states(entries[k : k + size], limits)]
+        got += [described(r) for r in answered(s, entries[k : k + size], limits)]
         k += size
     return got, s.counters
 
@@ -230,6 +229,9 @@ def test_states_of_distinct_environments_share_one_tick_in_either_form(form, mon
     ticks = []
     step = s.sup.step
     monkeypatch.setattr(s.sup, "step", lambda *a, **k: ticks.append(1) or step(*a, **k))
-    results = s.process_states([(str(m["env"]), m) for m in msgs])
+    if form == "plain":
+        results = answered(s, [(str(m["env"]), m) for m in msgs])
+    else:
+        results = s.admit(decode_states([(str(m["env"]), m) for m in msgs])).results
     assert all(r.feedback is not None for r in results)
     assert len(ticks) == 1

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import HEADER, clock_model, condition
+from conftest import HEADER, admit, admit_batch, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.client import SupervisorError, SupervisorTimeout, _reply_error
+from cep_supervisor.service.intake import decode_batch
 from cep_supervisor.service.session import Session
 
 
@@ -18,8 +19,10 @@ def hri_session() -> Session:
     return Session(Supervisor(load_model("hri_disassembly")))
 
 
-def parsed(messages: list[dict]) -> list[P.StateSample]:
-    return [P.parse_state(P.unpack(P.pack(m))) for m in messages]
+def parsed(messages: list[dict]) -> list[dict]:
+    """The messages as they arrive (through msgpack), each checked in full (a JSON Lines
+    line's path)."""
+    return [P.unpack(P.pack(m)) for m in messages]
 
 
 @pytest.mark.parametrize(
@@ -32,7 +35,7 @@ def test_an_out_of_range_counter_is_rejected_and_the_others_answered(key, value)
         P.parse_state(P.unpack(P.pack(bad)))
     assert err.value.code == P.BAD_TYPE and key in err.value.detail
     P.pack(err.value.message())  # its error message goes on the wire
-    (result,) = hri_session().process(parsed([good]))
+    (result,) = admit(hri_session(), parsed([good]))
     assert result.feedback is not None
 
 
@@ -41,9 +44,9 @@ def test_a_batch_row_with_an_out_of_range_seq_is_a_row_error():
 
     states = [hri_episode("collaborative-left", env=i)[0] for i in range(3)]
     msg = dict(batch_message(states, [0, 1, 2]), seq=[0, 1e300, 0])
-    batch = P.parse_batch(P.unpack(P.pack(msg)), "g")
+    batch = decode_batch(P.unpack(P.pack(msg)), "g")
     assert [(i, e.code, e.seq) for i, e in batch.errors.items()] == [(1, P.BAD_TYPE, None)]
-    message, errors, _ = hri_session().process_batch(batch)
+    message, errors, _ = admit_batch(hri_session(), batch)
     assert message["env"] == [0, 2]
     P.pack(errors[0].message())
 
@@ -53,7 +56,7 @@ def test_booleans_are_not_counters_nor_versions():
 
     states = [hri_episode("collaborative-left", env=i)[0] for i in range(2)]
     with pytest.raises(P.ProtocolError) as err:
-        P.parse_batch(P.unpack(P.pack(dict(batch_message(states, [0, 1]), step=[True, 0]))), "g")
+        decode_batch(P.unpack(P.pack(dict(batch_message(states, [0, 1]), step=[True, 0]))), "g")
     assert err.value.code == P.BAD_TYPE
     with pytest.raises(P.ProtocolError) as err:
         P.parse_state(dict(states[0], v=True))
@@ -80,16 +83,16 @@ def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
     environment's malformed first sample cannot get every other environment rejected."""
     session = Session(Supervisor(undeclared_tcp_model()))
     # the malformed sample first, in the same micro-batch as a good one
-    first = session.process(parsed([state("bad", 0, [0.0, 1.0]), state(0, 0, [0.0, 0.0, 1.0])]))
+    first = admit(session, parsed([state("bad", 0, [0.0, 1.0]), state(0, 0, [0.0, 0.0, 1.0])]))
     assert first[0].error is not None and first[0].feedback is None
     assert first[1].feedback is not None and first[1].feedback["reward"] == 1.0
-    later = session.process(parsed([state(0, 1, [0.0, 0.0, 1.0]), state("bad", 1, [0.0, 1.0])]))
+    later = admit(session, parsed([state(0, 1, [0.0, 0.0, 1.0]), state("bad", 1, [0.0, 1.0])]))
     assert later[0].feedback is not None
     assert later[1].error.code == P.BAD_SHAPE  # now the shape is fixed, at admission
     assert session.counters["feedback_out"] == 2
     # nil is missing data: in a fresh session it fits the shape the others fix in that tick
     fresh = Session(Supervisor(undeclared_tcp_model()))
-    nil = fresh.process(parsed([state("new", 0, None), state("other", 0, [0.0, 0.0, 1.0])]))
+    nil = admit(fresh, parsed([state("new", 0, None), state("other", 0, [0.0, 0.0, 1.0])]))
     assert [r.feedback is not None for r in nil] == [True, True]
 
 
@@ -101,11 +104,11 @@ def test_a_group_member_whose_first_row_was_bad_is_still_a_member():
 
     def batch(k, **over):
         msg = dict(batch_message([e[k] for e in episodes], [0, 1, 2]), **over)
-        return P.parse_batch(P.unpack(P.pack(msg)), "g")
+        return decode_batch(P.unpack(P.pack(msg)), "g")
 
-    message, errors, _ = session.process_batch(batch(0, seq=[0, None, 0]))
+    message, errors, _ = admit_batch(session, batch(0, seq=[0, None, 0]))
     assert message["env"] == [0, 2] and [e.code for e in errors] == [P.NON_FINITE]
-    message, errors, _ = session.process_batch(batch(1))
+    message, errors, _ = admit_batch(session, batch(1))
     assert message["env"] == [0, 1, 2] and errors == []
 
 
@@ -154,22 +157,22 @@ def test_an_action_of_the_wrong_shape_is_bad_shape():
     from test_daemon import batch_message
 
     state = hri_episode("cooperative-left", env=1)[0]
-    (result,) = hri_session().process(parsed([dict(state, action=[0.0] * 5)]))
+    (result,) = admit(hri_session(), parsed([dict(state, action=[0.0] * 5)]))
     assert result.error.code == P.BAD_SHAPE and "dx, dy" in result.error.detail
     states = [hri_episode("collaborative-left", env=i)[0] for i in range(2)]
     with pytest.raises(P.ProtocolError) as err:
-        P.parse_batch(dict(batch_message(states, [0, 1]), action=[0.0, 0.0]), "g")
+        decode_batch(dict(batch_message(states, [0, 1]), action=[0.0, 0.0]), "g")
     assert err.value.code == P.BAD_SHAPE
-    wide = P.parse_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 3] * 2), "g")
-    message, errors, _ = hri_session().process_batch(wide)
+    wide = decode_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 3] * 2), "g")
+    message, errors, _ = admit_batch(hri_session(), wide)
     assert message is None and [e.code for e in errors] == [P.BAD_SHAPE] * 2
-    fine = P.parse_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 2] * 2), "g")
-    assert hri_session().process_batch(fine)[0]["env"] == [0, 1]
+    fine = decode_batch(dict(batch_message(states, [0, 1]), action=[[0.0] * 2] * 2), "g")
+    assert admit_batch(hri_session(), fine)[0]["env"] == [0, 1]
 
 
 def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
     first, second = hri_episode("cooperative-left", env=4)[:2]
-    results = hri_session().process(parsed([first, dict(second, env="4")]))
+    results = admit(hri_session(), parsed([first, dict(second, env="4")]))
     assert [r.error for r in results] == [None, None]
     assert [r.warnings for r in results] == [[], []]  # one seq counter: 0 then 1, no gap
     assert results[1].feedback["env"] == "4"  # answered as it was named
@@ -180,7 +183,7 @@ def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
     episodes = [hri_episode("collaborative-left", env=i) for i in range(2)]
     for k, ids in enumerate(([0, 1], ["0", 1])):
         msg = batch_message([e[k] for e in episodes], ids)
-        message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+        message, errors, _ = admit_batch(session, P.pack(msg))
         assert message["env"] == ids and errors == []
 
 
@@ -197,8 +200,9 @@ def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_another(second)
     an earlier tick of the same call, after a later sample was admitted: that sample is still
     bad_shape, not evaluated with the field missing (or broadcast)."""
     first = state(0, 0, [0.0, 0.0, 1.0])
-    results = Session(Supervisor(undeclared_tcp_model())).process(
-        parsed([first, state(second["env"], second["seq"], second["tcp"])])
+    results = admit(
+        Session(Supervisor(undeclared_tcp_model())),
+        parsed([first, state(second["env"], second["seq"], second["tcp"])]),
     )
     assert results[0].feedback is not None and results[0].feedback["reward"] == 1.0
     assert results[1].feedback is None and results[1].error.code == P.BAD_SHAPE
@@ -211,7 +215,7 @@ def test_nil_alone_does_not_fix_a_field_shape():
     session = Session(Supervisor(undeclared_tcp_model()))
     first, second = state(0, 0, [0.0, 0.0, 1.0]), state(0, 1, [0.0, 0.0, 1.0])
     first["fields"]["y"], second["fields"]["y"] = None, [1.0, 2.0]  # y: sent, not used
-    results = [session.process(parsed([m]))[0] for m in (first, second)]
+    results = [admit(session, parsed([m]))[0] for m in (first, second)]
     assert [r.error for r in results] == [None, None]
     assert results[1].feedback["reward"] == 1.0
 
@@ -228,16 +232,16 @@ def test_a_batch_of_the_wrong_shape_reports_no_gap_and_the_next_batch_does():
         msg["seq"] = [seq, seq]
         if tcp is not None:
             msg["fields"]["tcp"] = {"dtype": "<f8", "shape": [2, 2], "data": tcp.tobytes()}
-        return P.parse_batch(P.unpack(P.pack(msg)), "g")
+        return decode_batch(P.unpack(P.pack(msg)), "g")
 
     session = hri_session()
-    message, errors, _ = session.process_batch(batch(0, 0))
+    message, errors, _ = admit_batch(session, batch(0, 0))
     assert message["env"] == [0, 1] and not errors
-    message, errors, _ = session.process_batch(batch(1, 2, tcp=np.zeros((2, 2))))
+    message, errors, _ = admit_batch(session, batch(1, 2, tcp=np.zeros((2, 2))))
     assert message is None
     assert [(e.code, e.seq) for e in errors] == [(P.BAD_SHAPE, 2)] * 2
     assert session.counters["gaps"] == 0
-    message, errors, _ = session.process_batch(batch(1, 2))
+    message, errors, _ = admit_batch(session, batch(1, 2))
     assert message["env"] == [0, 1]
     assert [(e.code, e.seq) for e in errors] == [(P.SEQ_GAP, 2)] * 2
     assert session.counters["gaps"] == 2
@@ -256,7 +260,7 @@ def test_a_batch_that_fails_to_evaluate_reports_its_gap_once_as_single_states_do
     )
     states = [state(0, seq, [0.0, 0.0, 1.0]) for seq in (0, 2, 3)]
     single = Session(Supervisor(model))
-    codes = [[r.error.code, [w.code for w in r.warnings]] for r in single.process(parsed(states))]
+    codes = [[r.error.code, [w.code for w in r.warnings]] for r in admit(single, parsed(states))]
     assert codes == [[P.EVALUATION, []], [P.EVALUATION, [P.SEQ_GAP]], [P.EVALUATION, []]]
 
     from test_daemon import batch_message
@@ -265,7 +269,7 @@ def test_a_batch_that_fails_to_evaluate_reports_its_gap_once_as_single_states_do
     reported = []
     for s in states:
         msg = dict(batch_message([dict(s, t=None, reset=False)], [0]))
-        _, errors, _ = batched.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+        _, errors, _ = admit_batch(batched, P.pack(msg))
         reported.append(sorted(e.code for e in errors))
     assert reported == [[P.EVALUATION], [P.EVALUATION, P.SEQ_GAP], [P.EVALUATION]]
     assert batched.counters["gaps"] == single.counters["gaps"] == 1
@@ -288,10 +292,10 @@ def test_an_exception_of_any_kind_in_one_sample_costs_the_others_nothing():
                 "fields": {"kp": kp, "p": p}}  # fmt: skip
 
     session = Session(Supervisor(compile_model(NEAREST_MODEL)))
-    results = session.process_states([("1", st(1, 5.0)), ("0", st(0, [0.9, 0.9, 0.9]))])
+    results = admit(session, [("1", st(1, 5.0)), ("0", st(0, [0.9, 0.9, 0.9]))])
     assert results[0].error.code == P.EVALUATION and "min_distance" in results[0].error.detail
     assert results[1].error is None and results[1].feedback["reward"] == 1.0
-    (lone,) = Session(Supervisor(compile_model(NEAREST_MODEL))).process_states([("2", st(2, 5.0))])
+    (lone,) = admit(Session(Supervisor(compile_model(NEAREST_MODEL))), [("2", st(2, 5.0))])
     assert lone.error.code == P.EVALUATION and "min_distance" in lone.error.detail
 
     observed = compile_model(
@@ -304,19 +308,19 @@ def test_an_exception_of_any_kind_in_one_sample_costs_the_others_nothing():
     session = Session(Supervisor(observed))
     good = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0, "fields": {"v": [1.0, 2.0]}}
     bad = dict(good, env=1, fields={"w": [1.0, 2.0]})
-    results = session.process_states([("1", bad), ("2", dict(bad, env=2))])  # no v at all
+    results = admit(session, [("1", bad), ("2", dict(bad, env=2))])  # no v at all
     assert [r.error.code for r in results] == [P.EVALUATION] * 2
     assert "KeyError" in results[0].error.detail
-    (lone,) = session.process_states([("1", dict(bad, seq=1))])
+    (lone,) = admit(session, [("1", dict(bad, seq=1))])
     assert lone.error.code == P.EVALUATION
-    (answered,) = session.process_states([("0", good)])
+    (answered,) = admit(session, [("0", good)])
     assert answered.error is None and answered.feedback["reward"] == 1.0
 
     from test_daemon import batch_message
 
     session = Session(Supervisor(observed))
     msg = batch_message([dict(bad, t=None, reset=False)], [0])
-    message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    message, errors, _ = admit_batch(session, P.pack(msg))
     assert message is None and [e.code for e in errors] == [P.EVALUATION]
 
 
@@ -338,7 +342,7 @@ def test_a_nil_field_before_its_shape_is_known_is_missing_not_an_error(prop, fie
                              condition("Near", "o.D < 0.5", reward=1))
     )  # fmt: skip
     msg = {"v": 1, "env": 0, "episode": 0, "step": 0, "seq": 0, "fields": fields}
-    (result,) = Session(Supervisor(model)).process_states([("0", msg)])
+    (result,) = admit(Session(Supervisor(model)), [("0", msg)])
     assert result.error is None and result.feedback["fired"] == []  # unknown: neither
 
 
@@ -364,7 +368,7 @@ def test_an_array_of_anything_but_numbers_is_rejected(value, code):
         P.parse_state(msg)
     assert err.value.code == code and "fields.tcp" in err.value.detail
     # and the same through the session, which answers it on errors
-    (result,) = hri_session().process_states([("0", msg)])
+    (result,) = admit(hri_session(), [("0", msg)])
     assert result.error.code == code
     P.parse_state(state(0, 0, [0.65, None, 1]))  # ints and nil (missing) are numbers
 
@@ -388,24 +392,25 @@ def test_a_batch_row_whose_field_is_nil_is_missing_there_not_a_bad_batch():
     rows = [e[5] for e in episodes]
     msg = batch_message(rows, [0, 1, 2])
     msg["fields"]["keypoints"] = [rows[0]["fields"]["keypoints"], None, None]
-    batch = P.parse_batch(P.unpack(P.pack(msg)), "g")
+    batch = decode_batch(P.unpack(P.pack(msg)), "g")
     assert np.isnan(batch.fields["keypoints"][1:]).all()
     assert not np.isnan(batch.fields["keypoints"][0]).all()
-    message, errors, _ = hri_session().process_batch(batch)
+    message, errors, _ = admit_batch(hri_session(), batch)
     assert errors == [] and message["env"] == [0, 1, 2]
     # the same rows as single states with keypoints nil answer the same
-    singles = hri_session().process(
-        parsed([rows[0]] + [dict(r, fields=dict(r["fields"], keypoints=None)) for r in rows[1:]])
+    singles = admit(
+        hri_session(),
+        parsed([rows[0]] + [dict(r, fields=dict(r["fields"], keypoints=None)) for r in rows[1:]]),
     )
     assert [r.feedback["reward"] for r in singles] == P.decode_native(message["reward"]).tolist()
     # a whole column of nil, after a batch fixed the field's shape: missing in every row
     msg = batch_message([e[6] for e in episodes], [0, 1, 2])
     msg["fields"]["keypoints"] = [None, None, None]
     session = hri_session()
-    session.process_batch(P.parse_batch(P.unpack(P.pack(batch_message(rows, [0, 1, 2]))), "g"))
-    message, errors, _ = session.process_batch(P.parse_batch(P.unpack(P.pack(msg)), "g"))
+    admit_batch(session, P.pack(batch_message(rows, [0, 1, 2])))
+    message, errors, _ = admit_batch(session, P.pack(msg))
     assert errors == [] and message["env"] == [0, 1, 2]
     msg["fields"]["keypoints"] = [[[0.0, 1.0]], None, [1.0]]  # ragged: still not an array
     with pytest.raises(P.ProtocolError) as err:
-        P.parse_batch(P.unpack(P.pack(msg)), "g")
+        decode_batch(P.unpack(P.pack(msg)), "g")
     assert err.value.code == P.BAD_SHAPE

@@ -4,11 +4,11 @@ import math
 
 import numpy as np
 import pytest
+from conftest import admit
 
 from cep_supervisor import ModelError, Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.engine import trajectory as T
-from cep_supervisor.service import protocol as P
 from cep_supervisor.service.session import Session
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
@@ -211,9 +211,7 @@ def place_rewards(after_extraction):
         msg = {**msgs[-1], "step": step, "seq": step, "t": step * 0.01, "reset": False}
         msg["fields"] = {**msg["fields"], "tcp": tcp.tolist(), "tcp_prev": prev.tolist()}
         msgs.append(msg)
-    results = Session(Supervisor(load_model("hri_disassembly"))).process(
-        [P.parse_state(m) for m in msgs]
-    )
+    results = admit(Session(Supervisor(load_model("hri_disassembly"))), msgs)
     return [
         next((f["value"] for f in r.feedback["fired"] if f["condition"] == "Approach"), None)
         for r in results[40:]
@@ -229,8 +227,8 @@ def test_hri_place_leaving_in_the_wrong_direction_earns_minus_two():
 
 
 def test_hri_place_along_the_intended_path():
-    results = Session(Supervisor(load_model("hri_disassembly"))).process(
-        [P.parse_state(m) for m in hri_episode("cooperative-left")]
+    results = admit(
+        Session(Supervisor(load_model("hri_disassembly"))), hri_episode("cooperative-left")
     )
     approach = [
         next((f["value"] for f in r.feedback["fired"] if f["condition"] == "Approach"), None)

@@ -17,6 +17,7 @@ from cep_supervisor.engine import Feedback, Supervisor
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.client import SupervisorClient, SupervisorError
+from cep_supervisor.service.documents import FeedbackColumns
 
 from .task import HriTask
 
@@ -71,7 +72,7 @@ class ZenohSupervisor:
         self.timeout = timeout
         self.owns_client = owns_client  # close the client with this supervisor
 
-    def judge(self, task: HriTask, rows: np.ndarray | None, reset: bool) -> P.FeedbackColumns:
+    def judge(self, task: HriTask, rows: np.ndarray | None, reset: bool) -> FeedbackColumns:
         rows = np.arange(task.n) if rows is None else np.asarray(rows)
         fields = task.fields()
         if self.group is not None:
@@ -81,9 +82,9 @@ class ZenohSupervisor:
                 t=task.t[rows], action=task.action[rows], reset=reset,
             )  # fmt: skip
             answer = self.client.evaluate_batch(self.group, batch, self.timeout)
-            return P.FeedbackColumns(batch=answer)
+            return FeedbackColumns(batch=answer)
         states = [state_message(task, int(r), self.env_id(r), reset, fields) for r in rows]
-        return P.FeedbackColumns(messages=self.client.evaluate_many(states, self.timeout))
+        return FeedbackColumns(messages=self.client.evaluate_many(states, self.timeout))
 
     def env_id(self, row) -> int | str:
         """The wire id of a row's environment."""

@@ -28,6 +28,7 @@ import time
 import zenoh
 
 from . import protocol as P
+from .keys import Keys
 from .transport import ZenohOptions, make_config
 
 LATER = 4096  # answers kept for a later call: those of the next LATER seqs after the one asked
@@ -110,6 +111,7 @@ class SupervisorClient:
         """supervisor_ids: the ids (`serve --id`) of the supervisors whose lock-step replies
         are taken (default: any whose status answers)."""
         self.prefix = prefix
+        self.keys = Keys(prefix)
         self.supervisor_ids = None if supervisor_ids is None else set(supervisor_ids)
         self._known: set[str] = set()  # Zenoh ids of the supervisors whose replies count
         if session is None:
@@ -145,7 +147,7 @@ class SupervisorClient:
     def supervisors(self, timeout: float = 1.0) -> list[str]:
         """The ids of the supervisors whose liveliness tokens are visible."""
         ids = []
-        for reply in self.z.liveliness().get(f"{self.prefix}/@supervisor/*", timeout=timeout):
+        for reply in self.z.liveliness().get(self.keys.supervisor(), timeout=timeout):
             if reply.ok is not None:
                 ids.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return ids
@@ -165,7 +167,7 @@ class SupervisorClient:
         of those that answer become the known supervisors."""
         out = []
         replies = self.z.get(
-            f"{self.prefix}/@supervisor/*/status",
+            self.keys.status(),
             timeout=timeout,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
@@ -194,7 +196,7 @@ class SupervisorClient:
         env = _env_of(state)
         self._sending(env, state)
         return self.z.get(
-            f"{self.prefix}/{env}/evaluate",
+            self.keys.env(env, "evaluate"),
             payload=P.pack(state),
             timeout=timeout,
             target=zenoh.QueryTarget.ALL,
@@ -249,7 +251,7 @@ class SupervisorClient:
                 box = self._inbox[key] = queue.Queue()
                 for kind in ("feedback", "errors"):
                     self._subs[f"{key}/{kind}"] = self.z.declare_subscriber(
-                        f"{self.prefix}/{key}/{kind}",
+                        self.keys.env(key, kind),
                         lambda s, kind=kind: box.put((kind, _unpacked(s))),
                     )
         return box
@@ -262,7 +264,7 @@ class SupervisorClient:
         env = _env_of(state)
         self._watch(env)
         self._sending(env, state)
-        self.put(f"{self.prefix}/{env}/state", P.pack(state))
+        self.put(self.keys.env(env, "state"), P.pack(state))
 
     def _sending(self, env: str, state: dict) -> None:
         """Note a state about to be sent: the episode of its seq. A restart (reset and
@@ -282,7 +284,7 @@ class SupervisorClient:
 
     def publish_batch(self, group: str, batch: dict) -> None:
         self._watch(f"batch/{group}")
-        self.put(f"{self.prefix}/batch/{group}/state", P.pack(batch))
+        self.put(self.keys.batch(group, "state"), P.pack(batch))
 
     def evaluate_batch(self, group: str, batch: dict, timeout: float = 1.0) -> dict:
         """Publish a batch and return its feedback (the message whose `seq` column equals the

@@ -36,37 +36,83 @@ import zenoh
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
+from .intake import decode_batch, decode_states
+from .keys import Keys
+from .options import at_least_one, backend_option, non_negative_int, option, seconds
 from .recording import MODEL_METADATA, Recorder
 from .session import Session
 from .transport import ZenohOptions, make_config
 
 log = logging.getLogger("cep_supervisor.daemon")
 
+
+def _say(level: int, event: str, **fields) -> None:
+    """A log record of the daemon: an event and its fields (JSON lines: logs.py)."""
+    log.log(level, event, extra={"fields": fields})
+
+
 EVENT_KINDS = ("start", "end", "new", "update", "pending", "continue", "cancel")
 
 
 @dataclass
 class DaemonOptions:
-    prefix: str = "cep"
-    envs: str = "*"  # the share of environments this daemon serves (a key-expression chunk)
-    groups: str = "*"  # batch groups served
-    record: str | None = None  # MCAP file
-    rerun: str | None = None  # .rrd file of the timeline (timeline.py)
-    rerun_url: str | None = None  # or a running Rerun viewer
-    view: str | None = None  # the timeline's view of the world (default: the model's)
-    events: str = "changes"  # all | changes (all but `update`) | none
+    """What a daemon serves and holds (`cep-supervisor serve`: the options declared here)."""
+
+    prefix: str = option("cep", "key-expression prefix (default cep)")
+    # the share of environments this daemon serves (a key-expression chunk)
+    envs: str = option(
+        "*", "the environments served: a key-expression chunk such as '*' or 'a$*' (default *)"
+    )
+    groups: str = option("*", "the batch groups served (default *)")
+    record: str | None = option(None, "record everything that passes to this MCAP file")
+    rerun: str | None = option(  # .rrd file of the timeline (timeline.py)
+        None, "write the Rerun timeline of what is judged to this .rrd file"
+    )
+    rerun_url: str | None = option(
+        None, "or stream it to a running Rerun viewer (rerun+http://HOST:9876/proxy)"
+    )
+    view: str | None = option(  # the timeline's view of the world (default: the model's)
+        None, "how the timeline draws the task's world: an installed view or module:callable "
+        "(default: the model's [model] view, else its 3-D fields)",
+    )  # fmt: skip
+    events: str = option(  # all | changes (all but `update`) | none
+        "changes", "events to publish: all, all but 'update' (default), none",
+        choices=["all", "changes", "none"],
+    )  # fmt: skip
     limits: P.Limits | None = None
-    supervisor_id: str | None = None
+    supervisor_id: str | None = option(
+        None, "this supervisor's id (default: random)", flags=("--id",), dest="id"
+    )
     # inputs held before the daemon stops taking more (and as many states again in Zenoh's
     # channel): then Zenoh's own queues fill and publishers that block (congestion control
     # BLOCK, as SupervisorClient's) wait for it
-    max_queue: int = 65_536
-    max_queue_bytes: int = 256 * 1024 * 1024  # and bytes of inputs held (the payloads)
-    max_envs: int | None = 1 << 20  # environments remembered at once; new ones past: refused
-    env_idle_timeout: float | None = 600.0  # seconds: an environment silent so long is forgotten
-    stop_timeout: float | None = None  # seconds a stop may take to answer what is queued
-    record_flush: float = 1.0  # seconds between the recording's flushes (what a crash loses)
-    backend: str | None = None  # the engine's executor: auto | numpy | compiled (Supervisor)
+    max_queue: int = option(
+        65_536, "inputs held before the daemon stops reading (back-pressure; default 65536)",
+        type=at_least_one,
+    )  # fmt: skip
+    max_queue_bytes: int = option(  # and bytes of inputs held (the payloads)
+        256 * 1024 * 1024, "bytes of inputs held before the daemon stops reading (default "
+        "268435456: 256 MiB; Zenoh's channel before the queue holds as many of the largest "
+        "messages as fit)", type=at_least_one,
+    )  # fmt: skip
+    max_envs: int | None = option(  # environments remembered at once; new ones past: refused
+        1 << 20, "environments served at once; a new one past it is refused with "
+        "too_many_envs (default 1048576; 0: no limit)", type=non_negative_int,
+    )  # fmt: skip
+    env_idle_timeout: float | None = option(  # seconds: one silent so long is forgotten
+        600.0, "seconds after which an environment that sent nothing is forgotten (default "
+        "600; 0: never)", type=seconds,
+    )  # fmt: skip
+    stop_timeout: float | None = option(  # seconds a stop may take to answer what is queued
+        None, "seconds a stop (SIGTERM, SIGINT) may take to answer what is queued; past it, or "
+        "at a second signal, the rest is left and the exit status is 3 (default: no limit)",
+        type=seconds,
+    )  # fmt: skip
+    record_flush: float = option(  # seconds between the recording's flushes
+        1.0, "seconds between the recording's flushes to the file: what a crash may lose "
+        "(default 1; 0: only when a chunk is full)", type=seconds,
+    )  # fmt: skip
+    backend: str | None = backend_option()  # the engine's executor (Supervisor)
 
 
 BURST = 4096  # the most inputs taken off a queue at once
@@ -112,11 +158,11 @@ class _BatchAnswer:
     """What the session made of a batch, and what of it is still to be sent: its rows'
     errors (each taken off once sent), its feedback, its events."""
 
-    __slots__ = ("group", "batch", "errors", "message", "events")
+    __slots__ = ("group", "answer", "errors", "message", "events")
 
-    def __init__(self, group, batch, message, errors, events):
-        self.group, self.batch, self.message, self.events = group, batch, message, events
-        self.errors = deque(errors)
+    def __init__(self, group, answer, message, events):
+        self.group, self.answer, self.message, self.events = group, answer, message, events
+        self.errors = deque(answer.reported())
 
 
 class Daemon:
@@ -131,11 +177,12 @@ class Daemon:
         self.limits = self.opts.limits or P.Limits()
         self.id = self.opts.supervisor_id or uuid.uuid4().hex[:8]
         skip = {"all": (), "changes": ("update",), "none": EVENT_KINDS}[self.opts.events]
-        progress = lambda message: log.info(json.dumps({"event": "compiling", "detail": message}))  # noqa: E731
+        progress = lambda message: _say(logging.INFO, "compiling", detail=message)  # noqa: E731
+        self.keys = Keys(self.opts.prefix)
         supervisor = Supervisor(model, n_envs=1, backend=self.opts.backend, progress=progress)
         idle = self.opts.env_idle_timeout
         self.session = Session(
-            supervisor, skip_events=skip, max_envs=self.opts.max_envs,
+            supervisor, skip_events=skip, max_envs=self.opts.max_envs or None,
             idle_timeout=idle if idle else None,
         )  # fmt: skip
         self.counters: Counter = self.session.counters
@@ -166,15 +213,13 @@ class Daemon:
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
         self._zconf = make_config(zenoh_options)
-        self._recorder = None  # made once Zenoh is up: a daemon that fails to start writes none
-        self._timeline = None
+        # the recording and the timeline are made once Zenoh is up: a daemon that fails to
+        # start leaves no file behind
+        self._recorder = self._timeline = self._view = None
         if self.opts.rerun or self.opts.rerun_url:
-            from .timeline import BackgroundTimeline, Timeline, load_view  # Rerun: if asked for
+            from .timeline import load_view  # Rerun: if asked for
 
-            view = load_view(self.opts.view, model)
-            self._timeline = BackgroundTimeline(
-                Timeline(model, path=self.opts.rerun, url=self.opts.rerun_url, view=view)
-            )
+            self._view = load_view(self.opts.view, model)
         self._started = time.time()
         self.z: zenoh.Session | None = None
         self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
@@ -184,27 +229,35 @@ class Daemon:
 
     # ------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        p = self.opts.prefix
+        keys = self.keys
         self.z = zenoh.open(self._zconf)
-        if self.opts.record:
-            try:
+        try:
+            if self.opts.record:
                 self._recorder = Recorder(self.opts.record, flush_every=self.opts.record_flush)
-            except OSError:
-                self.z.close()
-                raise
-            self._recorder.add_metadata(  # a recording says which model judged it
-                MODEL_METADATA,
-                {"name": self.model.name, "sha256": self.model.sha256, "text": self.model.text},
-            )
+                self._recorder.add_metadata(  # a recording says which model judged it
+                    MODEL_METADATA,
+                    {"name": self.model.name, "sha256": self.model.sha256, "text": self.model.text},
+                )
+            if self._view is not None:
+                from .timeline import BackgroundTimeline, Timeline
+
+                self._timeline = BackgroundTimeline(Timeline(
+                    self.model, path=self.opts.rerun, url=self.opts.rerun_url, view=self._view
+                ))  # fmt: skip
+        except OSError:
+            if self._recorder is not None:
+                self._recorder.close()
+            self.z.close()
+            raise
         states = self.z.declare_subscriber(
-            f"{p}/{self.opts.envs}/state", zenoh.handlers.FifoChannel(self.channel_size)
+            keys.env(self.opts.envs, "state"), zenoh.handlers.FifoChannel(self.channel_size)
         )
         self._decl = [
             states,
-            self.z.declare_subscriber(f"{p}/batch/{self.opts.groups}/state", self._on_batch),
-            self.z.declare_queryable(f"{p}/{self.opts.envs}/evaluate", self._on_evaluate),
-            self.z.declare_queryable(f"{p}/@supervisor/{self.id}/status", self._on_status),
-            self.z.liveliness().declare_token(f"{p}/@supervisor/{self.id}"),
+            self.z.declare_subscriber(keys.batch(self.opts.groups, "state"), self._on_batch),
+            self.z.declare_queryable(keys.env(self.opts.envs, "evaluate"), self._on_evaluate),
+            self.z.declare_queryable(keys.status(self.id), self._on_status),
+            self.z.liveliness().declare_token(keys.supervisor(self.id)),
         ]
         self._worker = threading.Thread(target=self._run, name="cep-worker", daemon=True)
         self._worker.start()
@@ -212,22 +265,25 @@ class Daemon:
             target=self._take_states, args=(states.handler,), name="cep-intake", daemon=True
         )
         self._intake.start()
-        log.info(
-            json.dumps(
-                {
-                    "event": "started",
-                    "id": self.id,
-                    "model": self.model.name,
-                    "prefix": p,
-                    "envs": self.opts.envs,
-                    "executor": self.session.sup.backend,
-                    "executor_reason": self.session.sup.backend_reason,
-                    "zid": str(self.z.zid()),
-                    "listen": json.loads(self._zconf.get_json("listen/endpoints")),
-                    "connect": json.loads(self._zconf.get_json("connect/endpoints")),
-                    "mode": json.loads(self._zconf.get_json("mode")),
-                }
+        config = {
+            k: json.loads(self._zconf.get_json(path))
+            for k, path in (
+                ("listen", "listen/endpoints"),
+                ("connect", "connect/endpoints"),
+                ("mode", "mode"),
             )
+        }
+        _say(
+            logging.INFO,
+            "started",
+            id=self.id,
+            model=self.model.name,
+            prefix=keys.prefix,
+            envs=self.opts.envs,
+            executor=self.session.sup.backend,
+            executor_reason=self.session.sup.backend_reason,
+            zid=str(self.z.zid()),
+            **config,
         )
 
     def cut(self) -> None:
@@ -259,7 +315,7 @@ class Daemon:
         timeout = self.opts.stop_timeout
         deadline = math.inf if timeout is None else started + timeout
         last_log = started
-        log.info(json.dumps({"event": "stopping", "id": self.id, "queued": self._in_flight}))
+        _say(logging.INFO, "stopping", id=self.id, queued=self._in_flight)
         said_answering = False
         while True:  # the intake queues what Zenoh's channel holds, the worker answers it
             intake_done = self._intake is None or not self._intake.is_alive()
@@ -271,18 +327,18 @@ class Daemon:
             now = time.monotonic()
             if self._cut.is_set() or now >= deadline:
                 why = "a second signal" if self._cut.is_set() else "stop_timeout"
-                log.warning(json.dumps({"event": "cut", "why": why, "queued": self._in_flight}))
+                _say(logging.WARNING, "cut", why=why, queued=self._in_flight)
                 with self._room:
                     self._closed = True
                 self.cut()
                 break
             if answering and not said_answering:  # (a lock-step answer under way, say)
                 said_answering = True
-                log.info(json.dumps({"event": "stopping", "callbacks": answering}))
+                _say(logging.INFO, "stopping", callbacks=answering)
             if now - last_log >= PROGRESS_S:
                 last_log = now
-                log.info(json.dumps({"event": "stopping", "queued": self._in_flight,
-                                     "answered": self.counters["feedback_out"]}))  # fmt: skip
+                _say(logging.INFO, "stopping", queued=self._in_flight,
+                     answered=self.counters["feedback_out"])  # fmt: skip
             self._cut.wait(0.02)
         if self._intake is not None:
             self._intake.join()
@@ -301,12 +357,9 @@ class Daemon:
             if self.z is not None:
                 self.z.close()
         unanswered = self._in_flight + self._dropped
-        stopped = {"event": "stopped", "id": self.id, "seconds": time.monotonic() - started,
-                   "unanswered": unanswered, "counters": dict(self.counters)}  # fmt: skip
-        if unanswered:
-            log.error(json.dumps(stopped))
-        else:
-            log.info(json.dumps(stopped))
+        _say(logging.ERROR if unanswered else logging.INFO, "stopped", id=self.id,
+             seconds=time.monotonic() - started, unanswered=unanswered,
+             counters=dict(self.counters))  # fmt: skip
         return unanswered
 
     def serve_forever(self) -> int:
@@ -524,8 +577,7 @@ class Daemon:
         self._next_sweep = time.monotonic() + self._sweep_every
         if forgotten >= 1024:
             _give_back_memory()
-            log.info(json.dumps({"event": "forgotten", "environments": forgotten,
-                                 "live": len(self.session.slots)}))  # fmt: skip
+            _say(logging.INFO, "forgotten", environments=forgotten, live=len(self.session.slots))
 
     def _process_guarded(self, items: list[_Item]) -> None:
         """`_process`, and where it fails, every input it did not answer answered on its own:
@@ -549,7 +601,7 @@ class Daemon:
                     if isinstance(item.result, _BatchAnswer):
                         self._send_batch(item, item.result)
                     elif item.result is not None:
-                        self._send(item, self._env_of(item.key), item.result)
+                        self._send(item, self.keys.where(item.key), item.result)
                     else:
                         self._process([item])
                 except Exception as exc:  # noqa: BLE001
@@ -558,7 +610,7 @@ class Daemon:
     def _answer_internal(self, item: _Item, exc: Exception) -> None:
         """The internal_error answer of an input the daemon failed on (as best it can)."""
         try:
-            where = self._env_of(item.key)
+            where = self.keys.where(item.key)
             err = P.ProtocolError(
                 P.INTERNAL, f"the supervisor failed on this input: {type(exc).__name__}",
                 env=where if item.kind != "batch" else None,
@@ -576,47 +628,33 @@ class Daemon:
         if self._recorder is not None:
             self._recorder.write(key, payload)
 
-    def _env_of(self, key: str) -> str:
-        return key[len(self.opts.prefix) + 1 :].rsplit("/", 1)[0]
-
     def _process(self, items: list[_Item]) -> None:
-        pending: list[tuple[_Item, object]] = []  # (item, its decoded map)
+        run: list[_Item] = []  # states and queries in a row: one intake
         for item in items:
             if not item.recorded:  # (an input processed again alone is recorded once)
                 item.recorded = True
                 self._record(item.key, item.payload)
             if item.kind == "batch":
-                self._flush(pending)
-                pending = []
-                self._process_batch(item)
-                continue
-            try:
-                msg = P.unpack(item.payload, self.limits)
-            except P.ProtocolError as err:  # answered in turn: after the states before it
-                self._flush(pending)
-                pending = []
-                err.env = self._env_of(item.key)
-                self.counters["samples_in"] += 1
-                self.counters[f"rejected:{err.code}"] += 1
-                self._error(err.env, err, item)
-                continue
-            pending.append((item, msg))
-        self._flush(pending)
+                self._states(run)
+                run = []
+                self._batch(item)
+            else:
+                run.append(item)
+        self._states(run)
 
-    def _flush(self, pending: list[tuple[_Item, object]]) -> None:
-        if not pending:
+    def _states(self, run: list[_Item]) -> None:
+        """Answer states and queries, in their order (rejected ones on errors)."""
+        if not run:
             return
-        env_keys = [self._env_of(item.key) for item, _ in pending]
-        for item, _ in pending:
+        where = [self.keys.where(item.key) for item in run]
+        columns = decode_states([(w, item.payload) for w, item in zip(where, run, strict=True)],
+                                self.limits)  # fmt: skip
+        for item in run:
             item.reached = True
-        results = self.session.process_states(
-            [(env, msg) for env, (_, msg) in zip(env_keys, pending, strict=True)],
-            self.limits,
-            keep_samples=self._timeline is not None,
-        )
-        for (item, _), result in zip(pending, results, strict=True):
+        results = self.session.admit(columns).results
+        for item, result in zip(run, results, strict=True):
             item.result = result
-        for (item, _), env_key, result in zip(pending, env_keys, results, strict=True):
+        for item, env_key, result in zip(run, where, results, strict=True):
             self._send(item, env_key, result)
 
     def _send(self, item: _Item, env_key: str, result) -> None:
@@ -628,7 +666,7 @@ class Daemon:
             self._error(env_key, result.error, item)
             return
         payload = P.pack(result.feedback)
-        key = f"{self.opts.prefix}/{env_key}/feedback"
+        key = self.keys.env(env_key, "feedback")
         if item.query is not None:
             item.query.reply(item.key, payload)
             self._finish(item)
@@ -636,52 +674,54 @@ class Daemon:
             self._put(key, payload)
         item.answered = True
         self._record(key, payload)
-        self._publish_events(env_key, result.events)
+        for ev in result.events:  # the session left out the kinds not published
+            event = P.pack(ev)
+            self._put(self.keys.env(env_key, "events"), event)
+            self._record(self.keys.env(env_key, "events"), event)
         self.latency_ns.append(time.perf_counter_ns() - item.received)
         if self._timeline is not None:
             self._timeline.submit(result.sample, result.feedback, result.events)
 
-    def _process_batch(self, item: _Item) -> None:
-        group = item.key[len(self.opts.prefix) + len("/batch/") :].rsplit("/", 1)[0]
+    def _batch(self, item: _Item) -> None:
+        group = self.keys.group(item.key)
         try:
-            batch = P.parse_batch(P.unpack(item.payload, self.limits), group, self.limits)
+            columns = decode_batch(item.payload, group, self.limits)
         except P.ProtocolError as err:
             self.counters["samples_in"] += 1
             self.counters[f"rejected:{err.code}"] += 1
-            self._error(f"batch/{group}", err, item)
+            self._error(self.keys.where(item.key), err, item)
             return
-        events_key = f"{self.opts.prefix}/batch/{group}/events"
-        wanted = self._events_wanted(events_key)
         item.reached = True
-        message, errors, events = self.session.process_batch(batch, events=wanted, packed=True)
-        item.result = _BatchAnswer(group, batch, message, errors, events)
+        answer = self.session.admit(columns)
+        wanted = self._events_wanted(self.keys.batch(group, "events"))
+        events = answer.batch_events() if wanted else []
+        item.result = _BatchAnswer(group, answer, answer.batch_message(packed=True), events)
         self._send_batch(item, item.result)
 
     def _send_batch(self, item: _Item, answer: _BatchAnswer) -> None:
         """A batch's answer: its rows' errors, its feedback, its events (what of it is not
         sent yet: a fallback sends the rest, not the whole again)."""
-        group = answer.group
+        where = f"batch/{answer.group}"
         while answer.errors:
-            self._error(f"batch/{group}", answer.errors[0], None)
+            self._error(where, answer.errors[0], None)
             answer.errors.popleft()
         message, events = answer.message, answer.events
         if message is not None:
             payload = P.pack_map(message)
-            key = f"{self.opts.prefix}/batch/{group}/feedback"
+            key = self.keys.batch(answer.group, "feedback")
             self._put(key, payload)
             self._record(key, payload)
             self.latency_ns.append(time.perf_counter_ns() - item.received)
         item.answered = True
         if events:  # like the feedback, the events of a batch travel as one message
-            events_key = f"{self.opts.prefix}/batch/{group}/events"
-            payload = P.pack({"v": P.VERSION, "group": group, "events": events})
-            self._event_publishers[events_key].put(payload)
-            self._record(events_key, payload)
+            key = self.keys.batch(answer.group, "events")
+            payload = P.pack({"v": P.VERSION, "group": answer.group, "events": events})
+            self._event_publishers[key].put(payload)
+            self._record(key, payload)
         if self._timeline is not None and message is not None:
-            rows = {env: i for i, env in enumerate(answer.batch.env)}
-            for row in P.batch_rows(message):
-                evs = [e for e in events if e["env"] == row["env"]]
-                self._timeline.submit(answer.batch.sample(rows[row["env"]]), row, evs)
+            for result in answer.answer.results:  # (the rows' maps: made for the timeline)
+                if result.feedback is not None:
+                    self._timeline.submit(result.sample, result.feedback, result.events)
 
     def _events_wanted(self, key: str) -> bool:
         """Whether a batch's events are worth making: for the recording, the timeline, or a
@@ -696,16 +736,9 @@ class Daemon:
             return True
         return publisher.matching_status.matching
 
-    def _publish_events(self, env_key: str, events: list[dict]) -> None:
-        key = f"{self.opts.prefix}/{env_key}/events"
-        for ev in events:  # the session left out the kinds not published
-            payload = P.pack(ev)
-            self._put(key, payload)
-            self._record(key, payload)
-
-    def _error(self, env_key: str, err: P.ProtocolError, item: _Item | None) -> None:
+    def _error(self, where: str, err: P.ProtocolError, item: _Item | None) -> None:
         payload = P.pack(err.message())
-        key = f"{self.opts.prefix}/{env_key}/errors"
+        key = self.keys.env(where, "errors")
         if item is not None and item.query is not None:
             item.query.reply_err(payload)
             self._finish(item)
@@ -713,14 +746,4 @@ class Daemon:
             item.answered = True
         self._put(key, payload)
         self._record(key, payload)
-        log.debug(
-            json.dumps(
-                {
-                    "event": "rejected",
-                    "env": env_key,
-                    "code": err.code,
-                    "seq": err.seq,
-                    "detail": err.detail,
-                }
-            )
-        )
+        _say(logging.DEBUG, "rejected", env=where, code=err.code, seq=err.seq, detail=err.detail)

@@ -1,26 +1,28 @@
-"""The wire protocol (docs/protocol.md): every message the supervisor and its peers exchange,
-parsed and built here alone.
+"""The wire protocol's rules (docs/protocol.md): the rejection codes, the limits, how a value
+travels (numbers, nested lists, the binary array form; nil as missing data), msgpack in and out,
+the full check of one state map (`parse_state`), and the states an agent sends
+(`state_message`, `batch_state_message`).
 
-States in (`parse_state`, `parse_batch`, and the plain-form fast check `plain_envelope` with
-`FieldLayout`), feedback, events and errors out (`feedback_messages`, `batch_feedback`,
-`event_messages`, `ProtocolError.message`), and the other direction for agents and adapters
-(`state_message`, `batch_state_message`, `FeedbackColumns`). Shared by the daemon, replay, the
-client and the adapters, so that all accept, reject and write exactly the same messages (the
-JSONL replay is the conformance interface for what the daemon sends). Every rejection is a
-`ProtocolError` with a stable `code` and a `detail` that names the offending field.
+Every rejection is a `ProtocolError` with a stable `code` and a `detail` that names the
+offending field. What the daemon and replay take in goes through `intake.py` (every input form
+to one columnar form, with these rules); what they answer comes from `documents.py`.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import reprlib
 from dataclasses import dataclass, field
 from itertools import chain
 
 import msgpack
+import msgspec
 import numpy as np
 
-from ..engine.feedback import TERMINATE_NAMES
+from .options import at_least_one, option
+
+log = logging.getLogger("cep_supervisor.protocol")
 
 VERSION = 1
 
@@ -49,7 +51,10 @@ _ITEMSIZE = {name: np.dtype(dtype).itemsize for name, dtype in DTYPES.items()}
 class Limits:
     """Bounds on what one message may hold."""
 
-    max_message_bytes: int = 16 * 1024 * 1024
+    max_message_bytes: int = option(
+        16 * 1024 * 1024, "the largest message taken; larger ones are too_large (default "
+        "16777216: 16 MiB)", type=at_least_one,
+    )  # fmt: skip
     max_array_elements: int = 1 << 20
     max_fields: int = 256
     max_batch: int = 1 << 16
@@ -74,9 +79,23 @@ class ProtocolError(Exception):
         }
 
 
+_logged_kinds: set[type] = set()  # the unexpected exceptions already logged
+
+
+def internal_error(exc: Exception, seq=None, env=None) -> ProtocolError:
+    """The error of one input on which the supervisor failed unforeseen (a bug, logged with
+    its traceback once per kind): the input is rejected, and every other one answered."""
+    if type(exc) not in _logged_kinds:
+        _logged_kinds.add(type(exc))
+        log.error("an input made the supervisor fail: %s", type(exc).__name__, exc_info=exc)
+    return ProtocolError(
+        INTERNAL, f"the supervisor failed on this input: {type(exc).__name__}", seq, env
+    )
+
+
 @dataclass
 class StateSample:
-    """One decoded, checked `cep/<env>/state` message."""
+    """One checked `cep/<env>/state` message (a row of `intake.Columns`, as one state)."""
 
     env: object  # int or str, as the sender named it
     episode: int
@@ -102,6 +121,7 @@ def shown(value) -> str:
     return _REPR.repr(value)
 
 
+_NUMBERS = {int, float, type(None)}  # what an array's elements may be (a bool is no number)
 MAX_WHOLE = 2**53  # |episode|, |step|, |seq| up to this: exact as float64 and as int64
 MAX_DIMS = 32  # dimensions of an array, nested lists or binary (numpy's own limit is 64)
 
@@ -300,8 +320,10 @@ def _decode_fields(
     return fields
 
 
-def parse_state(msg, limits: Limits | None = None) -> StateSample:
-    """Check a decoded `cep/<env>/state` map."""
+def parse_state(msg, limits: Limits | None = None, key: str | None = None) -> StateSample:
+    """The full check of a decoded `cep/<env>/state` map; one that came on the key of an
+    environment (`<prefix>/<key>/state`, or `/evaluate`) must name it as its `env` (compared
+    as text)."""
     limits = limits or Limits()
     if not isinstance(msg, dict):
         raise ProtocolError(NOT_A_MAP, f"a state is a map, got {type(msg).__name__}")
@@ -336,132 +358,12 @@ def parse_state(msg, limits: Limits | None = None) -> StateSample:
         action = decode_array(action, "action", limits, seq, env)
         if action.ndim != 1:
             raise ProtocolError(BAD_SHAPE, "field 'action' must be a flat array", seq, env)
-    return StateSample(env, episode, step, seq, t, fields, action, reset)
-
-
-def parse_keyed_state(msg, key_env: str, limits: Limits | None = None) -> StateSample:
-    """A state that came on `<prefix>/<key_env>/state` (or `/evaluate`): its payload's `env`
-    must be the key's (compared as text)."""
-    sample = parse_state(msg, limits)
-    if str(sample.env) != key_env:
+    if key is not None and str(env) != key:
         raise ProtocolError(
-            BAD_TYPE,
-            f"env {shown(sample.env)} of the payload is not the env {shown(key_env)} of the key",
-            sample.seq,
-            key_env,
-        )
-    return sample
-
-
-def plain_envelope(msg, key_env: str, limits: Limits) -> tuple | None:
-    """(env, episode, step, seq, t, reset) of a state whose envelope has the plain form an
-    encoder writes (v = 1, whole numbers as ints, t a float or absent, reset a bool or absent,
-    no action or a flat list of floats), sent on the key of its own env; None for any other
-    state, which `parse_keyed_state` then checks in full (and accepts or rejects)."""
-    if type(msg) is not dict:
-        return None
-    v, env = msg.get("v"), msg.get("env")
-    if type(v) is not int or v != VERSION:
-        return None
-    if type(env) is str:
-        if env != key_env:
-            return None
-    elif type(env) is not int or str(env) != key_env:
-        return None
-    seq, episode, step = msg.get("seq"), msg.get("episode"), msg.get("step")
-    if type(seq) is not int or type(episode) is not int or type(step) is not int:
-        return None
-    if max(abs(seq), abs(episode), abs(step)) > MAX_WHOLE:
-        return None
-    t = msg.get("t")
-    if t is not None and (type(t) is not float or not math.isfinite(t)):
-        return None
-    reset = msg.get("reset")
-    if reset is None:
-        reset = False
-    elif type(reset) is not bool:
-        return None
-    action = msg.get("action")
-    if action is not None and (
-        type(action) is not list
-        or len(action) > limits.max_array_elements
-        or set(map(type, action)) - {float}
-    ):
-        return None
-    return env, episode, step, seq, t, reset
-
-
-class FieldLayout:
-    """The layout of a state's `fields` where every value is a number (a float) or the binary
-    array form: what `fits` compares later states against, so that the fields of many states
-    become batch columns (`columns`) without decoding each array on its own. A layout is made
-    from one state (`of`), whose fields `decode_array` checks in full."""
-
-    __slots__ = ("names", "binary", "floats", "shapes", "limits")
-
-    def __init__(self, names, binary: dict, floats: tuple, shapes: dict, limits: Limits):
-        self.names = names  # the set of the fields' names
-        self.binary = binary  # name -> (dtype, shape as sent, number of bytes)
-        self.floats = floats  # names of the fields sent as numbers
-        self.shapes = shapes  # name -> the shape of one sample's array
-        self.limits = limits  # what the exemplar was checked against
-
-    @classmethod
-    def of(cls, msg: dict, limits: Limits) -> FieldLayout | None:
-        """The layout of a plain state's fields; None where a value has another form (nil, a
-        list, ...) or is not valid (then `parse_state` says why)."""
-        raw = msg.get("fields")
-        if type(raw) is not dict or len(raw) > limits.max_fields:
-            return None
-        binary, floats, shapes = {}, [], {}
-        for name, value in raw.items():
-            if type(name) is not str:
-                return None
-            if type(value) is float:
-                floats.append(name)
-                shapes[name] = ()
-                continue
-            if type(value) is not dict or type(value.get("data")) is not bytes:
-                return None
-            try:
-                arr = decode_array(value, name, limits)
-            except ProtocolError:
-                return None
-            binary[name] = (value["dtype"], value["shape"], len(value["data"]))
-            shapes[name] = arr.shape
-        return cls(set(raw), binary, tuple(floats), shapes, limits)
-
-    def fits(self, msg: dict) -> bool:
-        """Whether a plain state's fields have this layout (names, dtypes, shapes)."""
-        raw = msg.get("fields")
-        if type(raw) is not dict or raw.keys() != self.names:
-            return False
-        for name in self.floats:
-            if type(raw[name]) is not float:
-                return False
-        for name, (dtype, shape, size) in self.binary.items():
-            value = raw[name]
-            if (
-                type(value) is not dict
-                or value.get("dtype") != dtype
-                or value.get("shape") != shape
-                or type(value.get("data")) is not bytes
-                or len(value["data"]) != size
-            ):
-                return False
-        return True
-
-    def columns(self, msgs: list[dict]) -> dict[str, np.ndarray]:
-        """The fields of states that fit this layout, as float64 arrays of shape (k, ...)."""
-        k = len(msgs)
-        out = {}
-        for name in self.floats:
-            out[name] = np.array([m["fields"][name] for m in msgs], dtype=np.float64)
-        for name, (dtype, _, _) in self.binary.items():
-            data = b"".join([m["fields"][name]["data"] for m in msgs])
-            arr = np.frombuffer(data, dtype=DTYPES[dtype]).reshape((k, *self.shapes[name]))
-            out[name] = arr.astype(np.float64)  # a copy: writable, as decode_array's
-        return out
+            BAD_TYPE, f"env {shown(env)} of the payload is not the env {shown(key)} of the key",
+            seq, key,
+        )  # fmt: skip
+    return StateSample(env, episode, step, seq, t, fields, action, reset)
 
 
 def unpack(payload: bytes, limits: Limits | None = None):
@@ -486,7 +388,16 @@ _MSGPACK_FAULTS = {  # what msgpack's exceptions that carry no message mean
 
 
 def pack(obj) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    """msgpack bytes of an object (bytes as binary values): msgspec's encoder, which writes
+    what msgpack's `packb(use_bin_type=True)` writes, four times as fast (but for values
+    nested deeper than it recurses)."""
+    try:
+        return _encode(obj)
+    except RecursionError:
+        return msgpack.packb(obj, use_bin_type=True)
+
+
+_encode = msgspec.msgpack.Encoder().encode
 
 
 class Packed:
@@ -497,14 +408,6 @@ class Packed:
 
     def __init__(self, data: bytes):
         self.data = data
-
-
-def packed_rows(distinct: list, index: np.ndarray) -> Packed:
-    """The msgpack array [distinct[i] for i in index], each distinct value packed once: a
-    batch's `fired` and `active` lists, thousands of rows of a few distinct values."""
-    parts = [pack(value) for value in distinct]
-    header = msgpack.Packer().pack_array_header(len(index))
-    return Packed(header + b"".join([parts[i] for i in index.tolist()]))
 
 
 def pack_map(message: dict) -> bytes:
@@ -520,158 +423,6 @@ def pack_map(message: dict) -> bytes:
 def unpacked(value):
     """The value a `Packed` stands for; any other value as it is."""
     return unpack(value.data) if type(value) is Packed else value
-
-
-@dataclass
-class BatchSample:
-    """A decoded `cep/batch/<group>/state` message: one row per environment."""
-
-    group: str
-    env: list
-    episode: np.ndarray
-    step: np.ndarray
-    seq: np.ndarray
-    t: np.ndarray  # NaN where the sender gave none
-    reset: np.ndarray
-    fields: dict[str, np.ndarray]
-    errors: dict[int, ProtocolError] = field(default_factory=dict)  # row -> why it is rejected
-    detail: bool = True  # answer with `fired` and `active` (false: the numeric columns only)
-    action: np.ndarray | None = None  # (N, actions): the actions executed, if sent
-
-    def __len__(self) -> int:
-        return len(self.env)
-
-    def sample(self, i: int) -> StateSample:
-        """Row i as the per-environment state it stands for."""
-        t = float(self.t[i])
-        return StateSample(
-            env=self.env[i],
-            episode=int(self.episode[i]),
-            step=int(self.step[i]),
-            seq=int(self.seq[i]),
-            t=None if t != t else t,
-            fields={k: v[i] for k, v in self.fields.items()},
-            action=None if self.action is None else self.action[i],
-            reset=bool(self.reset[i]),
-        )
-
-
-_FLAGS, _IDS, _NUMBERS = {bool, type(None)}, {int, str}, {int, float, type(None)}
-
-
-def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
-    value = msg.get(key)
-    if value is None:
-        if required:
-            raise ProtocolError(MISSING_FIELD, f"missing field {key!r} (an array of {n})")
-        return np.full(n, np.nan)
-    if isinstance(value, dict):
-        arr = decode_array(value, key, Limits())
-    elif isinstance(value, list):
-        if not set(map(type, value)) <= _NUMBERS:  # a bool is not a number here
-            raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of numbers")
-        # None becomes NaN: missing, rejected below for the columns that need a value
-        arr = np.array(value, dtype=np.float64)
-    else:
-        raise ProtocolError(BAD_TYPE, f"field {key!r} must be an array of {n}")
-    if arr.shape != (n,):
-        raise ProtocolError(
-            BAD_SHAPE, f"field {key!r} has shape {list(arr.shape)}, the batch has {n} environments"
-        )
-    return arr
-
-
-def _known_seq(value: float) -> int | None:
-    """A batch row's seq for its error message, if it is one."""
-    return int(value) if np.isfinite(value) and abs(value) <= MAX_WHOLE else None
-
-
-def parse_batch(msg, group: str, limits: Limits | None = None) -> BatchSample:
-    """Check a decoded batch map. Message-wide problems raise; a bad row is recorded in
-    `errors` and the other rows stand."""
-    limits = limits or Limits()
-    if not isinstance(msg, dict):
-        raise ProtocolError(NOT_A_MAP, f"a batch is a map, got {type(msg).__name__}")
-    _check_version(msg)
-    env = msg.get("env")
-    if not isinstance(env, list) or not env:
-        raise ProtocolError(MISSING_FIELD, "field 'env' must be a non-empty array of ids")
-    n = len(env)
-    if n > limits.max_batch:
-        raise ProtocolError(
-            TOO_LARGE, f"{n} environments exceed the batch limit of {limits.max_batch}"
-        )
-    columns = {
-        k: _column(msg, k, n, required=k in ("episode", "step", "seq"))
-        for k in ("episode", "step", "seq", "t")
-    }
-    reset = msg.get("reset")
-    if reset is None:
-        reset = [False] * n
-    # type sets rather than a Python loop per row: msgpack gives exact bool, int, str, None
-    if not isinstance(reset, list) or len(reset) != n or not set(map(type, reset)) <= _FLAGS:
-        raise ProtocolError(BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
-    detail = msg.get("detail", True)
-    if not isinstance(detail, bool):
-        raise ProtocolError(
-            BAD_TYPE, "field 'detail' must be a boolean (false: no 'fired' and 'active' back)"
-        )
-    fields = _decode_fields(msg, limits, rows=n)
-    for name, arr in fields.items():
-        if arr.ndim == 0 or arr.shape[0] != n:
-            raise ProtocolError(
-                BAD_SHAPE,
-                f"field 'fields.{name}' has shape {list(arr.shape)}; "
-                f"its leading dimension must be the batch's {n}",
-            )
-    action = msg.get("action")
-    if action is not None:  # not evaluated, but a malformed one is still bad input
-        action = decode_array(action, "action", limits)
-        if action.ndim != 2 or action.shape[0] != n:
-            raise ProtocolError(
-                BAD_SHAPE, f"field 'action' has shape {list(action.shape)}, not [{n}, actions]"
-            )
-    errors: dict[int, ProtocolError] = {}
-    if not set(map(type, env)) <= _IDS:
-        for i, e in enumerate(env):
-            if e is None or isinstance(e, bool) or not isinstance(e, int | str):
-                errors[i] = ProtocolError(BAD_TYPE, f"env[{i}] must be an integer or a string")
-    seq = columns["seq"]
-    for key in ("seq", "episode", "step"):
-        col = columns[key]
-        bad = ~np.isfinite(col)
-        frac = np.isfinite(col) & ((col != np.round(col)) | (np.abs(col) > MAX_WHOLE))
-        for i in np.flatnonzero(bad | frac):
-            if int(i) in errors:
-                continue
-            code = NON_FINITE if bad[i] else BAD_TYPE
-            what = "is missing or not finite" if bad[i] else "must be a whole number (+-2**53)"
-            s = _known_seq(seq[i])
-            errors[int(i)] = ProtocolError(code, f"{key}[{i}] {what}", s, env[i])
-    t = columns["t"]
-    for i in np.flatnonzero(np.isinf(t)):
-        errors.setdefault(
-            int(i),
-            ProtocolError(
-                NON_FINITE,
-                f"t[{i}] is not finite",
-                _known_seq(seq[i]),
-                env[i],
-            ),
-        )
-    return BatchSample(
-        group,
-        list(env),
-        columns["episode"],
-        columns["step"],
-        seq,
-        t,
-        np.array(reset, dtype=bool),  # None (no reset) is False
-        fields,
-        errors,
-        detail,
-        action,
-    )
 
 
 def encode_array(arr: np.ndarray) -> dict:
@@ -692,180 +443,6 @@ def decode_native(value) -> np.ndarray:
         arr = np.frombuffer(value["data"], dtype=DTYPES[value["dtype"]]).reshape(value["shape"])
         return arr.astype(bool) if value["dtype"] == "|u1" else arr
     return np.asarray(value)
-
-
-def batch_rows(message: dict) -> list[dict]:
-    """A batched feedback map as the per-environment feedback maps it stands for (without
-    `fired` and `active` where the batch asked for no detail)."""
-    numeric = ("episode", "step", "seq", "reward", "has_reward", "hint", "correction", "corrected")
-    columns = {k: decode_native(message[k]).tolist() for k in numeric if k in message}
-    columns.update(
-        {k: unpacked(message[k]) for k in ("env", "terminate", "fired", "active") if k in message}
-    )
-    order = (
-        "env",
-        "episode",
-        "step",
-        "seq",
-        "reward",
-        "has_reward",
-        "terminate",
-        "hint",
-        "correction",
-        "corrected",
-        "fired",
-        "active",
-    )
-    order = [k for k in order if k in columns]
-    return [
-        {"v": message["v"], **{k: columns[k][i] for k in order}} for i in range(len(message["env"]))
-    ]
-
-
-# ----------------------------------------------------------------------- feedback, events out
-_TERMINATE_BY_CODE = np.array(TERMINATE_NAMES, dtype=object)
-
-
-def feedback_messages(fb, seq: list, env: list) -> list[dict]:
-    """The `<prefix>/<env>/feedback` map of every row of an engine `Feedback` (also the replay
-    JSONL lines), row i answering the state of `env[i]` with `seq[i]`; built from whole
-    columns (the lists of fired conditions and active intervals row by row for a few rows,
-    where sharing them between rows costs more than it saves)."""
-    n = len(fb)
-    few = n < 16
-    columns = (
-        env,
-        fb.episode.astype(np.int64).tolist(),
-        fb.step.astype(np.int64).tolist(),
-        seq,
-        fb.reward.astype(np.float64).tolist(),
-        fb.has_reward.astype(bool).tolist(),
-        _TERMINATE_BY_CODE[fb.terminate].tolist(),
-        fb.hint.astype(np.int64).tolist(),
-        fb.correction.astype(np.float64).tolist(),
-        fb.corrected.astype(bool).tolist(),
-        [fb.fired(i) for i in range(n)] if few else fb.fired_lists(),
-        [fb.active(i) for i in range(n)] if few else fb.active_lists(),
-    )
-    return [
-        {"v": VERSION, "env": e, "episode": ep, "step": st, "seq": s, "reward": r,
-         "has_reward": h, "terminate": term, "hint": hi, "correction": c, "corrected": k,
-         "fired": f, "active": a}
-        for e, ep, st, s, r, h, term, hi, c, k, f, a in zip(*columns, strict=True)
-    ]  # fmt: skip
-
-
-def feedback_message(fb, i: int, seq=None, env=None) -> dict:
-    """Row i of a `Feedback` as its feedback map (`env`: the row's engine index if not
-    given)."""
-    return {
-        "v": VERSION,
-        "env": int(fb.env[i]) if env is None else env,
-        "episode": int(fb.episode[i]),
-        "step": int(fb.step[i]),
-        "seq": seq,
-        "reward": float(fb.reward[i]),
-        "has_reward": bool(fb.has_reward[i]),
-        "terminate": fb.terminate_name(i),
-        "hint": fb.hint[i].astype(np.int64).tolist(),
-        "correction": fb.correction[i].astype(np.float64).tolist(),
-        "corrected": fb.corrected[i].astype(bool).tolist(),
-        "fired": fb.fired(i),
-        "active": fb.active(i),
-    }
-
-
-def event_message(event, env=None) -> dict:
-    """An engine `Event` as its `<prefix>/<env>/events` message (`env`: its row, if not
-    given)."""
-    return {
-        "v": VERSION,
-        "kind": event.kind,
-        "element": event.element,
-        "name": event.name,
-        "episode": event.episode,
-        "step": event.step,
-        "t": event.t,
-        "env": event.env if env is None else env,
-    }
-
-
-def batch_feedback(parts: list, group: str, detail: bool, packed: bool) -> dict:
-    """The `<prefix>/batch/<group>/feedback` map of a batch's accepted rows, from the engine's
-    `Feedback` of each tick that answered some of them: `parts` is [(feedback, env ids, seq)]
-    in row order (one, unless a tick failed and was tried again on parts of the batch).
-    Numeric columns in the binary array form; `fired` and `active` per row unless the batch
-    asked for no detail, already in msgpack with `packed` (`Packed`, each distinct row value
-    packed once: send the map with `pack_map`)."""
-
-    def column(get, dtype=None):
-        arrays = [get(fb) for fb, _, _ in parts]
-        out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
-        return out if dtype is None else out.astype(dtype)
-
-    message = {
-        "v": VERSION,
-        "group": group,
-        "env": parts[0][1] if len(parts) == 1 else [e for _, env, _ in parts for e in env],
-        "episode": encode_array(column(lambda fb: fb.episode)),
-        "step": encode_array(column(lambda fb: fb.step, np.int64)),
-        "seq": encode_array(np.concatenate([np.asarray(s, dtype=np.int64) for *_, s in parts])),
-        "reward": encode_array(column(lambda fb: fb.reward)),
-        "has_reward": encode_array(column(lambda fb: fb.has_reward)),
-        "terminate": _TERMINATE_BY_CODE[column(lambda fb: fb.terminate)].tolist(),
-        "hint": encode_array(column(lambda fb: fb.hint, np.int64)),
-        "correction": encode_array(column(lambda fb: fb.correction)),
-        "corrected": encode_array(column(lambda fb: fb.corrected)),
-    }
-    if detail:  # per-row lists: the costly part of a large batch's answer
-        for key, table in (("fired", "fired_table"), ("active", "active_table")):
-            distinct, index = _joined([getattr(fb, table)() for fb, _, _ in parts])
-            message[key] = (
-                packed_rows(distinct, index) if packed else [distinct[i] for i in index.tolist()]
-            )
-    return message
-
-
-def _joined(tables: list[tuple[list, np.ndarray]]) -> tuple[list, np.ndarray]:
-    """(distinct values, each row's index) of tables one after the other."""
-    if len(tables) == 1:
-        return tables[0]
-    distinct, index, offset = [], [], 0
-    for values, rows in tables:
-        distinct += values
-        index.append(rows + offset)
-        offset += len(values)
-    return distinct, np.concatenate(index)
-
-
-def _events(fb, env_ids, skip) -> tuple[list[int], list[dict]]:
-    rows, kinds, elements, names, episodes, steps, times = fb.event_columns(skip)
-    out = [
-        {"v": VERSION, "kind": kind, "element": element, "name": name, "episode": ep,
-         "step": st, "t": at, "env": env_ids[row]}
-        for row, kind, element, name, ep, st, at in zip(
-            rows, kinds, elements, names, episodes, steps, times, strict=True
-        )
-    ]  # fmt: skip
-    return rows, out
-
-
-def event_messages(fb, env_ids, skip: tuple[str, ...] = ()) -> list[dict]:
-    """The `<prefix>/<env>/events` messages of a tick (but those of the kinds in `skip`), each
-    with its row's id from `env_ids`, grouped by row in the order the levels made them."""
-    rows, out = _events(fb, env_ids, skip)
-    if not rows:
-        return out
-    order = np.argsort(np.array(rows), kind="stable")
-    return [out[k] for k in order.tolist()]
-
-
-def event_lists(fb, env_ids, skip: tuple[str, ...] = ()) -> list[list[dict]]:
-    """`event_messages` split by row: row i's events, in level order."""
-    per_row: list[list[dict]] = [[] for _ in range(len(fb))]
-    for row, message in zip(*_events(fb, env_ids, skip), strict=True):
-        per_row[row].append(message)
-    return per_row
 
 
 # --------------------------------------------------------------------- states out, feedback in
@@ -905,45 +482,3 @@ def batch_state_message(env: list, episode, step, seq, fields: dict, *, t=None, 
         msg["detail"] = False
     msg["fields"] = {k: encode_array(np.asarray(v, dtype=np.float64)) for k, v in fields.items()}
     return msg
-
-
-class FeedbackColumns:
-    """Feedback messages received (one per environment, or a batch's), as the arrays the
-    engine's `Feedback` holds: what an agent over the wire executes and learns from."""
-
-    def __init__(self, messages: list[dict] | None = None, batch: dict | None = None):
-        if batch is not None:
-            self.reward = decode_native(batch["reward"]).astype(np.float64)
-            self.has_reward = decode_native(batch["has_reward"]).astype(bool)
-            self.hint = decode_native(batch["hint"]).astype(np.int8)
-            self.correction = decode_native(batch["correction"]).astype(np.float64)
-            corrected = decode_native(batch["corrected"]) if "corrected" in batch else None
-            terminate = batch["terminate"]
-            self._fired = unpacked(batch["fired"]) if "fired" in batch else None
-        else:
-            messages = messages or []
-            self.reward = np.array([m["reward"] for m in messages], dtype=np.float64)
-            self.has_reward = np.array([m["has_reward"] for m in messages], dtype=bool)
-            self.hint = np.array([m["hint"] for m in messages], dtype=np.int8).reshape(
-                len(messages), -1
-            )
-            self.correction = np.array([m["correction"] for m in messages], dtype=np.float64)
-            self.correction = self.correction.reshape(self.hint.shape)
-            corrected = None
-            if messages and all("corrected" in m for m in messages):
-                corrected = np.array([m["corrected"] for m in messages], dtype=bool)
-            terminate = [m["terminate"] for m in messages]
-            self._fired = [m["fired"] for m in messages]
-        self.terminate = np.array([_TERMINATE_CODES[t] for t in terminate], dtype=np.int8)
-        if corrected is None:  # a supervisor from before `corrected`: a correction to 0 reads
-            corrected = (self.hint != 0) & (self.correction != 0)  # as none
-        self.corrected = np.asarray(corrected, dtype=bool).reshape(self.hint.shape)
-
-    def __len__(self) -> int:
-        return len(self.reward)
-
-    def fired(self, i: int) -> list[dict]:
-        return [] if self._fired is None else self._fired[i]
-
-
-_TERMINATE_CODES = {name: code for code, name in enumerate(TERMINATE_NAMES)}

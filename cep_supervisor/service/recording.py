@@ -34,6 +34,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from . import protocol as P
+from .keys import kind_of
 
 log = logging.getLogger("cep_supervisor.recording")
 
@@ -431,13 +432,8 @@ def _chained(first, rest):
     yield from rest
 
 
-def topic_kind(topic: str) -> str:
-    """The last segment of a key expression: state, feedback, events or errors."""
-    return topic.rsplit("/", 1)[-1]
-
-
 def decoded(path: str | Path, kind: str) -> Iterator[tuple[str, object]]:
     """(topic, decoded payload) of the messages of one kind (e.g. "feedback")."""
     for topic, _t, payload in read_messages(path):
-        if topic_kind(topic) == kind:
+        if kind_of(topic) == kind:
             yield topic, P.unpack(payload)

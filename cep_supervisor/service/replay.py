@@ -21,8 +21,10 @@ from pathlib import Path
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
-from .recording import Damage, message_counts, read_messages, topic_kind
-from .session import Result, Session, internal_error
+from .intake import decode_batch, decode_states
+from .keys import STATE_KINDS, Keys, kind_of
+from .recording import Damage, message_counts, read_messages
+from .session import Result, Session
 
 #: how many input lines are evaluated together (micro-batched across environments)
 CHUNK = 512
@@ -57,50 +59,25 @@ def _json(raw: bytes):
         return P.ProtocolError(P.NOT_JSON, "not JSON this supervisor reads: nested too deep")
 
 
-def read_jsonl(path: Path) -> Iterator[tuple[int, object, None]]:
-    """(line number, sample or ProtocolError, no log time) for every non-blank line."""
+def read_jsonl(path: Path) -> Iterator[tuple[int, str | None, object, None]]:
+    """(line number, None: no key, its JSON value or the ProtocolError that says why it has
+    none, no log time) for every non-blank line."""
     with open(path, "rb") as fh:
         for lineno, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            msg = _json(line)
-            if isinstance(msg, P.ProtocolError):
-                yield lineno, msg, None
-                continue
-            try:
-                yield lineno, P.parse_state(msg), None
-            except P.ProtocolError as exc:
-                exc.__traceback__ = None  # (not the frames, and the line, with it)
-                yield lineno, exc, None
-            except Exception as exc:  # noqa: BLE001 - this line's problem, not the file's
-                yield lineno, internal_error(exc, env=None), None
-
-
-STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
+            if line.strip():
+                yield lineno, None, _json(line), None
 
 
 def read_mcap(
     path: Path, prefix: str = "cep", damage: Damage | None = None
-) -> Iterator[tuple[int, object, int]]:
-    """(message number, sample, batch or ProtocolError, log time in ns) for every state in a
-    daemon recording; the key's environment must be the payload's, as the daemon checks.
-    What of a damaged recording cannot be read is skipped and told in `damage`."""
-    messages = read_messages(path, damage)
-    for number, (topic, log_time, payload) in enumerate(messages, start=1):
-        if topic_kind(topic) not in STATE_KINDS:
-            continue
-        inner = topic[len(prefix) + 1 :].rsplit("/", 1)[0]
-        try:
-            msg = P.unpack(payload)
-            if inner.startswith("batch/"):
-                yield number, P.parse_batch(msg, inner[len("batch/") :]), log_time
-                continue
-            yield number, P.parse_keyed_state(msg, inner), log_time
-        except P.ProtocolError as exc:
-            exc.__traceback__ = None
-            yield number, exc, log_time
-        except Exception as exc:  # noqa: BLE001 - this message's problem, not the file's
-            yield number, internal_error(exc, env=inner), log_time
+) -> Iterator[tuple[int, str, bytes, int]]:
+    """(message number, where it came: `<env>` or `batch/<group>`, its payload, log time in
+    ns) for every state in a daemon recording. What of a damaged recording cannot be read is
+    skipped and told in `damage`."""
+    keys = Keys(prefix)
+    for number, (topic, log_time, payload) in enumerate(read_messages(path, damage), start=1):
+        if kind_of(topic) in STATE_KINDS:
+            yield number, keys.where(topic), payload, log_time
 
 
 class Pace:
@@ -115,7 +92,7 @@ class Pace:
         self.first: float | None = None
         self.clocks: dict[str, tuple[int, float, float]] = {}  # env -> (episode, base, last t)
 
-    def due(self, item, log_time_ns: int | None) -> float:
+    def due(self, item: P.StateSample | None, log_time_ns: int | None) -> float:
         """When `item` is due, in seconds of the recording."""
         if log_time_ns is not None:
             return log_time_ns / 1e9
@@ -142,7 +119,7 @@ def mcap_state_count(path: Path) -> int | None:
     counts = message_counts(path)
     if not counts:
         return None
-    return sum(n for topic, n in counts.items() if topic_kind(topic) in STATE_KINDS)
+    return sum(n for topic, n in counts.items() if kind_of(topic) in STATE_KINDS)
 
 
 def replay(
@@ -178,15 +155,16 @@ def replay(
     started = time.perf_counter()
     pace = Pace(model.dt) if realtime else None
 
-    def flush(chunk: list[tuple[int, object]]) -> None:
+    def flush(chunk: list[tuple[int, str | None, object]]) -> None:
         """Evaluate the chunk's states and report everything in line order (a line that is no
         state among them, too)."""
-        results = iter(session.process([s for _, s in chunk if isinstance(s, P.StateSample)]))
-        for lineno, item in chunk:
-            if isinstance(item, P.ProtocolError):
-                stats.rejected += 1
-                if on_error:
-                    on_error(lineno, item)
+        states = [(key, data) for _, key, data in chunk if not isinstance(data, P.ProtocolError)]
+        columns = decode_states(states)
+        stats.samples += len(states) - len(columns.errors)
+        results = iter(session.admit(columns).results)
+        for lineno, _, data in chunk:
+            if isinstance(data, P.ProtocolError):
+                _emit(lineno, Result(error=data))
             else:
                 _emit(lineno, next(results))
 
@@ -214,41 +192,48 @@ def replay(
         if timeline is not None and result.sample is not None:
             timeline.log(result.sample, fb, result.events)
 
-    chunk: list[tuple[int, object]] = []  # (line, state or why the line is none), in order
+    def batch(lineno: int, group: str, payload) -> None:
+        try:
+            answer = session.admit(decode_batch(payload, group))
+        except P.ProtocolError as err:
+            return _emit(lineno, Result(error=err))
+        except Exception as exc:  # noqa: BLE001 - this batch's problem, not the file's
+            return _emit(lineno, Result(error=P.internal_error(exc)))
+        stats.samples += len(answer.columns)
+        for err in answer.reported():
+            gap = err.code == P.SEQ_GAP
+            _emit(lineno, Result(warnings=[err]) if gap else Result(error=err))
+        for result in answer.results:
+            if result.feedback is not None:
+                _emit(lineno, Result(result.sample, result.feedback, result.events))
+        return None
+
+    chunk: list[tuple[int, str | None, object]] = []  # (line, key, state or why it is none)
     if source.suffix.lower() == ".mcap":
         items = read_mcap(source, prefix, stats.damage)
     else:
         items = read_jsonl(source)
-    for lineno, item, log_time in items:
+    for lineno, where, data, log_time in items:
         stats.lines += 1
         if progress:
             progress(stats.lines)
-        if isinstance(item, P.ProtocolError):
-            chunk.append((lineno, item))  # reported in its turn
-            continue
-        if pace is not None:  # what is held back goes out first, in its order
+        if where is not None and where.startswith("batch/"):
             flush(chunk)
             chunk = []
-            pace.wait(item, log_time)
-        if isinstance(item, P.BatchSample):
-            flush(chunk)
-            chunk = []
-            stats.samples += len(item)
-            try:
-                message, errors, events = session.process_batch(item)
-            except Exception as exc:  # noqa: BLE001 - this batch's problem, not the file's
-                message, errors, events = None, [internal_error(exc)], []
-            for err in errors:
-                failed = Result(None, error=err) if err.code != P.SEQ_GAP else None
-                _emit(lineno, failed or Result(None, warnings=[err]))
-            rows = {env: i for i, env in enumerate(item.env)}
-            for row in P.batch_rows(message) if message else []:
-                evs = [e for e in events if e["env"] == row["env"]]
-                sample = item.sample(rows[row["env"]])
-                _emit(lineno, Result(sample, feedback=row, events=evs))
+            if pace is not None:
+                pace.wait(None, log_time)
+            batch(lineno, where[len("batch/") :], data)
             continue
-        stats.samples += 1
-        chunk.append((lineno, item))
+        if pace is not None and not isinstance(data, P.ProtocolError):
+            flush(chunk)  # what is held back goes out first, in its order
+            chunk = []
+            row = None
+            if log_time is None:  # JSON Lines: by the sample's own time
+                one = decode_states([(where, data)])
+                row = None if one.errors else one.row(0)
+            if row is not None or log_time is not None:
+                pace.wait(row, log_time)
+        chunk.append((lineno, where, data))
         if len(chunk) >= CHUNK:
             flush(chunk)
             chunk = []

@@ -42,6 +42,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from .keys import ANSWER_KINDS, Keys
+
 DEFAULT_PORT = 7447
 SUPERVISOR_CN = "cep-supervisor"
 
@@ -285,20 +287,20 @@ def acl_config(
         raise ValueError(f"agent name {supervisor!r} is the supervisor's identity")
     if len(set(names)) != len(names):
         raise ValueError(f"agent names must be unique, got {names}")
-    p = prefix
-    sup = f"{p}/@supervisor/*"  # the liveliness token of each supervisor
-    status = f"{p}/@supervisor/*/status"
+    k = Keys(prefix)
+    sup = k.supervisor()  # the liveliness token of each supervisor
+    status = k.status()
 
     def answers(envs: Sequence[str], groups: Sequence[str]) -> list[str]:
-        keys = [f"{p}/{e}/{k}" for e in envs for k in ("feedback", "events", "errors")]
-        keys += [f"{p}/batch/{g}/{k}" for g in groups for k in ("feedback", "events", "errors")]
-        return keys
+        return [k.env(e, kind) for e in envs for kind in ANSWER_KINDS] + [
+            k.batch(g, kind) for g in groups for kind in ANSWER_KINDS
+        ]
 
     def states(envs: Sequence[str], groups: Sequence[str]) -> list[str]:
-        return [f"{p}/{e}/state" for e in envs] + [f"{p}/batch/{g}/state" for g in groups]
+        return [k.env(e, "state") for e in envs] + [k.batch(g, "state") for g in groups]
 
     def evaluate(envs: Sequence[str]) -> list[str]:
-        return [f"{p}/{e}/evaluate" for e in envs]
+        return [k.env(e, "evaluate") for e in envs]
 
     all_envs, all_groups = ("*",), ("*",)
     rules = [
@@ -483,6 +485,33 @@ class Deployment:
     agents: dict[str, Identity] = field(default_factory=dict)
     agent_configs: dict[str, Path] = field(default_factory=dict)
     issued: list[str] = field(default_factory=list)  # identities made now (the others kept)
+
+    def describe(self, agents: Sequence[AgentSpec], from_existing_ca: bool) -> list[str]:
+        """What was made and how each side uses it (what `cep-supervisor deploy` prints)."""
+        lines = [
+            f"the supervisor listens on {self.endpoint}:",
+            f"  cep-supervisor serve --model MODEL --zenoh-config {self.supervisor_config}",
+        ]
+        for name, path in self.agent_configs.items():
+            spec = next(a for a in agents if a.name == name)
+            groups = (
+                f", batch groups {','.join(spec.groups)}" if spec.groups else ", no batch groups"
+            )
+            lines.append(
+                f"agent {name} (environments {','.join(spec.envs)}{groups}): --zenoh-config {path}"
+            )
+        lines.append(
+            f"a further supervisor session: --zenoh-config {self.supervisor_connect_config}"
+        )
+        if from_existing_ca:
+            kept = [n for n in [self.supervisor.name, *self.agents] if n not in self.issued]
+            lines.append(
+                f"issued: {', '.join(self.issued) or 'none'}; kept as they were: "
+                f"{', '.join(kept) or 'none'} (restart the supervisor: it reads the "
+                "access control when it starts)"
+            )
+        lines.append(f"keep {self.ca_key} off the deployment: whoever holds it can make identities")
+        return lines
 
 
 CONFIG_FILES = ("supervisor.json5", "supervisor-connect.json5")

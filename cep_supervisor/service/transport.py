@@ -11,10 +11,12 @@ default of every interface.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+
+from .options import add_options, from_args, option
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 SAFE = {  # key -> its value where nothing sets it
@@ -25,51 +27,37 @@ SAFE = {  # key -> its value where nothing sets it
 
 @dataclass
 class ZenohOptions:
-    config_file: str | None = None
-    mode: str | None = None  # peer (default), client, router
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    overrides: list[str] = field(default_factory=list)  # "path/to/key:json5 value"
+    """How a session connects (the command line's "zenoh" options: declared here)."""
+
+    config_file: str | None = option(
+        None, "a Zenoh JSON5 config file; what it leaves unset keeps the defaults here "
+        "(scouting off, the listen endpoints below)", flags=("--zenoh-config",),
+        dest="zenoh_config",
+    )  # fmt: skip
+    mode: str | None = option(
+        None, "Zenoh session mode (default: peer)", choices=["peer", "client", "router"]
+    )
+    listen: list[str] = option(
+        default_factory=list, action="append",
+        help=f"endpoint to listen on (repeatable); default {DEFAULT_LISTEN}, or none where the "
+        "session connects out (--connect, or a config file's endpoints), never every interface",
+    )  # fmt: skip
+    connect: list[str] = option(
+        default_factory=list, action="append",
+        help="endpoint to connect to (repeatable), e.g. tcp/10.0.0.2:7447",
+    )  # fmt: skip
+    overrides: list[str] = option(  # "path/to/key:json5 value"
+        default_factory=list, action="append", flags=("--cfg",), dest="cfg",
+        metavar="KEY:VALUE", help="a config override, e.g. 'transport/link/tx/lease:5000'",
+    )  # fmt: skip
 
     @classmethod
     def add_arguments(cls, parser) -> None:
-        g = parser.add_argument_group("zenoh")
-        g.add_argument(
-            "--zenoh-config",
-            dest="zenoh_config",
-            help="a Zenoh JSON5 config file; what it leaves unset keeps the defaults here "
-            "(scouting off, the listen endpoints below)",
-        )
-        g.add_argument(
-            "--mode",
-            choices=["peer", "client", "router"],
-            help="Zenoh session mode (default: peer)",
-        )
-        g.add_argument(
-            "--listen",
-            action="append",
-            default=[],
-            help=f"endpoint to listen on (repeatable); default {DEFAULT_LISTEN}, or none "
-            "where the session connects out (--connect, or a config file's endpoints), never "
-            "every interface",
-        )
-        g.add_argument(
-            "--connect",
-            action="append",
-            default=[],
-            help="endpoint to connect to (repeatable), e.g. tcp/10.0.0.2:7447",
-        )
-        g.add_argument(
-            "--cfg",
-            action="append",
-            default=[],
-            metavar="KEY:VALUE",
-            help="a config override, e.g. 'transport/link/tx/lease:5000'",
-        )
+        add_options(parser, cls, title="zenoh")
 
     @classmethod
     def from_args(cls, args) -> ZenohOptions:
-        return cls(args.zenoh_config, args.mode, args.listen, args.connect, args.cfg)
+        return from_args(cls, args)
 
 
 def config_keys(path: str) -> dict:

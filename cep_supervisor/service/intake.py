@@ -1,0 +1,540 @@
+"""The one intake: every form a state comes in (a lone state, a run of streamed states, a
+batch, a JSON Lines line, a recorded message) decoded into one typed columnar form, `Columns`:
+the columns of engine ticks, each row's error where it is rejected (docs/architecture.md).
+
+`decode_states` takes states each with the environment of its key (or none: JSON Lines);
+`decode_batch` a batch. A state in the plain form an encoder writes (whole numbers as ints,
+fields as numbers or the binary array form, nil) is decoded by msgspec straight into typed
+structs (`_PlainState`), which validate as they decode; the fields of a run of them become
+columns by joining their bytes. Any other state, and any that the typed form does not hold
+exactly, takes the full check (`protocol.parse_state`): the one place the rules and their
+messages are written, so that both give the same answers.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from . import protocol as P
+from .protocol import MAX_DIMS, MAX_WHOLE, Limits, ProtocolError
+
+_NAN = np.nan
+
+
+class Columns:
+    """States as the columns of engine ticks, row i the i-th input: `env` the ids as sent,
+    `key` each row's identity (its text, as in its key expression), `episode`, `step`, `seq`,
+    `t` (NaN: none), `reset`, `fields` (name -> float64 array of shape (n, ...), NaN where a
+    row sent none; a list of each row's array or None where the rows disagree on the shape),
+    `given` (name -> the rows that sent a value, where not every row did), `action_size` (-1:
+    none), `errors` (row -> why it is rejected already). A batch has its `group` and
+    `detail` (false: answered without `fired` and `active`).
+
+    Where per-source admission or a bound on the bytes decoded per source come in, they
+    read and set `errors` here, before the session admits the rows."""
+
+    __slots__ = ("env", "key", "episode", "step", "seq", "t", "reset", "fields", "given",
+                 "action_size", "actions", "errors", "group", "detail")  # fmt: skip
+
+    def __init__(self, env, key, episode, step, seq, t, reset, fields, *, given=None,
+                 action_size=None, actions=None, errors=None, group=None, detail=True):  # fmt: skip
+        n = len(env)
+        self.env, self.key = env, key
+        self.episode = np.asarray(episode, dtype=np.int64)
+        self.step = np.asarray(step, dtype=np.float64)
+        self.seq = np.asarray(seq, dtype=np.int64)
+        self.t = np.asarray(t, dtype=np.float64)
+        self.reset = np.asarray(reset, dtype=bool)
+        self.fields = fields
+        self.given = given or {}
+        self.action_size = np.full(n, -1) if action_size is None else action_size
+        self.actions = actions  # per row (or an (n, A) array): what was sent, for row views
+        self.errors: dict[int, ProtocolError] = errors or {}
+        self.group, self.detail = group, detail
+
+    def __len__(self) -> int:
+        return len(self.env)
+
+    def row(self, i: int) -> P.StateSample:
+        """Row i as the one state it stands for (what a timeline draws)."""
+        fields = {}
+        for name, values in self.fields.items():
+            given = self.given.get(name)
+            if values is not None and (given is None or given[i]):
+                value = values[i]
+                if value is not None:
+                    fields[name] = value
+        t = float(self.t[i])
+        action = None if self.actions is None else self.actions[i]
+        return P.StateSample(self.env[i], int(self.episode[i]), int(self.step[i]),
+                             int(self.seq[i]), None if t != t else t, fields,
+                             None if action is None else np.asarray(action, dtype=np.float64),
+                             bool(self.reset[i]))  # fmt: skip
+
+
+# -------------------------------------------------------------------------- the plain form
+class _Array(msgspec.Struct):
+    """The binary array form of a field."""
+
+    dtype: Literal["<f8", "<f4", "<i8", "|u1"]
+    shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=MAX_DIMS)]
+    data: bytes
+
+
+_Whole = Annotated[int, msgspec.Meta(ge=-MAX_WHOLE, le=MAX_WHOLE)]
+
+
+@lru_cache(maxsize=8)
+def _plain_decoder(max_elements: int) -> msgspec.msgpack.Decoder:
+    """The decoder of a state in the plain form, its fields left as their bytes (`Raw`):
+    what `parse_state` accepts, decoded to the same values; what it would reject, or read
+    otherwise, it does not decode."""
+    action = Annotated[list[float], msgspec.Meta(max_length=max_elements)]
+    plain = msgspec.defstruct("PlainState", [
+        ("v", Literal[1]), ("env", int | str), ("episode", _Whole), ("step", _Whole),
+        ("seq", _Whole), ("fields", msgspec.Raw), ("t", float | None, None),
+        ("reset", bool | None, None), ("action", action | None, None),
+    ], gc=False)  # fmt: skip
+    return msgspec.msgpack.Decoder(plain)
+
+
+@lru_cache(maxsize=8)
+def _fields_decoder(max_fields: int) -> msgspec.msgpack.Decoder:
+    """The decoder of a plain state's fields: numbers, nil, the binary array form."""
+    fields = Annotated[dict[str, float | _Array | None], msgspec.Meta(max_length=max_fields)]
+    return msgspec.msgpack.Decoder(fields)
+
+
+def _plain(entries, limits: Limits) -> list:
+    """Each entry's plain state, or None where it is not one (or not bytes)."""
+    decode = _plain_decoder(limits.max_array_elements).decode
+    out = []
+    for key, payload in entries:
+        state = None
+        if type(payload) is bytes and len(payload) <= limits.max_message_bytes:
+            try:
+                state = decode(payload)
+            except (msgspec.DecodeError, RecursionError):
+                pass  # the full check says why
+            if state is not None and key is not None and str(state.env) != key:
+                state = None  # (checked in full: its error names both)
+        out.append(state)
+    return out
+
+
+def _full(key, payload, limits: Limits) -> P.StateSample | ProtocolError:
+    """The full check of one state: its sample, or why it is rejected."""
+    try:
+        msg = P.unpack(payload, limits) if isinstance(payload, bytes | bytearray) else payload
+        return P.parse_state(msg, limits, key)
+    except ProtocolError as err:
+        err.env = key if err.env is None else err.env
+        err.__traceback__ = None  # kept in the columns: not the frames (and the payload)
+        return err
+    except Exception as exc:  # noqa: BLE001 - whatever it holds, it is this state's problem
+        return P.internal_error(exc, env=key)
+
+
+def decode_states(entries: list[tuple[str | None, object]], limits: Limits | None = None):
+    """States, each (the environment of its key, or None; its payload: msgpack bytes or an
+    already decoded map), as one `Columns` in their order."""
+    limits = limits or Limits()
+    n = len(entries)
+    plain = _plain(entries, limits)
+    at = [i for i, s in enumerate(plain) if s is not None]
+    fields, given, demoted = _plain_fields([plain[i] for i in at], limits)
+    for j in demoted:
+        plain[at[j]] = None
+    ts = [None if s is None else s.t for s in plain]
+    for i in [i for i, x in enumerate(ts) if x is not None and not math.isfinite(x)]:
+        plain[i] = None  # (an infinite or NaN t: the full check says so)
+    rows = list(plain)
+    errors = {}
+    for i in [i for i, s in enumerate(plain) if s is None]:
+        rows[i] = _full(*entries[i], limits)
+        if isinstance(rows[i], ProtocolError):
+            errors[i], rows[i] = rows[i], None
+    if any(p is None for p in plain):  # some took the full check: fields as each row's arrays
+        fields, given = _every_row(rows, plain, at, fields, given)
+    env = [None if r is None else r.env for r in rows]
+    key = [k if k is not None else (None if e is None else str(e))
+           for (k, _), e in zip(entries, env, strict=True)]  # fmt: skip
+    counters = np.array([(0, 0, 0) if r is None else (r.episode, r.step, r.seq) for r in rows],
+                        dtype=np.int64).reshape(n, 3)  # fmt: skip
+    actions = [None if r is None else r.action for r in rows]
+    return Columns(
+        env, key, counters[:, 0], counters[:, 1], counters[:, 2],
+        np.array([None if r is None else r.t for r in rows], dtype=np.float64),
+        [False if r is None else bool(r.reset) for r in rows], fields, given=given,
+        action_size=np.array([-1 if a is None else len(a) for a in actions], dtype=np.int64),
+        actions=actions, errors=errors,
+    )  # fmt: skip
+
+
+def _plain_fields(states: list, limits: Limits):
+    """The fields of plain states as columns: ({name: column}, {name: the rows that sent
+    it, where not all did}, the states whose fields are not what they say). A run whose
+    fields are byte for byte those of its first but for their values (`_Template`) is read
+    as one matrix; any other, each state's fields decoded on its own."""
+    if not states:
+        return {}, {}, []
+    raws = [s.fields for s in states]
+    columns = _Template.columns(raws, limits)
+    if columns is not None:
+        return columns, {}, []
+    decode = _fields_decoder(limits.max_fields).decode
+    maps, demoted = [], set()
+    for j, raw in enumerate(raws):
+        try:
+            maps.append(decode(raw))
+        except (msgspec.DecodeError, RecursionError):
+            maps.append({})
+            demoted.add(j)
+    names = dict.fromkeys(maps[0])
+    if any(m.keys() != names.keys() for m in maps):
+        names = dict.fromkeys(name for m in maps for name in m)
+    fields, given = {}, {}
+    for name in names:
+        values = [m.get(name) for m in maps]
+        kinds = set(map(type, values))
+        column, sent, bad = None, None, ()
+        if kinds == {_Array}:
+            column = _joined(values, limits)
+        elif kinds <= {float, type(None)}:
+            column = np.array(values, dtype=np.float64)
+        if column is None:  # mixed forms, or a value that is not what it says: one by one
+            column, sent, bad = _one_by_one(values, limits)
+        fields[name] = column
+        if sent is not None:
+            given[name] = sent
+        demoted.update(bad)
+    return fields, given, sorted(demoted)
+
+
+class _Template:
+    """The bytes of one plain state's fields, and where in them each value is (a binary
+    array's data, a float64): another state's fields that are the same bytes but there hold
+    the same fields of the same shapes, each with its own values there. The first state's
+    fields are decoded and checked in full; the others are compared, not decoded."""
+
+    def __init__(self, raw: bytes, fields: dict, values: dict):
+        self.raw, self.fields, self.values = raw, fields, values  # name -> (start, dtype, shape)
+        fixed = np.ones(len(raw), dtype=bool)
+        for start, dtype, shape in values.values():
+            fixed[start : start + np.dtype(dtype).itemsize * math.prod(shape)] = False
+        self.fixed, self.bytes = fixed, np.frombuffer(raw, dtype=np.uint8)
+
+    _last: dict = {}  # limits -> the template of the last run
+
+    def holds(self, raw: bytes) -> bool:
+        """Whether these fields' bytes are the template's but for the values."""
+        return not (np.frombuffer(raw, dtype=np.uint8) != self.bytes)[self.fixed].any()
+
+    @classmethod
+    def of(cls, raw: bytes, limits: Limits) -> _Template | None:
+        try:
+            fields = _fields_decoder(limits.max_fields).decode(raw)
+        except (msgspec.DecodeError, RecursionError):
+            return None
+        for value in fields.values():  # (one row: the checks of a run's column)
+            if isinstance(value, _Array) and _joined([value], limits) is None:
+                return None
+        values = _value_places(raw)
+        if values is None or set(values) - set(fields):
+            return None
+        return cls(raw, fields, values)
+
+    @classmethod
+    def columns(cls, raws: list, limits: Limits) -> dict | None:
+        """The fields of states whose fields are the first's but for their values, as
+        columns; None where they are not (or the first's are not what it takes)."""
+        first, k = bytes(raws[0]), len(raws)
+        if list(map(len, raws)).count(len(first)) != k:
+            return None
+        key = (limits.max_fields, limits.max_array_elements)
+        template = cls._last.get(key)  # (a stream sends one layout run after run)
+        if template is None or len(template.raw) != len(first) or not template.holds(first):
+            template = cls._last[key] = cls.of(first, limits)
+            if template is None:
+                return None
+        rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(k, len(first))
+        if ((rows != template.bytes).any(axis=0) & template.fixed).any():
+            return None
+        out = {}
+        for name in template.fields:
+            place = template.values.get(name)
+            if place is None:  # nil in every row
+                out[name] = np.full(k, _NAN)
+                continue
+            start, dtype, shape = place
+            size = np.dtype(dtype).itemsize * math.prod(shape)
+            block = np.ascontiguousarray(rows[:, start : start + size])
+            out[name] = block.view(dtype).reshape((k, *shape)).astype(np.float64)
+        return out
+
+
+def _value_places(raw: bytes) -> dict | None:
+    """Where each field's value is in the msgpack bytes of a fields map: name -> (first
+    byte, dtype, shape) of a binary array's data or a float64 (big-endian); None for a form
+    this does not read (a value as an int, a float32, ...). Nil has no place (it is NaN)."""
+    try:
+        n, at = _header(raw, 0, _MAPS)
+        out = {}
+        for _ in range(n):
+            name, at = _string(raw, at)
+            if raw[at] == 0xC0:  # nil
+                at += 1
+            elif raw[at] == 0xCB:  # float64
+                out[name], at = (at + 1, ">f8", ()), at + 9
+            else:
+                entries, at = _header(raw, at, _MAPS)
+                dtype = shape = start = None
+                for _ in range(entries):
+                    key, at = _string(raw, at)
+                    if key == "data":
+                        size, at = _header(raw, at, _BINS)
+                        start, at = at, at + size
+                    elif key == "dtype":
+                        dtype, at = _string(raw, at)
+                    elif key == "shape":
+                        count, at = _header(raw, at, _ARRAYS)
+                        shape = []
+                        for _ in range(count):
+                            if raw[at] > 0x7F:  # (not a positive fixint: read in full)
+                                return None
+                            shape.append(raw[at])
+                            at += 1
+                    else:
+                        return None
+                if start is None or dtype is None or shape is None:
+                    return None
+                out[name] = (start, dtype, tuple(shape))  # (the wire's dtypes are numpy's)
+        return out if at == len(raw) else None
+    except (IndexError, KeyError, UnicodeDecodeError):
+        return None
+
+
+# msgpack headers: (first byte, last byte or None, length bytes) of the maps, arrays, bins
+_MAPS = ((0x80, 0x8F, 0), (0xDE, None, 2), (0xDF, None, 4))
+_ARRAYS = ((0x90, 0x9F, 0), (0xDC, None, 2), (0xDD, None, 4))
+_BINS = ((0xC4, None, 1), (0xC5, None, 2), (0xC6, None, 4))
+_STRS = ((0xA0, 0xBF, 0), (0xD9, None, 1), (0xDA, None, 2), (0xDB, None, 4))
+
+
+def _header(raw: bytes, at: int, kinds) -> tuple[int, int]:
+    """(the count or size a header of one of `kinds` says, where what follows begins)."""
+    byte = raw[at]
+    for first, last, width in kinds:
+        if last is not None and first <= byte <= last:
+            return byte - first, at + 1
+        if byte == first:
+            return int.from_bytes(raw[at + 1 : at + 1 + width], "big"), at + 1 + width
+    raise KeyError(byte)
+
+
+def _string(raw: bytes, at: int) -> tuple[str, int]:
+    size, at = _header(raw, at, _STRS)
+    return raw[at : at + size].decode("utf-8"), at + size
+
+
+def _joined(values: list, limits: Limits) -> np.ndarray | None:
+    """Binary arrays of one field as one column, their bytes joined; None unless they are
+    all of one dtype and shape, each holding it."""
+    first = values[0]
+    n = len(values)
+    if [v.dtype for v in values].count(first.dtype) != n:
+        return None
+    if [v.shape for v in values].count(first.shape) != n:
+        return None
+    count = math.prod(first.shape)
+    datas = [v.data for v in values]
+    if count > limits.max_array_elements:
+        return None
+    if list(map(len, datas)).count(count * P._ITEMSIZE[first.dtype]) != n:
+        return None
+    try:
+        arr = np.frombuffer(b"".join(datas), dtype=P.DTYPES[first.dtype])
+        return arr.reshape((n, *first.shape)).astype(np.float64)
+    except ValueError:  # (a dimension past what numpy indexes, beside a 0)
+        return None
+
+
+def _one_by_one(values: list, limits: Limits):
+    """Values of one field in several forms, each decoded on its own: (column, rows given,
+    rows whose value is not what it says)."""
+    arrays, bad = [], []
+    for j, v in enumerate(values):
+        if isinstance(v, _Array):
+            try:
+                v = P.decode_array({"dtype": v.dtype, "shape": v.shape, "data": v.data}, "",
+                                   limits)  # fmt: skip
+            except ProtocolError:
+                bad.append(j)
+                v = None
+        elif v is not None:
+            v = np.array(v, dtype=np.float64)
+        arrays.append(v)
+    column, sent = stacked(arrays)
+    return column, sent, bad
+
+
+def stacked(values: list):
+    """Each row's value of one field (an array, or None: not sent) as one column: (float64
+    array (n, ...) with NaN where a row sent none, the rows that sent one or None for all),
+    or (the list itself, None) where the rows disagree on the shape. nil (a NaN number) is
+    missing data: it fits any shape."""
+    n = len(values)
+    sent = [v is not None and not (v.shape == () and v != v) for v in values]
+    shapes = {v.shape for v, s in zip(values, sent, strict=True) if s}
+    if len(shapes) > 1:
+        return [v if s else None for v, s in zip(values, sent, strict=True)], None
+    shape = shapes.pop() if shapes else ()
+    if all(sent):
+        return np.stack(values).astype(np.float64, copy=False), None
+    column = np.full((n, *shape), _NAN)
+    for j, (v, s) in enumerate(zip(values, sent, strict=True)):
+        if s:
+            column[j] = v
+    return column, (None if not shape else np.array(sent))
+
+
+def _every_row(rows: list, plain: list, at: list[int], fields: dict, given: dict):
+    """The columns of all rows, where some took the full check (their fields as arrays)
+    beside the plain ones (`fields` of the plain rows `at`)."""
+    position = {i: j for j, i in enumerate(at)}
+    names = dict.fromkeys(fields)
+    for r, p in zip(rows, plain, strict=True):
+        if r is not None and p is None:
+            names.update(dict.fromkeys(r.fields))
+    out, marks = {}, {}
+    for name in names:
+        column, mark = fields.get(name), given.get(name)
+        values = []
+        for i, (r, p) in enumerate(zip(rows, plain, strict=True)):
+            if r is None:
+                values.append(None)
+            elif p is None:
+                values.append(r.fields.get(name))
+            else:
+                j = position[i]
+                sent = column is not None and (mark is None or mark[j])
+                values.append(column[j] if sent else None)
+        out[name], sent = stacked(values)
+        if sent is not None:
+            marks[name] = sent
+    return out, marks
+
+
+# -------------------------------------------------------------------------------- batches
+_FLAGS, _IDS, _NUMBERS = {bool, type(None)}, {int, str}, P._NUMBERS
+
+
+def decode_batch(payload, group: str, limits: Limits | None = None) -> Columns:
+    """A `cep/batch/<group>/state` message (msgpack bytes or a decoded map) as `Columns`.
+    Message-wide problems raise ProtocolError; a bad row is one of the columns' `errors`
+    and the other rows stand."""
+    limits = limits or Limits()
+    msg = P.unpack(payload, limits) if isinstance(payload, bytes | bytearray) else payload
+    if not isinstance(msg, dict):
+        raise ProtocolError(P.NOT_A_MAP, f"a batch is a map, got {type(msg).__name__}")
+    P._check_version(msg)
+    env = msg.get("env")
+    if not isinstance(env, list) or not env:
+        raise ProtocolError(P.MISSING_FIELD, "field 'env' must be a non-empty array of ids")
+    n = len(env)
+    if n > limits.max_batch:
+        raise ProtocolError(
+            P.TOO_LARGE, f"{n} environments exceed the batch limit of {limits.max_batch}"
+        )
+    columns = {
+        k: _column(msg, k, n, required=k in ("episode", "step", "seq"))
+        for k in ("episode", "step", "seq", "t")
+    }
+    reset = msg.get("reset")
+    if reset is None:
+        reset = [False] * n
+    # type sets rather than a Python loop per row: msgpack gives exact bool, int, str, None
+    if not isinstance(reset, list) or len(reset) != n or not set(map(type, reset)) <= _FLAGS:
+        raise ProtocolError(P.BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
+    detail = msg.get("detail", True)
+    if not isinstance(detail, bool):
+        raise ProtocolError(
+            P.BAD_TYPE, "field 'detail' must be a boolean (false: no 'fired' and 'active' back)"
+        )
+    fields = P._decode_fields(msg, limits, rows=n)
+    for name, arr in fields.items():
+        if arr.ndim == 0 or arr.shape[0] != n:
+            raise ProtocolError(
+                P.BAD_SHAPE,
+                f"field 'fields.{name}' has shape {list(arr.shape)}; "
+                f"its leading dimension must be the batch's {n}",
+            )
+    action = msg.get("action")
+    if action is not None:  # not evaluated, but a malformed one is still bad input
+        action = P.decode_array(action, "action", limits)
+        if action.ndim != 2 or action.shape[0] != n:
+            raise ProtocolError(
+                P.BAD_SHAPE, f"field 'action' has shape {list(action.shape)}, not [{n}, actions]"
+            )
+    errors: dict[int, ProtocolError] = {}
+    if not set(map(type, env)) <= _IDS:
+        for i, e in enumerate(env):
+            if e is None or isinstance(e, bool) or not isinstance(e, int | str):
+                errors[i] = ProtocolError(P.BAD_TYPE, f"env[{i}] must be an integer or a string")
+    seq = columns["seq"]
+    for key in ("seq", "episode", "step"):
+        col = columns[key]
+        bad = ~np.isfinite(col)
+        frac = np.isfinite(col) & ((col != np.round(col)) | (np.abs(col) > MAX_WHOLE))
+        for i in np.flatnonzero(bad | frac):
+            if int(i) in errors:
+                continue
+            code = P.NON_FINITE if bad[i] else P.BAD_TYPE
+            what = "is missing or not finite" if bad[i] else "must be a whole number (+-2**53)"
+            errors[int(i)] = ProtocolError(code, f"{key}[{i}] {what}", _known_seq(seq[i]), env[i])
+    t = columns["t"]
+    for i in np.flatnonzero(np.isinf(t)):
+        errors.setdefault(
+            int(i), ProtocolError(P.NON_FINITE, f"t[{i}] is not finite", _known_seq(seq[i]), env[i])
+        )
+    whole = {k: np.where(np.isfinite(c) & (np.abs(c) <= MAX_WHOLE), c, 0.0)
+             for k, c in columns.items() if k != "t"}  # fmt: skip
+    sizes = np.full(n, -1 if action is None else action.shape[1], dtype=np.int64)
+    return Columns(
+        list(env), [str(e) for e in env], whole["episode"], whole["step"], whole["seq"], t,
+        np.array(reset, dtype=bool), fields, action_size=sizes, actions=action, errors=errors,
+        group=group, detail=detail,
+    )  # fmt: skip
+
+
+def _column(msg: dict, key: str, n: int, required: bool) -> np.ndarray:
+    value = msg.get(key)
+    if value is None:
+        if required:
+            raise ProtocolError(P.MISSING_FIELD, f"missing field {key!r} (an array of {n})")
+        return np.full(n, _NAN)
+    if isinstance(value, dict):
+        arr = P.decode_array(value, key, Limits())
+    elif isinstance(value, list):
+        if not set(map(type, value)) <= _NUMBERS:  # a bool is not a number here
+            raise ProtocolError(P.BAD_TYPE, f"field {key!r} must be an array of numbers")
+        # None becomes NaN: missing, rejected below for the columns that need a value
+        arr = np.array(value, dtype=np.float64)
+    else:
+        raise ProtocolError(P.BAD_TYPE, f"field {key!r} must be an array of {n}")
+    if arr.shape != (n,):
+        raise ProtocolError(
+            P.BAD_SHAPE,
+            f"field {key!r} has shape {list(arr.shape)}, the batch has {n} environments",
+        )
+    return arr
+
+
+def _known_seq(value: float) -> int | None:
+    """A batch row's seq for its error message, if it is one."""
+    return int(value) if np.isfinite(value) and abs(value) <= MAX_WHOLE else None
