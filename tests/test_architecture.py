@@ -101,3 +101,12 @@ def test_every_package_is_installed():
                 relative = init.parent.relative_to(home).parts
                 found.add(".".join((top, *relative)))
     assert found - listed == set(), "packages missing from pyproject.toml's [tool.setuptools]"
+
+
+@pytest.mark.parametrize("path, name, is_package", list(modules()), ids=lambda v: str(v))
+def test_nothing_imports_a_private_module_of_numpy(path, name, is_package):
+    """numpy's private modules (numpy._core, ...) change between releases without notice."""
+    for target, line in imports(path, name, is_package, top_level_only=False):
+        parts = (target or "").split(".")
+        private = parts[0] == "numpy" and any(p.startswith("_") for p in parts[1:2])
+        assert not private, f"{path.relative_to(ROOT)}:{line} imports {target}"

@@ -133,7 +133,7 @@ def test_a_failed_tick_leaves_the_engine_as_it_was(monkeypatch):
                         sup.step(fields, step=[m["step"]])
             fb = sup.step(fields, step=[m["step"]])
             out.append((float(fb.reward[0]), fb.fired(0)))
-        return out, sup._state.arrays
+        return out, sup.executor.state.arrays
 
     plain, plain_state = run(None)
     assert any(f["condition"] == "Approach" for _, fired in plain[place:] for f in fired)

@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.coco import STANDING
-from cep_supervisor.engine.kernels import count_nonzero as _count
 
 from . import links
 from .selffilter import (
@@ -42,6 +41,8 @@ from .selffilter import (
     FilterConfig,
     SelfFilter,
 )
+
+_count = np.count_nonzero
 
 _RULES = {"confidence": BY_CONFIDENCE, "bones": BY_BONES, "motion": BY_MOTION,
           "lost frame": BY_LOST_FRAME}  # fmt: skip

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from cep_supervisor.engine.kernels import count_nonzero as _count
-
 from . import scene
+
+_count = np.count_nonzero
 
 CONTROL_DT = 0.01  # s: the model's dt (one tick)
 WORKSPACE_LOW = np.array([0.35, -0.4])

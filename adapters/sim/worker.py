@@ -26,9 +26,10 @@ import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton import links
 from cep_supervisor.adapters.camera_skeleton.coco import STANDING, WALKING
-from cep_supervisor.engine.kernels import count_nonzero as _count
 
 from . import scene
+
+_count = np.count_nonzero
 
 FLOOR_Z = -0.9  # the floor, below the table top on which the robot stands
 SPOTS = {"behind": (-0.45, 0.0), "left": (0.45, 0.55), "right": (0.45, -0.55)}

@@ -15,9 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 from .feedback import Feedback
-from .kernels import count_nonzero as _count
 from .plan import TERM_FAILURE, TERM_SUCCESS, Plan
 from .tick import TickContext
+
+_count = np.count_nonzero
 
 
 class Diagnose:

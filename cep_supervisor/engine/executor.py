@@ -1,8 +1,27 @@
-"""The numpy executor: runs a plan tick by tick as a fixed sequence of numpy operations over
-the batch, whatever the number of environments (docs/architecture.md).
+"""The executor contract, and the numpy executor (docs/architecture.md, "Executors").
 
-Order within a tick: episode boundaries, the histories, level I (observations), level II
-(situations, then steps), the trajectory paths, level III (diagnosis).
+An executor runs a plan's ticks and owns the per-environment state in the form it runs on;
+the `Supervisor` holds one and talks to it through these calls only:
+
+    tick(rows, fields, shapes, step, t, episode, reset) -> Feedback
+        one sample per row: `rows` distinct engine rows (int64, below `capacity`); `fields`
+        name -> float64 (n, ...) arrays already checked against `shapes` (the field shapes
+        fixed so far and those this tick shows first; a field the samples lack may be
+        absent); `step` float64, `t` float64 with NaN where a sample has none (or None),
+        `episode` int64, `reset` bool (or None). A tick that raises changes no state.
+    grow(capacity), compact(keep, capacity), reset(rows)
+        room for more rows; keep rows `keep` only, renumbered 0..; forget rows (their next
+        sample starts afresh)
+    capacity, state_bytes(), columns()
+        rows held; memory held; the state as the numpy executor's columns (`state.State`),
+        which another executor takes over (the state goes with a change of executor)
+
+An executor that cannot take a model, or a tick's new field shapes, raises `Unsupported`.
+
+The numpy executor is the reference: a fixed sequence of numpy operations over the batch,
+whatever the number of environments. Order within a tick: episode boundaries, the
+histories, level I (observations), level II (situations, then steps), the trajectory
+paths, level III (diagnosis).
 """
 
 from __future__ import annotations
@@ -14,17 +33,25 @@ from .diagnose import Diagnose
 from .feedback import Feedback
 from .interpret import Interpret
 from .kernels import NumpyKernels
-from .kernels import count_nonzero as _count
 from .observe import Observe
 from .plan import Plan
+from .state import State
 from .tick import TickContext
+
+_count = np.count_nonzero
+
+
+class Unsupported(Exception):
+    """A model (or field shapes) an executor cannot take; the reason says why. Raised before
+    the executor changes anything: the Supervisor hands the state to the numpy executor."""
 
 
 class NumpyExecutor:
     name = "numpy"
 
-    def __init__(self, plan: Plan):
+    def __init__(self, plan: Plan, capacity: int = 1, state: State | None = None):
         self.plan = plan
+        self.state = state if state is not None else State(plan.layout, capacity)
         self.kernels = kernels = NumpyKernels(plan)
         self.observe = Observe(plan, kernels)
         self.situations = Interpret(plan.situations, kernels)
@@ -35,12 +62,52 @@ class NumpyExecutor:
         self.paths_by_key = {(p.observation, p.step): p for p in plan.paths}
         self.n_cache = kernels.n_cache  # (every kernel is built by now)
 
-    def context(self, **inputs) -> TickContext:
-        return TickContext(
-            observers=self.plan.observers, paths=self.paths_by_key, n_cache=self.n_cache, **inputs
-        )
+    # ------------------------------------------------------------------------ the contract
+    @property
+    def capacity(self) -> int:
+        return self.state.capacity
 
-    def tick(self, ctx: TickContext, env, episode, fresh) -> Feedback:
+    def grow(self, capacity: int) -> None:
+        self.state.grow(capacity)
+
+    def compact(self, keep: np.ndarray, capacity: int) -> None:
+        self.state.compact(keep, capacity)
+
+    def reset(self, rows) -> None:
+        self.state.arrays[self.plan.env.seen][rows] = False
+
+    def state_bytes(self) -> int:
+        return self.state.nbytes()
+
+    def columns(self) -> State:
+        return self.state
+
+    def tick(self, rows, fields, shapes, step, t, episode, reset) -> Feedback:
+        n, st = len(step), self.state
+        # the batch's state rows: None (all of them, in order: no gather and scatter), a
+        # slice (an ascending run: contiguous copies), or the indices themselves
+        first = int(rows[0]) if n else 0
+        if n and rows[-1] - first == n - 1 and (n == 1 or not _count(np.diff(rows) != 1)):
+            selection = None if n == st.capacity else slice(first, first + n)
+        else:
+            selection = rows
+        dt = self.plan.model.dt
+        t = step * dt if t is None else np.where(np.isnan(t), step * dt, t)
+        L = st.gather(selection)
+        e = self.plan.env
+        fresh = (episode != L[e.episode]) | ~L[e.seen]  # a new episode: close the old one
+        if reset is not None:
+            fresh |= reset
+        ctx = TickContext(
+            n=n, rows=selection, state=st, local=L, fields=fields, shapes=shapes, step=step,
+            t=t, observers=self.plan.observers, paths=self.paths_by_key, n_cache=self.n_cache,
+        )  # fmt: skip
+        fb = self._levels(ctx, rows, episode, fresh)
+        st.scatter(selection, L)
+        return fb
+
+    # ------------------------------------------------------------------------ the levels
+    def _levels(self, ctx: TickContext, env, episode, fresh) -> Feedback:
         """One tick over the context's rows; `fresh` marks the rows that start an episode."""
         plan, L = self.plan, ctx.local
         events: list = []

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import count_nonzero as _count
 from .plan import ElementPlan
 from .tick import TickContext
+
+_count = np.count_nonzero
 
 
 class Interpret:

@@ -16,13 +16,8 @@ import numpy as np
 
 from ..lang import ir
 
-try:  # numpy >= 2
-    from numpy._core.multiarray import count_nonzero
-except ImportError:  # pragma: no cover
-    count_nonzero = np.count_nonzero
-
 NAN = np.nan
-_count = count_nonzero  # batch-wide "any"/"all" tests; the C function, without dispatch
+_count = np.count_nonzero  # batch-wide "any"/"all" tests
 
 _CMP_T = {
     "<": np.less,

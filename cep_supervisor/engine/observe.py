@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import count_nonzero as _count
 from .plan import ObservationPlan, Plan
 from .tick import TickContext
+
+_count = np.count_nonzero
 
 NAN = np.nan
 

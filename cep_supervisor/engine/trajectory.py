@@ -74,6 +74,19 @@ STAT_SHAPES = {  # the running sums kept per environment
 }
 
 
+def _offsets() -> tuple[dict[str, int], int]:
+    at, out = 0, {}
+    for name, shape in STAT_SHAPES.items():
+        out[name] = at
+        at += int(np.prod(shape, dtype=np.int64))
+    return out, at
+
+
+#: where each running sum starts in a path's columns laid one after the other, and their
+#: width: the compiled executor keeps a path as one column range
+STAT_OFFSETS, STAT_WIDTH = _offsets()
+
+
 def empty_stats(n: int) -> dict[str, np.ndarray]:
     return {k: np.zeros((n,) + s) for k, s in STAT_SHAPES.items()}
 

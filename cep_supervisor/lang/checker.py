@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from . import ir
 from . import syntax as S
 from .ir import BOOL, NUM
+from .shapes import ShapeError, broadcast, call_shape, index_shape
 
 #: Functions of property expressions and constraints (docs/language.md).
 FUNCTIONS = (
@@ -68,36 +69,14 @@ def suggest(name: str, options) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _broadcast(a: tuple | None, b: tuple | None, node: S.Node) -> tuple | None:
-    if a is None or b is None:
-        return None
-    out = []
-    for x, y in zip(
-        reversed((1,) * (len(b) - len(a)) + a), reversed((1,) * (len(a) - len(b)) + b), strict=True
-    ):
-        if x != y and 1 not in (x, y):
-            raise TypeProblem(f"shapes {a} and {b} do not broadcast", node.line, node.column)
-        out.append(max(x, y))
-    return tuple(reversed(out))
-
-
-def _index_shape(shape: tuple | None, index: tuple, node: S.Node) -> tuple | None:
-    if shape is None:
-        return None
-    if len(index) > len(shape):
-        raise TypeProblem(f"too many indices for a value of shape {shape}", node.line, node.column)
-    out = []
-    for dim, idx in zip(shape, index, strict=False):
-        if isinstance(idx, int):
-            if not -dim <= idx < dim:
-                raise TypeProblem(
-                    f"index {idx} is out of range for a dimension of size {dim}",
-                    node.line,
-                    node.column,
-                )
-        else:
-            out.append(len(range(*idx.indices(dim))))
-    return tuple(out) + tuple(shape[len(index) :])
+def _shaped(rule, *args, node: S.Node, nodes=()):
+    """A shape rule (`shapes.py`) applied at `node`: its ShapeError as this model's
+    TypeProblem, placed at the operand at fault where it names one."""
+    try:
+        return rule(*args)
+    except ShapeError as exc:
+        at = nodes[exc.arg] if exc.arg is not None and nodes else node
+        raise TypeProblem(str(exc), at.line, at.column) from None
 
 
 class Checker:
@@ -242,7 +221,7 @@ class Checker:
             if t.op == "/" and y == 0:
                 raise TypeProblem("division by zero", t.right.line, t.right.column)
             return self.b.const({"+": x + y, "-": x - y, "*": x * y, "/": x / y if y else 0}[t.op])
-        shape = _broadcast(left.shape, right.shape, t)
+        shape = _shaped(broadcast, left.shape, right.shape, node=t)
         return self.b.make(ir.Arith, (left, right), shape, op=t.op)
 
     def _vector(self, t: S.Vector, scope: Scope, seconds: bool) -> ir.Node:
@@ -255,7 +234,7 @@ class Checker:
     def _subscript(self, t: S.Subscript, scope: Scope, seconds: bool) -> ir.Node:
         target = self._value(self._expr(t.target, scope, seconds), t.target)
         index = tuple((i.start, i.stop, i.step) if isinstance(i, slice) else i for i in t.index)
-        shape = _index_shape(target.shape, t.index, t)
+        shape = _shaped(index_shape, target.shape, index, node=t)
         return self.b.make(ir.Index, (target,), shape, index=index)
 
     # ----------------------------------------------------------------------------------- parts
@@ -466,32 +445,7 @@ class Checker:
             return b.make(ir.IsFinite, tuple(args))
         if name == "first":
             return b.make(ir.First, tuple(args), shapes[0])
-        if name in ("abs", "sqrt"):
-            shape = shapes[0]
-        elif name == "norm" or (name in ("min", "max") and len(args) == 1):
-            if shapes[0] == ():
-                shape = ()
-            else:
-                shape = shapes[0][:-1] if shapes[0] is not None else None
-        elif name in ("min", "max", "clip"):
-            shape = shapes[0]
-            for s in shapes[1:]:
-                shape = _broadcast(shape, s, t)
-        else:  # nearest, min_distance
-            pts, p = shapes
-            if pts is not None and len(pts) != 2:
-                raise TypeProblem(
-                    f"{name}(points, p) needs points of shape (K, D), got {pts}",
-                    t.args[0].line,
-                    t.args[0].column,
-                )
-            if pts is not None and p is not None and p != pts[1:]:
-                raise TypeProblem(
-                    f"{name}(points, p): p has shape {p}, the points' rows {pts[1:]}",
-                    t.args[1].line,
-                    t.args[1].column,
-                )
-            shape = (pts[1:] if pts is not None else None) if name == "nearest" else ()
+        shape = _shaped(call_shape, name, shapes, node=t, nodes=t.args)
         return b.make(ir.Call, tuple(args), shape, func=name)
 
 

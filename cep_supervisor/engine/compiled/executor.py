@@ -1,12 +1,15 @@
 """The compiled executor: a model's tick generated from its plan (`codegen.py`), compiled by
-numba, cached on disk, and run in place on the packed state (docs/architecture.md).
+numba, cached on disk, and run in place on the packed state (docs/architecture.md). It keeps
+the executor contract (`engine/executor.py`).
 
 The packed state holds the numpy executor's columns, one column range per slot in one float64,
-one int64 and one bool matrix, so that a tick of either executor can follow a tick of the
-other (`PackedState.of_columns`, `to_columns`). The kernel's source is written to the cache
-(`~/.cache/cep-supervisor/kernels`, or `$CEP_SUPERVISOR_CACHE`), named by the hash of itself and
-of the versions that compile it, and numba caches its machine code beside it: a model compiles
-once per machine, and a later start loads it.
+one int64 and one bool matrix (`PackedState.of_columns`, `to_columns`): the state goes from
+one executor to the other when they take turns. A kernel is specialised to the field shapes
+(`Kernel`); a tick that shows a field's shape for the first time gets a kernel of its own.
+A kernel's source is written to the cache (`~/.cache/cep-supervisor/kernels`, or
+`$CEP_SUPERVISOR_CACHE`), named by the hash of itself and of the versions that compile it,
+and numba caches its machine code beside it: a model compiles once per machine, and a later
+start loads it.
 """
 
 from __future__ import annotations
@@ -26,9 +29,10 @@ import numpy as np
 
 from ..feedback import Feedback
 from ..plan import Plan
+from ..state import State
 from .codegen import CODEGEN_VERSION, Generator, Unsupported
 
-__all__ = ["CompiledExecutor", "PackedState", "Unsupported", "cache_dir"]
+__all__ = ["CompiledExecutor", "Kernel", "PackedState", "Unsupported", "cache_dir"]
 
 
 def cache_dir() -> Path:
@@ -161,9 +165,98 @@ def kernel_status(plan: Plan, field_shapes: dict) -> tuple[bool, str]:
 
 
 class CompiledExecutor:
-    """One model's compiled tick, for one set of field shapes."""
+    """The compiled executor: a kernel for the field shapes seen so far, on the packed state
+    (made of the columns it was given at its first tick). `Unsupported` (at construction, or
+    from a tick that shows new field shapes, before it changes anything) says why it cannot
+    take the model."""
 
     name = "compiled"
+
+    def __init__(self, plan: Plan, shapes: dict, capacity: int = 1, state: State | None = None,
+                 progress=None):  # fmt: skip
+        self.plan, self._progress = plan, progress
+        self._state = state if state is not None else State(plan.layout, capacity)
+        self._packed: PackedState | None = None
+        self.kernel: Kernel | None = None
+        self._no_reset: dict[int, np.ndarray] = {}
+        wanted = self._wanted(shapes)
+        if any(v is None for v in wanted.values()):  # specialised to them: the first tick
+            self.reason = "waits for the fields' shapes"
+        else:
+            self._kernel_for(shapes)
+
+    def _wanted(self, shapes: dict) -> dict:
+        return {name: shapes.get(name) for name in self.plan.fields_read}
+
+    def _kernel_for(self, shapes: dict) -> Kernel:
+        """The kernel for these field shapes (made, or loaded, when they are new)."""
+        known = {k: tuple(v) for k, v in self._wanted(shapes).items() if v is not None}
+        kernel = self.kernel
+        if kernel is None or kernel.field_shapes != known:
+            kernel = Kernel(self.plan, self._wanted(shapes), progress=self._progress)
+            if self._packed is not None:  # another layout: through the columns
+                self._packed.to_columns(self._state)
+                self._packed = None
+            self.kernel = kernel
+            self.reason = (
+                "loaded from the cache" if kernel.cached else
+                f"compiled in {kernel.compile_seconds:.1f} s"
+            )  # fmt: skip
+        return kernel
+
+    @property
+    def capacity(self) -> int:
+        return self._state.capacity if self._packed is None else self._packed.capacity
+
+    def grow(self, capacity: int) -> None:
+        self._state.grow(capacity)
+        if self._packed is not None:
+            self._packed.grow(capacity)
+
+    def compact(self, keep: np.ndarray, capacity: int) -> None:
+        if self._packed is not None:
+            self._packed.compact(keep, capacity)
+            self._state.capacity = capacity  # (its columns were dropped when it was packed)
+        else:
+            self._state.compact(keep, capacity)
+
+    def reset(self, rows) -> None:
+        if self._packed is None:
+            self._state.arrays[self.plan.env.seen][rows] = False
+            return
+        _, start, _ = self._packed.layout.columns[self.plan.env.seen]
+        self._packed.B[rows, start] = False
+
+    def state_bytes(self) -> int:
+        packed = self._packed.nbytes() if self._packed is not None else 0
+        return packed + self._state.nbytes()
+
+    def columns(self) -> State:
+        if self._packed is not None:
+            self._packed.to_columns(self._state)
+            self._packed = None
+        return self._state
+
+    def tick(self, rows, fields, shapes, step, t, episode, reset) -> Feedback:
+        kernel = self._kernel_for(shapes)
+        if self._packed is None:  # the packed form is the live one from now on, and the
+            self._packed = PackedState.of_columns(self.plan, kernel.layout, self._state)
+            self._state.drop_columns()  # columns dropped (no second copy; `columns` remakes)
+        n = len(step)
+        if reset is None:
+            reset = self._no_reset.get(n)
+            if reset is None:
+                reset = self._no_reset[n] = np.zeros(n, dtype=bool)
+        args = kernel.arguments_of(fields, n)
+        return kernel.run(self._packed, rows, rows, args, step, _NO_T if t is None else t,
+                          episode, reset)  # fmt: skip
+
+
+_NO_T = np.zeros(0)  # no timestamps: the kernel takes step x dt
+
+
+class Kernel:
+    """One model's compiled tick, for one set of field shapes."""
 
     def __init__(self, plan: Plan, field_shapes: dict, progress=None):
         generator = Generator(plan, field_shapes)  # Unsupported: the reason it cannot
@@ -284,7 +377,7 @@ class _KernelFeedback(Feedback):
     and its lists of fired conditions, intervals and events are made from them, each when
     first read (a tick costs microseconds here, and most callers read a few)."""
 
-    def __init__(self, executor: CompiledExecutor, of, oi, ob, env, episode, step, t):
+    def __init__(self, executor: Kernel, of, oi, ob, env, episode, step, t):
         self.env, self.episode, self.step = env, episode, step
         self._executor, self._of, self._oi, self._ob, self._t = executor, of, oi, ob, t
 

@@ -16,7 +16,11 @@ NAN = math.nan
 INF = math.inf
 STRAIGHT = T.STRAIGHT
 TO_DEGREES = 180.0 / math.pi
-PATH_WIDTH = 49  # count 1, first 3, last 3, s1 3, s2 9, s3 27, cross 3 (trajectory.STAT_SHAPES)
+# a path's running sums: one column range, each sum at its offset (trajectory.STAT_SHAPES)
+PATH_WIDTH = T.STAT_WIDTH
+_COUNT, _FIRST, _LAST = T.STAT_OFFSETS["count"], T.STAT_OFFSETS["first"], T.STAT_OFFSETS["last"]
+_S1 = T.STAT_OFFSETS["s1"]
+_S2, _S3, _CROSS = T.STAT_OFFSETS["s2"], T.STAT_OFFSETS["s3"], T.STAT_OFFSETS["cross"]
 
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -73,26 +77,27 @@ def add_point(F, r, base, px, py, pz, restart):
             F[r, base + k] = 0.0
     if not (isfin(px) and isfin(py) and isfin(pz)):
         return
-    count = F[r, base]
+    count = F[r, base + _COUNT]
     if count == 0.0:
-        F[r, base + 1], F[r, base + 2], F[r, base + 3] = px, py, pz
-    q0, q1, q2 = px - F[r, base + 1], py - F[r, base + 2], pz - F[r, base + 3]
-    l0, l1, l2 = F[r, base + 4], F[r, base + 5], F[r, base + 6]
-    c = base + 46
+        F[r, base + _FIRST], F[r, base + _FIRST + 1], F[r, base + _FIRST + 2] = px, py, pz
+    q0, q1, q2 = (px - F[r, base + _FIRST], py - F[r, base + _FIRST + 1],
+                  pz - F[r, base + _FIRST + 2])  # fmt: skip
+    l0, l1, l2 = F[r, base + _LAST], F[r, base + _LAST + 1], F[r, base + _LAST + 2]
+    c = base + _CROSS
     F[r, c] = F[r, c] + (l1 * q2 - l2 * q1)
     F[r, c + 1] = F[r, c + 1] + (l2 * q0 - l0 * q2)
     F[r, c + 2] = F[r, c + 2] + (l0 * q1 - l1 * q0)
-    F[r, base + 4], F[r, base + 5], F[r, base + 6] = q0, q1, q2
-    F[r, base] = count + 1.0
+    F[r, base + _LAST], F[r, base + _LAST + 1], F[r, base + _LAST + 2] = q0, q1, q2
+    F[r, base + _COUNT] = count + 1.0
     q = (q0, q1, q2)
     for a in range(3):
-        F[r, base + 7 + a] = F[r, base + 7 + a] + q[a]
+        F[r, base + _S1 + a] = F[r, base + _S1 + a] + q[a]
     for a in range(3):
         for b in range(3):
             qq = q[a] * q[b]
-            F[r, base + 10 + 3 * a + b] = F[r, base + 10 + 3 * a + b] + qq
+            F[r, base + _S2 + 3 * a + b] = F[r, base + _S2 + 3 * a + b] + qq
             for k in range(3):
-                s = base + 19 + 9 * a + 3 * b + k
+                s = base + _S3 + 9 * a + 3 * b + k
                 F[r, s] = F[r, s] + qq * q[k]
 
 
@@ -141,10 +146,10 @@ def smallest_eigenvector(m):
 def path_features(F, r, base, epsilon):
     """(known, angle in degrees, radius, linear distance, direction x, y, z) of row r's path:
     unknown below 3 points or a movement shorter than epsilon (trajectory.features)."""
-    count = F[r, base]
+    count = F[r, base + _COUNT]
     l = np.empty(3)
     for a in range(3):
-        l[a] = F[r, base + 4 + a]
+        l[a] = F[r, base + _LAST + a]
     length = math.sqrt(l[0] * l[0] + l[1] * l[1] + l[2] * l[2])
     if not (count >= 3.0 and length >= epsilon):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -155,12 +160,12 @@ def path_features(F, r, base, epsilon):
     s3 = np.empty((3, 9))
     cross = np.empty(3)
     for a in range(3):
-        mu[a] = F[r, base + 7 + a] / safe_n
-        cross[a] = F[r, base + 46 + a]
+        mu[a] = F[r, base + _S1 + a] / safe_n
+        cross[a] = F[r, base + _CROSS + a]
         for b in range(3):
-            s2[a, b] = F[r, base + 10 + 3 * a + b]
+            s2[a, b] = F[r, base + _S2 + 3 * a + b]
         for k in range(9):
-            s3[a, k] = F[r, base + 19 + 9 * a + k]
+            s3[a, k] = F[r, base + _S3 + 9 * a + k]
     m2 = np.empty((3, 3))
     for a in range(3):
         for b in range(3):
