@@ -32,10 +32,13 @@ class HriEnvironments:
     """The built-in HRI disassembly simulation (adapters/sim)."""
 
     model: Model | str = "hri_disassembly"
+    backend: str | None = None  # the in-process engine's executor (auto | numpy | compiled)
     label = "the HRI disassembly simulation"
 
     def make(self, n: int, supervisor=None, training: bool = True):
-        return HriDisassemblyVectorEnv(n, model=self.model, supervisor=supervisor)
+        return HriDisassemblyVectorEnv(
+            n, model=self.model, supervisor=supervisor, backend=self.backend
+        )
 
     def check(self) -> None:
         """The model compiles (a ModelError that lists its problems otherwise)."""
@@ -50,7 +53,7 @@ class GymEnvironments:
     the supervisor's verdict and counts it."""
 
     def __init__(self, env_id: str, model: Model | str, fields: str | None = None,
-                 reward: str = "supervisor"):  # fmt: skip
+                 reward: str = "supervisor", backend: str | None = None):  # fmt: skip
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; one of {', '.join(REWARDS)}")
         self.env_id = env_id
@@ -58,6 +61,7 @@ class GymEnvironments:
         self.fields_ref = fields
         self.fields = load_fields_function(fields) if fields else None
         self.reward = reward
+        self.backend = backend
         self.label = env_id
 
     def make(self, n: int, supervisor=None, training: bool = True) -> SupervisorVectorEnv:
@@ -72,6 +76,7 @@ class GymEnvironments:
             self.model,
             fields=self.fields,
             reward=self.reward if training else "supervisor",
+            backend=self.backend,
         )
 
     def check(self) -> None:
@@ -131,10 +136,10 @@ def environments_of(run) -> HriEnvironments | GymEnvironments:
             raise ValueError("--reward env is for a Gymnasium environment (--env GYM_ID)")
         if run.fields is not None:
             raise ValueError("--fields is for a Gymnasium environment (--env GYM_ID)")
-        return HriEnvironments(run.model or "hri_disassembly")
+        return HriEnvironments(run.model or "hri_disassembly", run.backend)
     if run.model is None:
         raise ValueError(f"environment {run.env!r}: give the model that judges it (--model)")
-    return GymEnvironments(run.env, run.model, run.fields, run.reward)
+    return GymEnvironments(run.env, run.model, run.fields, run.reward, run.backend)
 
 
 def spaces_of(env) -> tuple[int, int]:

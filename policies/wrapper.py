@@ -128,6 +128,7 @@ class SupervisorVectorEnv(VectorEnv):
         reward: str = "supervisor",
         corrective: bool = False,
         make_kwargs: dict | None = None,
+        backend: str | None = None,
     ):
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; one of {', '.join(REWARDS)}")
@@ -141,7 +142,7 @@ class SupervisorVectorEnv(VectorEnv):
         self.fields_key = fields_key
         self.reward = reward
         self.corrective = corrective
-        self.supervisor = Supervisor(self.model, num_envs)
+        self.supervisor = Supervisor(self.model, num_envs, backend=backend)
         self.single_observation_space = first.observation_space
         self.single_action_space = first.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)

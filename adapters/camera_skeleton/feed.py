@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cep_supervisor.adapters.camera_skeleton.coco import STANDING
+from cep_supervisor.service.options import option
 
 from . import links
 from .selffilter import (
@@ -53,17 +54,26 @@ POINTS, PHANTOM, SWAP = 1, 2, 3
 
 @dataclass(frozen=True)
 class FaultConfig:
-    noise: float = 0.02  # m, per axis: uniform in [-noise, noise]
-    camera_hz: float | None = None  # None: a frame every control tick
-    latency: int = 0  # frames
-    drop: float = 0.0  # probability that a frame is lost
-    low_confidence: float = 0.0  # probability that a keypoint's confidence is low
+    """The tracker's faults (the command line's "skeleton-tracker faults": the options
+    declared here)."""
+
+    # m, per axis: uniform in [-noise, noise]
+    noise: float = option(0.02, "m per axis (default 0.02)", type=float)
+    # None: a frame every control tick
+    camera_hz: float | None = option(None, "camera rate (default: every control tick)", type=float)
+    latency: int = option(0, "frames of latency", type=int)  # frames
+    drop: float = option(0.0, "probability a frame is lost", type=float)
+    # probability that a keypoint's confidence is low
+    low_confidence: float = option(0.0, "per keypoint probability", type=float)
     min_confidence: float = 0.5  # below it a keypoint is not tracked (NaN)
-    misidentify: float = 0.0  # probability per frame that a misidentification starts
+    # probability per frame that a misidentification starts
+    misidentify: float = option(0.0, "per frame probability", type=float)
     misidentify_frames: tuple[int, int] = (10, 40)  # its length, uniform
     misidentify_points: int = 4  # keypoints that snap onto the robot's links
-    phantom: float = 0.0  # probability per frame that the robot is taken for the person
-    swap: float = 0.0  # probability per frame that worker and phantom start swapping
+    # probability per frame that the robot is taken for the person
+    phantom: float = option(0.0, "per frame probability: robot taken for a person", type=float)
+    # probability per frame that worker and phantom start swapping
+    swap: float = option(0.0, "per frame probability: worker/phantom swaps", type=float)
     swap_frames: tuple[int, int] = (1, 5)  # frames between two identity swaps, uniform
     phantom_scale: tuple[float, float] = (0.9, 1.1)  # the phantom's size, the worker's = 1
 

@@ -190,3 +190,16 @@ class SimulatedRobot:
 
     def stop(self) -> None:
         self._stop.set()
+
+
+def simulated_link(interface: str = "virtual", channel: str = "cep-iiwa"):
+    """The simulated LBR iiwa on one end of a CAN bus and the simulation's physics on the
+    other (the deployment path: policy -> link -> robot), stepped lock-step."""
+    from .link import LinkedPhysics, RobotLink, open_bus
+
+    robot_bus, controller_bus = open_bus(interface, channel), open_bus(interface, channel)
+    robot = SimulatedRobot(robot_bus)
+    return LinkedPhysics(
+        RobotLink(controller_bus), reset_robot=robot.reset, pump=robot.step,
+        owns=(robot_bus, controller_bus), config=robot.physics.config,  # the same limits
+    )  # fmt: skip

@@ -49,6 +49,46 @@ class Summary:
             out[e.scenario].append(e)
         return dict(sorted(out.items()))
 
+    def means(self, episodes: list[EpisodeResult] | None = None) -> tuple[str, str]:
+        """The mean return and mean episode length (of some episodes), as table cells."""
+        episodes = self.episodes if episodes is None else episodes
+        return (f"{np.mean([e.ret for e in episodes]):+.1f}",
+                f"{np.mean([e.length for e in episodes]):.0f}")  # fmt: skip
+
+    def verdict_table(self, title: str):
+        """Each scenario's episodes, verdicts, mean return and length (`cep-supervisor sim`)."""
+        from rich.table import Table
+
+        table = Table(title=title)
+        for col in ("scenario", "episodes", "success", "failure", "no verdict", "mean return",
+                    "mean episode length (ticks)"):  # fmt: skip
+            table.add_column(col, justify="left" if col == "scenario" else "right", no_wrap=True)
+        for name, eps in self.by_scenario().items():
+            counts = [sum(e.verdict == v for e in eps) for v in ("success", "failure", "truncated")]
+            table.add_row(name, str(len(eps)), *map(str, counts), *self.means(eps))
+        return table
+
+
+def demo_table(title: str, results: dict[str, Summary], situations: dict[int, list[str]]):
+    """Each scenario's verdicts, the situations seen (in order), what ended its episodes,
+    mean return and length (`cep-supervisor demo`)."""
+    from collections import Counter
+
+    from rich.table import Table
+
+    table = Table(title=title)
+    numeric = ("mean return", "mean episode length (ticks)")
+    for col in ("scenario", "verdicts", "situations seen", "ended by", *numeric):
+        table.add_column(col, justify="right" if col in numeric else "left")
+    for k, (name, summary) in enumerate(results.items()):
+        verdicts = Counter(e.verdict for e in summary.episodes)
+        ended = Counter(c for e in summary.episodes for c in set(e.ended_by))
+        table.add_row(name, ", ".join(f"{v} {n}" for n, v in verdicts.most_common()),
+                      "\n".join(situations[k]),
+                      "\n".join(f"{c} x{v}" for c, v in ended.most_common()),
+                      *summary.means())  # fmt: skip
+    return table
+
 
 def terminal_conditions(model) -> set[tuple[str, str]]:
     """(solution, condition) of every condition that ends an episode."""
