@@ -38,13 +38,13 @@ class Columns:
     Where per-source admission or a bound on the bytes decoded per source come in, they
     read and set `errors` here, before the session admits the rows."""
 
-    __slots__ = ("env", "key", "episode", "step", "seq", "t", "reset", "fields", "given",
+    __slots__ = ("env", "_key", "episode", "step", "seq", "t", "reset", "fields", "given",
                  "action_size", "actions", "errors", "group", "detail")  # fmt: skip
 
     def __init__(self, env, key, episode, step, seq, t, reset, fields, *, given=None,
                  action_size=None, actions=None, errors=None, group=None, detail=True):  # fmt: skip
         n = len(env)
-        self.env, self.key = env, key
+        self.env, self._key = env, key
         self.episode = np.asarray(episode, dtype=np.int64)
         self.step = np.asarray(step, dtype=np.float64)
         self.seq = np.asarray(seq, dtype=np.int64)
@@ -59,6 +59,13 @@ class Columns:
 
     def __len__(self) -> int:
         return len(self.env)
+
+    @property
+    def key(self) -> list:
+        """Each row's identity: the text of its environment (made when first asked for)."""
+        if self._key is None:
+            self._key = [None if e is None else str(e) for e in self.env]
+        return self._key
 
     def row(self, i: int) -> P.StateSample:
         """Row i as the one state it stands for (what a timeline draws)."""
@@ -105,8 +112,9 @@ def _plain_decoder(max_elements: int) -> msgspec.msgpack.Decoder:
 
 @lru_cache(maxsize=8)
 def _fields_decoder(max_fields: int) -> msgspec.msgpack.Decoder:
-    """The decoder of a plain state's fields: numbers, nil, the binary array form."""
-    fields = Annotated[dict[str, float | _Array | None], msgspec.Meta(max_length=max_fields)]
+    """The decoder of a plain state's fields: numbers, nil, the binary array form, and
+    lists (each read by `protocol.decode_array`, the rule of the full check)."""
+    fields = Annotated[dict[str, float | _Array | list | None], msgspec.Meta(max_length=max_fields)]
     return msgspec.msgpack.Decoder(fields)
 
 
@@ -184,7 +192,7 @@ def _plain_fields(states: list, limits: Limits):
     if not states:
         return {}, {}, []
     raws = [s.fields for s in states]
-    columns = _Template.columns(raws, limits)
+    columns = _Template.columns(raws, limits) if len(raws) > 1 else None
     if columns is not None:
         return columns, {}, []
     decode = _fields_decoder(limits.max_fields).decode
@@ -369,10 +377,11 @@ def _one_by_one(values: list, limits: Limits):
     rows whose value is not what it says)."""
     arrays, bad = [], []
     for j, v in enumerate(values):
-        if isinstance(v, _Array):
+        if v is not None and type(v) is not float:
+            if isinstance(v, _Array):
+                v = {"dtype": v.dtype, "shape": v.shape, "data": v.data}
             try:
-                v = P.decode_array({"dtype": v.dtype, "shape": v.shape, "data": v.data}, "",
-                                   limits)  # fmt: skip
+                v = P.decode_array(v, "", limits)
             except ProtocolError:
                 bad.append(j)
                 v = None
@@ -389,6 +398,10 @@ def stacked(values: list):
     or (the list itself, None) where the rows disagree on the shape. nil (a NaN number) is
     missing data: it fits any shape."""
     n = len(values)
+    if n == 1:  # a lone state (lock-step): a view of its value
+        v = values[0]
+        sent = v is not None and not (v.shape == () and v != v)
+        return (v[None] if sent else np.full(1, _NAN)), None
     sent = [v is not None and not (v.shape == () and v != v) for v in values]
     shapes = {v.shape for v, s in zip(values, sent, strict=True) if s}
     if len(shapes) > 1:
@@ -406,6 +419,8 @@ def stacked(values: list):
 def _every_row(rows: list, plain: list, at: list[int], fields: dict, given: dict):
     """The columns of all rows, where some took the full check (their fields as arrays)
     beside the plain ones (`fields` of the plain rows `at`)."""
+    if len(rows) == 1 and rows[0] is not None and plain[0] is None:  # a lone state (lock-step):
+        return {name: value[None] for name, value in rows[0].fields.items()}, {}  # its views
     position = {i: j for j, i in enumerate(at)}
     names = dict.fromkeys(fields)
     for r, p in zip(rows, plain, strict=True):
@@ -506,7 +521,7 @@ def decode_batch(payload, group: str, limits: Limits | None = None) -> Columns:
              for k, c in columns.items() if k != "t"}  # fmt: skip
     sizes = np.full(n, -1 if action is None else action.shape[1], dtype=np.int64)
     return Columns(
-        list(env), [str(e) for e in env], whole["episode"], whole["step"], whole["seq"], t,
+        list(env), None, whole["episode"], whole["step"], whole["seq"], t,
         np.array(reset, dtype=bool), fields, action_size=sizes, actions=action, errors=errors,
         group=group, detail=detail,
     )  # fmt: skip

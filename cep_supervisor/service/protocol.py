@@ -374,6 +374,10 @@ def unpack(payload: bytes, limits: Limits | None = None):
             TOO_LARGE,
             f"message of {len(payload)} bytes exceeds the limit of {limits.max_message_bytes}",
         )
+    try:  # msgspec decodes the same bytes to the same values, faster; msgpack says what is wrong
+        return _decode(payload)
+    except Exception:  # noqa: BLE001
+        pass
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types, some saying nothing
@@ -398,6 +402,9 @@ def pack(obj) -> bytes:
 
 
 _encode = msgspec.msgpack.Encoder().encode
+_decode = msgspec.msgpack.Decoder(
+    ext_hook=lambda code, data: msgpack.ExtType(code, bytes(data))  # (as msgpack reads them)
+).decode
 
 
 class Packed:

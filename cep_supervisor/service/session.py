@@ -130,6 +130,8 @@ class Answer:
 
     def reported(self) -> list[P.ProtocolError]:
         """The errors and warnings of every row, in row order (a batch's `errors`)."""
+        if not self.warnings and self.errors.count(None) == len(self.errors):
+            return []
         return [e for i, err in enumerate(self.errors)
                 for e in (*self.warnings.get(i, ()), err) if e is not None]  # fmt: skip
 
@@ -277,7 +279,10 @@ class Session:
         if columns.group is not None:
             self._group_seen[columns.group] = self._now
             slots = self._batch_members(columns, answer)
-        keep = [i for i in range(n) if answer.errors[i] is None]
+        if answer.errors.count(None) == n:
+            keep = range(n)
+        else:
+            keep = [i for i in range(n) if answer.errors[i] is None]
         if not keep:
             return answer
         if columns.group is not None or len(set(columns.key[i] for i in keep)) == len(keep):
@@ -366,7 +371,8 @@ class Session:
         if not single:
             self._commit(columns, rows, slots, accepted, gaps, last, answer)
         picked = rows if len(accepted) == len(rows) else rows[accepted]
-        env = [columns.env[i] for i in picked.tolist()]
+        every = len(picked) == len(columns)  # (rows are in order: all of them)
+        env = columns.env if every else [columns.env[i] for i in picked.tolist()]
         self.counters["feedback_out"] += len(picked)
         answer.parts.append((fb, picked.tolist(), env, columns.seq[picked]))
         return None
@@ -410,8 +416,11 @@ class Session:
             else:
                 answer.reject(i, P.ProtocolError(P.BAD_SHAPE, reasons[j], int(seq[j]),
                                                  columns.env[i]))  # fmt: skip
-        ok = np.array([answer.errors[i] is None for i in rows.tolist()], dtype=bool)
-        accepted = np.flatnonzero(ok)
+        if answer.errors.count(None) == len(answer.errors):
+            accepted = np.arange(len(rows))
+        else:
+            ok = np.array([answer.errors[i] is None for i in rows.tolist()], dtype=bool)
+            accepted = np.flatnonzero(ok)
         gaps = accepted[(known & (seq > last + 1))[accepted]]
         return slots, accepted, gaps, last
 

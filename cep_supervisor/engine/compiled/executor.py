@@ -178,6 +178,7 @@ class CompiledExecutor:
         self._state = state if state is not None else State(plan.layout, capacity)
         self._packed: PackedState | None = None
         self.kernel: Kernel | None = None
+        self._seen: tuple | None = None  # the field shapes the kernel was last found for
         self._no_reset: dict[int, np.ndarray] = {}
         wanted = self._wanted(shapes)
         if any(v is None for v in wanted.values()):  # specialised to them: the first tick
@@ -189,7 +190,11 @@ class CompiledExecutor:
         return {name: shapes.get(name) for name in self.plan.fields_read}
 
     def _kernel_for(self, shapes: dict) -> Kernel:
-        """The kernel for these field shapes (made, or loaded, when they are new)."""
+        """The kernel for these field shapes (made, or loaded, when they are new). Shapes
+        are only ever added to: the same dict of the same length holds the same shapes."""
+        seen = self._seen
+        if seen is not None and seen[0] is shapes and seen[1] == len(shapes):
+            return self.kernel
         known = {k: tuple(v) for k, v in self._wanted(shapes).items() if v is not None}
         kernel = self.kernel
         if kernel is None or kernel.field_shapes != known:
@@ -202,6 +207,7 @@ class CompiledExecutor:
                 "loaded from the cache" if kernel.cached else
                 f"compiled in {kernel.compile_seconds:.1f} s"
             )  # fmt: skip
+        self._seen = (shapes, len(shapes))
         return kernel
 
     @property
