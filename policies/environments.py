@@ -30,11 +30,16 @@ class HriEnvironments:
     """The built-in HRI disassembly simulation (adapters/sim)."""
 
     model: Model | str = "hri_disassembly"
+    backend: str | None = None  # the in-process engine's executor (auto | numpy | compiled)
     label = "the HRI disassembly simulation"
 
     def make(self, n: int, supervisor=None, training: bool = True, corrective: bool = False):
         return HriDisassemblyVectorEnv(
-            n, model=self.model, supervisor=supervisor, corrective=corrective
+            n,
+            model=self.model,
+            supervisor=supervisor,
+            corrective=corrective,
+            backend=self.backend,
         )
 
     def check(self) -> None:
@@ -51,7 +56,8 @@ class GymEnvironments:
     from (`usercode.py`)."""
 
     def __init__(self, env_id: str, model: Model | str, fields: str | None = None,
-                 reward: str = "supervisor", workdir: str | None = None):  # fmt: skip
+                 reward: str = "supervisor", workdir: str | None = None,
+                 backend: str | None = None):  # fmt: skip
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; one of {', '.join(REWARDS)}")
         self.env_id = env_id
@@ -60,6 +66,7 @@ class GymEnvironments:
         import_env_module(env_id, workdir)
         self.fields = load_fields_function(fields, workdir) if fields else None
         self.reward = reward
+        self.backend = backend
         self.label = env_id
 
     def make(self, n: int, supervisor=None, training: bool = True,
@@ -76,6 +83,7 @@ class GymEnvironments:
             fields=self.fields,
             reward=self.reward if training else "supervisor",
             corrective=corrective,
+            backend=self.backend,
         )
 
     def check(self) -> None:
@@ -170,10 +178,10 @@ def environments_of(run) -> HriEnvironments | GymEnvironments:
             raise ValueError("--reward env is for a Gymnasium environment (--env GYM_ID)")
         if run.fields is not None:
             raise ValueError("--fields is for a Gymnasium environment (--env GYM_ID)")
-        return HriEnvironments(run.model or "hri_disassembly")
+        return HriEnvironments(run.model or "hri_disassembly", run.backend)
     if run.model is None:
         raise ValueError(f"environment {run.env!r}: give the model that judges it (--model)")
-    return GymEnvironments(run.env, run.model, run.fields, run.reward, run.workdir)
+    return GymEnvironments(run.env, run.model, run.fields, run.reward, run.workdir, run.backend)
 
 
 def spaces_of(env) -> tuple[int, int]:

@@ -21,6 +21,7 @@ from zenoh_helpers import client, daemon  # noqa: E402
 from cep_supervisor import Supervisor, compile_model  # noqa: E402
 from cep_supervisor.cli import main as cli_main  # noqa: E402
 from cep_supervisor.service import protocol as P  # noqa: E402
+from cep_supervisor.service.documents import feedback_maps  # noqa: E402
 from cep_supervisor.service.recording import decoded  # noqa: E402
 
 MODEL = """
@@ -236,7 +237,7 @@ def in_process(model_text: str, recording) -> list[dict]:
             t=[s.t],
             reset=[s.reset],
         )
-        out += P.feedback_messages(fb, [s.seq], [s.env])
+        out += feedback_maps(fb, [s.seq], [s.env])
     return out
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
-from .former import Problems, SampleFormer
+from .former import Problems, SampleFormer, packed_state
 from .topicmap import TopicMap, typestore
 
 
@@ -236,3 +236,10 @@ def write_out_bag(
     finally:
         reader.close()
     return written
+
+
+def wire_states(samples: Iterator[tuple[int, P.StateSample, int]]):
+    """`bag_samples` in the form replay reads a recording's states: (number, no key, the
+    state's msgpack bytes as an agent sends them, log time in ns)."""
+    for number, sample, log_time in samples:
+        yield number, None, packed_state(sample), log_time

@@ -13,6 +13,7 @@ from importlib.util import find_spec
 from pathlib import Path
 
 from cep_supervisor.lang import ModelError
+from cep_supervisor.service.options import add
 
 INSTALL = "pip install 'cep-supervisor[ros2]'"
 
@@ -90,35 +91,37 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "ros2", help="a ROS 2 node: judge a robot's topics by a topic map, publish the feedback"
     )
-    p.add_argument("--model", help="a model file or a built-in model name")
-    p.add_argument(
-        "--topics", help="the topic map: a file, or a shipped one by name (hri_disassembly)"
-    )
-    p.add_argument(
+    add(p, "--model", help="a model file or a built-in model name")
+    add(p, "--topics", help="the topic map: a file, or a shipped one by name (hri_disassembly)")
+    add(
+        p,
         "--supervisor",
         choices=["in-process", "zenoh"],
         default="in-process",
         help="judge in this process (default), or forward to a running daemon over Zenoh",
     )
-    p.add_argument("--prefix", default="cep", help="key-expression prefix (zenoh)")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
-    p.add_argument("--record", help="write the samples and feedback to this MCAP recording")
-    p.add_argument("--name", default="cep_supervisor", help="the node's name")
-    p.add_argument(
+    add(p, "--prefix", default="cep", help="key-expression prefix (zenoh)")
+    add(p, "--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+    add(p, "--record", help="write the samples and feedback to this MCAP recording")
+    add(p, "--name", default="cep_supervisor", help="the node's name")
+    add(
+        p,
         "--loopback",
         action="store_true",
         help="keep DDS on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the "
         "shipped loopback-only Fast DDS profile)",
     )
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for this node")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument(
+    add(p, "--domain-id", type=int, help="ROS_DOMAIN_ID for this node")
+    add(p, "--duration", type=float, help="stop after this many seconds")
+    add(
+        p,
         "--loopback-profile",
         action="store_true",
         help="print the path of the shipped loopback-only Fast DDS profile and exit",
     )
     ZenohOptions.add_arguments(p)
-    p.add_argument(
+    add(
+        p,
         "--backend",
         choices=["auto", "numpy", "compiled"],
         help="the engine's executor (in-process; default: $CEP_SUPERVISOR_BACKEND, else auto)",
@@ -215,13 +218,14 @@ def _zenoh_judge(args):
 # ------------------------------------------------------------------------------ bags
 def add_replay_arguments(parser) -> None:
     """`replay`'s options for bags."""
-    parser.add_argument(
+    add(
+        parser,
         "--topics",
         help="INPUT is a rosbag2 bag (a directory, or one .mcap or .db3 file): form its samples "
         "by this topic map (docs/ros2.md)",
     )
-    parser.add_argument(
-        "--out-bag", help="with --topics: write the bag with the feedback topics added here"
+    add(
+        parser, "--out-bag", help="with --topics: write the bag with the feedback topics added here"
     )
 
 
@@ -244,6 +248,7 @@ def cmd_replay_bag(args) -> int:
         bag_samples,
         check_bag,
         open_reader,
+        wire_states,
         with_bag_types,
         write_out_bag,
     )
@@ -291,8 +296,9 @@ def cmd_replay_bag(args) -> int:
                 if not args.quiet:
                     print(f"message {number}: error: {err.code}: {err.detail}", file=sys.stderr)
 
+            states = wire_states(bag_samples(reader, tmap, model, stats, problems))
             result = replay(
-                model, None, sink, items=bag_samples(reader, tmap, model, stats, problems),
+                model, None, sink, items=states,
                 events_out=events, realtime=args.realtime, on_error=on_error,
                 progress=lambda n: bar.update(task, completed=n) if n % 256 == 0 else None,
                 rrd=Path(args.rrd) if args.rrd else None, view=args.view,
@@ -343,16 +349,15 @@ class _FeedbackSink:
 # ------------------------------------------------------------------------------ the simulation
 def add_sim_arguments(parser) -> None:
     g = parser.add_argument_group("ROS 2 (docs/ros2.md)")
-    g.add_argument(
+    add(
+        g,
         "--ros2",
         action="store_true",
         help="publish the robot, TCP, force, skeleton and task topics and take the feedback "
         "of a `cep-supervisor ros2` node (one environment)",
     )
-    g.add_argument(
-        "--topics", default="hri_disassembly", help="the topic map (default hri_disassembly)"
-    )
-    g.add_argument("--bag", help="write the episodes' topics to this rosbag2 bag (MCAP)")
+    add(g, "--topics", default="hri_disassembly", help="the topic map (default hri_disassembly)")
+    add(g, "--bag", help="write the episodes' topics to this rosbag2 bag (MCAP)")
 
 
 def sim_supervisor(args, model, supervisor):

@@ -32,7 +32,7 @@ import time
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
-from .former import Problems, SampleFormer, state_message
+from .former import Problems, SampleFormer, packed_state, state_message
 from .topicmap import TopicMap
 
 log = logging.getLogger("cep_supervisor.ros2")
@@ -69,7 +69,9 @@ class InProcessJudge:
         self.session = Session(Supervisor(model, n_envs=1, backend=backend))
 
     def __call__(self, sample: P.StateSample):
-        result = self.session.process([sample])[0]
+        from cep_supervisor.service.intake import decode_states
+
+        result = self.session.admit(decode_states([(None, packed_state(sample))])).results[0]
         return result.feedback, result.error
 
     def close(self) -> None:

@@ -13,7 +13,7 @@ import json
 import time
 from pathlib import Path
 
-from cep_supervisor.service import protocol as P
+from cep_supervisor.service.documents import FeedbackColumns
 
 from .node import message_class, qos
 from .publish import TopicWriter, rclpy_factory, rosbags_factory
@@ -85,7 +85,7 @@ class Ros2Supervisor:
             f"no node subscribed to {', '.join(self.publishers)} and publishing {feedback}",
         )
 
-    def judge(self, task, rows, reset: bool) -> P.FeedbackColumns:
+    def judge(self, task, rows, reset: bool) -> FeedbackColumns:
         if task.n != 1:
             raise ValueError("a ROS 2 robot is one environment: use --envs 1")
         if reset and self._episode_pub is not None:
@@ -106,7 +106,7 @@ class Ros2Supervisor:
         if self.answers:  # lock-step: one answer per tick, and no other
             raise RuntimeError(f"{len(self.answers) + 1} answers to one tick: is another robot "
                                "publishing these topics?")  # fmt: skip
-        return P.FeedbackColumns(messages=[answer])
+        return FeedbackColumns(messages=[answer])
 
     def close(self) -> None:
         self.executor.shutdown()
