@@ -2,7 +2,8 @@
 each of the engine's executors (`--backends numpy compiled`).
 
 - lock-step `evaluate` latency for one environment, p50/p99, against a bare queryable that
-  echoes its payload (target, compiled: p50 at most 1.5x the echo's);
+  echoes its payload (target, compiled: p50 at most 1.5x the echo's), with the fields as lists
+  and in the binary array form the simulation's agent sends;
 - the daemon's own work per streamed sample in process (no Zenoh), for states in the plain form
   (evaluated as batch columns) beside the same states with their fields as lists (the full
   check of each);
@@ -254,12 +255,24 @@ def session_to(port: int) -> zenoh.Session:
 
 
 def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
+    """p50/p99 (ms) of the bare echo and of `evaluate` with the same states in two forms: the
+    fields as lists (what a hand-written client sends, the full check's form) and in the
+    binary array form (`protocol.state_message`, what the simulation's agent sends). The
+    three are interleaved, so that all see the same machine."""
     z = session_to(echo_port)
     time.sleep(0.5)
-    stream = states("lock")
-    msgs = [next(stream) for _ in range(n)]
-    echo, sup = [], []
-    for m in msgs:  # alternate, so both see the same machine
+    lists = [m for m, _ in zip(states("lock"), range(n), strict=False)]
+    binary = [
+        dict(
+            m,
+            fields={
+                k: P.encode_array(np.asarray(v, dtype=np.float64)) for k, v in m["fields"].items()
+            },
+        )  # fmt: skip
+        for m in (dict(m, env="lock-binary") for m in lists)
+    ]
+    echo, sup, sup_binary = [], [], []
+    for m, b in zip(lists, binary, strict=True):
         payload = P.pack(m)
         t0 = time.perf_counter()
         for r in z.get("echo/0/evaluate", payload=payload, timeout=2.0):
@@ -267,10 +280,17 @@ def lock_step(client: SupervisorClient, echo_port: int, n: int) -> dict:
         t1 = time.perf_counter()
         client.evaluate(m, timeout=2.0)
         t2 = time.perf_counter()
+        client.evaluate(b, timeout=2.0)
+        t3 = time.perf_counter()
         echo.append(t1 - t0)
         sup.append(t2 - t1)
+        sup_binary.append(t3 - t2)
     z.close()
-    return {"echo": percentiles(echo[50:]), "evaluate": percentiles(sup[50:])}
+    return {
+        "echo": percentiles(echo[50:]),
+        "evaluate": percentiles(sup[50:]),
+        "evaluate_binary": percentiles(sup_binary[50:]),
+    }
 
 
 def streaming(
@@ -478,9 +498,11 @@ def print_tables(results: dict, seconds: float) -> None:
     if echo:
         table.add_row("bare Zenoh echo", f"{echo[0]:.3f}", f"{echo[1]:.3f}", "1.00x", "1.00x")
     for backend, r in daemons.items():
-        ev, ec = r["lock_step"]["evaluate"], r["lock_step"]["echo"]
-        table.add_row(f"cep-supervisor ({backend})", f"{ev[0]:.3f}", f"{ev[1]:.3f}",
-                      f"{ev[0] / ec[0]:.2f}x", f"{ev[1] / ec[1]:.2f}x")  # fmt: skip
+        ec = r["lock_step"]["echo"]
+        for form, label in (("evaluate", "fields as lists"), ("evaluate_binary", "binary fields")):
+            ev = r["lock_step"][form]
+            table.add_row(f"cep-supervisor ({backend}), {label}", f"{ev[0]:.3f}", f"{ev[1]:.3f}",
+                          f"{ev[0] / ec[0]:.2f}x", f"{ev[1] / ec[1]:.2f}x")  # fmt: skip
     console.print(table)
     table = Table(title="the daemon's work per streamed sample, in process, 64 environments")
     for col in ("", "us per sample"):

@@ -196,8 +196,9 @@ def code_versions(cells, cache: Path, console: Console) -> dict[tuple[str, str],
 def key_of(run: Run, code: str, protocol: Protocol) -> dict:
     """What a kept run must have been made with to count: its settings, the code's version,
     and how its last checkpoint was evaluated."""
-    # where a run is written and the directory it was started from do not change what it does
-    settings = {k: v for k, v in asdict(run).items() if k not in ("out", "workdir")}
+    # where a run is written, the directory it was started from and the engine's executor
+    # (both give the same answers: tests/test_golden_replay.py) do not change what it does
+    settings = {k: v for k, v in asdict(run).items() if k not in ("out", "workdir", "backend")}
     return {
         "run": settings,
         "code": code,
