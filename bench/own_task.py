@@ -15,6 +15,10 @@ Columns:
 - `graded`: the same conditions with graded values (`reacher_graded.toml`: a reward that is an
   expression over the instances' properties); it needs graded feedback in the model language
   and is skipped, with a note, where the language does not take it yet.
+- `shaped`: the constant model plus potential-based shaping (`reacher_shaped.toml`: the
+  potential minus the fingertip's distance to the target in centimetres, gamma 0.99, SAC's
+  discount), evaluative; skipped likewise where the language has no shaping.
+- `shaped-corrective-imitation`: the shaped model in the corrective-imitation mode.
 
 Each run keeps its learning curve and checkpoints in `--out/<column>-<seed>/`; a finished run
 (its `result.json` with the settings asked for) is not trained again, so an interrupted study
@@ -45,6 +49,7 @@ from cep_supervisor.policies.train import Run, evaluate_episodes, load, parse_ov
 ENV = "Reacher-v5"
 MODEL = "examples/reacher"
 GRADED = "examples/reacher_graded"
+SHAPED = "examples/reacher_shaped"
 FIELDS = "cep_supervisor.models.examples.reacher_fields:fields"
 # column: (reward, feedback mode, model)
 COLUMNS = {
@@ -53,6 +58,8 @@ COLUMNS = {
     "corrective": ("supervisor", "corrective", MODEL),
     "corrective-imitation": ("supervisor", "corrective-imitation", MODEL),
     "graded": ("supervisor", "evaluative", GRADED),
+    "shaped": ("supervisor", "evaluative", SHAPED),
+    "shaped-corrective-imitation": ("supervisor", "corrective-imitation", SHAPED),
 }
 FINAL_SEED = 1_000_000  # past every training evaluation's seeds (10,000 + ...)
 LEVELS = (0.1, 0.25, 0.5)  # "steps to a success rate": the first evaluation at or above these
@@ -95,12 +102,12 @@ def parse(argv=None) -> argparse.Namespace:
     return args
 
 
-def graded_available() -> str | None:
-    """None where the model language takes graded values, else why not."""
+def available(model: str, what: str) -> str | None:
+    """None where the model language takes `model`, else why not."""
     try:
-        load_model(GRADED)
+        load_model(model)
     except ModelError as exc:
-        return f"graded feedback is not in this build's model language ({exc.diagnostics[0]})"
+        return f"{what} is not in this build's model language ({exc.diagnostics[0]})"
     return None
 
 
@@ -224,10 +231,11 @@ def main(argv=None) -> int:
         return 0
     results: dict = {}
     jobs = [(c, s) for c in args.columns for s in args.seeds]
-    why_not = graded_available() if "graded" in args.columns else None
+    why_not = {GRADED: available(GRADED, "graded feedback"), SHAPED: available(SHAPED, "shaping")}
     for k, (column, seed) in enumerate(jobs, 1):
-        if column == "graded" and why_not:
-            results[column] = f"skipped: {why_not}"
+        model = COLUMNS[column][2]
+        if why_not.get(model):
+            results[column] = f"skipped: {why_not[model]}"
             continue
         label = f"[{k}/{len(jobs)}] {column} seed {seed}"
         results.setdefault(column, {})[seed] = one(

@@ -98,6 +98,11 @@ def run_check(args) -> int:
     summary = model.summary()
     console.print(f"[bold]{model.name}[/bold] ({model.source}) compiles: "
                   + ", ".join(f"{v} {k}" for k, v in summary.items()))  # fmt: skip
+    potentials = model.potentials()
+    if potentials:  # (one gamma: the loader holds them equal)
+        owners = ", ".join("the model" if k is None else model.solutions[k].name
+                           for k, _ in potentials)  # fmt: skip
+        console.print(f"shaping: potentials of {owners}; gamma {potentials[0][1].gamma!r}")
     for warning in model.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
     console.print(f"executor: {_executor_line(model, args.compile, args.backend)}")

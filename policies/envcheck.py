@@ -62,6 +62,18 @@ def check_action_space(model: Model, space: gym.Space, where: str) -> None:
         )
 
 
+def check_discount(model: Model, gamma: float) -> None:
+    """A model's shaping assumes the agent's discount: shaping with another leaves the
+    optimal policy unchanged no more (docs/language.md, "Shaping")."""
+    for _, shaping in model.potentials():
+        if shaping.gamma != gamma:
+            raise ValueError(
+                f"the model's shaping ({model.source}) assumes gamma = {shaping.gamma!r}, the "
+                f"agent discounts with {gamma!r}: give the model gamma = {gamma!r}, or the "
+                f"agent --set gamma={shaping.gamma!r}"
+            )
+
+
 def check_observation_space(space: gym.Space, where: str) -> None:
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
         raise ValueError(

@@ -25,6 +25,7 @@ from cep_supervisor.service.options import at_least_one, backend_option, option
 
 from .buffer import ReplayBuffer
 from .ddpg import DDPG
+from .envcheck import check_discount
 from .environments import environments_of, located, spaces_of, task_spaces
 from .modes import MODES, Feedback
 from .ppo import PPO
@@ -322,6 +323,8 @@ def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) ->
     n_obs, n_act = spaces_of(env)
     agent = make_agent(run, n_obs, n_act)
     config = agent.config
+    if run.reward == "supervisor" and getattr(env, "model", None) is not None:
+        check_discount(env.model, config.gamma)
     scale = Scale.of(env, config.action_range)
     feedback = Feedback(run.feedback, space.low, space.high, rng,
                         hold=getattr(config, "hold", 10))  # fmt: skip

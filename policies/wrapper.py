@@ -6,9 +6,10 @@ A sample's fields come from the environment's `info[fields_key]` (a mapping of f
 value, as in a `cep/<env>/state` message) where it puts them there at `reset` and at every
 `step`, else from a fields function `fields(env, obs, info)` (the user's, e.g.
 `cep_supervisor.models.examples.reacher_fields:fields`). The engine in this process judges each
-sample: the reward becomes the supervisor's consolidated feedback, `terminated` its verdict (or
-the environment's own), and the info gains `hint`, `correction`, `corrects` (for the next
-action) and `verdict`. With `corrective=True` the corrections are executed, and
+sample: the reward becomes the supervisor's consolidated feedback (with its shaping, where the
+model has a potential: also `info["shaping"]`), `terminated` its verdict (or the
+environment's own), and the info gains `hint`, `correction`, `corrects` (for the next action)
+and `verdict`. With `corrective=True` the corrections are executed, and
 `info["executed_action"]` is the action executed: the one an agent must learn from.
 Stable-Baselines3 stores the action its policy proposed; `policies/sb3.py` has the replay
 buffer that stores the executed one instead.
@@ -73,6 +74,8 @@ class SupervisorWrapper(gym.Wrapper):
             verdict=TERMINATE_NAMES[int(fb.terminate[0])],
             fired=fb.fired(0),
         )
+        if fb.shaping is not None:  # the potentials' part of the reward
+            info["shaping"] = float(fb.shaping[0])
         return fb, info
 
     def reset(self, **kwargs):
@@ -269,6 +272,7 @@ class SupervisorVectorEnv(VectorEnv):
             "failure": fb.terminate == 2,
             "env_reward": np.asarray(env_reward, dtype=np.float64).copy(),
             "step": self.step_count.copy(),
+            **({} if fb.shaping is None else {"shaping": np.array(fb.shaping, dtype=np.float64)}),
         }
 
     def close_extras(self, **kwargs):

@@ -79,10 +79,17 @@ def _constraint(rng, props, intervals: list[str], depth: int = 0, seconds=True) 
 
 
 def random_model(
-    rng: np.random.Generator, *, trajectories=True, previous=True, zero_magnitude=True, graded=True
+    rng: np.random.Generator,
+    *,
+    trajectories=True,
+    previous=True,
+    zero_magnitude=True,
+    graded=True,
+    shaping=False,
 ) -> str:
     """The text of a random, valid model (`previous`: steps and situations may read
-    intervals, as of the previous tick)."""
+    intervals, as of the previous tick; `shaping`: potentials, of the model and of some
+    solutions, over properties that may be unknown)."""
     n_props = int(rng.integers(2, 6))
     chosen = [_PROPERTIES[i] for i in rng.choice(len(_PROPERTIES), n_props, replace=False)]
     props = [f"P{i}" for i in range(n_props)]
@@ -90,6 +97,13 @@ def random_model(
         "[model]",
         'name = "random"',
         "dt = 0.1",
+    ]
+    if shaping:
+        lines.append(f"gamma = {float(rng.choice([1.0, 0.99, 0.9]))}")
+        if rng.random() < 0.6:
+            lines.append('instances = { o = "O" }')
+            lines.append(f'shaping = "{_potential(rng, props)}"')
+    lines += [
         "",
         "[action]",
         'names = ["u", "w", "z"]',
@@ -133,6 +147,8 @@ def random_model(
         lines += ["[[solutions]]", f'situation = "{x}"', f'step = "{s}"']
         inst = {"o": "O", "e": f"STEPS::{s}", "y": f"SITUATIONS::{x}", "tr": "FUZZY::T"}
         lines.append("instances = { " + ", ".join(f'{k} = "{v}"' for k, v in inst.items()) + " }")
+        if shaping and rng.random() < 0.5:  # counts only while the solution is active
+            lines.append(f'shaping = "{_potential(rng, props)}"')
         for k in range(int(rng.integers(0, 4))):
             lines.append("  [[solutions.conditions]]")
             lines.append(f'  name = "c{k}"')
@@ -172,6 +188,12 @@ def random_model(
                 lines.append(f"  magnitude = {{ {mag} }}")
         lines.append("")
     return "\n".join(lines)
+
+
+def _potential(rng: np.random.Generator, props: list[str]) -> str:
+    """A potential over the properties of `o` (unknown where they are)."""
+    a, b = (props[int(rng.integers(len(props)))] for _ in range(2))
+    return f"{rng.uniform(-3, 3):.2f} * o.{a} - abs(o.{b})"
 
 
 def random_stream(rng: np.random.Generator, n_envs: int, ticks: int):

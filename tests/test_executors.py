@@ -57,13 +57,17 @@ def run_both(model, stream, n: int, switch: bool = False):
         )
 
 
-@settings(
-    max_examples=MODELS,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow],
-    derandomize=True,
-)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 6), ticks=st.integers(60, 150))
+def random_streams(test):
+    """`test(seed, n, ticks)` over MODELS random models and streams (the same every run)."""
+    return settings(
+        max_examples=MODELS,
+        deadline=None,
+        suppress_health_check=[HealthCheck.too_slow],
+        derandomize=True,
+    )(given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 6), ticks=st.integers(60, 150))(test))
+
+
+@random_streams
 def test_random_models_and_streams_get_the_same_answers(seed, n, ticks):
     """Random expressions over random fields, steps, situations, Allen and Duration
     constraints, modes, terminate, graded values, corrections (to 0 too), trajectories;
@@ -72,6 +76,21 @@ def test_random_models_and_streams_get_the_same_answers(seed, n, ticks):
     model = compile_model(random_model(rng))
     for k, expected, got in run_both(model, random_stream(rng, n, ticks), n):
         assert close(got, expected), (seed, k)
+
+
+@random_streams
+def test_random_models_with_shaping_get_the_same_answers(seed, n, ticks):
+    """Potentials of the model and of solutions, over properties that go unknown, with
+    episodes that end by a verdict or a reset, executors taking turns: the same `shaping`
+    and `reward` on both, and shaping does happen."""
+    rng = np.random.default_rng(seed)
+    model = compile_model(random_model(rng, shaping=True))
+    shaped = 0
+    switch = seed % 2 == 1  # half the examples alternate executors tick by tick
+    for k, expected, got in run_both(model, random_stream(rng, n, ticks), n, switch=switch):
+        assert close(got, expected), (seed, k)
+        shaped += sum(1 for fb in expected[:-1] if fb.get("shaping", 0.0) != 0.0)
+    assert not model.potentials() or shaped > 0
 
 
 def test_the_reference_model_on_its_episodes_and_executors_taking_turns():

@@ -7,7 +7,8 @@ penalty where known false (a graded one only where its value is known and finite
 values that fired, the one of largest magnitude wins (a tie between +x and -x: -x): for a model
 of numbers only, through each number's rank, else value by value. A correction counts the
 consecutive active ticks on which its `when` held, and hints from its `for`-th on; the solution
-listed first wins a component.
+listed first wins a component. Shaping adds, per potential, `gamma * Phi(now) - Phi(previous
+tick)` to the consolidated value (docs/language.md, "Shaping").
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ class Diagnose:
             for _, corr in reversed(plan.corrections_by_priority())
         ]
         self.intervals = [(el.kind, el.name, el.slots.active) for el in plan.elements]
+        self.potentials = [(sh, kernels.num(sh.potential)) for sh in plan.shaping]
 
     def __call__(self, ctx: TickContext, env, episode, step) -> Feedback:
         n, L = ctx.n, ctx.local
@@ -125,6 +127,10 @@ class Diagnose:
             reward, has_reward = best + 0.0, best_abs >= 0  # (+ 0.0: no -0.0)
         else:
             reward, has_reward = self.values_by_rank[acc], acc > 0
+        shaping = None
+        if self.potentials:
+            shaping = self.shaping(ctx, terminate != 0)
+            reward, has_reward = reward + shaping, has_reward | (shaping != 0)
         return Feedback(
             env=env,
             episode=episode,
@@ -138,4 +144,21 @@ class Diagnose:
             fired=fired,
             active=(self.intervals, active),
             events=[],
+            shaping=shaping,
         )
+
+    def shaping(self, ctx: TickContext, ends: np.ndarray) -> np.ndarray:
+        """Per row, the sum over the potentials of `gamma * Phi(now) - Phi(previous)`: Phi(now)
+        0 outside its solution and where the episode ends; a missing one (or none before, at
+        an episode's first tick) adds nothing, and a missing one keeps the previous."""
+        n, L = ctx.n, ctx.local
+        total = np.zeros(n)
+        for sh, potential in self.potentials:
+            now = np.broadcast_to(np.asarray(potential(ctx), dtype=np.float64), (n,))
+            if sh.active is not None:
+                now = np.where(L[sh.active], now, 0.0)
+            now = np.where(ends, 0.0, now)
+            previous, known = L[sh.previous], np.isfinite(now)
+            total = total + np.where(known & np.isfinite(previous), sh.gamma * now - previous, 0.0)
+            L[sh.previous] = np.where(known, now, previous)
+        return total + 0.0  # (no -0.0)

@@ -47,12 +47,14 @@ class Feedback:
         fired,
         active,
         events,
+        shaping=None,
     ):
         self.env = env
         self.episode = episode
         self.step = step
-        self.reward = reward  # (N,) float: the consolidated evaluative feedback
-        self.has_reward = has_reward  # (N,) bool: False where nothing fired
+        self.reward = reward  # (N,) float: the consolidated evaluative feedback, plus shaping
+        self.has_reward = has_reward  # (N,) bool: False where nothing fired and no shaping
+        self.shaping = shaping  # (N,) float: the potentials' part of reward; None: none
         self.terminate = terminate  # (N,) int8: 0 none, 1 success, 2 failure
         self.hint = hint  # (N, A) int8 in {-1, 0, +1}, for the agent's next action
         self.correction = correction  # (N, A) float: hint * magnitude, 0 elsewhere

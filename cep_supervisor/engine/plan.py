@@ -105,6 +105,21 @@ class SolutionPlan:
 
 
 @dataclass(frozen=True)
+class ShapingPlan:
+    """A potential: each tick adds `gamma * Phi(now) - Phi(previous tick)` to the reward
+    (docs/language.md, "Shaping"). `Phi(now)` is 0 outside its solution (`active`: the slot
+    of "its situation and step are both active"; None for the model's own: every tick) and
+    on a tick that ends the episode; a non-finite one is missing (nothing added, `previous`
+    kept). `previous` is NaN at an episode's first tick, so that it adds nothing."""
+
+    name: str  # "" for the model's own, else its solution's
+    potential: ir.Node
+    gamma: float
+    active: int | None
+    previous: int  # slot: Phi of the last tick it was known in this episode
+
+
+@dataclass(frozen=True)
 class PathPlan:
     """The path of a FUZZY observation's field during the intervals of one step, kept as
     running sums (`trajectory.py`)."""
@@ -136,12 +151,13 @@ class Plan:
     situations: tuple[ElementPlan, ...]
     steps: tuple[ElementPlan, ...]
     solutions: tuple[SolutionPlan, ...]
+    shaping: tuple[ShapingPlan, ...]  # none: the feedback carries no `shaping`
     paths: tuple[PathPlan, ...]
     histories: tuple[HistoryPlan, ...]
     values_by_rank: np.ndarray  # consolidation: rank -> value (rank 0: nothing fired)
     graded: bool  # some output's value is an expression: consolidated by value, not rank
     reads_previous_intervals: bool  # level II refers to STEPS::/SITUATIONS::
-    roots: tuple[ir.Node, ...]  # every constraint the levels evaluate, and graded values
+    roots: tuple[ir.Node, ...]  # every constraint the levels evaluate, graded values, potentials
     fields_read: tuple[str, ...]  # the sample fields the model reads (paths included)
 
     @property
@@ -245,6 +261,16 @@ class _Planner:
                 )
             ),
             solutions=solutions,
+            shaping=tuple(
+                ShapingPlan(
+                    "" if si is None else m.solutions[si].name,
+                    sh.potential,
+                    sh.gamma,
+                    None if si is None else solutions[si].both,
+                    self.slot("shaping", f"{si}", "previous", np.nan, np.float64),
+                )
+                for si, sh in m.potentials()
+            ),
             paths=tuple(self.path(obs, step, steps[step]) for obs, step in trajectories),
             histories=histories,
             values_by_rank=np.array([0.0] + values),
@@ -365,4 +391,5 @@ def _roots(model: Model) -> tuple[list[ir.Node], list[ir.Node]]:
     for sol in model.solutions:
         roots += [c.constraint for c in sol.conditions] + [k.when for k in sol.corrections]
         graded += [v for c in sol.conditions for v in (c.reward, c.penalty) if _is_node(v)]
-    return roots + graded, graded
+    potentials = [sh.potential for _, sh in model.potentials()]
+    return roots + graded + potentials, graded

@@ -14,7 +14,7 @@ from .loader import (
     load_model,
     resolve_model_path,
 )
-from .model import Condition, Correction, Element, Model, Observation, Solution
+from .model import Condition, Correction, Element, Model, Observation, Shaping, Solution
 
 __all__ = [
     "Condition",
@@ -24,6 +24,7 @@ __all__ = [
     "Model",
     "ModelError",
     "Observation",
+    "Shaping",
     "Solution",
     "builtin_models",
     "compile_model",

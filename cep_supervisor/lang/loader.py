@@ -19,7 +19,7 @@ from pathlib import Path
 from . import checker as C
 from . import ir
 from . import syntax as S
-from .model import Condition, Correction, Element, Model, Observation, Solution
+from .model import Condition, Correction, Element, Model, Observation, Shaping, Solution
 from .sourcemap import KeyPath, SourceMap, format_path
 
 MODES = ("every", "once")
@@ -202,8 +202,14 @@ class ModelLoader:
             ("model", "action", "fields", "observations", "steps", "situations", "solutions"),
             (),
         )
-        model_t = self.expect(doc, "model", (dict,), (), required=True, default={})
-        self.unknown_keys(model_t, ("name", "dt", "description", "view"), ("model",))
+        model_t = self.model_table = self.expect(
+            doc, "model", (dict,), (), required=True, default={}
+        )
+        self.unknown_keys(
+            model_t,
+            ("name", "dt", "description", "view", "instances", "shaping", "gamma"),
+            ("model",),
+        )
         name = self.expect(model_t, "name", (str,), ("model",), required=True, default="?")
         view = self.expect(model_t, "view", (str,), ("model",))
         dt = self.expect(model_t, "dt", (int, float), ("model",), default=0.01)
@@ -235,6 +241,11 @@ class ModelLoader:
         self.situation_names = self._names(doc, "situations")
         steps = self._elements(doc, "steps", "step")
         situations = self._elements(doc, "situations", "situation")
+        self.gammas: list[tuple[float, KeyPath]] = []  # every valid gamma, where it is written
+        self.model_gamma = self._gamma(model_t, ("model",))
+        shaping = self._shaping(
+            model_t, ("model",), self._scope(self._instances(model_t, ("model",)), prev=False)
+        )
         solutions = self._solutions(doc, actions[0])
         if self.diags:
             raise ModelError(self.diags)
@@ -253,6 +264,7 @@ class ModelLoader:
             sha256=hashlib.sha256(self.text.encode()).hexdigest(),
             text=self.text,
             view=view,
+            shaping=shaping,
         )
         used_steps = {s.step for s in solutions}
         for step in steps:
@@ -461,7 +473,16 @@ class ModelLoader:
                 continue
             self.unknown_keys(
                 spec,
-                ("situation", "step", "instances", "conditions", "corrections", "description"),
+                (
+                    "situation",
+                    "step",
+                    "instances",
+                    "conditions",
+                    "corrections",
+                    "shaping",
+                    "gamma",
+                    "description",
+                ),
                 path,
             )
             sit = self.expect(spec, "situation", (str,), path, required=True)
@@ -493,8 +514,67 @@ class ModelLoader:
             ]
             conditions = [c for c in conditions if c is not None]
             corrections = [c for c in corrections if c is not None]
-            out.append(Solution(sit or "?", step or "?", conditions, corrections))
+            shaping = self._shaping(spec, path, self._scope(instances, prev=False, step=step))
+            out.append(Solution(sit or "?", step or "?", conditions, corrections, shaping))
         return out
+
+    def _gamma(self, table: dict, path: KeyPath) -> float | None:
+        """A table's `gamma`: the discount its shaping assumes (the agent's), in (0, 1]; one
+        model has one, wherever it is written."""
+        if "gamma" not in table:
+            return None
+        value = table["gamma"]
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not (math.isfinite(value) and 0 < value <= 1)
+        ):
+            self.error(
+                path + ("gamma",),
+                f"gamma is the agent's discount, a number in (0, 1], got {value!r}",
+            )
+            return None
+        value = float(value)
+        for other, where in self.gammas:
+            if other != value:
+                self.error(
+                    path + ("gamma",),
+                    f"gamma {value!r} differs from the {other!r} of {format_path(where)}: a "
+                    "model has one discount, the agent's",
+                )
+                return None
+        self.gammas.append((value, path + ("gamma",)))
+        return value
+
+    def _shaping(self, table: dict, path: KeyPath, scope: C.Scope) -> Shaping | None:
+        """A table's `shaping`: a potential over its instances' properties, with its gamma
+        (a solution's own, or the model's)."""
+        model = path == ("model",)
+        if "shaping" not in table:
+            if "gamma" in table and not model:
+                self.error(path + ("gamma",), "gamma belongs with a shaping potential")
+            return None
+        gamma = None if model else self._gamma(table, path)
+        text = table["shaping"]
+        if not isinstance(text, str):
+            got = _TYPE_NAMES.get(type(text), type(text).__name__)
+            self.error(
+                path + ("shaping",),
+                "shaping is a potential: an expression string over the instances' "
+                f"properties, got a {got}",
+            )
+            return None
+        node = self.check(text, path + ("shaping",), scope, ir.NUM, "a potential")
+        gamma = gamma if gamma is not None else self.model_gamma
+        if gamma is None:
+            if "gamma" not in table and "gamma" not in self.model_table:
+                self.error(
+                    path + ("shaping",),
+                    "shaping needs the discount it assumes, the agent's: gamma = 0.99 (for "
+                    "example) beside it or in [model]",
+                )
+            return None
+        return None if node is None else Shaping(node, gamma)
 
     def _feedback_value(self, spec, key, path, scope: C.Scope):
         """A reward or penalty: a number, or an expression over the instances' properties

@@ -57,11 +57,22 @@ class Correction:
 
 
 @dataclass
+class Shaping:
+    """A potential `Phi` over instances' properties and the discount `gamma` it assumes: the
+    reward gains `gamma * Phi(now) - Phi(previous tick)` (potential-based shaping, which
+    leaves the optimal policy unchanged; docs/language.md, "Shaping")."""
+
+    potential: ir.Node
+    gamma: float
+
+
+@dataclass
 class Solution:
     situation: str
     step: str
     conditions: list[Condition]
     corrections: list[Correction]
+    shaping: Shaping | None = None  # counts only while the solution is active
 
     @property
     def name(self) -> str:
@@ -86,6 +97,7 @@ class Model:
     sha256: str = ""
     text: str = ""  # the model file, as compiled (recordings carry it)
     view: str | None = None  # the timeline's view of the task's world (docs/timeline.md)
+    shaping: Shaping | None = None  # the model's own potential, counted on every tick
     warnings: list[str] = field(default_factory=list)
 
     def summary(self) -> dict[str, int]:
@@ -97,3 +109,8 @@ class Model:
             "conditions": sum(len(s.conditions) for s in self.solutions),
             "corrections": sum(len(s.corrections) for s in self.solutions),
         }
+
+    def potentials(self) -> list[tuple[int | None, Shaping]]:
+        """(solution index, or None for the model's own, its shaping) of every potential."""
+        out = [(None, self.shaping)] if self.shaping is not None else []
+        return out + [(k, s.shaping) for k, s in enumerate(self.solutions) if s.shaping]

@@ -21,11 +21,15 @@ from .protocol import VERSION, Packed, decode_native, encode_array, pack, unpack
 # of fired conditions and active intervals; a batch may ask for none)
 FEEDBACK = (
     ("env", "id", ""), ("episode", "int", "episode"), ("step", "int", "step"), ("seq", "int", ""),
-    ("reward", "float", "reward"), ("has_reward", "bool", "has_reward"),
+    ("reward", "float", "reward"), ("shaping", "float", "shaping"),
+    ("has_reward", "bool", "has_reward"),
     ("terminate", "terminate", "terminate"), ("hint", "int", "hint"),
     ("correction", "float", "correction"), ("corrected", "bool", "corrected"),
     ("fired", "detail", "fired"), ("active", "detail", "active"),
 )  # fmt: skip
+# keys a document carries only where the tick's Feedback has them (not None): `shaping` where
+# the model has a potential, so that a model without one answers as it always did
+OPTIONAL = frozenset({"shaping"})
 EVENT = ("kind", "element", "name", "episode", "step", "t", "env")
 _DTYPES = {"int": np.int64, "float": np.float64, "bool": bool}
 _TERMINATE_BY_CODE = np.array(TERMINATE_NAMES, dtype=object)
@@ -41,9 +45,26 @@ def _maker(keys: tuple[str, ...]):
     return eval(f"lambda {', '.join(args)}: {{{items}}}")  # noqa: S307 - the schema's own keys
 
 
-_FULL = _maker(tuple(k for k, _, _ in FEEDBACK))
-_LEAN = _maker(tuple(k for k, kind, _ in FEEDBACK if kind != "detail"))
+_MAKERS: dict[tuple[str, ...], object] = {}
 _EVENT = _maker(EVENT)
+
+
+def _schema(fb) -> tuple:
+    """The rows of `FEEDBACK` that a tick's Feedback carries: all but the optional keys it
+    has no value for."""
+    if all(getattr(fb, attr) is not None for key, _, attr in FEEDBACK if key in OPTIONAL):
+        return FEEDBACK
+    return tuple(
+        row for row in FEEDBACK if row[0] not in OPTIONAL or getattr(fb, row[2]) is not None
+    )
+
+
+def _make(keys: tuple[str, ...]):
+    """The map maker of these keys (made once per set of keys)."""
+    found = _MAKERS.get(keys)
+    if found is None:
+        found = _MAKERS[keys] = _maker(keys)
+    return found
 
 
 def _values(fb, key: str, kind: str, attr: str, env: list, seq: list):
@@ -65,9 +86,9 @@ def _values(fb, key: str, kind: str, attr: str, env: list, seq: list):
 def feedback_maps(fb, seq: list, env: list, detail: bool = True) -> list[dict]:
     """The `<prefix>/<env>/feedback` map of every row of an engine `Feedback`, row i answering
     the state of `env[i]` with `seq[i]`; without `fired` and `active` unless `detail`."""
-    columns = [_values(fb, key, kind, attr, env, seq) for key, kind, attr in FEEDBACK
-               if detail or kind != "detail"]  # fmt: skip
-    make = _FULL if detail else _LEAN
+    schema = [row for row in _schema(fb) if detail or row[1] != "detail"]
+    columns = [_values(fb, key, kind, attr, env, seq) for key, kind, attr in schema]
+    make = _make(tuple(key for key, _, _ in schema))
     return [make(*row) for row in zip(*columns, strict=True)]
 
 
@@ -91,7 +112,7 @@ def batch_map(parts: list, group: str, detail: bool, packed: bool) -> dict:
         return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
     message = {"v": VERSION, "group": group}
-    for key, kind, attr in FEEDBACK:
+    for key, kind, attr in _schema(parts[0][0]):
         if kind == "id":
             message[key] = column(key, attr)
         elif kind == "terminate":
@@ -151,7 +172,8 @@ class OneRow:
         return 1
 
     def __getattr__(self, name: str):
-        return getattr(self._fb, name)[self._k : self._k + 1]
+        value = getattr(self._fb, name)
+        return None if value is None else value[self._k : self._k + 1]
 
     def fired(self, i: int) -> list[dict]:
         return self._fb.fired(self._k)
@@ -188,7 +210,7 @@ class FeedbackColumns:
     """Feedback messages received (one per environment, or a batch's), as the arrays the
     engine's `Feedback` holds: what an agent over the wire executes and learns from. Every
     numeric key of the schema but the counters is an attribute (an int one as int8, terminate
-    as its code)."""
+    as its code; an optional one, `shaping`, None where the messages do not carry it)."""
 
     _KEYS = [(key, kind) for key, kind, attr in FEEDBACK if kind in (*_DTYPES, "terminate")
              and attr not in ("", "episode", "step")]  # fmt: skip
@@ -208,6 +230,9 @@ class FeedbackColumns:
                 setattr(self, key, np.array([_CODES[t] for t in got[key]], dtype=np.int8))
             elif key in got:
                 setattr(self, key, np.asarray(got[key], dtype=_AGENT_DTYPES[kind]))
+        for key in OPTIONAL:
+            if key not in got:
+                setattr(self, key, None)
         self.correction = self.correction.reshape(self.hint.shape)
         if "corrected" not in got:  # a supervisor from before `corrected`: a correction
             self.corrected = (self.hint != 0) & (self.correction != 0)  # to 0 reads as none

@@ -59,12 +59,18 @@ class Outputs:
     n_outputs: int
     events: list[tuple[str, str, str, bool]]  # (kind, element, name, of the closed episode)
     intervals: list[tuple[str, str]]  # (kind, name) of each active column
+    shaping: bool = False  # the model has potentials: a column for the shaping
 
-    # float64: reward, correction per action, a graded value per graded output, and the closed
-    # episode's number, end step and time (for the events of an episode boundary)
+    # float64: reward, correction per action, a graded value per graded output, the closed
+    # episode's number, end step and time (for the events of an episode boundary), and the
+    # shaping where the model has potentials
     @property
     def f_width(self) -> int:
-        return 1 + self.n_actions + len(self.graded) + 3
+        return 1 + self.n_actions + len(self.graded) + 3 + self.shaping
+
+    @property
+    def f_shaping(self) -> int:
+        return self.f_closed + 3
 
     def f_graded(self, k: int) -> int:
         return 1 + self.n_actions + self.graded.index(k)
@@ -137,6 +143,7 @@ class Generator(Emission, Expressions, Observe, Interpret, Diagnose):
             sum(len(sol.outputs) for sol in plan.solutions),
             self._event_table(),
             [(el.kind, el.name) for el in plan.elements],
+            bool(plan.shaping),
         )
         self._expression_tables()
 
@@ -259,6 +266,7 @@ class Generator(Emission, Expressions, Observe, Interpret, Diagnose):
             [o.constraint for sol in plan.solutions for o in sol.outputs]
             + [o.value for sol in plan.solutions for o in sol.outputs if o.rank == 0]
             + [c.when for sol in plan.solutions for c in sol.corrections]
+            + [sh.potential for sh in plan.shaping]
         )
         self._diagnose()
         for k, el in enumerate(plan.elements):

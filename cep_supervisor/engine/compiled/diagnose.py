@@ -1,7 +1,10 @@
 """The compiled executor's generator, level III (as the numpy executor's `diagnose.py`): each
-solution's conditions (their rewards and penalties, consolidated) and corrections."""
+solution's conditions (their rewards and penalties, consolidated), the shaping of the
+potentials, and the corrections."""
 
 from __future__ import annotations
+
+from contextlib import nullcontext as _here
 
 from ..executor import Unsupported
 from ..plan import TERM_FAILURE, TERM_SUCCESS
@@ -46,6 +49,8 @@ class Diagnose:
             self.emit(f"of[i, 0] = ({values},)[acc]")
             self.emit("ob[i, 0] = acc > 0")
         self.emit(f"oi[i, 0] = {TERM_FAILURE} if failure else ({TERM_SUCCESS} if success else 0)")
+        if plan.shaping:
+            self._shaping()
         # corrections: the one listed last written first, so that the first listed wins
         for _, corr in reversed(plan.corrections_by_priority()):
             magnitude = dict(corr.magnitude)
@@ -56,6 +61,29 @@ class Diagnose:
                     value = "0.0" if mag is None else repr(h * mag + 0.0)
                     self.emit(f"of[i, {1 + comp}] = {value}")
                     self.emit(f"ob[i, {1 + comp}] = {mag is not None}")
+
+    def _shaping(self) -> None:
+        """The sum over the potentials of `gamma * Phi(now) - Phi(previous)` (as the numpy
+        executor's `Diagnose.shaping`), added to the reward."""
+        col, out = self.packed.col, self.out
+        total = self.assign("0.0", "shaping")
+        for sh in self.plan.shaping:
+            now = self.assign("0.0", "phi")
+            with self.block(f"if {col(sh.active)}:") if sh.active is not None else _here():
+                v = self.num(sh.potential)
+                if v.shape != ():
+                    raise Unsupported(f"the potential of {sh.name or 'the model'} is not a scalar")
+                self.emit(f"{now} = {v.at()}")
+            with self.block("if failure or success:"):
+                self.emit(f"{now} = 0.0")
+            previous = self.assign(col(sh.previous), "prev")
+            with self.block(f"if isfin({now}):"):
+                with self.block(f"if isfin({previous}):"):
+                    self.emit(f"{total} = {total} + ({float(sh.gamma)!r} * {now} - {previous})")
+                self.emit(f"{col(sh.previous)} = {now}")
+        self.emit(f"of[i, {out.f_shaping}] = {total} + 0.0")
+        self.emit(f"of[i, 0] = of[i, 0] + of[i, {out.f_shaping}]")
+        self.emit(f"ob[i, 0] = ob[i, 0] or of[i, {out.f_shaping}] != 0.0")
 
     def _output(self, o, k: int, evaluated: str, opened: str, graded: bool) -> None:
         out, col = self.out, self.packed.col

@@ -415,6 +415,11 @@ class _KernelFeedback(Feedback):
         return self._ob[:, 0]
 
     @cached_property
+    def shaping(self):
+        out = self._executor.out
+        return self._of[:, out.f_shaping] if out.shaping else None
+
+    @cached_property
     def terminate(self):
         return self._oi[:, 0]
 
