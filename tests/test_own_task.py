@@ -129,6 +129,46 @@ def test_env_reward_baseline_keeps_the_environments_reward_and_ends(monkeypatch)
         SupervisorVectorEnv("Reacher-v5", 1, MODEL, fields=reacher_fields(), reward="dense")
 
 
+def test_the_agent_is_rewarded_with_the_shaping_of_a_shaped_model():
+    """examples/reacher_shaped is reacher.toml plus a potential: through SupervisorVectorEnv and
+    SupervisorWrapper (the same actions and seeds) each reward is the unshaped model's plus
+    info["shaping"], 0 on each episode's first tick, and the training loop reads that reward."""
+    n, shaped, plain = 2, "examples/reacher_shaped", MODEL
+    vec = {
+        m: SupervisorVectorEnv("Reacher-v5", n, m, fields=reacher_fields()) for m in (shaped, plain)
+    }
+    single = SupervisorWrapper(gym.make("Reacher-v5"), shaped, fields=reacher_fields())
+    for env in vec.values():
+        env.reset(seed=4)
+    _, info = single.reset(seed=4)
+    assert "shaping" not in info or info["shaping"] == 0.0
+    rng = np.random.default_rng(1)
+    moved, ends = 0, 0
+    for _ in range(55):  # past the end of the first episodes (50 ticks)
+        action = rng.uniform(-1, 1, (n, 2))
+        _, reward, terminated, truncated, info = vec[shaped].step(action)
+        _, base, *_ = vec[plain].step(action)
+        np.testing.assert_allclose(reward, base + info["shaping"], atol=1e-12)
+        moved += int((info["shaping"] != 0).sum())
+        _, r, term, trunc, inf = single.step(action[0].astype(np.float32))
+        assert r == reward[0] and inf["shaping"] == info["shaping"][0]
+        if term or trunc:
+            ends += 1
+            single.reset()
+    assert moved > 50 and ends >= 1
+    assert "shaping" not in vec[plain].step(np.zeros((n, 2)))[4]
+    for env in vec.values():
+        env.close()
+
+
+def test_train_refuses_an_agent_whose_discount_is_not_the_models(tmp_path):
+    run = Run(agent="sac", feedback="evaluative", steps=8, envs=1, out=str(tmp_path / "run"),
+              env="Reacher-v5", model="examples/reacher_shaped", fields=FIELDS,
+              overrides={"gamma": "0.9"})  # fmt: skip
+    with pytest.raises(ValueError, match="assumes gamma = 0.99, the agent discounts with 0.9"):
+        train(run)
+
+
 @pytest.mark.parametrize("change, env_id, fields, message", [
     (None, "NoSuchEnv-v3", FIELDS, "environment 'NoSuchEnv-v3': .*doesn't exist"),
     (None, "Reacher-v5", None, "at reset: the environment gave no info\\['fields'\\]"),
