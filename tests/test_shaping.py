@@ -163,3 +163,12 @@ def test_bad_shaping_or_gamma_is_placed(old, new, line, column, words):
     diag = _error(old, new)
     assert words in diag.message, diag.message
     assert (diag.file, diag.line, diag.column) == ("m.toml", line, column), str(diag)
+
+
+def test_check_names_the_potentials(tmp_path, capsys):
+    from cep_supervisor.cli import main
+
+    path = tmp_path / "shaped.toml"
+    path.write_text(MODEL)
+    assert main(["check", str(path), "--backend", "numpy"]) == 0
+    assert "shaping: potentials of the model, Always/Hold; gamma 0.5" in capsys.readouterr().out
