@@ -126,11 +126,11 @@ def test_whatever_fails_inside_a_burst_is_the_one_sample_s_error(monkeypatch):
     calls = []
     real_problems = Session._shape_problems
 
-    def problems(self, columns, rows):
+    def problems(self, columns, rows, slots):
         calls.append(1)
         if (columns.action_size[rows] == 1).any():
             raise RuntimeError("injected")
-        return real_problems(self, columns, rows)
+        return real_problems(self, columns, rows, slots)
 
     monkeypatch.setattr(Session, "_shape_problems", problems)
     more = [hri_episode("cooperative-left", env=e)[0] for e in range(4)]

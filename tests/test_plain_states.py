@@ -159,20 +159,20 @@ def with_field(msg: dict, name: str, value, **changes) -> dict:
     return dict(msg, fields={**msg["fields"], name: value}, **changes)
 
 
-def test_a_shape_fixed_earlier_in_the_same_call_holds_for_the_plain_states():
-    """A fully checked state fixes the shape of an undeclared field; a plain state after it in
-    the same call, with another shape, is bad_shape (no gap reported, its seq not taken), and
-    its resend with the right shape is accepted."""
+def test_a_field_the_model_does_not_read_binds_no_shape_in_either_path():
+    """An undeclared field the model does not read is not looked at: one environment's
+    `extra` of shape (2,) (the full check) does not make another's (3,) (a plain state in
+    the same call) bad_shape, nor its own later (2,)."""
     a = [binary(m) for m in hri_episode("cooperative-left", env="a")]
     b = [binary(m) for m in hri_episode("cooperative-right", env="b")]
     entries = [
         ("b", b[0]),
-        ("a", with_field(a[0], "extra", [1.0, 2.0])),  # lists: the full check, fixes (2,)
-        ("b", with_field(b[1], "extra", P.encode_array(np.ones(3)), seq=2)),
-        ("b", with_field(b[2], "extra", P.encode_array(np.ones(2)), seq=2)),
+        ("a", with_field(a[0], "extra", [1.0, 2.0])),  # lists: the full check
+        ("b", with_field(b[1], "extra", P.encode_array(np.ones(3)))),
+        ("b", with_field(b[2], "extra", P.encode_array(np.ones(2)))),
     ]
     expected, counters = reference(entries)
-    assert [e[1] and e[1][0] for e in expected] == [None, None, P.BAD_SHAPE, None]
+    assert [e[1] and e[1][0] for e in expected] == [None, None, None, None]
     assert in_calls(entries, [1, 2, 1]) == (expected, counters)
 
 

@@ -79,8 +79,8 @@ def state(env, seq: int, tcp) -> dict:
 
 
 def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
-    """A model without [fields]: the first tick that evaluates a field fixes its shape, so one
-    environment's malformed first sample cannot get every other environment rejected."""
+    """A model without [fields]: a field's shape is each environment's own, so one
+    environment's malformed samples, first or not, cannot get another rejected."""
     session = Session(Supervisor(undeclared_tcp_model()))
     # the malformed sample first, in the same micro-batch as a good one
     first = admit(session, parsed([state("bad", 0, [0.0, 1.0]), state(0, 0, [0.0, 0.0, 1.0])]))
@@ -88,7 +88,7 @@ def test_a_bad_first_sample_does_not_fix_a_field_shape_for_everyone():
     assert first[1].feedback is not None and first[1].feedback["reward"] == 1.0
     later = admit(session, parsed([state(0, 1, [0.0, 0.0, 1.0]), state("bad", 1, [0.0, 1.0])]))
     assert later[0].feedback is not None
-    assert later[1].error.code == P.BAD_SHAPE  # now the shape is fixed, at admission
+    assert later[1].error.code == P.EVALUATION  # its own problem, whoever came first
     assert session.counters["feedback_out"] == 2
     # nil is missing data: in a fresh session it fits the shape the others fix in that tick
     fresh = Session(Supervisor(undeclared_tcp_model()))
@@ -190,15 +190,14 @@ def test_an_environment_is_its_key_whether_its_id_is_a_number_or_text():
 @pytest.mark.parametrize(
     "second",
     [
-        {"env": "bad", "seq": 0, "tcp": [0.0, 1.0]},  # another environment, same micro-batch
         {"env": 0, "seq": 1, "tcp": [0.0, 1.0]},  # the same one: the next micro-batch
         {"env": 0, "seq": 1, "tcp": 1.0},  # a number where a vector is fixed
     ],
 )
-def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_another(second):
-    """An undeclared field's shape is fixed by the first tick that evaluates it, which can be
-    an earlier tick of the same call, after a later sample was admitted: that sample is still
-    bad_shape, not evaluated with the field missing (or broadcast)."""
+def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_the_same_env(second):
+    """An undeclared field's shape is fixed by its environment's first tick that evaluates
+    it, which can be an earlier tick of the same call, after a later sample was admitted:
+    that sample is still bad_shape, not evaluated with the field missing (or broadcast)."""
     first = state(0, 0, [0.0, 0.0, 1.0])
     results = admit(
         Session(Supervisor(undeclared_tcp_model())),

@@ -66,6 +66,15 @@ class Supervisor:
         self.action_high = np.asarray(model.action_high)
         self._shapes: dict[str, tuple] = dict(model.fields or {})
         self.plan = build_plan(model)
+        # the fields the model reads (declared or named in its expressions): the only ones a
+        # tick takes, and the only shapes remembered, so that the engine's memory of names is
+        # the model's, whatever names the samples bring. A Python observer reads any field:
+        # a model with one takes them all, their shapes not remembered.
+        self.fields_read = frozenset(self.plan.fields_read) | frozenset(self._shapes)
+        self.takes_all_fields = bool(self.plan.observers)
+        # False: the shapes of fields the model reads but does not declare are each tick's
+        # own (its caller, a Session, holds them per environment: docs/architecture.md)
+        self.fixes_shapes = True
         self.executor = NumpyExecutor(self.plan, max(1, int(n_envs)))
         self._all_rows = np.arange(self.executor.capacity)
         self._progress = progress
@@ -134,9 +143,10 @@ class Supervisor:
 
     # ------------------------------------------------------------------------------- inputs
     def _fields(self, fields: Mapping, n: int) -> tuple[dict[str, np.ndarray], dict]:
-        """The fields as float64 batch arrays, checked against the field shapes; and the shapes
-        of fields seen for the first time (fixed once the tick succeeds)."""
-        shapes = self._shapes
+        """The fields the model reads as float64 batch arrays, checked against the field
+        shapes; and the shapes of those seen for the first time (fixed once the tick succeeds,
+        where the engine fixes shapes). A field the model does not read is left out."""
+        shapes, read, every = self._shapes, self.fields_read, self.takes_all_fields
         for name, value in fields.items():  # the common case: every field as it should be
             shape = shapes.get(name)
             if (
@@ -151,6 +161,10 @@ class Supervisor:
             return fields, {}
         out, new = {}, {}
         for name, value in fields.items():
+            if name not in read:
+                if every:  # (an observer's: passed on, its shape not remembered)
+                    out[name] = value if type(value) is np.ndarray else np.asarray(value, _F8)
+                continue
             arr = (
                 value
                 if type(value) is np.ndarray and value.dtype == np.float64
@@ -178,6 +192,8 @@ class Supervisor:
         return out, new
 
     def field_shape(self, name: str) -> tuple | None:
+        """The shape a field must have: declared, or fixed by the first tick that showed it
+        (where the engine fixes shapes); None: any."""
         return self._shapes.get(name)
 
     def reset(self, env=None) -> None:
@@ -224,7 +240,7 @@ class Supervisor:
         except Unsupported as exc:  # shapes the compiled one cannot take: numpy from now on
             self._cannot_compile(str(exc))
             fb = self.executor.tick(rows, fields, shapes, step, t, episode, reset)
-        if new:
+        if new and self.fixes_shapes:
             self._shapes.update(new)
         return fb
 

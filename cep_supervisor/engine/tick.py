@@ -12,6 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from . import trajectory as T
+from .kernels import EvaluationError
 from .plan import IntervalSlots, PathPlan
 from .state import State, take
 
@@ -111,6 +112,13 @@ class TickContext:
         an episode boundary), its column made on first use once its shape is known."""
         value = self.local[slot]
         if value is None or value.shape[1:] != shape:
+            held = self.state.arrays[slot]
+            if held is not None and not np.isnan(held).all():  # another environment's
+                key = self.state.layout.specs[slot].key
+                raise EvaluationError(
+                    f"{key.owner} {key.name!r} holds values of shape {list(held.shape[1:])}, "
+                    f"this sample's are {list(shape)} (declare the field's shape in [fields])"
+                )
             arr = self.state.allocate(slot, shape)
             value = self.local[slot] = arr if self.rows is None else take(arr, self.rows)
         return value

@@ -181,6 +181,14 @@ class Session:
         self._episode = np.zeros(16, dtype=np.int64)
         self._seen = np.full(16, np.inf)
         self._dead = 0  # forgotten rows not compacted away yet
+        # the fields the model reads but does not declare: their shapes are each
+        # environment's own, fixed by its first sample that sends one (engine row -> name ->
+        # shape), so that no environment's shapes bind another's (docs/architecture.md)
+        declared = supervisor.model.fields or {}
+        self._free = tuple(sorted(n for n in supervisor.fields_read if n not in declared))
+        self._fixed: dict[int, dict[str, tuple]] = {}
+        if self._free:
+            supervisor.fixes_shapes = False
         self._now = clock()
         self.counters: Counter = Counter()
 
@@ -243,6 +251,7 @@ class Session:
         for row in idle.tolist():
             del self.slots[self._keys[row]]
             self._keys[row] = None
+            self._fixed.pop(row, None)
         self._last[idle] = _NO_SEQ
         self._seen[idle] = np.inf
         self._dead += len(idle)
@@ -261,6 +270,8 @@ class Session:
         self._keys = [self._keys[row] for row in keep.tolist()]
         self.slots = {key: row for row, key in enumerate(self._keys)}  # a new dict: it shrinks
         self._resize(len(keep), keep=keep)
+        fixed = self._fixed
+        self._fixed = {new: fixed[old] for new, old in enumerate(keep.tolist()) if old in fixed}
         self._dead = 0
         self._group_rows.clear()
         log.info("compacted the state to %d environments", len(keep))
@@ -355,6 +366,12 @@ class Session:
             return None
         if not len(accepted):
             return None
+        if self._free and len(accepted) > 1:  # environments whose shapes differ: a tick each
+            groups = self._shape_groups(columns, rows[accepted], slots[accepted])
+            if len(groups) > 1:
+                for part in groups:
+                    self._answer(columns, rows[accepted][part], slots[accepted][part], answer)
+                return None
         single = len(accepted) == 1
         if single:  # a lone sample's seq is taken whether its tick succeeds or not
             self._commit(columns, rows, slots, accepted, gaps, last, answer)
@@ -370,6 +387,8 @@ class Session:
             return None
         if not single:
             self._commit(columns, rows, slots, accepted, gaps, last, answer)
+        if self._free:
+            self._fix_shapes(columns, rows[accepted], slots[accepted])
         picked = rows if len(accepted) == len(rows) else rows[accepted]
         every = len(picked) == len(columns)  # (rows are in order: all of them)
         env = columns.env if every else [columns.env[i] for i in picked.tolist()]
@@ -400,7 +419,7 @@ class Session:
             known &= ~(reset & (episode != self._episode[np.maximum(slots, 0)]))
         repeat = known & (seq <= last)
         refused = slots < 0
-        reasons = self._shape_problems(columns, rows)
+        reasons = self._shape_problems(columns, rows, slots)
         for j in np.flatnonzero(repeat | refused).tolist() + list(reasons):
             i = int(rows[j])
             if answer.errors[i] is not None:
@@ -435,14 +454,69 @@ class Session:
             answer.warnings.setdefault(i, []).append(gap)
             self.counters["gaps"] += 1
 
-    def _shape_problems(self, columns: Columns, rows: np.ndarray) -> dict[int, str]:
+    def _sent_shapes(self, columns: Columns, name: str, rows: np.ndarray) -> list:
+        """The shape of field `name` in each of the rows (None: not sent, or nil)."""
+        values = columns.fields[name]
+        if isinstance(values, np.ndarray):
+            given = columns.given.get(name)
+            sent = np.ones(len(rows), dtype=bool) if given is None else given[rows]
+            if values.ndim == 1:
+                sent &= ~np.isnan(values[rows])
+            got = values.shape[1:]
+            return [got if s else None for s in sent.tolist()]
+        picked = (values[i] for i in rows.tolist())
+        return [None if v is None or (v.shape == () and v != v) else v.shape for v in picked]
+
+    def _env_shapes(self, columns: Columns, rows: np.ndarray, slots: np.ndarray):
+        """Per field the model reads but does not declare (and the rows send): each row's
+        shape of it, what it sends or else what its environment fixed (None: either)."""
+        fixed = self._fixed
+        out = {}
+        for name in self._free:
+            if name in columns.fields:
+                sent = self._sent_shapes(columns, name, rows)
+                out[name] = [got if got is not None else fixed.get(slot, {}).get(name)
+                             for got, slot in zip(sent, slots.tolist(), strict=True)]  # fmt: skip
+        return out
+
+    def _shape_groups(self, columns: Columns, rows, slots) -> list[np.ndarray]:
+        """The positions of the rows whose fields the model reads but does not declare
+        have the same shapes: one tick each."""
+        shapes = self._env_shapes(columns, rows, slots)
+        groups: dict[tuple, list] = {}
+        for j, key in enumerate(zip(*shapes.values(), strict=True)) if shapes else ():
+            groups.setdefault(key, []).append(j)
+        return [np.asarray(g, dtype=np.intp) for g in groups.values()] or [np.arange(len(rows))]
+
+    def _fix_shapes(self, columns: Columns, rows: np.ndarray, slots: np.ndarray) -> None:
+        """The shapes the evaluated rows sent, fixed for their environments where new."""
+        fixed = self._fixed
+        for name in self._free:
+            if name in columns.fields:
+                sent = self._sent_shapes(columns, name, rows)
+                for got, slot in zip(sent, slots.tolist(), strict=True):
+                    if got is not None:
+                        fixed.setdefault(slot, {}).setdefault(name, got)
+
+    def _shape_problems(self, columns: Columns, rows: np.ndarray, slots) -> dict[int, str]:
         """Why the burst's rows (positions in `rows`) whose fields or action do not fit the
         model's shapes are bad_shape (a field's reason before the action's). A field's shape
-        is the model's, or the one the first tick that evaluated it fixed; nil fits any."""
+        is the model's (declared), or the one its environment's first sample of it fixed;
+        nil fits any; a field the model does not read is not looked at."""
         reasons: dict[int, str] = {}
+        read, fixed_of = self.sup.fields_read, self._fixed
         for name, values in columns.fields.items():
+            if name not in read:
+                continue
             fixed = self.sup.field_shape(name)
             if fixed is None:
+                if name in self._free:
+                    sent = self._sent_shapes(columns, name, rows)
+                    for j, (got, slot) in enumerate(zip(sent, slots.tolist(), strict=True)):
+                        own = fixed_of.get(slot, {}).get(name)
+                        if got is not None and own is not None and got != own:
+                            reasons.setdefault(j, f"field {name!r}: expected shape "
+                                                  f"{list(own)}, got {list(got)}")  # fmt: skip
                 continue
             if isinstance(values, np.ndarray):
                 got = values.shape[1:]
@@ -470,8 +544,15 @@ class Session:
         """One engine tick over the rows (their fields: missing where not sent)."""
         every = len(rows) == len(columns) and (len(rows) < 2 or rows[-1] == len(rows) - 1)
         fields = {}
+        sup = self.sup
+        read, takes_all = sup.fields_read, sup.takes_all_fields
+        own = self._env_shapes(columns, rows, slots) if self._free else {}
         for name, values in columns.fields.items():
-            fixed = self.sup.field_shape(name)
+            if name not in read and not takes_all:
+                continue  # a field the model does not read
+            fixed = sup.field_shape(name)
+            if fixed is None and name in own:  # the environments' own (one, in a tick)
+                fixed = next((s for s in own[name] if s is not None), None)
             if isinstance(values, np.ndarray):
                 value = values if every else values[rows]
                 if fixed is not None and value.shape[1:] != fixed:  # (every row's is nil)

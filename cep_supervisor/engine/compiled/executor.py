@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..feedback import Feedback
+from ..kernels import EvaluationError
 from ..plan import Plan
 from ..state import State
 from .codegen import CODEGEN_VERSION, Generator, Unsupported
@@ -179,6 +180,7 @@ class CompiledExecutor:
         self._packed: PackedState | None = None
         self.kernel: Kernel | None = None
         self._seen: tuple | None = None  # the field shapes the kernel was last found for
+        self._kernels: dict[tuple, Kernel] = {}  # by field shapes (where they are each tick's)
         self._no_reset: dict[int, np.ndarray] = {}
         wanted = self._wanted(shapes)
         if any(v is None for v in wanted.values()):  # specialised to them: the first tick
@@ -198,10 +200,20 @@ class CompiledExecutor:
         known = {k: tuple(v) for k, v in self._wanted(shapes).items() if v is not None}
         kernel = self.kernel
         if kernel is None or kernel.field_shapes != known:
-            kernel = Kernel(self.plan, self._wanted(shapes), progress=self._progress)
-            if self._packed is not None:  # another layout: through the columns
-                self._packed.to_columns(self._state)
+            key = tuple(sorted(known.items()))
+            kernel = self._kernels.get(key)
+            if kernel is None:
+                kernel = Kernel(self.plan, self._wanted(shapes), progress=self._progress)
+                if len(self._kernels) >= _KERNELS_KEPT:  # (the oldest goes)
+                    del self._kernels[next(iter(self._kernels))]
+                self._kernels[key] = kernel
+            packed = self._packed
+            if packed is not None and packed.layout != kernel.layout:  # through the columns
+                _check_reshaped(self.plan, packed, kernel.layout)
+                packed.to_columns(self._state)
                 self._packed = None
+            elif packed is not None:
+                packed.layout = kernel.layout
             self.kernel = kernel
             self.reason = (
                 "loaded from the cache" if kernel.cached else
@@ -259,6 +271,23 @@ class CompiledExecutor:
 
 
 _NO_T = np.zeros(0)  # no timestamps: the kernel takes step x dt
+_KERNELS_KEPT = 16  # kernels kept for the sets of field shapes seen last
+
+
+def _check_reshaped(plan: Plan, packed: PackedState, layout) -> None:
+    """EvaluationError where another layout would change the shape of a history that holds
+    values (another environment's): the tick's samples do not fit it. A history only ever
+    NaN (its field missing so far) takes the new shape."""
+    for slot, (matrix, start, shape) in packed.layout.columns.items():
+        if layout.columns[slot][2] == shape or matrix != "F":
+            continue
+        width = int(np.prod(shape, dtype=np.int64))
+        if not np.isnan(packed.F[:, start : start + width]).all():
+            key = plan.layout.specs[slot].key
+            raise EvaluationError(
+                f"{key.owner} {key.name!r} holds values of shape {list(shape)}, this sample's "
+                f"are {list(layout.columns[slot][2])} (declare the field's shape in [fields])"
+            )
 
 
 class Kernel:
