@@ -43,6 +43,12 @@ ENCODING = "msgpack"
 MAGIC = b"\x89MCAP0\r\n"
 MAX_RECORD = 1 << 30  # a record longer than this is damage, not data
 MAX_CHUNK = 256 << 20  # the most bytes one chunk may decompress to (a zstd bomb is refused)
+MAX_RATIO = 100  # and the most it may grow by, past its first MiB (what the recorder's
+_FREE_GROWTH = 1 << 20  # zstd chunks of msgpack do is far below that)
+# the search for a sound chunk after damage checks candidates (their CRC) for at most this
+# many bytes per byte of the file, and this many more, then gives the rest up as damage: so
+# that a file crafted to hold a chunk's opcode at every few bytes is read in linear time
+_SEARCH_PER_BYTE, _SEARCH_FREE = 2, 64 << 20
 
 
 class Recorder:
@@ -147,6 +153,8 @@ class Damage:
     skipped_chunks: int = 0  # chunks whose CRC or compression was wrong, or too large
     orphans: int = 0  # messages of a channel whose declaration was in a damaged part
     cut: bool = False  # the file ends before its footer: a recording cut short
+    searched_bytes: int = 0  # bytes read to check candidate chunks after damage
+    search_budget: int | None = None  # (set by `scan`: the most `searched_bytes` may reach)
     problems: list[str] = field(default_factory=list)  # what and where, one line each
 
     def __bool__(self) -> bool:
@@ -171,10 +179,14 @@ class Damage:
 
 
 def _decompress(chunk: Chunk) -> bytes:
-    """A chunk's records, its declared size and CRC checked; at most MAX_CHUNK bytes."""
+    """A chunk's records, its declared size and CRC checked; at most MAX_CHUNK bytes, and
+    at most MAX_RATIO times its compressed size (past its first MiB)."""
     size = chunk.uncompressed_size
     if size > MAX_CHUNK:
         raise ValueError(f"it claims {size:,} bytes uncompressed (the limit is {MAX_CHUNK:,})")
+    if chunk.compression and size > max(MAX_RATIO * len(chunk.data), _FREE_GROWTH):
+        raise ValueError(f"it claims {size:,} bytes uncompressed from {len(chunk.data):,} "
+                         f"(more than {MAX_RATIO} times as many)")  # fmt: skip
     if chunk.compression == "zstd":
         import zstandard
 
@@ -195,25 +207,29 @@ def _decompress(chunk: Chunk) -> bytes:
     return data
 
 
-def _chunk_records(data: bytes) -> list:
-    """The channel, schema and message records of a chunk's data."""
-    stream, out = ReadDataStream(BytesIO(data)), []
+def _chunk_records(data: bytes) -> Iterator:
+    """The channel, schema and message records of a chunk's data, one at a time (a chunk of
+    many small records is never held as objects all at once); ValueError at a record that
+    runs past its end, after the sound ones before it."""
+    stream = ReadDataStream(BytesIO(data))
     while stream.count < len(data):
         opcode, length = stream.read1(), stream.read8()
         if length > len(data) - stream.count:
             raise ValueError("a record inside it runs past its end")
         start = stream.count
+        record = None
         if opcode == Opcode.CHANNEL:
-            out.append(Channel.read(stream))
+            record = Channel.read(stream)
         elif opcode == Opcode.MESSAGE:
-            out.append(Message.read(stream, length))
+            record = Message.read(stream, length)
         elif opcode == Opcode.SCHEMA:
-            out.append(Schema.read(stream))
+            record = Schema.read(stream)
         rest = length - (stream.count - start)
         if rest < 0:
             raise ValueError("a record inside it is longer than it says")
         stream.read(rest)
-    return out
+        if record is not None:
+            yield record
 
 
 _HEADER = struct.Struct("<BQ")
@@ -237,6 +253,7 @@ def scan(path: str | Path, damage: Damage | None = None, messages: bool = True) 
         if size < len(MAGIC) or fh.read(len(MAGIC)) != MAGIC:
             what = "it is empty" if size == 0 else "it does not start with MCAP's magic bytes"
             raise RecordingError(f"{path}: not an MCAP recording ({what})")
+        damage.search_budget = _SEARCH_PER_BYTE * size + _SEARCH_FREE
         with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
             yield from _records(data, size, damage, messages)
 
@@ -272,7 +289,7 @@ def _records(data, size: int, damage: Damage, messages: bool) -> Iterator:
             else:
                 pos = end
                 continue
-        found = _next_chunk(data, pos + 1, size)
+        found = _next_chunk(data, pos + 1, size, damage)
         if found is None:
             damage.cut = damage.cut or end > size
             damage.skipped_bytes += size - pos
@@ -313,25 +330,36 @@ def _record(opcode: int, body: bytes, damage: Damage, messages: bool, pos: int) 
     if not messages:  # (declarations in a chunk go with its messages)
         return
     try:
-        records = _chunk_records(_decompress(chunk))
+        yield from _chunk_records(_decompress(chunk))
     except Exception as exc:  # noqa: BLE001 - a damaged chunk: the next one may be sound
         damage.skipped_chunks += 1
         damage.note(f"byte {pos:,}: a chunk skipped: {exc}")
-        return
-    yield from records
 
 
-def _next_chunk(data, start: int, size: int) -> int | None:
-    """The offset of the next chunk record at or after `start` that parses and whose CRC
-    checks: where reading goes on after damage."""
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start and end time, uncompressed size, CRC, and
+# the length of the compression's name, which the length of the records follows
+
+
+def _next_chunk(data, start: int, size: int, damage: Damage) -> int | None:
+    """The offset of the next chunk record at or after `start` whose layout holds (its
+    parts' lengths add up to the record's, read in place) and whose CRC checks: where reading
+    goes on after damage. Checking CRCs reads at most `damage.search_budget` bytes in all;
+    past it, None (the rest is given up as damage)."""
     at = start
+    head = _HEADER.size + _CHUNK_HEAD.size
     while True:
         at = data.find(b"\x06", at, size)
-        if at < 0 or at + _HEADER.size > size:
+        if at < 0 or at + head > size:
             return None
         _, length = _HEADER.unpack_from(data, at)
         end = at + _HEADER.size + length
-        if length <= MAX_RECORD and end <= size:
+        if length <= MAX_RECORD and end <= size and _chunk_layout_holds(data, at, end):
+            budget = damage.search_budget
+            if budget is not None and damage.searched_bytes + length > budget:
+                damage.note(f"byte {at:,}: the search for a sound chunk gave up after "
+                            f"{damage.searched_bytes:,} bytes")  # fmt: skip
+                return None
+            damage.searched_bytes += length
             try:
                 chunk = Chunk.read(ReadDataStream(BytesIO(data[at + _HEADER.size : end])))
                 if chunk.uncompressed_crc and _decompress(chunk) is not None:
@@ -339,6 +367,18 @@ def _next_chunk(data, start: int, size: int) -> int | None:
             except Exception:  # noqa: BLE001 - not a chunk after all
                 pass
         at += 1
+
+
+def _chunk_layout_holds(data, at: int, end: int) -> bool:
+    """Whether the chunk record at `at` (ending at `end`) is laid out as one: its
+    compression's name and records fill it exactly."""
+    body = at + _HEADER.size
+    *_, name = _CHUNK_HEAD.unpack_from(data, body)
+    records_at = body + _CHUNK_HEAD.size + name
+    if records_at + 8 > end:
+        return False
+    (records,) = struct.unpack_from("<Q", data, records_at)
+    return records_at + 8 + records == end
 
 
 def read_messages(

@@ -28,6 +28,9 @@ from .session import Result, Session
 
 #: how many input lines are evaluated together (micro-batched across environments)
 CHUNK = 512
+#: the longest JSON Lines line read (four times the largest message the daemon takes by
+#: default, for the text form of its arrays); a longer one is too_large, skipped unread
+MAX_LINE = 4 * P.Limits().max_message_bytes
 
 
 class ReplaySetupError(ValueError):
@@ -63,9 +66,30 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, str | None, object, None]]:
     """(line number, None: no key, its JSON value or the ProtocolError that says why it has
     none, no log time) for every non-blank line."""
     with open(path, "rb") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if line.strip():
+        for lineno, line in enumerate(_lines(fh), start=1):
+            if line is None:
+                too_long = P.ProtocolError(P.TOO_LARGE, f"a line longer than {MAX_LINE:,} bytes")
+                yield lineno, None, too_long, None
+            elif line.strip():
                 yield lineno, None, _json(line), None
+
+
+def _lines(fh) -> Iterator[bytes | bytearray | None]:
+    """Each line of a binary file, read a MiB at a time; None for one longer than MAX_LINE
+    (the rest of it read and dropped: a line never takes much more than MAX_LINE)."""
+    piece = 1 << 20
+    while line := fh.readline(piece):
+        if line.endswith(b"\n"):
+            yield line
+            continue
+        held: bytearray | None = bytearray(line)
+        while line and not line.endswith(b"\n"):
+            line = fh.readline(piece)
+            if held is not None:
+                held += line
+                if len(held) > MAX_LINE:
+                    held = None
+        yield held
 
 
 def read_mcap(
