@@ -309,6 +309,9 @@ def deploy(sub) -> None:
         "folder's identities it signed are kept, the others issued (to add or revoke "
         "agents)")  # fmt: skip
     add(p, "--ca-key", metavar="CA-KEY.pem", help="the private key of --ca")
+    add(p, "--force", action="store_true",
+        help="replace the authority the folder holds already (without --ca, a folder with "
+        "one is refused: every identity it made would stop working)")  # fmt: skip
     p.set_defaults(func=run_deploy)
 
 
@@ -323,7 +326,8 @@ def run_deploy(args) -> int:
         agents = [parse_agent(a) for a in args.agent] or [parse_agent("agent1")]
         ca = None if args.ca is None else CertificateAuthority.load(args.ca, args.ca_key)
         dep = make_deployment(args.folder, agents, args.host, port=args.port, prefix=args.prefix,
-                              days=args.days, ca=ca, ca_key_path=args.ca_key)  # fmt: skip
+                              days=args.days, ca=ca, ca_key_path=args.ca_key,
+                              force=args.force)  # fmt: skip
     except (ValueError, TypeError, OSError) as exc:
         fail(str(exc))
     print("\n".join(dep.describe(agents, from_existing_ca=ca is not None)))

@@ -433,3 +433,37 @@ def test_deploy_with_the_existing_authority_adds_and_revokes_agents(tmp_path, ca
         _stop(proc)
     assert cli_main(["deploy", str(folder), "--ca", str(folder / "ca.pem")]) == 2
     assert "--ca and --ca-key go together" in capsys.readouterr().err
+
+
+def test_deploy_writes_files_of_its_own_and_follows_no_link(tmp_path):
+    """A folder prepared by someone else: a certificate path that is a symbolic link to
+    another file, a key path that is a world-readable file of theirs (a hard link to one
+    they keep). deploy writes neither through: the link's target and their file stay as they
+    were, and both paths are new files (the key owner-only)."""
+    folder, victim, theirs = tmp_path / "d", tmp_path / "victim.txt", tmp_path / "theirs.txt"
+    folder.mkdir()
+    victim.write_text("not yours\n")
+    theirs.write_text("theirs\n")
+    theirs.chmod(0o644)
+    (folder / "robot.pem").symlink_to(victim)
+    key = folder / "robot-key.pem"
+    os.link(theirs, key)
+    assert cli_main(["deploy", str(folder), "--agent", "robot", "--port", str(free_port())]) == 0
+    assert victim.read_text() == "not yours\n" and theirs.read_text() == "theirs\n"
+    assert not (folder / "robot.pem").is_symlink()
+    x509.load_pem_x509_certificate((folder / "robot.pem").read_bytes())
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600 and key.stat().st_nlink == 1
+    assert b"PRIVATE KEY" in key.read_bytes()
+
+
+def test_deploy_refuses_to_replace_an_authority_unless_forced(tmp_path, capsys):
+    folder, port = tmp_path / "d", str(free_port())
+    assert cli_main(["deploy", str(folder), "--port", port]) == 0
+    first = (folder / "ca.pem").read_bytes()
+    capsys.readouterr()
+    assert cli_main(["deploy", str(folder), "--port", port]) == 2
+    err = capsys.readouterr().err
+    assert "holds a certificate authority already" in err and "--force" in err
+    assert (folder / "ca.pem").read_bytes() == first
+    assert cli_main(["deploy", str(folder), "--port", port, "--force"]) == 0
+    assert (folder / "ca.pem").read_bytes() != first

@@ -69,14 +69,27 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
         serialization.PrivateFormat.PKCS8,
         serialization.NoEncryption(),  # Zenoh reads unencrypted keys only: protect the file
     )
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(pem)
-    os.chmod(path, 0o600)
+    _write_new(path, pem, 0o600)
 
 
 def _write_cert(path: Path, cert: x509.Certificate) -> None:
-    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    _write_new(path, cert.public_bytes(serialization.Encoding.PEM), 0o644)
+
+
+def _write_new(path: Path, data: bytes, mode: int) -> None:
+    """Write `data` to a new file of this process's own, with `mode`: what was at `path` (a
+    file of an earlier deployment, or a symbolic link, which is not followed) is removed
+    first, and the file is created exclusively, so that a key never lands in a file someone
+    else made (keeping its owner and mode) nor through a link to another place."""
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    fd = os.open(path, flags, mode)
+    with os.fdopen(fd, "wb") as f:
+        os.fchmod(f.fileno(), mode)  # (whatever the umask)
+        f.write(data)
 
 
 def _name(cn: str) -> x509.Name:
@@ -466,7 +479,7 @@ def connect_config(identity: Identity, ca: Path, endpoints: Sequence[str]) -> di
 def write_config(path: Path, conf: dict, comment: str) -> Path:
     """Write a config as JSON5 (JSON with a comment header), which Zenoh reads by extension."""
     text = "".join(f"// {line}\n" for line in comment.splitlines()) + json.dumps(conf, indent=2)
-    path.write_text(text + "\n")
+    _write_new(path, (text + "\n").encode(), 0o644)
     return path
 
 
@@ -549,6 +562,8 @@ def _kept_identity(
     name `name`, valid now, its key the certificate's, and (a server's) valid for
     `server_hosts`. None where any of it is not so (it is issued anew)."""
     cert_path, key_path = folder / f"{name}.pem", folder / f"{name}-key.pem"
+    if cert_path.is_symlink() or key_path.is_symlink():  # (issued anew, in files of its own)
+        return None
     try:
         cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
         key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
@@ -583,6 +598,7 @@ def make_deployment(
     acl: bool = True,
     ca: CertificateAuthority | None = None,
     ca_key_path: str | os.PathLike | None = None,
+    force: bool = False,
 ) -> Deployment:
     """Write a CA, the supervisor's and each agent's certificate and key, and a Zenoh config
     per identity into `folder`:
@@ -601,6 +617,10 @@ def make_deployment(
     the identities whose files in `folder` that authority signed are kept as they are and
     the others issued: that adds agents, and one left out of `agents` is revoked by the
     access control (its certificate still verifies, but no rule names it).
+
+    A folder that holds an authority already (`ca.pem` or `ca-key.pem`) is refused without
+    `ca` unless `force` (which replaces it: every identity it made stops working). Every
+    file is written anew (`_write_new`): never into an existing file, never through a link.
     """
     keep = ca is not None
     out = Path(folder).resolve()
@@ -613,6 +633,13 @@ def make_deployment(
     acl_section = acl_config(specs, supervisor=supervisor, prefix=prefix)  # validates names
     _check_files(supervisor, [s.name for s in specs])
     out.mkdir(parents=True, exist_ok=True)
+    held = [n for n in ("ca.pem", "ca-key.pem") if os.path.lexists(out / n)]
+    if ca is None and held and not force:
+        raise ValueError(
+            f"{out} holds a certificate authority already ({', '.join(held)}): name it with "
+            "--ca and --ca-key to add to that deployment, or pass --force to replace it "
+            "(every identity it made then stops working)"
+        )
 
     if ca is None:
         ca = CertificateAuthority.create()
