@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 from conftest import GATED, clock_model, condition
 
+from cep_supervisor.engine import EvaluationError
+
 SIT = GATED
 
 
@@ -352,18 +354,19 @@ def test_pending_zero_ends_at_once(driver):
 # ------------------------------------------------------------------------------ graded feedback
 def test_a_graded_reward_and_penalty_give_their_value_where_they_fire(driver):
     """reward/penalty as expressions over the instances' properties, evaluated on the ticks
-    they fire: a reward of 10 * P where P > 1 holds, a penalty of -P where it does not; an
-    unknown or non-finite value fires nothing."""
+    they fire: a reward of 10 * P where P > 1 holds, a penalty of -P where it does not; a
+    value that overflows to infinity is the tick's EvaluationError (a service answers that
+    sample with evaluation_error)."""
     d = driver(solution(cond("graded", "o.P > 1", reward="10 * o.P", penalty="-o.P / o.G")))
     out = []
-    for p, g in ((2, 1), (3, 1), (0.5, 1), (1e308, 1)):
-        with np.errstate(over="ignore"):  # (10 * 1e308 overflows: numpy would say so)
-            fb = d.tick(p=p, g=g)
+    for p, g in ((2, 1), (3, 1), (0.5, 1)):
+        fb = d.tick(p=p, g=g)
         out.append((float(fb.reward[0]), bool(fb.has_reward[0]), fb.fired(0)))
     assert out[0] == (20.0, True, [{"solution": "Go/S", "condition": "graded", "value": 20.0}])
     assert out[1][:2] == (30.0, True)
     assert out[2][:2] == (-0.5, True)  # the penalty, -P / G
-    assert out[3] == (0.0, False, [])  # 10 * 1e308 is infinite: fires nothing
+    with np.errstate(over="ignore"), pytest.raises(EvaluationError, match="overflows"):
+        d.tick(p=1e308, g=1)  # 10 * 1e308 is infinite
 
 
 def test_graded_values_are_consolidated_like_numbers(driver):

@@ -97,3 +97,27 @@ def test_a_history_of_an_undeclared_field_is_not_reshaped_by_another_environment
     assert [m[0] for m in mixed] == alone
     assert {m[1] for m in mixed} == {P.EVALUATION}
     assert np.isfinite([a["reward"] for a in alone]).all()
+
+
+GRADED_MODEL = HEADER + clock_model(
+    '[observations.O.properties]\nZ = "tcp[0]"',
+    condition("Graded", "o.Z > 0", reward="o.Z * 1e300"),
+    condition("Always", "o.Z == o.Z", reward=1),
+)
+
+
+def test_a_graded_value_that_overflows_is_the_sample_s_evaluation_error():
+    """A graded reward that overflows to inf is that sample's evaluation_error (not a
+    sample silently unrewarded by that condition while the rest still fires), and the
+    other environments of its tick are answered as they would be alone."""
+    model = compile_model(GRADED_MODEL)
+    big, fine = state(0, 0, [1e10, 0.0, 0.0]), state(1, 0, [2.0, 0.0, 0.0])
+    (alone,) = answers(admit(Session(Supervisor(model)), parsed([fine])))
+    got = answers(admit(Session(Supervisor(model)), parsed([big, fine])))
+    assert got == [P.EVALUATION, alone]
+    assert alone["reward"] == 2e300
+    session = Session(Supervisor(model))
+    (result,) = admit(session, parsed([big]))
+    assert "overflows" in result.error.detail and "'Graded'" in result.error.detail
+    (after,) = admit(session, parsed([state(0, 1, [2.0, 0.0, 0.0])]))
+    assert after.feedback["reward"] == 2e300  # (the failed tick changed no state)

@@ -3,7 +3,8 @@ environment, and its corrections (docs/language.md, "Conditions", "Corrections")
 
 A condition is evaluated while its solution's situation and step are both active, and once
 more on the tick on which either ends; its reward fires where its constraint is known true, its
-penalty where known false (a graded one only where its value is known and finite). Of the
+penalty where known false (a graded one only where its value is known: NaN does not fire,
+and an infinite one, an overflow, is the sample's evaluation error). Of the
 values that fired, the one of largest magnitude wins (a tie between +x and -x: -x): for a model
 of numbers only, through each number's rank, else value by value. A correction counts the
 consecutive active ticks on which its `when` held, and hints from its `for`-th on; the solution
@@ -15,8 +16,18 @@ from __future__ import annotations
 import numpy as np
 
 from .feedback import Feedback
+from .kernels import EvaluationError
 from .plan import TERM_FAILURE, TERM_SUCCESS, Plan
 from .tick import TickContext
+
+
+def overflow(solution: str, condition: str, value: float) -> EvaluationError:
+    """A graded value that came out infinite where its condition fired: it overflowed, and
+    the sample is an evaluation_error rather than silently unrewarded (NaN, unknown, is not)."""
+    return EvaluationError(
+        f"the graded value of condition {condition!r} ({solution}) overflows to {value}"
+    )
+
 
 _count = np.count_nonzero
 
@@ -74,6 +85,8 @@ class Diagnose:
                 value = out.value
                 if value_of is not None and _count(mask):  # graded: fires where finite
                     value = np.broadcast_to(np.asarray(value_of(ctx), dtype=np.float64), (n,))
+                    if _count(mask & np.isinf(value)):
+                        raise overflow(sol.name, out.condition, value[mask & np.isinf(value)][0])
                     mask = mask & np.isfinite(value)
                 if out.once is not None:
                     done = L[out.once] & ~opened

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..diagnose import overflow
 from ..feedback import Feedback
 from ..kernels import EvaluationError
 from ..plan import Plan
@@ -266,8 +267,14 @@ class CompiledExecutor:
             if reset is None:
                 reset = self._no_reset[n] = np.zeros(n, dtype=bool)
         args = kernel.arguments_of(fields, n)
-        return kernel.run(self._packed, rows, rows, args, step, _NO_T if t is None else t,
-                          episode, reset)  # fmt: skip
+        packed = self._packed
+        kept = (packed.F[rows], packed.I[rows], packed.B[rows]) if kernel.graded else None
+        try:
+            return kernel.run(packed, rows, rows, args, step, _NO_T if t is None else t,
+                              episode, reset)  # fmt: skip
+        except EvaluationError:  # (an overflow: the rows as they were, as the contract has)
+            packed.F[rows], packed.I[rows], packed.B[rows] = kept
+            raise
 
 
 _NO_T = np.zeros(0)  # no timestamps: the kernel takes step x dt
@@ -309,6 +316,7 @@ class Kernel:
             for k, (sol, o) in enumerate(outputs)
         ]
         self._intervals = [(kind, name, k) for k, (kind, name) in enumerate(out.intervals)]
+        self.graded = [names for names in self._names if names[3] is not None]
         self._nan_fields: dict = {}
         self._widths = (out.f_width, out.i_width, out.b_width)
         self._b_fired, self._b_events, self._b_active = out.b_fired, out.b_events, out.b_active
@@ -375,6 +383,10 @@ class Kernel:
         arrays of the batch. The conditions that fired and the events are made into lists
         only if asked for."""
         of, oi, ob = self._call(rows, packed, args, step, t, episode, reset)
+        for sol, condition, _, column in self.graded:  # (written where it fired)
+            over = np.isinf(of[:, column])
+            if over.any():
+                raise overflow(sol, condition, of[over, column][0])
         return _KernelFeedback(self, of, oi, ob, env, episode, step, t)
 
     def _times(self, step, t) -> np.ndarray:
