@@ -296,3 +296,13 @@ def test_an_error_in_a_constraint_string_is_placed_in_the_file(value, line, col)
 def test_a_whole_number_is_asked_for_by_that_name():
     d = one(GOOD.replace('fuzzy = "pos"', 'fuzzy = "pos"\npending = 2.5'))
     assert "'pending' must be a whole number, got a number" in d.message
+
+
+@pytest.mark.parametrize("text", ["-" * 20_000 + "p", "abs(" * 2_000 + "p" + ")" * 2_000])
+def test_an_expression_nested_past_the_limit_is_an_error_with_its_place(text):
+    """20,000 nested minus signs (or 2,000 calls): an error at the place the nesting goes
+    past the limit, not a RecursionError."""
+    d = one(GOOD.replace('P = "p"', f'P = "{text}"'))
+    assert "nests deeper than 100 levels" in d.message, str(d)
+    assert d.line == 12 and 6 < d.column < 6 + len(text), str(d)
+    assert str(d).startswith(f"m.toml:12:{d.column}: error:")

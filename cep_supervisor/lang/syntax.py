@@ -323,6 +323,7 @@ def parse(text: str, start: str = "constraint") -> Node:
         raise SyntaxProblem("the text is empty", 1, 1)
     try:
         tree = _parser().parse(text, start=start)
+        _check_depth(tree)
         return _Build().transform(tree)
     except lark.exceptions.UnexpectedCharacters as exc:
         char = text[exc.pos_in_stream] if 0 <= exc.pos_in_stream < len(text) else "?"
@@ -352,6 +353,24 @@ def parse(text: str, start: str = "constraint") -> Node:
         raise SyntaxProblem(f"malformed expression: {exc.orig_exc}", 1, 1) from None
     except lark.exceptions.LarkError as exc:
         raise SyntaxProblem(f"malformed expression: {exc}", 1, 1) from None
+
+
+#: how deep an expression's syntax tree may nest (a hand-written one is far shallower);
+#: deeper is an error at the place it goes past, before anything recurses over it
+MAX_DEPTH = 100
+
+
+def _check_depth(tree) -> None:
+    """SyntaxProblem where the syntax tree nests deeper than MAX_DEPTH (walked without
+    recursion: `-` repeated 20,000 times is an error with a position, not a crash)."""
+    todo = [(tree, 1)]
+    while todo:
+        node, depth = todo.pop()
+        if depth > MAX_DEPTH:
+            line, column = _pos(node)
+            raise SyntaxProblem(f"the expression nests deeper than {MAX_DEPTH} levels",
+                                line or 1, column or 1)  # fmt: skip
+        todo.extend((child, depth + 1) for child in getattr(node, "children", ()))
 
 
 def _end_position(text: str) -> tuple[int, int]:
