@@ -116,6 +116,14 @@ class DaemonOptions:
 
 
 BURST = 4096  # the most inputs taken off a queue at once
+# Fair service (docs/architecture.md, "Fair service"): a burst holds at most FAIR_SHARE
+# inputs of each source (an environment's key, a batch group), in turn (a fleet of many
+# environments still fills a burst), so that a backlog of one delays another by one burst;
+# with 3/4 of --max-queue held, a source holding more than half of it has its newest inputs
+# answered `overloaded`. A burst decodes at most DECODE_FACTOR x its payloads' bytes (a `|u1`
+# array becomes float64): it takes only what fits half of --max-queue-bytes decoded.
+FAIR_SHARE = 64
+DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
 PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
 
@@ -152,6 +160,47 @@ class _Item:
         self.answered = False  # its answer (feedback or error) went out
         self.recorded = False  # it is in the recording
         self.reached = False  # it was handed to the session, which may have committed it
+
+
+def _hold(pending: dict[str, deque], items: list[_Item]) -> None:
+    """Inputs taken off the queue, to their source's line (its key but its last chunk)."""
+    for item in items:
+        source = item.key.rpartition("/")[0]
+        waiting = pending.get(source)
+        if waiting is None:
+            waiting = pending[source] = deque()
+        waiting.append(item)
+
+
+def take_burst(pending: dict[str, deque], budget: int) -> list:
+    """The next burst of inputs from `pending` (source -> its inputs, in order; taken off
+    it): up to BURST, at most FAIR_SHARE of each source in turn (a source with more left
+    goes to the end of the line: one environment's samples are a tick each anyway, while a
+    fleet's fill a burst); no more than decode in `budget` bytes (DECODE_FACTOR x their
+    payloads; at least one). In arrival order."""
+    total, share = BURST, FAIR_SHARE
+    decoded = 0
+    burst: list = []
+    served = []
+    for source, waiting in pending.items():
+        took = 0
+        while took < share and len(burst) < total and waiting:
+            cost = DECODE_FACTOR * len(waiting[0].payload)
+            if burst and decoded + cost > budget:
+                break
+            burst.append(waiting.popleft())
+            decoded += cost
+            took += 1
+        if took:
+            served.append(source)
+        if len(burst) >= total or (burst and decoded + cost > budget):
+            break
+    for source in served:  # (emptied: gone; else to the end of the line)
+        waiting = pending.pop(source)
+        if waiting:
+            pending[source] = waiting
+    burst.sort(key=lambda item: item.received)
+    return burst
 
 
 class _BatchAnswer:
@@ -207,6 +256,14 @@ class Daemon:
         self._room = threading.Condition()  # guards _in_flight and _in_bytes
         self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
         self._in_bytes = 0  # their payloads' bytes (at most max_queue_bytes)
+        # lock-step queries have room of their own beside the queue's: a flood of states
+        # that fills it does not hold them up (at most this many, of this many bytes)
+        self._query_room = (
+            max(16, self.opts.max_queue // 64),
+            max(self.limits.max_message_bytes, self.opts.max_queue_bytes // 8),
+        )
+        self._queries = [0, 0]  # queries queued and their bytes (in _in_flight and _in_bytes)
+        self._decode_budget = max(1, self.opts.max_queue_bytes // 2)
         self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
         self._callbacks = 0  # Zenoh's callbacks under way (batches, queries): guarded by _room
         self._closed = False  # a stop took in its last input: callbacks take nothing more
@@ -470,29 +527,36 @@ class Daemon:
                         return
                 finally:
                     self._busy.release()
-            self._enqueue([item], len(payload))
+            self._enqueue([item], len(payload), query=True)
         finally:
             self._leave()
 
-    def _enqueue(self, items: list[_Item], size: int) -> bool:
+    def _enqueue(self, items: list[_Item], size: int, query: bool = False) -> bool:
         """Queue inputs (of `size` bytes in all), waiting while max_queue of them or
         max_queue_bytes are held: back-pressure, not loss (an empty queue takes anything).
-        False where a stop was cut short meanwhile: the inputs are dropped, and counted."""
+        A lock-step `query` waits only for the queries' own room. False where a stop was cut
+        short meanwhile: the inputs are dropped, and counted."""
         limit, byte_limit = self.opts.max_queue, self.opts.max_queue_bytes
         n = len(items)
+        queries, (query_limit, query_bytes) = self._queries, self._query_room
         with self._room:
             self._room.wait_for(
                 lambda: (
                     self._cut.is_set()
                     or not self._in_flight
+                    or (query and queries[0] + n <= query_limit
+                        and queries[1] + size <= query_bytes)
                     or (self._in_flight + n <= limit and self._in_bytes + size <= byte_limit)
                 )
-            )
+            )  # fmt: skip
             if self._cut.is_set():
                 self._dropped += n
                 return False
             self._in_flight += n
             self._in_bytes += size
+            if query:
+                queries[0] += n
+                queries[1] += size
             self._queue_peak = max(self._queue_peak, self._in_flight)
         self._queue.put((items, size))
         return True
@@ -547,28 +611,72 @@ class Daemon:
 
     # ------------------------------------------------------------------------------ worker
     def _run(self) -> None:
+        # what was taken off the queue and not answered yet, by source, each in its order
+        # (still counted in _in_flight and _in_bytes)
+        pending: dict[str, deque] = {}
         while not self._cut.is_set():
             if self._sweep_every is not None and time.monotonic() >= self._next_sweep:
                 self._sweep()
-            try:
-                items, size = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                if self._stop.is_set():
-                    return
-                continue
-            while len(items) < BURST:  # (the list is the worker's once taken off the queue)
+            if not pending:
                 try:
-                    more, more_size = self._queue.get_nowait()
+                    items, _ = self._queue.get(timeout=0.05)
+                except queue.Empty:
+                    if self._stop.is_set():
+                        return
+                    continue
+                _hold(pending, items)
+            while True:  # all that is queued: a source's turn does not wait behind another's
+                try:
+                    items, _ = self._queue.get_nowait()
                 except queue.Empty:
                     break
-                items.extend(more)
-                size += more_size
+                _hold(pending, items)
             with self._busy:
-                self._process_guarded(items)
-                with self._room:
-                    self._in_flight -= len(items)
-                    self._in_bytes -= size
-                    self._room.notify_all()
+                self._shed(pending)
+                burst = take_burst(pending, self._decode_budget)
+                try:
+                    self._process_guarded(burst)
+                finally:
+                    self._done(burst)
+
+    def _shed(self, pending: dict[str, deque]) -> None:
+        """With three quarters of --max-queue held and other sources waiting: the newest
+        inputs of a source that holds more than half of it are answered `overloaded`,
+        unevaluated (a flooder only slowed, by the full queue, holds everyone's streams up)."""
+        if self._in_flight <= self.opts.max_queue * 3 // 4 or len(pending) < 2:
+            return
+        share = max(16, self.opts.max_queue // 2)
+        shed: list[_Item] = []
+        for waiting in pending.values():
+            while len(waiting) > share:
+                shed.append(waiting.pop())
+        if not shed:
+            return
+        shed.sort(key=lambda item: item.received)
+        try:
+            for item in shed:
+                where = self.keys.where(item.key)
+                self.counters["samples_in"] += 1
+                self.counters[f"rejected:{P.OVERLOADED}"] += 1
+                self._error(where, P.ProtocolError(
+                    P.OVERLOADED, f"the supervisor is overloaded: environment {where} has more "
+                    f"than its share ({share}) of the inputs held; this one was not evaluated",
+                    env=where,
+                ), item)  # fmt: skip
+        finally:
+            self._done(shed)
+
+    def _done(self, items: list[_Item]) -> None:
+        """Inputs answered: their room in the queue goes back."""
+        size = sum(len(item.payload) for item in items)
+        query_items = [item for item in items if item.kind == "evaluate"]
+        with self._room:
+            self._in_flight -= len(items)
+            self._in_bytes -= size
+            if query_items:
+                self._queries[0] -= len(query_items)
+                self._queries[1] -= sum(len(item.payload) for item in query_items)
+            self._room.notify_all()
 
     def _sweep(self) -> None:
         """Forget the environments idle past the timeout (the session's `forget_idle`)."""

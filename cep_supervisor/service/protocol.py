@@ -42,6 +42,7 @@ SEQ_GAP = "seq_gap"  # reported, the sample is still accepted
 EVALUATION = "evaluation_error"
 TOO_MANY_ENVS = "too_many_envs"  # a new environment past the daemon's --max-envs
 INTERNAL = "internal_error"  # the supervisor failed on an input in a way it did not foresee
+OVERLOADED = "overloaded"  # shed unevaluated: its source held more than its share under load
 
 DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "|u1": np.uint8}
 _ITEMSIZE = {name: np.dtype(dtype).itemsize for name, dtype in DTYPES.items()}

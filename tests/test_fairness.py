@@ -1,0 +1,129 @@
+"""Fair service (docs/architecture.md, "Fair service"): a source that floods the daemon
+does not make another wait behind its backlog, past its share it is answered `overloaded`,
+and a burst decodes only what fits its budget. What is checked is order and accounting,
+never time."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import zenoh
+from zenoh_helpers import client, daemon
+
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
+
+
+class Item:  # (what take_burst reads of a daemon's input)
+    def __init__(self, source: str, k: int, size: int = 100):
+        self.key, self.payload, self.received = f"cep/{source}/state", b"x" * size, k
+
+
+def test_a_burst_takes_each_source_in_turn_and_only_what_it_may_decode():
+    from cep_supervisor.service.daemon import DECODE_FACTOR, FAIR_SHARE, take_burst
+
+    pending = {"cep/flood": deque(Item("flood", k) for k in range(10_000))}
+    pending["cep/calm"] = deque([Item("calm", 10_000)])
+    burst = take_burst(pending, budget=1 << 30)
+    assert len(burst) == FAIR_SHARE + 1 and burst[-1].key == "cep/calm/state"  # at once
+    assert list(pending) == ["cep/flood"] and len(pending["cep/flood"]) == 10_000 - len(burst) + 1
+    # never more than fits the decoding budget
+    big = {"cep/big": deque(Item("big", k, size=1 << 20) for k in range(64))}
+    burst = take_burst(big, budget=16 << 20)
+    assert len(burst) == (16 << 20) // (DECODE_FACTOR << 20) == 2
+    assert [i.received for i in burst] == [0, 1] and len(big["cep/big"]) == 62
+    one = {"cep/huge": deque([Item("huge", 0, size=64 << 20)])}
+    assert len(take_burst(one, budget=16 << 20)) == 1  # (one always: it was admitted)
+
+
+def flood(port: int, envs: list[int], n: int, stop: threading.Event) -> int:
+    """Stream n states round-robin over `envs` as fast as Zenoh takes them (BLOCK)."""
+    z = zenoh.open(client_config(port))
+    msgs = {e: hri_episode("cooperative-left", env=e) for e in envs}
+    sent = 0
+    try:
+        for k in range(n):
+            if stop.is_set():
+                break
+            env = envs[k % len(envs)]
+            m = dict(msgs[env][(k // len(envs)) % len(msgs[env])], seq=k // len(envs))
+            z.put(f"cep/{env}/state", P.pack(m), congestion_control=zenoh.CongestionControl.BLOCK)
+            sent += 1
+    finally:
+        z.close()
+    return sent
+
+
+def client_config(port: int):
+    from cep_supervisor.service.transport import ZenohOptions, make_config
+
+    return make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]), default_listen=False)
+
+
+def test_a_lock_step_client_is_not_held_behind_another_s_backlog():
+    """While another client's backlog fills the queue, a lock-step query of another
+    environment is answered before that backlog is: the flood's answers between the query
+    and its reply are far fewer than the backlog it found. The flood past its share is
+    answered overloaded, and every state gets exactly one answer."""
+    with daemon("--max-queue", "4096") as (proc, port), client(port) as c:
+        answers: dict[str, int] = {"feedback": 0, "errors": 0, "overloaded": 0}
+        lock = threading.Lock()
+
+        def count(kind):
+            def on(sample):
+                with lock:
+                    answers[kind] += 1
+                    if kind == "errors" and P.unpack(sample.payload.to_bytes())["code"] == (
+                        P.OVERLOADED
+                    ):
+                        answers["overloaded"] += 1
+
+            return on
+
+        c.z.declare_subscriber("cep/*/feedback", count("feedback"))
+        c.z.declare_subscriber("cep/*/errors", count("errors"))
+        time.sleep(0.3)
+        stop, total = threading.Event(), 60_000
+        sent = []
+        thread = threading.Thread(target=lambda: sent.append(flood(port, [1], total, stop)))
+        thread.start()
+        try:
+            deadline = time.monotonic() + 60
+            while c.status()[0]["queue"] < 3000:  # the backlog is there
+                assert time.monotonic() < deadline, "the flood never filled the queue"
+                time.sleep(0.01)
+            backlog = c.status()[0]["queue"]
+            with lock:
+                before = answers["feedback"]
+            calm = hri_episode("cooperative-right", env=7)
+            for m in calm[:5]:
+                assert c.evaluate(m, timeout=30)["seq"] == m["seq"]
+                with lock:
+                    during = answers["feedback"] - before  # the flood's, evaluated meanwhile
+                assert during < backlog / 2, (during, backlog)
+                before += during
+        finally:
+            stop.set()
+            thread.join()
+        deadline = time.monotonic() + 120
+        while True:  # (what the flood's session got out before it closed: samples_in)
+            (status,) = c.status()
+            with lock:
+                # (the calm ones: replies; seq_gap warnings, after what was shed: no answers)
+                done = answers["feedback"] + answers["overloaded"]
+            if done == status["samples_in"] - 5 and not status["queue"]:
+                break
+            assert time.monotonic() < deadline, (
+                done,
+                status["samples_in"],
+                status["queue"],
+                status["feedback_out"],
+                status["rejected"],
+            )
+            time.sleep(0.2)
+    assert 0 < done <= sent[0]  # one answer each: feedback, or overloaded
+    assert answers["errors"] - answers["overloaded"] == status["seq_gaps"]
+    assert answers["overloaded"] > 0
+    assert status["rejected"].get(P.OVERLOADED) == answers["overloaded"]
