@@ -1024,6 +1024,19 @@ def test_the_daemon_forgets_idle_environments(tmp_path):
         assert fb["seq"] == 0
 
 
+def test_a_forgotten_batch_group_releases_its_event_publisher():
+    """Batches under 20 group names, then silence past the idle timeout: the groups and
+    their events' publishers go (memory and Zenoh declarations do not pile up)."""
+    with daemon("--env-idle-timeout", "3") as (proc, port), client(port) as c:
+        states = [hri_episode("wrong-way", env=e)[0] for e in range(2)]
+        for g in range(20):
+            c.evaluate_batch(f"g{g}", batch_message(states, [2 * g, 2 * g + 1]), timeout=10)
+        (status,) = c.status()  # (on a slow machine, the first may be forgotten already)
+        assert 0 < status["event_publishers"] == status["batch_groups"] <= 20
+        until(lambda: c.status()[0]["batch_groups"] == 0, what="forgetting the groups")
+        assert c.status()[0]["event_publishers"] == 0
+
+
 # --------------------------------------------------------------------------- 7. safe defaults
 def test_a_zenoh_config_file_keeps_the_safe_defaults_it_leaves_unset(tmp_path):
     bare = tmp_path / "bare.json5"

@@ -123,6 +123,7 @@ BURST = 4096  # the most inputs taken off a queue at once
 # answered `overloaded`. A burst decodes at most DECODE_FACTOR x its payloads' bytes (a `|u1`
 # array becomes float64): it takes only what fits half of --max-queue-bytes decoded.
 FAIR_SHARE = 64
+MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
 PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
@@ -601,6 +602,8 @@ class Daemon:
             "queue": self._in_flight,
             "queue_bytes": self._in_bytes,
             "queue_peak": self._queue_peak,
+            "batch_groups": len(self.session.groups),
+            "event_publishers": len(self._event_publishers),
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
                 for q in ("p50", "p90", "p99")
@@ -682,6 +685,9 @@ class Daemon:
         """Forget the environments idle past the timeout (the session's `forget_idle`)."""
         with self._busy:
             forgotten = self.session.forget_idle()
+            live = {self.keys.batch(group, "events") for group in self.session.groups}
+            for key in [k for k in self._event_publishers if k not in live]:
+                self._event_publishers.pop(key).undeclare()  # (a forgotten group's)
         self._next_sweep = time.monotonic() + self._sweep_every
         if forgotten >= 1024:
             _give_back_memory()
@@ -835,11 +841,15 @@ class Daemon:
         """Whether a batch's events are worth making: for the recording, the timeline, or a
         subscriber of `key` (Zenoh's matching status). A batch of thousands of environments
         has hundreds of events a tick, as costly to make as the rest of its answer."""
-        publisher = self._event_publishers.get(key)
+        publishers = self._event_publishers
+        publisher = publishers.pop(key, None)  # (back in as the newest)
         if publisher is None:
-            publisher = self._event_publishers[key] = self.z.declare_publisher(
+            publisher = self.z.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
+            while len(publishers) >= MAX_PUBLISHERS:  # the least recently used goes
+                publishers.pop(next(iter(publishers))).undeclare()
+        publishers[key] = publisher
         if self._recorder is not None or self._timeline is not None:
             return True
         return publisher.matching_status.matching
