@@ -6,7 +6,12 @@
   and how old the newest one was when the daemon died (the flush interval bounds it);
 - the daemon's RSS before, at the peak of, and after 1,000,000 environments that go idle past
   `--env-idle-timeout`;
-- its peak RSS under a flood of large messages, against `--max-queue-bytes`.
+- its peak RSS under a flood of large messages, against `--max-queue-bytes`;
+- its RSS after states that bring thousands of new field names the model does not read;
+- a lock-step client's latency alone and while another floods 64 environments;
+- its peak RSS under a burst of states whose `|u1` arrays decode to 8 times their size;
+- `recover` and `replay` of crafted recordings (a resync bait every 9 bytes, nested chunks,
+  a zstd bomb): seconds and peak RSS.
 
     python bench/faults.py [--only NAME ...] [--envs 1000000] [--json]
 
@@ -18,8 +23,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -324,7 +331,234 @@ def large_flood(count: int = 120, size: int = 15 << 20) -> dict:
             "--max-queue-bytes MiB": bound, "seconds": round(took, 1)}  # fmt: skip
 
 
+def field_names(states: int = 120, names: int = 128, length: int = 16 << 10) -> dict:
+    """One environment's valid states in lock-step, each with `names` extra fields under new
+    names of `length` characters that the model does not read: the daemon's RSS after the
+    first tenth of them and after all (a supervisor that remembered every name grows by
+    their total between the two; one that does not stays flat)."""
+    port = free_port()
+    proc = start_daemon(port)
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=60)
+        start_rss, _ = rss(proc.pid)
+        episode = [binary(m) for m in hri_episode("cooperative-left", env=0)]
+        answered, tenth_rss = 0, None
+        for k in range(states):
+            msg = episode[k % len(episode)]
+            extra = {f"{k:05d}{i:05d}".ljust(length, "x"): 1.0 for i in range(names)}
+            msg = dict(msg, seq=k, step=k, fields={**msg["fields"], **extra})
+            answered += client.evaluate(msg, timeout=30) is not None
+            if k + 1 == states // 10:
+                tenth_rss, _ = rss(proc.pid)
+        end_rss, hwm = rss(proc.pid)
+        client.close()
+    finally:
+        stop(proc)
+    later = (states - states // 10) * names * length / 2**20
+    return {"states": states, "new names": states * names, "MiB of names after the tenth":
+            round(later), "answered": answered, "RSS MiB at start": round(start_rss),
+            "RSS MiB after a tenth": round(tenth_rss), "RSS MiB after all": round(end_rss),
+            "growth MiB after the tenth": round(end_rss - tenth_rss),
+            "peak RSS MiB": round(hwm)}  # fmt: skip
+
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+def _chunk(records: bytes, payload: bytes, compression: str, crc: int | None = None) -> bytes:
+    import zlib
+
+    name = compression.encode()
+    body = struct.pack("<QQQII", 0, 1, len(records),
+                       zlib.crc32(records) if crc is None else crc, len(name))  # fmt: skip
+    body += name + struct.pack("<Q", len(payload)) + payload
+    return struct.pack("<BQ", 6, len(body)) + body
+
+
+def crafted_files(folder: Path) -> dict[str, Path]:
+    """The crafted recordings: a bad first record, then a chunk opcode every 9 bytes each
+    claiming the rest of the file (1 and 4 MB); the same with nested chunks laid out as
+    such, CRCs wrong (4 MB); one zstd chunk of about 22 KB that decompresses to 256 MiB of
+    minimal state messages."""
+    import zstandard
+
+    out = {}
+    header = struct.pack("<BQ", 1, 8) + struct.pack("<II", 0, 0)  # (profile, library: "")
+    sound = _chunk(b"", b"", "")  # (a baseline: a file of nothing but sound chunks)
+    out["baseline: 1 MB of sound chunks"] = MAGIC + header + sound * ((1 << 20) // len(sound))
+    bad = struct.pack("<BQ", 0x50, 0)
+    for mb in (1, 4):
+        size = mb << 20
+        head = MAGIC + header + bad
+        body = bytearray()
+        while len(head) + len(body) + 9 <= size:
+            at = len(head) + len(body)
+            body += b"\x06" + struct.pack("<Q", size - at - 9)
+        out[f"opcode every 9 bytes, {mb} MB"] = head + bytes(body).ljust(size - len(head), b"\0")
+    inner = b""
+    while len(inner) < 4 << 20:
+        inner = _chunk(inner, inner, "", crc=1)
+    out["nested chunks, 4 MB"] = MAGIC + header + bad + inner
+    topic = b"cep/0/state"
+    channel = struct.pack("<HHI", 1, 0, len(topic)) + topic + struct.pack("<I", 7) + b"msgpack"
+    channel += struct.pack("<I", 0)  # (no metadata)
+    records = struct.pack("<BQ", 4, len(channel)) + channel
+    message = struct.pack("<BQHIQQ", 5, 22, 1, 0, 0, 0)
+    records += message * (((256 << 20) - len(records)) // len(message))
+    bomb = _chunk(records, zstandard.ZstdCompressor().compress(records), "zstd")
+    out[f"zstd chunk of {len(bomb) // 1024} KB to 256 MiB"] = MAGIC + header + bomb
+    paths = {}
+    for k, (name, data) in enumerate(out.items()):
+        paths[name] = folder / f"crafted{k}.mcap"
+        paths[name].write_bytes(data)
+    return paths
+
+
+# runs a command and prints its own peak RSS (KiB) and exit status: a small process to fork
+# from, so that the peak is the command's (a child's ru_maxrss starts at its parent's RSS)
+_MEASURE = ("import resource, subprocess, sys; code = subprocess.call(sys.argv[1:], "
+            "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); print(resource.getrusage("
+            "resource.RUSAGE_CHILDREN).ru_maxrss, code)")  # fmt: skip
+
+
+def timed(cmd: list[str], limit: float = 30.0) -> tuple[float | str, float]:
+    """(seconds, or ">limit" where it was killed; its peak RSS MiB) of a command."""
+    started = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-c", _MEASURE, *cmd], stdout=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    try:
+        out, _ = proc.communicate(timeout=limit)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        return f">{limit:.0f}", None
+    took = time.monotonic() - started
+    return round(took, 2), round(int(out.split()[0]) / 1024)
+
+
+def crafted_mcap() -> dict:
+    """`recover` and `replay --model` of each crafted recording: seconds and peak RSS."""
+    cli = [sys.executable, "-m", "cep_supervisor.cli"]
+    row = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for name, path in crafted_files(Path(folder)).items():
+            seconds, mib = timed([*cli, "recover", str(path), str(path.with_suffix(".out"))])
+            row[f"{name}: recover s"], row[f"{name}: recover MiB"] = seconds, mib
+            seconds, mib = timed([*cli, "replay", "-q", "--model", "hri_disassembly", str(path),
+                                  "--out", os.devnull])  # fmt: skip
+            row[f"{name}: replay s"], row[f"{name}: replay MiB"] = seconds, mib
+    return row
+
+
+_FLOODER = """
+import sys, zenoh
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
+from cep_supervisor.service.transport import ZenohOptions, make_config
+port, envs, seconds = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+z = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]), default_listen=False))
+import time
+BASE = 2**40  # seq: msgpack's uint64, 8 bytes written in place for each state
+mark = b"\xcf" + BASE.to_bytes(8, "big")
+episode = hri_episode("cooperative-left", env=0)
+msgs = [[P.pack(dict(m, env=e, seq=BASE)).split(mark) for m in episode] for e in range(envs)]
+end, k, block = time.monotonic() + seconds, 0, zenoh.CongestionControl.BLOCK
+while time.monotonic() < end:
+    seq = b"\xcf" + (BASE + k).to_bytes(8, "big")
+    for e in range(envs):
+        head, tail = msgs[e][k % len(episode)]
+        z.put(f"cep/{e}/state", head + seq + tail, congestion_control=block)
+    k += 1
+z.close()
+"""
+
+
+def flood_lockstep(envs: int = 64, seconds: float = 20.0, n: int = 200) -> dict:
+    """A well-behaved lock-step client's latency (p50, p90 of `n` evaluates, on an
+    environment of its own) alone, then while another process streams states on `envs`
+    environments as fast as Zenoh takes them: the ratio is what the flood costs it."""
+    port = free_port()
+    proc = start_daemon(port)
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=60)
+        calm = hri_episode("cooperative-right", env=1000)
+
+        def lockstep(count: int, offset: int) -> list[float]:
+            took = []
+            for k in range(count):
+                m = dict(calm[k % len(calm)], seq=offset + k, step=offset + k)
+                started = time.perf_counter()
+                client.evaluate(m, timeout=60)
+                took.append((time.perf_counter() - started) * 1000)
+            return took
+
+        lockstep(20, 0)  # (warm)
+        alone = lockstep(n, 20)
+        flooder = subprocess.Popen([sys.executable, "-c", _FLOODER, str(port), str(envs),
+                                    "3600"])  # fmt: skip
+        (before,) = client.status(timeout=10)
+        wait(lambda: client.status(timeout=10)[0]["samples_in"] > before["samples_in"] + 5000,
+             120)  # (the flood is on)  # fmt: skip
+        (flowing,) = client.status(timeout=10)
+        during, offset, end = [], 20 + n, time.monotonic() + seconds
+        while time.monotonic() < end and len(during) < n:
+            during += lockstep(1, offset)
+            offset += 1
+        (status,) = client.status(timeout=10)
+        flooder.kill()
+        flooder.wait()
+        client.close()
+    finally:
+        stop(proc)
+    p50, p50_flood = float(np.median(alone)), float(np.median(during))
+    return {"flood envs": envs, "lock-step p50 ms alone": round(p50, 2),
+            "p90 alone": round(float(np.percentile(alone, 90)), 2),
+            "answers in the flood": len(during), "p50 ms in the flood": round(p50_flood, 2),
+            "p90 in the flood": round(float(np.percentile(during, 90)), 2),
+            "p50 ratio": round(p50_flood / p50, 1),
+            "flood states in meanwhile": status["samples_in"] - flowing["samples_in"],
+            "overloaded": status["rejected"].get("overloaded", 0)}  # fmt: skip
+
+
+def decoded_burst(count: int = 64, fields: int = 15) -> dict:
+    """`count` valid states, each with `fields` extra `|u1` arrays of 2**20 elements (15 MiB
+    a state; 8 times as much decoded as float64), sent as fast as Zenoh takes them: the
+    daemon's peak RSS, against what it holds by the limits (docs/protocol.md)."""
+    port = free_port()
+    proc = start_daemon(port)
+    try:
+        z = session(port)
+        answers = counted(z, "cep/big/feedback")
+        errors = counted(z, "cep/big/errors")
+        time.sleep(0.5)
+        start_rss, _ = rss(proc.pid)
+        blob = {"dtype": "|u1", "shape": [1 << 20], "data": bytes(1 << 20)}
+        episode = [binary(m) for m in hri_episode("cooperative-left", env="big")]
+        started = time.monotonic()
+        for k in range(count):
+            m = episode[k % len(episode)]
+            extra = {f"blob{i}": blob for i in range(fields)}
+            msg = dict(m, seq=k, step=k, fields={**m["fields"], **extra})
+            z.put("cep/big/state", P.pack(msg), congestion_control=BLOCK)
+        wait(lambda: len(answers) + len(errors) >= count, 600)
+        took = time.monotonic() - started
+        _, hwm = rss(proc.pid)
+        z.close()
+    finally:
+        stop(proc)
+    return {"states": count, "MiB each": round(fields * (1 << 20) / 2**20),
+            "answered": len(answers), "errors": len(errors), "RSS MiB at start": round(start_rss),
+            "peak RSS MiB": round(hwm), "peak - start MiB": round(hwm - start_rss),
+            "seconds": round(took, 1)}  # fmt: skip
+
+
 STUDIES = {
+    "decoded": decoded_burst,
+    "flood-lockstep": flood_lockstep,
+    "crafted-mcap": crafted_mcap,
+    "field-names": field_names,
     "malformed": malformed_flood,
     "sigterm": sigterm_full_queue,
     "kill-9": kill_9_recording,
