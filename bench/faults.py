@@ -451,7 +451,7 @@ def crafted_mcap() -> dict:
     return row
 
 
-_FLOODER = """
+_FLOODER = r"""
 import sys, zenoh
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.service import protocol as P
