@@ -126,11 +126,11 @@ def test_whatever_fails_inside_a_burst_is_the_one_sample_s_error(monkeypatch):
     calls = []
     real_problems = Session._shape_problems
 
-    def problems(self, columns, rows):
+    def problems(self, columns, rows, slots):
         calls.append(1)
         if (columns.action_size[rows] == 1).any():
             raise RuntimeError("injected")
-        return real_problems(self, columns, rows)
+        return real_problems(self, columns, rows, slots)
 
     monkeypatch.setattr(Session, "_shape_problems", problems)
     more = [hri_episode("cooperative-left", env=e)[0] for e in range(4)]
@@ -1022,6 +1022,19 @@ def test_the_daemon_forgets_idle_environments(tmp_path):
         assert status["environments_forgotten"] == 5
         fb = c.evaluate(hri_episode("wrong-way", env=0)[0], timeout=5)  # seq 0 again
         assert fb["seq"] == 0
+
+
+def test_a_forgotten_batch_group_releases_its_event_publisher():
+    """Batches under 20 group names, then silence past the idle timeout: the groups and
+    their events' publishers go (memory and Zenoh declarations do not pile up)."""
+    with daemon("--env-idle-timeout", "3") as (proc, port), client(port) as c:
+        states = [hri_episode("wrong-way", env=e)[0] for e in range(2)]
+        for g in range(20):
+            c.evaluate_batch(f"g{g}", batch_message(states, [2 * g, 2 * g + 1]), timeout=10)
+        (status,) = c.status()  # (on a slow machine, the first may be forgotten already)
+        assert 0 < status["event_publishers"] == status["batch_groups"] <= 20
+        until(lambda: c.status()[0]["batch_groups"] == 0, what="forgetting the groups")
+        assert c.status()[0]["event_publishers"] == 0
 
 
 # --------------------------------------------------------------------------- 7. safe defaults
