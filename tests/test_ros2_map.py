@@ -281,6 +281,27 @@ def test_sync_waits_for_the_fields_of_the_triggers_stamp():
     assert f.problems.counts[("joints", "sync_timeout")] == 1
 
 
+def test_a_synchronised_field_missing_once_costs_that_sample_alone():
+    """The trigger of the next stamp comes before the waiting sample times out: that sample
+    has the field missing (and the others whose latest message is of the next stamp by
+    then), and the next sample takes the messages of its own stamp."""
+    text = MAP.replace('stamp = "header"', 'stamp = "header"\nsync = true\nsync_timeout = 0.2')
+    f = former(text)
+    samples = []
+    for k in range(6):
+        t, received = 1.0 + 0.1 * k, 10.0 + 0.01 * k
+        if k != 2:
+            f.message("/tcp", point(t, 0.1 * k, 0.2, 0.3), received)
+        f.message("/joints", joints(t, 0, 1, 2, 3), received)
+        samples += f.message("/tick", header(t), received)
+    samples += f.flush()
+    assert [s.t for s in samples] == pytest.approx([1.0 + 0.1 * k for k in range(6)])
+    for name in ("tcp", "joints"):
+        missing = [bool(np.isnan(s.fields[name]).all()) for s in samples]
+        assert missing == [False, False, True, False, False, False], name
+    assert f.problems.counts[("tcp", "sync_timeout")] == 1
+
+
 # ------------------------------------------------------------------------------ bags
 def make_bag(path, topics: dict, messages: list, store=None):
     from rosbags.rosbag2 import StoragePlugin, Writer

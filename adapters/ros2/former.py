@@ -5,8 +5,9 @@ bag (messages in the bag's order, its log times as the receive times).
 - Each field holds the latest value read from its topic. A sample is formed on each message of
   the trigger topic, or at a fixed rate.
 - With `sync`, a triggered sample waits (up to `sync_timeout`) for every stamped field to have
-  a message with the trigger's stamp, received since the sample before (ROS's exact time
-  synchroniser); one that has none by then is missing data in that sample.
+  a message with the trigger's stamp that no sample has used (ROS's exact time
+  synchroniser); one that has none by then is missing data in that sample, and a message it
+  did not use (of a later stamp) is there for the sample of its own stamp.
 - A field is missing data (NaN) where it has had no message yet, where its latest is older than
   its `max_age`, or where its latest message did not fit (a wrong length, a path not in it):
   each such problem is counted, and logged once per field and kind; no other field is touched.
@@ -29,6 +30,7 @@ import numpy as np
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
+from .cdr import Decoded
 from .paths import BAD_LENGTH, BAD_VALUE, NO_MESSAGE, STALE, FieldProblem, read, stamp_of
 from .topicmap import FieldSource, TopicMap
 
@@ -46,9 +48,9 @@ class Problems:
     first: dict = field(default_factory=dict)  # (field, code) -> its first detail
     new: list = field(default_factory=list)  # kinds seen for the first time, not yet reported
 
-    def note(self, name: str, code: str, detail: str) -> None:
+    def note(self, name: str, code: str, detail: str, count: int = 1) -> None:
         key = (name, code)
-        self.counts[key] += 1
+        self.counts[key] += count
         if key not in self.first:
             self.first[key] = detail
             self.new.append(key)
@@ -68,7 +70,7 @@ class _Latest:
     value: np.ndarray
     stamp: float | None  # header stamp (s), where the message has one
     received: float  # receive time (s)
-    fresh: bool = True  # received since the last sample
+    fresh: bool = True  # not used by a sample yet
     ok: bool = True  # False: the message did not fit; value is NaN
 
 
@@ -102,19 +104,50 @@ class SampleFormer:
 
     # ------------------------------------------------------------------------------ input
     def message(self, topic: str, msg, received: float) -> list[P.StateSample]:
-        """Take one message of `topic` received at `received` (s); the samples it completes."""
-        out: list[P.StateSample] = []
-        ep = self.tmap.episodes
-        if topic == ep.topic:
-            self._episode_message(msg)
+        """Take one message object of `topic` (rclpy's or rosbags') received at `received`
+        (s); the samples it completes."""
+        return self.take(topic, self.read(topic, msg), received)
+
+    def read(self, topic: str, msg) -> Decoded:
+        """A message object's numbers by the map's paths (`cdr.TopicReader` reads the same
+        from its bytes)."""
+        values: dict = {}
         for src in self.by_topic.get(topic, ()):
-            self._take(src, msg, received)
+            try:
+                values[src.name] = read(src.path, msg)
+            except FieldProblem as exc:
+                values[src.name] = exc
+            except (AttributeError, TypeError, ValueError, IndexError) as exc:
+                values[src.name] = FieldProblem(
+                    BAD_VALUE,
+                    f"{src.path.text} cannot be read: {type(exc).__name__}: {exc}",
+                )
+        stamp = None
+        if hasattr(msg, "header"):
+            stamp = stamp_of(msg)
+        elif hasattr(msg, "stamp"):  # a Header itself
+            stamp = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+        episode = None
+        if topic == self.tmap.episodes.topic:
+            if self.tmap.episodes.kind == "number":
+                episode = int(msg.data)
+            else:  # Empty, or Bool true
+                episode = bool(getattr(msg, "data", True))
+        return Decoded(values, stamp, episode)
+
+    def take(self, topic: str, decoded: Decoded, received: float) -> list[P.StateSample]:
+        """Take one message's numbers (`read`, or `cdr.TopicReader`); the samples it
+        completes."""
+        out: list[P.StateSample] = []
+        if topic == self.tmap.episodes.topic:
+            self._episode_message(decoded.episode)
+        for src in self.by_topic.get(topic, ()):
+            stamp = decoded.stamp if src.path.stamped else None
+            self._take(src, decoded.values[src.name], stamp, received)
         if topic == self.tmap.trigger:
             t = received
-            if self.tmap.stamp == "header" and hasattr(msg, "header"):
-                t = stamp_of(msg)
-            elif self.tmap.stamp == "header" and hasattr(msg, "stamp"):  # a Header itself
-                t = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+            if self.tmap.stamp == "header" and decoded.stamp is not None:
+                t = decoded.stamp
             if self.pending is not None:  # the one before waited in vain
                 out.append(self._form_pending(timed_out=True))
             if self.tmap.sync:
@@ -147,34 +180,30 @@ class SampleFormer:
             self.step = 0
         self.reset_next = True
 
-    def _episode_message(self, msg) -> None:
-        kind = self.tmap.episodes.kind
-        if kind == "number":
-            number = int(msg.data)
-            if number != self.episode:
-                self.episode, self.step, self.reset_next = number, 0, True
-        elif getattr(msg, "data", True):  # Empty, or Bool true
+    def _episode_message(self, value) -> None:
+        """The episodes topic's message: its number, or (Empty, Bool) whether it resets."""
+        if self.tmap.episodes.kind == "number":
+            if value != self.episode:
+                self.episode, self.step, self.reset_next = value, 0, True
+        elif value:
             self.reset()
 
-    def _take(self, src: FieldSource, msg, received: float) -> None:
-        stamp = stamp_of(msg) if src.path.stamped else None
-        try:
-            value = read(src.path, msg)
+    def _take(self, src: FieldSource, value, stamp: float | None, received: float) -> None:
+        ok = False
+        if isinstance(value, FieldProblem):
+            self.problems.note(src.name, value.code, f"{src.topic}: {value.detail}")
+        else:
             want = self.shapes.get(src.name) if src.name != "action" else None
             if want is not None and value.shape != tuple(want):
-                raise FieldProblem(
-                    BAD_LENGTH,
-                    f"{src.topic} ({src.type}) {src.path.text} gives shape "
-                    f"{list(value.shape)}, the model's is {list(want)}",
+                detail = (
+                    f"{src.topic}: {src.topic} ({src.type}) {src.path.text} gives shape "
+                    f"{list(value.shape)}, the model's is {list(want)}"
                 )
-            ok = True
-        except FieldProblem as exc:
-            self.problems.note(src.name, exc.code, f"{src.topic}: {exc.detail}")
-            value, ok = self._missing(src.name), False
-        except (AttributeError, TypeError, ValueError, IndexError) as exc:
-            detail = f"{src.topic}: {src.path.text} cannot be read: {type(exc).__name__}: {exc}"
-            self.problems.note(src.name, BAD_VALUE, detail)
-            value, ok = self._missing(src.name), False
+                self.problems.note(src.name, BAD_LENGTH, detail)
+            else:
+                ok = True
+        if not ok:
+            value = self._missing(src.name)
         self.latest[src.name] = _Latest(value, stamp, received, True, ok)
 
     def _missing(self, name: str) -> np.ndarray:
@@ -186,7 +215,7 @@ class SampleFormer:
         t = self.pending[0]
         for src in self.synced:
             got = self.latest.get(src.name)
-            if got is None or not got.fresh or abs(got.stamp - t) > STAMP_TOLERANCE:
+            if got is None or not _fits(got, t):
                 return False
         return True
 
@@ -202,11 +231,7 @@ class SampleFormer:
             return self._missing(src.name)
         if not got.ok:
             return got.value
-        if (
-            synced
-            and src.name in self.synced_names
-            and (not got.fresh or abs(got.stamp - t) > STAMP_TOLERANCE)
-        ):
+        if synced and src.name in self.synced_names and not _fits(got, t):
             if timed_out:
                 self.problems.note(
                     src.name, SYNC_TIMEOUT,
@@ -255,9 +280,18 @@ class SampleFormer:
         self.seq += 1
         self.samples += 1
         self.reset_next = False
-        for got in self.latest.values():
-            got.fresh = False
+        for name, got in self.latest.items():
+            # a synchronised sample uses up the messages of its stamp; one it found missing
+            # (another stamp: a later trigger's) stays for the sample of that stamp
+            if not synced or name not in self.synced_names or _fits(got, t):
+                got.fresh = False
         return sample
+
+
+def _fits(got: _Latest, t: float) -> bool:
+    """A synchronised sample of stamp `t` takes this latest message: not used by a sample
+    yet, and of its stamp."""
+    return got.fresh and not abs(got.stamp - t) > STAMP_TOLERANCE
 
 
 def state_message(sample: P.StateSample) -> dict:

@@ -256,20 +256,24 @@ def _walk(steps, i: int, obj, leaf):
 
 
 def _by_layout(msg, data: np.ndarray) -> np.ndarray:
-    """A MultiArray's data in the shape its layout gives (the sizes of `layout.dim`, from
-    `data_offset`); flat where the layout names no dimension."""
+    """A MultiArray's data in the shape its layout gives (`layout_part`)."""
     dims = [int(d.size) for d in msg.layout.dim]
-    offset = int(msg.layout.data_offset)
+    start, stop, shape = layout_part(len(data), dims, int(msg.layout.data_offset))
+    return data[start:stop].reshape(shape)
+
+
+def layout_part(n: int, dims: list[int], offset: int) -> tuple[int, int, tuple]:
+    """Where a MultiArray's data of `n` elements has its array, and its shape: the sizes of
+    `layout.dim`, from `data_offset`; flat where the layout names no dimension."""
     if not dims:
-        return data[offset:]
+        return offset, max(n, offset), (max(n - offset, 0),)
     count = int(np.prod(dims))
-    if offset + count > len(data):
+    if offset + count > n:
         raise FieldProblem(
             BAD_LENGTH,
-            f"data has {len(data)} elements, the layout {dims} from offset {offset} needs "
-            f"{offset + count}",
+            f"data has {n} elements, the layout {dims} from offset {offset} needs {offset + count}",
         )
-    return data[offset : offset + count].reshape(dims)
+    return offset, offset + count, tuple(dims)
 
 
 def stamp_of(msg) -> float:
