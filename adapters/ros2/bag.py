@@ -13,10 +13,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
+from .cdr import Decoded, Group, TopicReader
+from .columnar import Chunk, ChunkFormer
 from .former import Problems, SampleFormer, packed_state
+from .paths import FieldProblem
 from .topicmap import TopicMap, typestore
 
 
@@ -49,12 +54,15 @@ def open_reader(path: Path):
 
 def with_bag_types(reader):
     """The standard message definitions and those the bag carries (the bag's win: they are
-    what its messages were written by)."""
+    what its messages were written by). The two stores' definitions and generated classes
+    side by side, the bag's over the standard ones: registering the standard set again
+    (generating its code) took longer than a bag's replay."""
     from rosbags.typesys import Stores, get_typestore
 
+    standard, bag = typestore(), reader.typestore
     store = get_typestore(Stores.EMPTY)
-    store.register(dict(typestore().fielddefs))
-    store.register(dict(reader.typestore.fielddefs))
+    store.fielddefs = {**standard.fielddefs, **bag.fielddefs}
+    store.types = {**standard.types, **bag.types}
     return store
 
 
@@ -89,55 +97,47 @@ def check_bag(reader, tmap: TopicMap, model: Model) -> list[str]:
     return warnings
 
 
+#: messages read, decoded and formed together (docs/ros2.md, "Performance")
+CHUNK = 8192
+
+
 def bag_samples(
-    reader, tmap: TopicMap, model: Model, stats: BagStats, problems: Problems | None = None
-) -> Iterator[tuple[int, P.StateSample, int]]:
+    reader, tmap: TopicMap, model: Model, stats: BagStats, problems: Problems | None = None,
+    store=None,
+) -> Iterator[tuple[int, P.StateSample, int]]:  # fmt: skip
     """(bag message number, sample, log time in ns) of every sample the bag's messages form,
     in order; a fixed rate ticks on the bag's clock. Reading stops at damage (`stats.damaged`
-    says where)."""
+    says where). `store`: the message definitions (`with_bag_types(reader)`).
+
+    The messages are read a chunk at a time: each topic's numbers straight from the bytes,
+    as columns (`cdr.TopicReader`; rosbags deserialises what that does not read), and the
+    chunk's samples formed at once (`columnar.ChunkFormer`), else message by message by the
+    same former."""
     former = SampleFormer(tmap, model, problems)
+    chunks = ChunkFormer(former)
+    store = store if store is not None else with_bag_types(reader)
     wanted = set(tmap.topics())
     connections = [c for c in reader.connections if c.topic in wanted]
-    period = None if tmap.rate is None else int(round(1e9 / tmap.rate))
-    next_tick = None
-    number = 0
+    readers = {c.topic: _topic_reader(store, tmap, former, c) for c in connections}
+    clock = _Clock(None if tmap.rate is None else int(round(1e9 / tmap.rate)))
     messages = reader.messages(connections=connections)
+    number = 0
     while True:
+        items = []
         try:
-            item = next(messages, None)
+            for item in messages:
+                items.append(item)
+                if len(items) == CHUNK:
+                    break
         except Exception as exc:  # noqa: BLE001 - a damaged chunk, a cut file: stop there
-            stats.damaged = f"after message {number}: {type(exc).__name__}: {exc}"
+            stats.damaged = f"after message {number + len(items)}: {type(exc).__name__}: {exc}"
+        if not items:
             break
-        if item is None:
+        yield from _chunk(items, number, reader, readers, former, chunks, clock, stats)
+        number += len(items)
+        stats.messages += len(items)
+        if stats.damaged is not None or len(items) < CHUNK:
             break
-        connection, log_time, raw = item
-        number += 1
-        stats.messages += 1
-        if period is not None:
-            next_tick = log_time if next_tick is None else next_tick
-            while next_tick <= log_time:
-                sample = former.tick(next_tick * 1e-9)
-                stats.times[sample.seq] = next_tick
-                yield number, sample, next_tick
-                next_tick += period
-        try:
-            msg = reader.deserialize(raw, connection.msgtype)
-        except Exception as exc:  # noqa: BLE001 - one message the definition does not read
-            former.problems.note(
-                connection.topic, "bad_message",
-                f"message {number} of {connection.topic} does not deserialize as "
-                f"{connection.msgtype}: {exc}",
-            )  # fmt: skip
-            continue
-        stats.used += 1
-        received = log_time * 1e-9
-        for sample in former.message(connection.topic, msg, received):
-            stats.times[sample.seq] = log_time
-            yield number, sample, log_time
-        if tmap.sync:
-            for sample in former.expire(received):
-                stats.times[sample.seq] = log_time
-                yield number, sample, log_time
     for sample in former.flush():
         yield number, sample, stats.times.setdefault(sample.seq, 0)
     expected = sum(c.msgcount for c in connections)
@@ -146,6 +146,121 @@ def bag_samples(
             f"at the end: {expected - stats.messages} of the {expected} messages of the "
             "mapped topics the bag's index counts could not be read"
         )
+
+
+def _topic_reader(store, tmap: TopicMap, former: SampleFormer, connection) -> TopicReader:
+    sources = former.by_topic.get(connection.topic, [])
+    stamp = connection.topic == tmap.trigger or any(s.path.stamped for s in sources)
+    episode = tmap.episodes.kind if connection.topic == tmap.episodes.topic else None
+    paths = {s.name: s.path for s in sources}
+    return TopicReader(store, connection.msgtype, paths, stamp=stamp, episode=episode)
+
+
+@dataclass
+class _Clock:
+    """A fixed rate's ticks on the bag's clock (ns): `period` None without one."""
+
+    period: int | None
+    next_tick: int | None = None
+
+    def ticks(self, log_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ticks due by these messages' log times, and the place of the message each
+        comes before (a tick is due before the first message not earlier than it)."""
+        ticks: list[int] = []
+        places: list[int] = []
+        if self.period is not None:
+            due = self.next_tick
+            for j, at in enumerate(log_ns.tolist()):
+                due = at if due is None else due
+                while due <= at:
+                    ticks.append(due)
+                    places.append(j)
+                    due += self.period
+            self.next_tick = due
+        return np.asarray(ticks, dtype=np.int64), np.asarray(places, dtype=np.int64)
+
+
+def _chunk(items, number0, reader, readers, former, chunks, clock, stats):
+    """The samples of one chunk of messages (see `bag_samples`)."""
+    log_ns = np.fromiter((t for _, t, _ in items), dtype=np.int64, count=len(items))
+    by_topic: dict[str, list[int]] = {}
+    for j, (c, _, _) in enumerate(items):
+        by_topic.setdefault(c.topic, []).append(j)
+    chunk = Chunk(log_ns)
+    for topic, places in by_topic.items():
+        connection = items[places[0]][0]
+        where = np.asarray(places, dtype=np.int64)
+        groups, unread = readers[topic].many([items[j][2] for j in places])
+        parts = [(where[g.rows], g) for g in groups]
+        for k in unread.tolist():
+            j = places[k]
+            c, _, raw = items[j]
+            try:
+                msg = reader.deserialize(raw, c.msgtype)
+            except Exception as exc:  # noqa: BLE001 - one message the definition does not read
+                former.problems.note(
+                    c.topic, "bad_message",
+                    f"message {number0 + j + 1} of {c.topic} does not deserialize as "
+                    f"{c.msgtype}: {exc}",
+                )  # fmt: skip
+                continue
+            parts.append((np.array([j]), _one_row(former.read(topic, msg))))
+        stats.used += sum(len(w) for w, _ in parts)
+        chunk.topics[topic] = parts
+        del connection
+    chunk.ticks, chunk.tick_places = clock.ticks(log_ns)
+    formed = chunks.form(chunk)
+    if formed is None:
+        formed = _one_by_one(chunk, former)
+    tick_ns = chunk.ticks.tolist()
+    ticked = 0
+    for place, sample in formed:
+        if former.tmap.rate is not None:
+            at = tick_ns[ticked]
+            ticked += 1
+        else:
+            at = int(log_ns[place])
+        stats.times[sample.seq] = at
+        yield number0 + place + 1, sample, at
+
+
+def _one_row(decoded: Decoded) -> Group:
+    values = {
+        name: v if isinstance(v, FieldProblem) else np.asarray(v)[None]
+        for name, v in decoded.values.items()
+    }
+    stamps = None if decoded.stamp is None else np.array([decoded.stamp])
+    return Group(np.zeros(1, dtype=np.int64), values, stamps, [decoded.episode])
+
+
+def _one_by_one(chunk: Chunk, former: SampleFormer) -> list[tuple[int, P.StateSample]]:
+    """The chunk's messages taken one by one, in their order (the reference rule)."""
+    messages: dict[int, tuple[str, Decoded]] = {}
+    for topic, parts in chunk.topics.items():
+        for where, group in parts:
+            for k, j in enumerate(where.tolist()):
+                values = {
+                    n: v if isinstance(v, FieldProblem) else v[k] for n, v in group.values.items()
+                }
+                stamp = None if group.stamps is None else float(group.stamps[k])
+                episode = None if group.episodes is None else group.episodes[k]
+                messages[j] = (topic, Decoded(values, stamp, episode))
+    ticks = chunk.tick_places.tolist() if chunk.tick_places is not None else []
+    tick_ns = chunk.ticks.tolist() if chunk.ticks is not None else []
+    out: list[tuple[int, P.StateSample]] = []
+    t = 0
+    for j, at in enumerate(chunk.log_ns.tolist()):
+        while t < len(ticks) and ticks[t] <= j:
+            out.append((j, former.tick(tick_ns[t] * 1e-9)))
+            t += 1
+        if j not in messages:
+            continue  # (it could not be read)
+        topic, decoded = messages[j]
+        received = at * 1e-9
+        out += [(j, s) for s in former.take(topic, decoded, received)]
+        if former.tmap.sync:
+            out += [(j, s) for s in former.expire(received)]
+    return out
 
 
 # ------------------------------------------------------------------------------ writing

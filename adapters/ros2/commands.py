@@ -270,8 +270,9 @@ def cmd_replay_bag(args) -> int:
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:  # the bag's own message definitions beside the standard ones
-        tmap = checked_map(args.topics, model, store=with_bag_types(reader))
+    store = with_bag_types(reader)  # the bag's own message definitions beside the standard ones
+    try:
+        tmap = checked_map(args.topics, model, store=store)
     except SystemExit:
         reader.close()
         raise
@@ -296,7 +297,7 @@ def cmd_replay_bag(args) -> int:
                 if not args.quiet:
                     print(f"message {number}: error: {err.code}: {err.detail}", file=sys.stderr)
 
-            states = wire_states(bag_samples(reader, tmap, model, stats, problems))
+            states = wire_states(bag_samples(reader, tmap, model, stats, problems, store))
             result = replay(
                 model, None, sink, items=states,
                 events_out=events, realtime=args.realtime, on_error=on_error,

@@ -21,7 +21,6 @@ import platform
 import sys
 import time
 from collections.abc import Mapping
-from functools import cached_property
 from importlib import metadata
 from pathlib import Path
 
@@ -378,6 +377,21 @@ class Kernel:
         return entries
 
 
+class _once:  # noqa: N801 - used as a decorator, as functools.cached_property is
+    """A property computed when first read and kept in the instance: functools'
+    cached_property without the lock Python 3.11's takes on every first read (about a
+    microsecond, and a tick's answer has a few of them read)."""
+
+    def __init__(self, func):
+        self.func, self.name = func, func.__name__
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.func(obj)
+        return value
+
+
 class _KernelFeedback(Feedback):
     """A compiled tick's answer: its arrays are views of the kernel's three output matrices,
     and its lists of fired conditions, intervals and events are made from them, each when
@@ -387,46 +401,46 @@ class _KernelFeedback(Feedback):
         self.env, self.episode, self.step = env, episode, step
         self._executor, self._of, self._oi, self._ob, self._t = executor, of, oi, ob, t
 
-    @cached_property
+    @_once
     def _fired(self) -> list:
         return self._executor._fired(self._of, self._ob)
 
-    @cached_property
+    @_once
     def _events(self) -> list:
         executor = self._executor
         tick_info = (self.episode, self.step, executor._times(self.step, self._t))
         return executor._events(self._of, self._ob, tick_info)
 
-    @cached_property
+    @_once
     def _active(self) -> tuple:
         executor = self._executor
         return executor._intervals, _Columns(self._ob, executor._b_active)
 
-    @cached_property
+    @_once
     def _actions(self) -> int:
         return self._executor.plan.n_actions
 
-    @cached_property
+    @_once
     def reward(self):
         return self._of[:, 0]
 
-    @cached_property
+    @_once
     def has_reward(self):
         return self._ob[:, 0]
 
-    @cached_property
+    @_once
     def terminate(self):
         return self._oi[:, 0]
 
-    @cached_property
+    @_once
     def hint(self):
         return self._oi[:, 1 : 1 + self._actions]
 
-    @cached_property
+    @_once
     def correction(self):
         return self._of[:, 1 : 1 + self._actions]
 
-    @cached_property
+    @_once
     def corrected(self):
         return self._ob[:, 1 : 1 + self._actions]
 
