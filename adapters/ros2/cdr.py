@@ -20,7 +20,7 @@ float128 on the way) is left to the caller's deserialiser (`None`, or `slow` row
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
@@ -155,7 +155,7 @@ class Layout:
     paths: dict  # name -> (gather number, columns, shape) or FieldProblem, or a MultiArray's
     stamp: tuple | None = None  # (gather, column) of sec and of nanosec
     episode: tuple | None = None  # (gather, column)
-    _packed: tuple = field(default=(), repr=False)
+    one: list | None = None  # how `TopicReader.one` reads each path (`_one_message`)
 
     def matches(self, raw: bytes) -> bool:
         if len(raw) < self.need:
@@ -201,6 +201,7 @@ class TopicReader:
         last = max((fields.index(name) for name in wanted), default=-1)
         self.upto = last + 1  # the fields walked: the rest are read by nobody
         self.layouts: list[Layout] = []
+        self.walked = 0  # layouts walked so far
 
     # ------------------------------------------------------------------------------ layouts
     def layout(self, raw: bytes) -> Layout:
@@ -219,6 +220,7 @@ class TopicReader:
             if isinstance(exc, Unreadable):
                 raise
             raise Unreadable(f"{type(exc).__name__}: {exc}") from None
+        self.walked += 1
         self.layouts.insert(0, layout)
         del self.layouts[MAX_LAYOUTS:]
         return layout
@@ -296,11 +298,13 @@ class TopicReader:
                 )
         ends = [walk.offsets[i] + _SIZES[kinds[i]] for i in column]
         need = max([*ends, *(pos + 4 for pos, _ in walk.lengths), 4])
-        return Layout(
+        layout = Layout(
             tuple(walk.lengths), need, gathers, placed,
             stamp=(where([stamp[0]]), where([stamp[1]])) if stamp else None,
             episode=where([episode]) if episode is not None else None,
         )  # fmt: skip
+        layout.one = _one_message(walk, paths, stamp, episode)
+        return layout
 
     # ------------------------------------------------------------------------------ reading
     def one(self, raw: bytes) -> Decoded | None:
@@ -309,6 +313,19 @@ class TopicReader:
             layout = self.layout(raw)
         except Unreadable:
             return None
+        if layout.one is not None:  # numbers at offsets and strides: views of the bytes
+            readers, stamp, episode = layout.one
+            values = {name: read(raw) for name, read in readers}
+            if stamp is not None:
+                sec, nanosec = _TIME.unpack_from(raw, stamp)
+                stamp = sec + nanosec * 1e-9  # (as paths.stamp_of)
+            if episode is not None:
+                fmt, at = episode
+                (value,) = fmt.unpack_from(raw, at)
+                episode = int(value) if self.episode_kind == "number" else bool(value)
+            elif self.episode_kind == "reset":
+                episode = True
+            return Decoded(values, stamp, episode)
         data = np.frombuffer(raw, dtype=np.uint8)
         group = self._group(layout, [g.read(data)[None] for g in layout.gathers], np.zeros(1))
         (part,) = group
@@ -422,3 +439,75 @@ class Group:
     values: dict
     stamps: np.ndarray | None = None
     episodes: list | None = None
+
+
+_TIME = struct.Struct("<iI")  # builtin_interfaces/msg/Time: sec, nanosec
+_FORMATS = {
+    "bool": "?", "byte": "B", "char": "B", "octet": "B", "int8": "b", "uint8": "B",
+    "int16": "<h", "uint16": "<H", "int32": "<i", "uint32": "<I", "int64": "<q",
+    "uint64": "<Q", "float32": "<f", "float64": "<d",
+}  # fmt: skip
+
+
+def _one_message(walk: _Walk, paths: dict, stamp, episode):
+    """How one message of this layout is read the quickest: each path's numbers as an array
+    view of the bytes (an offset, a shape and strides: a slice, every pose's position), the
+    stamp and the episode by `struct`; None where a path's numbers are not so (of several
+    types, or a MultiArray's)."""
+    offsets, kinds = walk.offsets, walk.kinds
+    readers = []
+    for name, entry in paths.items():
+        if isinstance(entry, FieldProblem):
+            readers.append((name, lambda raw, problem=entry: problem))
+            continue
+        if entry[0] != "ids":
+            return None
+        ids = entry[1]
+        flat = ids.reshape(-1).tolist()
+        bases = {kinds[i] for i in flat}
+        if len(bases) > 1:
+            return None
+        base = bases.pop() if bases else "float64"
+        dtype = np.dtype(_DTYPES[base])
+        at = np.asarray([offsets[i] for i in flat], dtype=np.int64).reshape(ids.shape)
+        view = _strided(at, dtype.itemsize)
+        if view is None:
+            return None
+        start, strides = view
+        readers.append((name, _viewer(ids.shape, dtype, start, strides, base == "bool")))
+    stamp_at = None
+    if stamp is not None:
+        sec, nanosec = offsets[stamp[0]], offsets[stamp[1]]
+        if nanosec != sec + 4:
+            return None
+        stamp_at = sec
+    episode_at = None
+    if episode is not None:
+        episode_at = (struct.Struct(_FORMATS[kinds[episode]]), offsets[episode])
+    return readers, stamp_at, episode_at
+
+
+def _strided(at: np.ndarray, itemsize: int) -> tuple[int, tuple] | None:
+    """(offset, strides) where the byte offsets `at` are those of an array view, else None."""
+    if at.size == 0:
+        return 0, (itemsize,) * at.ndim
+    start = int(at.reshape(-1)[0])
+    if at.ndim == 0:  # one number
+        return start, ()
+    strides = [
+        int(np.take(at, 1, axis=axis).reshape(-1)[0]) - start if at.shape[axis] > 1 else itemsize
+        for axis in range(at.ndim)
+    ]
+    grid = np.indices(at.shape).reshape(at.ndim, -1)
+    expected = start + (np.asarray(strides, dtype=np.int64)[:, None] * grid).sum(axis=0)
+    if not np.array_equal(expected, at.reshape(-1)) or any(s <= 0 for s in strides):
+        return None
+    return start, tuple(strides)
+
+
+def _viewer(shape: tuple, dtype: np.dtype, start: int, strides: tuple, boolean: bool):
+    def read(raw: bytes) -> np.ndarray:
+        view = np.ndarray(shape, dtype, buffer=raw, offset=start, strides=strides)
+        return (view != 0 if boolean else view).astype(np.float64)
+
+    return read

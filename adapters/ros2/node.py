@@ -32,12 +32,14 @@ import time
 from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
+from .cdr import Decoded, TopicReader
 from .former import Problems, SampleFormer, packed_state, state_message
 from .topicmap import TopicMap
 
 log = logging.getLogger("cep_supervisor.ros2")
 
 FEEDBACK_DEPTH = 100
+SUBSCRIPTION_DEPTH = 100  # a reliable topic's messages held while the node is busy
 DIAGNOSTICS = "/diagnostics"
 WRONG_TYPE = "wrong_type"
 REJECTED = "rejected"
@@ -55,6 +57,72 @@ def message_class(msgtype: str):
             f"the ROS 2 message type {msgtype} is not installed here: pip install {wheel} (or "
             "source the ROS 2 installation that has it)"
         ) from None
+
+
+class BytesReader:
+    """One topic's messages, as the node receives them (bytes), read by the map's paths:
+    straight from the bytes (`cdr.TopicReader`), else deserialised by rclpy. The first
+    message of each layout is read both ways and compared: a definition of the type that is
+    not the installed one's (another ROS 2 release's) turns the bytes' reading off for the
+    topic, with a warning, rather than reading wrong numbers."""
+
+    def __init__(self, former, topic: str, cls):
+        from .topicmap import typestore
+
+        self.former, self.topic, self.cls = former, topic, cls
+        tmap = former.tmap
+        sources = former.by_topic.get(topic, [])
+        msgtype = tmap.topics()[topic]
+        stamp = topic == tmap.trigger or any(s.path.stamped for s in sources)
+        episode = tmap.episodes.kind if topic == tmap.episodes.topic else None
+        try:
+            self.bytes = TopicReader(typestore(), msgtype, {s.name: s.path for s in sources},
+                                     stamp=stamp, episode=episode)  # fmt: skip
+        except KeyError:  # (a type only the installation knows)
+            self.bytes = None
+        self.checked = 0  # layouts compared with rclpy's reading
+
+    def read(self, raw: bytes) -> Decoded:
+        if self.bytes is not None:
+            decoded = self.bytes.one(raw)
+            if decoded is not None:
+                if self.bytes.walked > self.checked:  # a new layout
+                    self.checked = self.bytes.walked
+                    if not _same(decoded, self._deserialised(raw)):
+                        log.warning(
+                            "%s: the numbers read from the bytes are not rclpy's: the "
+                            "installed %s differs from the definition the map was checked "
+                            "against; reading its messages through rclpy",
+                            self.topic, self.cls.__name__,
+                        )  # fmt: skip
+                        self.bytes = None
+                        return self._deserialised(raw)
+                return decoded
+        return self._deserialised(raw)
+
+    def _deserialised(self, raw: bytes) -> Decoded:
+        from rclpy.serialization import deserialize_message
+
+        return self.former.read(self.topic, deserialize_message(raw, self.cls))
+
+
+def _same(a: Decoded, b: Decoded) -> bool:
+    import numpy as np
+
+    from .paths import FieldProblem
+
+    if (a.stamp, a.episode) != (b.stamp, b.episode) or a.values.keys() != b.values.keys():
+        return False
+    for name, x in a.values.items():
+        y = b.values[name]
+        if isinstance(x, FieldProblem) or isinstance(y, FieldProblem):
+            if not (isinstance(x, FieldProblem) and isinstance(y, FieldProblem)):
+                return False
+            if (x.code, x.detail) != (y.code, y.detail):
+                return False
+        elif x.shape != y.shape or not np.array_equal(x, y, equal_nan=True):
+            return False
+    return True
 
 
 class InProcessJudge:
@@ -144,12 +212,15 @@ class SupervisorNode:
         self.recorder = None
         if record is not None:
             self.recorder = _recorder(record, model, tmap)
+        # the topics' bytes, their numbers read straight from them (docs/ros2.md,
+        # "Performance"): rclpy's making a message object of each was most of the node's work
         self._subs = [
             self.node.create_subscription(
-                cls, topic, self._callback(topic), qos(tmap.qos_of(topic), 10)
+                cls, topic, self._callback(topic, cls), qos(tmap.qos_of(topic), SUBSCRIPTION_DEPTH),
+                raw=True,
             )
             for topic, cls in classes.items()
-        ]
+        ]  # fmt: skip
         self._publishers()
         self._timers = []
         if tmap.rate is not None:
@@ -196,10 +267,12 @@ class SupervisorNode:
                 )
             ]
 
-    def _callback(self, topic: str):
-        def on_message(msg) -> None:
+    def _callback(self, topic: str, cls):
+        reader = BytesReader(self.former, topic, cls)
+
+        def on_message(raw: bytes) -> None:
             try:
-                samples = self.former.message(topic, msg, self._now())
+                samples = self.former.take(topic, reader.read(raw), self._now())
             except Exception as exc:  # noqa: BLE001 - a message never ends the node
                 self._problem("node", "internal_error", f"{topic}: {type(exc).__name__}: {exc}")
                 return
@@ -210,7 +283,10 @@ class SupervisorNode:
         return on_message
 
     def _now(self) -> float:
-        return self.clock.now().nanoseconds * 1e-9
+        """The node's clock (s): ROS time, the system's unless `use_sim_time` is on."""
+        if self.clock.ros_time_is_active:
+            return self.clock.now().nanoseconds * 1e-9
+        return time.time_ns() * 1e-9  # (what the clock says then, without its Time object)
 
     def _tick(self) -> None:
         self._judge(self.former.tick(self._now()))
