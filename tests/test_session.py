@@ -414,3 +414,38 @@ def test_a_batch_row_whose_field_is_nil_is_missing_there_not_a_bad_batch():
     with pytest.raises(P.ProtocolError) as err:
         decode_batch(P.unpack(P.pack(msg)), "g")
     assert err.value.code == P.BAD_SHAPE
+
+
+def test_states_an_adapter_formed_are_admitted_as_their_packed_form_is():
+    """`intake.sample_columns` (an adapter's own StateSamples, without msgpack) answers what
+    `decode_states` of the same states packed answers: every row's feedback, error and
+    warning, on runs of one and of several states, with fields missing, nil, an action, a
+    reset, and states past the limits (which go the wire's way, for its error)."""
+    from cep_supervisor.service.intake import decode_states, sample_columns
+
+    states = [P.parse_state(m) for m in hri_episode("cooperative-left", env=3)[:40]]
+    spoiled = list(states)
+    first = states[5]
+    spoiled[5] = P.StateSample(first.env, first.episode, first.step, first.seq, None,
+                               {k: v for k, v in list(first.fields.items())[1:]})  # fmt: skip
+    nil = dict(states[6].fields, **{next(iter(states[6].fields)): np.array(np.nan)})
+    spoiled[6] = P.StateSample(3, states[6].episode, states[6].step, states[6].seq, 1.5, nil,
+                               np.array([0.1, -0.2, 0.0]), True)  # fmt: skip
+    spoiled[9] = P.StateSample(3, 0, 9, states[9].seq, float("inf"), states[9].fields)
+    big = np.zeros((P.Limits().max_array_elements + 1,))
+    spoiled[12] = P.StateSample(3, 0, 12, states[12].seq, None, {"tcp": big})
+    spoiled[13] = P.StateSample(3, 0, 13, states[12].seq, None, states[13].fields)  # a repeat
+
+    def answers(session, columns):
+        results = session.admit(columns).results
+        return [(r.feedback, r.events, r.error and r.error.message(),
+                 [w.message() for w in r.warnings]) for r in results]  # fmt: skip
+
+    for runs in ([[s] for s in spoiled], [spoiled[:20], spoiled[20:]]):
+        direct, packed = hri_session(), hri_session()
+        for run in runs:
+            wire = [(None, P.pack(P.state_message(s.env, s.episode, s.step, s.seq, s.fields,
+                                                  t=s.t, action=s.action, reset=s.reset)))
+                    for s in run]  # fmt: skip
+            assert answers(direct, sample_columns(run)) == answers(packed, decode_states(wire))
+    assert sum(r[2] is not None for r in answers(hri_session(), sample_columns(spoiled))) >= 3

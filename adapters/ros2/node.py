@@ -33,7 +33,7 @@ from cep_supervisor.lang import Model
 from cep_supervisor.service import protocol as P
 
 from .cdr import Decoded, TopicReader
-from .former import Problems, SampleFormer, packed_state, state_message
+from .former import Problems, SampleFormer, state_message
 from .topicmap import TopicMap
 
 log = logging.getLogger("cep_supervisor.ros2")
@@ -137,9 +137,10 @@ class InProcessJudge:
         self.session = Session(Supervisor(model, n_envs=1, backend=backend))
 
     def __call__(self, sample: P.StateSample):
-        from cep_supervisor.service.intake import decode_states
+        from cep_supervisor.service.intake import sample_columns
 
-        result = self.session.admit(decode_states([(None, packed_state(sample))])).results[0]
+        # (the sample as columns straight away: what packing it and decoding the bytes made)
+        result = self.session.admit(sample_columns([sample])).results[0]
         return result.feedback, result.error
 
     def close(self) -> None:
@@ -323,16 +324,25 @@ class SupervisorNode:
         self.publish(feedback)
 
     def publish(self, fb: dict) -> None:
+        """The feedback topics: the whole feedback first (what most readers wait for), then
+        each of the others that has a subscriber. A message published to no subscriber
+        reaches nobody (their durability is volatile), and making one costs as much as the
+        rest of a sample's judging (docs/ros2.md, "Performance")."""
         String, Float64, _, _ = self._msg
         self.pub_feedback.publish(String(data=json.dumps(fb, separators=(",", ":"))))
-        self.pub_reward.publish(Float64(data=float(fb["reward"])))
-        self.pub_verdict.publish(String(data=fb["terminate"] or ""))
-        hint, corr = self._hint_msg, self._correction_msg
-        hint.data = [int(h) for h in fb["hint"]]
-        corr.data = [float(c) for c in fb["correction"]]
-        self.pub_hint.publish(hint)
-        self.pub_correction.publish(corr)
-        self.pub_active.publish(String(data=json.dumps(fb["active"], separators=(",", ":"))))
+        if self.pub_reward.get_subscription_count():
+            self.pub_reward.publish(Float64(data=float(fb["reward"])))
+        if self.pub_verdict.get_subscription_count():
+            self.pub_verdict.publish(String(data=fb["terminate"] or ""))
+        if self.pub_hint.get_subscription_count():
+            self._hint_msg.data = [int(h) for h in fb["hint"]]
+            self.pub_hint.publish(self._hint_msg)
+        if self.pub_correction.get_subscription_count():
+            self._correction_msg.data = [float(c) for c in fb["correction"]]
+            self.pub_correction.publish(self._correction_msg)
+        if self.pub_active.get_subscription_count():
+            active = json.dumps(fb["active"], separators=(",", ":"))
+            self.pub_active.publish(String(data=active))
 
     def _record(self, sample: P.StateSample, feedback) -> None:
         env = str(sample.env)

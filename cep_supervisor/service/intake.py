@@ -184,6 +184,52 @@ def decode_states(entries: list[tuple[str | None, object]], limits: Limits | Non
     )  # fmt: skip
 
 
+def sample_columns(samples: list[P.StateSample], limits: Limits | None = None) -> Columns:
+    """States an adapter formed itself (`StateSample`s: typed fields, no wire form, such as
+    the ROS 2 node's) as one `Columns`, without the trip through msgpack. What this takes is
+    what `decode_states` takes of the same states packed, value for value; a state it cannot
+    say so of (a field past the limits, a t that is not finite, a name that is no text) goes
+    the wire's way, for that check's error."""
+    limits = limits or Limits()
+    if not all(_taken_as_is(s, limits) for s in samples):
+        return decode_states([(None, P.pack(P.state_message(
+            s.env, s.episode, s.step, s.seq, s.fields, t=s.t, action=s.action, reset=s.reset,
+        ))) for s in samples])  # fmt: skip
+    names = dict.fromkeys(name for s in samples for name in s.fields)
+    fields, given = {}, {}
+    for name in names:
+        fields[name], sent = stacked([s.fields.get(name) for s in samples])
+        if sent is not None:
+            given[name] = sent
+    actions = [s.action for s in samples]
+    return Columns(
+        [s.env for s in samples], None, [s.episode for s in samples],
+        [s.step for s in samples], [s.seq for s in samples],
+        [_NAN if s.t is None else s.t for s in samples], [s.reset for s in samples],
+        fields, given=given,
+        action_size=np.array([-1 if a is None else len(a) for a in actions], dtype=np.int64),
+        actions=actions if any(a is not None for a in actions) else None,
+    )  # fmt: skip
+
+
+def _taken_as_is(s: P.StateSample, limits: Limits) -> bool:
+    """Whether the wire's check would take this state's values as they are."""
+    if s.t is not None and not math.isfinite(s.t) or len(s.fields) > limits.max_fields:
+        return False
+    if not all(abs(v) <= MAX_WHOLE for v in (s.episode, s.step, s.seq)):
+        return False
+    size = 0
+    for name, value in s.fields.items():
+        if type(name) is not str or value.size > limits.max_array_elements:
+            return False
+        if value.ndim > MAX_DIMS or value.dtype != np.float64:
+            return False
+        size += value.nbytes + len(name) + 64
+    if s.action is not None and (s.action.ndim != 1 or s.action.dtype != np.float64):
+        return False
+    return size < limits.max_message_bytes // 2  # (the packed state is smaller than this)
+
+
 def _plain_fields(states: list, limits: Limits):
     """The fields of plain states as columns: ({name: column}, {name: the rows that sent
     it, where not all did}, the states whose fields are not what they say). A run whose
