@@ -20,7 +20,7 @@ from cep_supervisor.service import protocol as P
 
 from .cdr import Decoded, Group, TopicReader
 from .columnar import Chunk, ChunkFormer
-from .former import Problems, SampleFormer, packed_state
+from .former import Problems, SampleFormer
 from .paths import FieldProblem
 from .topicmap import TopicMap, typestore
 
@@ -353,8 +353,8 @@ def write_out_bag(
     return written
 
 
-def wire_states(samples: Iterator[tuple[int, P.StateSample, int]]):
+def replay_items(samples: Iterator[tuple[int, P.StateSample, int]]):
     """`bag_samples` in the form replay reads a recording's states: (number, no key, the
-    state's msgpack bytes as an agent sends them, log time in ns)."""
+    state, log time in ns); replay takes the samples as they are (`intake.sample_columns`)."""
     for number, sample, log_time in samples:
-        yield number, None, packed_state(sample), log_time
+        yield number, None, sample, log_time

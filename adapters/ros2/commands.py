@@ -248,7 +248,7 @@ def cmd_replay_bag(args) -> int:
         bag_samples,
         check_bag,
         open_reader,
-        wire_states,
+        replay_items,
         with_bag_types,
         write_out_bag,
     )
@@ -297,7 +297,7 @@ def cmd_replay_bag(args) -> int:
                 if not args.quiet:
                     print(f"message {number}: error: {err.code}: {err.detail}", file=sys.stderr)
 
-            states = wire_states(bag_samples(reader, tmap, model, stats, problems, store))
+            states = replay_items(bag_samples(reader, tmap, model, stats, problems, store))
             result = replay(
                 model, None, sink, items=states,
                 events_out=events, realtime=args.realtime, on_error=on_error,
@@ -359,6 +359,31 @@ def add_sim_arguments(parser) -> None:
     )
     add(g, "--topics", default="hri_disassembly", help="the topic map (default hri_disassembly)")
     add(g, "--bag", help="write the episodes' topics to this rosbag2 bag (MCAP)")
+    add(
+        g,
+        "--action-topic",
+        help="take each tick's action from this topic (std_msgs/msg/Float64MultiArray), which "
+        "an agent node sends in answer to the observation published on /hri/observation "
+        "(one environment; instead of --policy)",
+    )
+
+
+def sim_policy(args, n_actions: int):
+    """The simulation's agent: `--policy` in this process, or a ROS 2 agent node's actions
+    with `--action-topic` (`sim.TopicPolicy`)."""
+    if not args.action_topic:
+        return args.policy
+    if args.envs != 1:
+        print("error: --action-topic is one robot's agent: use --envs 1", file=sys.stderr)
+        raise SystemExit(2)
+    require("sim --action-topic", "rclpy", "rosbags")
+    from .sim import Ros2Unavailable, TopicPolicy
+
+    try:
+        return TopicPolicy(n_actions, command=args.action_topic, timeout=args.timeout)
+    except Ros2Unavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def sim_supervisor(args, model, supervisor):

@@ -300,9 +300,3 @@ def state_message(sample: P.StateSample) -> dict:
         sample.env, sample.episode, sample.step, sample.seq, sample.fields,
         t=sample.t, action=sample.action, reset=sample.reset,
     )  # fmt: skip
-
-
-def packed_state(sample: P.StateSample) -> bytes:
-    """A sample as the msgpack bytes of its `cep/<env>/state` message (what the session's
-    intake takes)."""
-    return P.pack(state_message(sample))

@@ -21,7 +21,7 @@ from pathlib import Path
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
-from .intake import decode_batch, decode_states
+from .intake import decode_batch, decode_states, sample_columns
 from .keys import STATE_KINDS, Keys, kind_of
 from .recording import Damage, message_counts, read_messages
 from .session import Result, Session
@@ -144,7 +144,8 @@ def replay(
     may only be an installed one. `items` replays states from elsewhere (a ROS 2 bag's
     samples) instead of reading `source`, in the form `read_mcap` and `read_jsonl` yield: (number,
     the environment of its key or None, the state's msgpack bytes or map or why it is none,
-    log time in ns or None), numbered as `on_error` reports them."""
+    log time in ns or None), numbered as `on_error` reports them; a state may also be a
+    `StateSample` an adapter formed itself (`intake.sample_columns` takes it)."""
     session = Session(Supervisor(model, n_envs=1, backend=backend))
     timeline = None
     if rrd is not None:
@@ -163,7 +164,10 @@ def replay(
         """Evaluate the chunk's states and report everything in line order (a line that is no
         state among them, too)."""
         states = [(key, data) for _, key, data in chunk if not isinstance(data, P.ProtocolError)]
-        columns = decode_states(states)
+        if states and all(isinstance(data, P.StateSample) for _, data in states):
+            columns = sample_columns([data for _, data in states])  # an adapter's own
+        else:
+            columns = decode_states(states)
         stats.samples += len(states) - len(columns.errors)
         results = iter(session.admit(columns).results)
         for lineno, _, data in chunk:
