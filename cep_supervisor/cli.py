@@ -464,7 +464,7 @@ def run_sim(args) -> int:
     """Run the MuJoCo simulation with a reference controller and count the verdicts."""
     require("sim", "sim", *(("robot",) if args.link else ()))
     from .adapters.camera_skeleton.relay import ZenohSkeleton
-    from .adapters.ros2.commands import sim_supervisor
+    from .adapters.ros2.commands import sim_policy, sim_supervisor
     from .adapters.sim.agent import run_episodes
     from .adapters.sim.env import HriDisassemblyVectorEnv
     from .adapters.sim.task import TaskConfig
@@ -492,10 +492,12 @@ def run_sim(args) -> int:
         scenario=args.scenario, config=config, skeleton_feed=feed, physics=physics,
         backend=args.backend,
     )  # fmt: skip
+    policy = sim_policy(args, len(model.action_names))  # --policy, or --action-topic
+    name = f"{args.action_topic} (ROS 2)" if args.action_topic else args.policy
     wins = 0
     console = Console(stderr=True)
     with progress_bar("[bold]{task.description}", "episodes", console, not args.quiet) as bar:
-        job = bar.add_task(f"{args.policy} policy", total=args.episodes, note="")
+        job = bar.add_task(f"{name} policy", total=args.episodes, note="")
 
         def finished(result) -> None:
             nonlocal wins
@@ -504,13 +506,15 @@ def run_sim(args) -> int:
             bar.update(job, advance=1, note=f"success {wins / done:.1%}")
 
         try:
-            summary = run_episodes(env, args.policy, args.episodes, args.seed, finished)
+            summary = run_episodes(env, policy, args.episodes, args.seed, finished)
         finally:
             env.close()
-    title = f"{args.policy} policy, {args.episodes} episodes: the supervisor's verdicts"
+            if not isinstance(policy, str):
+                policy.close()
+    title = f"{name} policy, {args.episodes} episodes: the supervisor's verdicts"
     out = Console(width=None if sys.stdout.isatty() else 132)
     out.print(summary.verdict_table(title))
-    out.print(f"success rate: {summary.rate():.1%} ({args.policy} policy)")
+    out.print(f"success rate: {summary.rate():.1%} ({name} policy)")
     return 0
 
 

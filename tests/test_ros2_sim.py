@@ -112,6 +112,53 @@ def test_sim_ros2_command_against_the_node():
     assert "success rate: 100.0%" in done.stdout
 
 
+def test_the_simulation_takes_its_action_from_a_topic_tick_for_tick():
+    """The agent as a ROS 2 node (`ActionNode`: the scripted expert answering each
+    observation on /hri/observation with its action on /hri/command), the simulation taking
+    its actions from that topic (`TopicPolicy`), judged by `cep-supervisor ros2`: the same
+    episode, tick for tick, as the expert and the supervisor in this process."""
+    from cep_supervisor.adapters.ros2.sim import ActionNode, Ros2Supervisor, TopicPolicy
+    from cep_supervisor.adapters.sim.controllers import ScriptedExpert
+
+    model = load_model("hri_disassembly")
+    tmap = load_topic_map("hri_disassembly")
+    with supervisor_node("--model", "hri_disassembly", "--topics", "hri_disassembly") as (p, log):
+        ros = Taped(Ros2Supervisor(tmap, timeout=20))
+        env = HriDisassemblyVectorEnv(1, model=model, supervisor=ros, scenario="switch-side")
+        agent = ActionNode(ScriptedExpert(env.task.physics.start))
+        policy = TopicPolicy(len(model.action_names), timeout=20)
+        try:
+            summary = run_episodes(env, policy, 1, seed=3)
+        finally:
+            env.close()
+            policy.close()
+            agent.close()
+    local, local_summary = run(InProcessSupervisor(model, 1), "switch-side", "expert")
+    assert len(ros.ticks) == len(local.ticks) > 50 and agent.answered == policy.ticks > 50
+    assert ros.ticks == local.ticks
+    assert summary.episodes == local_summary.episodes
+    assert {e.verdict for e in summary.episodes} == {"success"}
+
+
+def test_sim_action_topic_command_takes_an_agent_nodes_actions():
+    """`cep-supervisor sim --action-topic`: every tick's action is the agent node's."""
+    from cep_supervisor.adapters.ros2.sim import ActionNode
+
+    agent = ActionNode(lambda obs: np.zeros((1, 2)), command="/hri/test_command")
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "cep_supervisor.cli", "sim", "--action-topic",
+             "/hri/test_command", "--envs", "1", "--episodes", "1", "--scenario",
+             "cooperative-right", "--timeout", "20", "-q"],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+    finally:
+        agent.close()
+    assert done.returncode == 0, done.stderr
+    assert "/hri/test_command (ROS 2) policy" in done.stdout
+    assert agent.answered > 0, done.stdout
+
+
 def jsonl(path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -243,3 +290,33 @@ def test_an_sqlite_bag_without_definitions_replays_the_same(episode_bag, tmp_pat
     expected = tmp_path / "mcap.jsonl"
     replay_bag(str(episode_bag / "episode"), str(expected))
     assert jsonl(out) == jsonl(expected)
+
+
+def test_out_bag_metadata_is_rosbag2s(episode_bag, tmp_path):
+    """`--out-bag` writes a rosbag2 bag whose metadata.yaml is the format's (what `ros2 bag
+    info` and rosbag2's reader read: its files, storage, counts per topic, time span), and
+    which rosbags' own reader opens."""
+    import yaml
+    from rosbags.rosbag2 import Reader
+
+    judged = tmp_path / "judged"
+    assert replay_bag(str(episode_bag / "episode"), str(tmp_path / "fb.jsonl"),
+                      "--out-bag", str(judged)) == 0  # fmt: skip
+    samples = len(jsonl(tmp_path / "fb.jsonl"))
+    info = yaml.safe_load((judged / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] >= 5 and info["storage_identifier"] == "mcap"
+    assert all((judged / name).is_file() for name in info["relative_file_paths"])
+    topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert info["message_count"] == sum(t["message_count"] for t in topics.values())
+    for name, msgtype in [("feedback", "std_msgs/msg/String"), ("reward", "std_msgs/msg/Float64"),
+                          ("hint", "std_msgs/msg/Int8MultiArray")]:  # fmt: skip
+        meta = topics[f"/cep/{name}"]
+        assert meta["message_count"] == samples
+        assert meta["topic_metadata"]["type"] == msgtype
+        assert meta["topic_metadata"]["serialization_format"] == "cdr"
+    assert info["duration"]["nanoseconds"] > 0
+    assert info["starting_time"]["nanoseconds_since_epoch"] > 0
+    with Reader(judged) as reader:
+        assert reader.message_count == info["message_count"]
+        assert {c.topic for c in reader.connections} == set(topics)
+        assert reader.duration == info["duration"]["nanoseconds"] + 1

@@ -67,12 +67,7 @@ class Ros2Supervisor:
         self.answers.append(json.loads(msg.data))
 
     def _spin_until(self, done, what: str) -> None:
-        deadline = time.monotonic() + self.timeout
-        while not done():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise Ros2Unavailable(f"no supervisor node: {what} within {self.timeout} s")
-            self.executor.spin_once(timeout_sec=min(left, 0.05))
+        _spin_until(self.executor, done, f"no supervisor node: {what}", self.timeout)
 
     def _wait_for_node(self) -> None:
         feedback = f"{self.tmap.namespace}/feedback"
@@ -173,4 +168,134 @@ class BagWriter:
         self.inner.close()
 
 
-__all__ = ["BagWriter", "Ros2Supervisor", "Ros2Unavailable"]
+def _spin_until(executor, done, what: str, timeout: float) -> None:
+    """Spin `executor` until `done()`; Ros2Unavailable saying `what` after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise Ros2Unavailable(f"{what} within {timeout} s")
+        executor.spin_once(timeout_sec=min(left, 0.05))
+
+
+OBSERVATION, COMMAND = "/hri/observation", "/hri/command"
+
+
+class TopicPolicy:
+    """The simulation's agent on ROS 2 (a policy of `run_episodes`): each tick's observation
+    is published on `observation` (std_msgs/msg/Float64MultiArray, the environment's
+    observation vector) and the tick's action is the next message on `command`
+    (std_msgs/msg/Float64MultiArray, the action's components), which an agent node sends
+    (`ActionNode`, or the user's own). Lock-step: one action per observation, and no other."""
+
+    def __init__(self, n_actions: int, observation: str = OBSERVATION, command: str = COMMAND,
+                 timeout: float = 5.0, node_name: str = "cep_hri_sim_agent"):  # fmt: skip
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64MultiArray
+
+        self.n_actions, self.timeout, self.command = n_actions, timeout, command
+        self.ticks = 0  # actions taken
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._msg = Float64MultiArray()
+        self.publisher = self.node.create_publisher(
+            Float64MultiArray, observation, qos("reliable", 10)
+        )
+        self.actions: list = []
+        self._sub = self.node.create_subscription(
+            Float64MultiArray, command, self.actions.append, qos("reliable", 10)
+        )
+        _spin_until(
+            self.executor,
+            lambda: (
+                self.publisher.get_subscription_count() > 0
+                and self.node.count_publishers(command) > 0
+            ),
+            f"no agent node subscribed to {observation} and publishing {command}",
+            timeout,
+        )
+
+    def __call__(self, obs):
+        import numpy as np
+
+        obs = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+        if len(obs) != 1:
+            raise ValueError("a ROS 2 agent acts in one environment: use --envs 1")
+        self.actions.clear()
+        self._msg.data = obs[0].tolist()
+        self.publisher.publish(self._msg)
+        _spin_until(self.executor, lambda: self.actions,
+                    f"no action on {self.command}", self.timeout)  # fmt: skip
+        msg = self.actions.pop(0)
+        if self.actions:
+            raise RuntimeError(f"{len(self.actions) + 1} actions for one observation on "
+                               f"{self.command}: is another agent publishing it?")  # fmt: skip
+        action = np.asarray(msg.data, dtype=np.float64)
+        if action.shape != (self.n_actions,):
+            raise ValueError(f"{self.command}: an action has {self.n_actions} components, "
+                             f"the message {action.size}")  # fmt: skip
+        self.ticks += 1
+        return action[None]
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+class ActionNode:
+    """An agent as a ROS 2 node: answers each observation on `observation` with
+    `policy(observation)` on `command` (a function of a (1, D) observation to a (1, A)
+    action: a trained policy, the scripted expert), spinning in a thread of its own. The
+    other side of `TopicPolicy`, and an example of a user's agent node."""
+
+    def __init__(self, policy, observation: str = OBSERVATION, command: str = COMMAND,
+                 node_name: str = "cep_hri_agent"):  # fmt: skip
+        import threading
+
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64MultiArray
+
+        self.policy, self.answered = policy, 0
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        self.publisher = self.node.create_publisher(Float64MultiArray, command,
+                                                    qos("reliable", 10))  # fmt: skip
+        self._sub = self.node.create_subscription(
+            Float64MultiArray, observation, self._act, qos("reliable", 10)
+        )
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _act(self, msg) -> None:
+        import numpy as np
+        from std_msgs.msg import Float64MultiArray
+
+        action = np.asarray(self.policy(np.asarray(msg.data, dtype=np.float64)[None]))
+        self.answered += 1
+        self.publisher.publish(Float64MultiArray(data=action.reshape(-1).astype(float).tolist()))
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+        self._thread.join(timeout=5)
+
+
+__all__ = ["ActionNode", "BagWriter", "Ros2Supervisor", "Ros2Unavailable", "TopicPolicy"]
