@@ -36,9 +36,11 @@ def close(a, b) -> bool:
 
 
 def answers(fb, rows: int) -> list:
-    """Everything a tick answers: each row's feedback map and the events."""
+    """Everything a tick answers: each row's feedback map and the events (as events, and as
+    the columns the wire messages are made of: a tick of one row makes them its own way)."""
     events = [(e.env, e.kind, e.element, e.name, e.episode, e.step, e.t) for e in fb.events()]
-    return [D.feedback_map(fb, j) for j in range(rows)] + [events]
+    columns = list(zip(*fb.event_columns(), strict=True))
+    return [D.feedback_map(fb, j) for j in range(rows)] + [events, columns]
 
 
 def run_both(model, stream, n: int, switch: bool = False):
@@ -93,7 +95,7 @@ def test_the_reference_model_on_its_episodes_and_executors_taking_turns():
         fired = 0
         for k, expected, got in run_both(model, stream, len(episodes), switch):
             assert close(got, expected), (switch, k)
-            fired += sum(bool(m["fired"]) for m in expected[:-1])
+            fired += sum(bool(m["fired"]) for m in expected[:-2])
         assert fired > 300  # the episodes exercised the model
 
 

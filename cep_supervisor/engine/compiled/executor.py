@@ -279,6 +279,8 @@ class Kernel:
             for k, (sol, o) in enumerate(outputs)
         ]
         self._intervals = [(kind, name, k) for k, (kind, name) in enumerate(out.intervals)]
+        # (for one row's lists: which active column is a situation, and each one's name)
+        self._interval_names = [(kind == "situation", name) for kind, name in out.intervals]
         self._nan_fields: dict = {}
         self._widths = (out.f_width, out.i_width, out.b_width)
         self._b_fired, self._b_events, self._b_active = out.b_fired, out.b_events, out.b_active
@@ -419,6 +421,58 @@ class _KernelFeedback(Feedback):
     @_once
     def _actions(self) -> int:
         return self._executor.plan.n_actions
+
+    # one row's lists straight from its row of the outputs: what the base class makes from
+    # every column's mask, the same lists, in a few microseconds (most callers judge one
+    # sample a tick: the ROS 2 node, lock-step agents, a replay of one environment)
+    def fired(self, i: int) -> list[dict]:
+        executor = self._executor
+        row = self._ob[i, executor._b_fired : executor._b_events]
+        out = []
+        for k in np.flatnonzero(row).tolist():
+            sol, condition, value, column = executor._names[k]
+            if column is not None:  # graded: this row's value
+                value = float(self._of[i, column])
+            out.append({"solution": sol, "condition": condition, "value": value})
+        return out
+
+    def active(self, i: int) -> dict[str, list[str]]:
+        executor = self._executor
+        names = executor._interval_names
+        start = executor._b_active
+        situations, steps = [], []
+        for k in np.flatnonzero(self._ob[i, start : start + len(names)]).tolist():
+            situation, name = names[k]
+            (situations if situation else steps).append(name)
+        return {"situations": situations, "steps": steps}
+
+    def event_columns(self, skip: tuple[str, ...] = ()):
+        if len(self.reward) != 1:
+            return super().event_columns(skip)
+        executor = self._executor
+        row = self._ob[0, executor._b_events : executor._b_active]
+        rows, kinds, elements, names, episodes, steps, times = [], [], [], [], [], [], []
+        tick = None
+        for k in np.flatnonzero(row).tolist():
+            kind, element, name, closing = executor.out.events[k]
+            if kind in skip:
+                continue
+            if closing:  # the closed episode's number, end step and time
+                c = executor._f_closed
+                episode, step, t = self._of[0, c : c + 3].tolist()
+            else:
+                if tick is None:
+                    times_of = executor._times(self.step, self._t)
+                    tick = (int(self.episode[0]), int(self.step[0]), float(times_of[0]))
+                episode, step, t = tick
+            rows.append(0)
+            kinds.append(kind)
+            elements.append(element)
+            names.append(name)
+            episodes.append(int(episode))
+            steps.append(int(step))
+            times.append(float(t))
+        return rows, kinds, elements, names, episodes, steps, times
 
     @_once
     def reward(self):
