@@ -4,7 +4,8 @@ reading, in one run (docs/ros2.md, "Performance").
 - latency: a robot process publishes five mapped topics (JointState, PoseStamped,
   WrenchStamped, a 17-keypoint PoseArray, PointStamped; the JointState last, the trigger) at
   1 kHz for `--seconds`; the time from the trigger's publish to the feedback's arrival (the
-  whole feedback, `/cep/feedback`), p50 and p99, and how many were lost; beside a bare rclpy
+  whole feedback, `/cep/feedback`), p50 and p99, how many were lost, and the CPU time the
+  node used per sample (all its threads, DDS's among them); beside a bare rclpy
   relay node that subscribes to the same five topics and answers each trigger with one
   message (target: p50 at most 2x the relay's round trip, none lost);
 - bag replay: a bag of simulated episodes (the HRI topic map: seven topics a sample) replayed
@@ -315,6 +316,13 @@ class Robot:
         self.context.try_shutdown()
 
 
+def cpu_seconds(pid: int) -> float:
+    """The CPU time a process has used (user and system, all its threads), from /proc: where
+    a node's time goes, whatever else runs on the machine."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def latency(folder: Path, seconds: float, hz: float) -> dict:
     (folder / "arm.toml").write_text(MODEL)
     (folder / "arm.topics.toml").write_text(MAP)
@@ -347,7 +355,10 @@ def latency(folder: Path, seconds: float, hz: float) -> dict:
         robot = Robot(topic, seq_of)
         try:
             robot.wait_matched()
+            before = cpu_seconds(proc.pid)
             rows[name] = robot.run(hz, seconds, warmup=int(hz / 2))
+            used = cpu_seconds(proc.pid) - before  # (the second after the run included)
+            rows[name]["cpu_ms_per_sample"] = used / (int(hz * seconds) + int(hz / 2)) * 1e3
         finally:
             robot.close()
             stop(proc)
@@ -471,10 +482,11 @@ def main() -> None:
         print(json.dumps(results, indent=1))
         return
     table = Table(title=f"ROS 2 at {args.hz:g} Hz, five mapped topics, {args.seconds:g} s each")
-    for col in ("what", "samples", "lost", "p50 ms", "p99 ms"):
+    for col in ("what", "samples", "lost", "p50 ms", "p99 ms", "CPU ms/sample"):
         table.add_column(col, justify="left" if col == "what" else "right")
     for name, row in lat.items():
-        shown = [f"{row[k]:.3f}" if row[k] is not None else "-" for k in ("p50_ms", "p99_ms")]
+        shown = [f"{row[k]:.3f}" if row[k] is not None else "-"
+                 for k in ("p50_ms", "p99_ms", "cpu_ms_per_sample")]  # fmt: skip
         table.add_row(name, str(row["samples"]), str(row["lost"]), *shown)
     console.print(table)
     console.print(

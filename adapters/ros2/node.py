@@ -2,7 +2,8 @@
 has them judged (the engine in this process, or a supervisor daemon over Zenoh), and publishes
 the feedback as ROS 2 topics (docs/ros2.md, "The node").
 
-Published, under the map's namespace (default `/cep`), for every sample judged:
+Published, under the map's namespace (default `/cep`), for every sample judged (`feedback`
+always, the others where something subscribes to them):
 
 | topic | type | what |
 | --- | --- | --- |
