@@ -21,7 +21,6 @@ import platform
 import sys
 import time
 from collections.abc import Mapping
-from functools import cached_property
 from importlib import metadata
 from pathlib import Path
 
@@ -317,6 +316,8 @@ class Kernel:
         ]
         self._intervals = [(kind, name, k) for k, (kind, name) in enumerate(out.intervals)]
         self.graded = [names for names in self._names if names[3] is not None]
+        # (for one row's lists: which active column is a situation, and each one's name)
+        self._interval_names = [(kind == "situation", name) for kind, name in out.intervals]
         self._nan_fields: dict = {}
         self._widths = (out.f_width, out.i_width, out.b_width)
         self._b_fired, self._b_events, self._b_active = out.b_fired, out.b_events, out.b_active
@@ -419,6 +420,21 @@ class Kernel:
         return entries
 
 
+class _once:  # noqa: N801 - used as a decorator, as functools.cached_property is
+    """A property computed when first read and kept in the instance: functools'
+    cached_property without the lock Python 3.11's takes on every first read (about a
+    microsecond, and a tick's answer has a few of them read)."""
+
+    def __init__(self, func):
+        self.func, self.name = func, func.__name__
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.func(obj)
+        return value
+
+
 class _KernelFeedback(Feedback):
     """A compiled tick's answer: its arrays are views of the kernel's three output matrices,
     and its lists of fired conditions, intervals and events are made from them, each when
@@ -428,51 +444,103 @@ class _KernelFeedback(Feedback):
         self.env, self.episode, self.step = env, episode, step
         self._executor, self._of, self._oi, self._ob, self._t = executor, of, oi, ob, t
 
-    @cached_property
+    @_once
     def _fired(self) -> list:
         return self._executor._fired(self._of, self._ob)
 
-    @cached_property
+    @_once
     def _events(self) -> list:
         executor = self._executor
         tick_info = (self.episode, self.step, executor._times(self.step, self._t))
         return executor._events(self._of, self._ob, tick_info)
 
-    @cached_property
+    @_once
     def _active(self) -> tuple:
         executor = self._executor
         return executor._intervals, _Columns(self._ob, executor._b_active)
 
-    @cached_property
+    @_once
     def _actions(self) -> int:
         return self._executor.plan.n_actions
 
-    @cached_property
+    # one row's lists straight from its row of the outputs: what the base class makes from
+    # every column's mask, the same lists, in a few microseconds (most callers judge one
+    # sample a tick: the ROS 2 node, lock-step agents, a replay of one environment)
+    def fired(self, i: int) -> list[dict]:
+        executor = self._executor
+        row = self._ob[i, executor._b_fired : executor._b_events]
+        out = []
+        for k in np.flatnonzero(row).tolist():
+            sol, condition, value, column = executor._names[k]
+            if column is not None:  # graded: this row's value
+                value = float(self._of[i, column])
+            out.append({"solution": sol, "condition": condition, "value": value})
+        return out
+
+    def active(self, i: int) -> dict[str, list[str]]:
+        executor = self._executor
+        names = executor._interval_names
+        start = executor._b_active
+        situations, steps = [], []
+        for k in np.flatnonzero(self._ob[i, start : start + len(names)]).tolist():
+            situation, name = names[k]
+            (situations if situation else steps).append(name)
+        return {"situations": situations, "steps": steps}
+
+    def event_columns(self, skip: tuple[str, ...] = ()):
+        if len(self.reward) != 1:
+            return super().event_columns(skip)
+        executor = self._executor
+        row = self._ob[0, executor._b_events : executor._b_active]
+        rows, kinds, elements, names, episodes, steps, times = [], [], [], [], [], [], []
+        tick = None
+        for k in np.flatnonzero(row).tolist():
+            kind, element, name, closing = executor.out.events[k]
+            if kind in skip:
+                continue
+            if closing:  # the closed episode's number, end step and time
+                c = executor._f_closed
+                episode, step, t = self._of[0, c : c + 3].tolist()
+            else:
+                if tick is None:
+                    times_of = executor._times(self.step, self._t)
+                    tick = (int(self.episode[0]), int(self.step[0]), float(times_of[0]))
+                episode, step, t = tick
+            rows.append(0)
+            kinds.append(kind)
+            elements.append(element)
+            names.append(name)
+            episodes.append(int(episode))
+            steps.append(int(step))
+            times.append(float(t))
+        return rows, kinds, elements, names, episodes, steps, times
+
+    @_once
     def reward(self):
         return self._of[:, 0]
 
-    @cached_property
+    @_once
     def has_reward(self):
         return self._ob[:, 0]
 
-    @cached_property
+    @_once
     def shaping(self):
         out = self._executor.out
         return self._of[:, out.f_shaping] if out.shaping else None
 
-    @cached_property
+    @_once
     def terminate(self):
         return self._oi[:, 0]
 
-    @cached_property
+    @_once
     def hint(self):
         return self._oi[:, 1 : 1 + self._actions]
 
-    @cached_property
+    @_once
     def correction(self):
         return self._of[:, 1 : 1 + self._actions]
 
-    @cached_property
+    @_once
     def corrected(self):
         return self._ob[:, 1 : 1 + self._actions]
 
