@@ -80,19 +80,24 @@ def test_random_models_and_streams_get_the_same_answers(seed, n, ticks):
         assert close(got, expected), (seed, k)
 
 
-@random_streams
-def test_random_models_with_shaping_get_the_same_answers(seed, n, ticks):
+def test_random_models_with_shaping_get_the_same_answers():
     """Potentials of the model and of solutions, over properties that go unknown, with
     episodes that end by a verdict or a reset, executors taking turns: the same `shaping`
-    and `reward` on both, and shaping does happen."""
-    rng = np.random.default_rng(seed)
-    model = compile_model(random_model(rng, shaping=True))
-    shaped = 0
-    switch = seed % 2 == 1  # half the examples alternate executors tick by tick
-    for k, expected, got in run_both(model, random_stream(rng, n, ticks), n, switch=switch):
-        assert close(got, expected), (seed, k)
-        shaped += sum(1 for fb in expected[:-1] if fb.get("shaping", 0.0) != 0.0)
-    assert not model.potentials() or shaped > 0
+    and `reward` on both. A random solution's potential may never count (its solution never
+    active), so that shaping does happen is asked of the models together, not of each."""
+    shaped_models = 0
+    for seed in range(2 * MODELS):
+        rng = np.random.default_rng(seed)
+        model = compile_model(random_model(rng, shaping=True))
+        n, ticks = 1 + seed % 6, 60 + (37 * seed) % 90
+        switch = seed % 2 == 1  # half the models alternate executors tick by tick
+        shaped = 0
+        for k, expected, got in run_both(model, random_stream(rng, n, ticks), n, switch=switch):
+            assert close(got, expected), (seed, k)
+            maps = expected[:-2]  # (the last two: the tick's events, and their columns)
+            shaped += sum(1 for fb in maps if fb.get("shaping", 0.0) != 0.0)
+        shaped_models += shaped > 0
+    assert shaped_models >= MODELS, f"shaping happened in {shaped_models} of {2 * MODELS} models"
 
 
 def test_the_reference_model_on_its_episodes_and_executors_taking_turns():
