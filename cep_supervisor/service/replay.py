@@ -241,12 +241,9 @@ def replay(
         return None
 
     chunk: list[tuple[int, str | None, object]] = []  # (line, key, state or why it is none)
-    if items is not None:
-        pass
-    elif source.suffix.lower() == ".mcap":
-        items = read_mcap(source, prefix, stats.damage)
-    else:
-        items = read_jsonl(source)
+    if items is None:
+        mcap = source.suffix.lower() == ".mcap"
+        items = read_mcap(source, prefix, stats.damage) if mcap else read_jsonl(source)
     for lineno, where, data, log_time in items:
         stats.lines += 1
         if progress:
