@@ -87,6 +87,9 @@ def test_a_run_is_kept_only_under_its_settings_and_the_codes_version(reproduce, 
     assert reproduce.kept_result(folder.name, other, [tmp_path]) is None  # other settings
     fewer = reproduce.key_of(run, "abc", replace(protocol, final_episodes=100))
     assert reproduce.kept_result(folder.name, fewer, [tmp_path]) is None  # evaluated otherwise
+    # where it was written from and by which executor do not change what a run does
+    elsewhere = replace(run, out=str(tmp_path / "x"), workdir="/elsewhere", backend="numpy")
+    assert reproduce.key_of(elsewhere, "abc", protocol) == key
     # a report from kept runs takes them whatever code made them, with the protocol's settings
     assert reproduce.kept_any(("sac", "corrective", 0), folder, protocol) is not None
     assert reproduce.kept_any(("sac", "corrective", 0), folder, reproduce.QUICK) is None
