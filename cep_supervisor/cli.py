@@ -612,7 +612,7 @@ def _own_task(args, kept=None) -> dict:
     against its model before anything is trained: an error exit that says what and where.
     `kept`: a checkpoint's Run, whose task the options not given keep."""
     from .policies.environments import environments_of
-    from .policies.train import Run
+    from .policies.run import Run
 
     def absolute(ref):  # a file the checkpoint should find again from another directory
         return str(Path(ref).resolve()) if ref and Path(ref).is_file() else ref
@@ -659,7 +659,7 @@ def _progress_line(status) -> str:
 
 
 def train(sub) -> None:
-    from .policies.train import Run
+    from .policies.run import Run
 
     p = sub.add_parser("train", help="train SAC, DDPG or PPO with the supervisor's feedback")
     add_options(p, Run, only=["agent", "feedback", "steps", "seed", "envs", "preset",

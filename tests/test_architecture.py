@@ -110,3 +110,42 @@ def test_nothing_imports_a_private_module_of_numpy(path, name, is_package):
         parts = (target or "").split(".")
         private = parts[0] == "numpy" and any(p.startswith("_") for p in parts[1:2])
         assert not private, f"{path.relative_to(ROOT)}:{line} imports {target}"
+
+
+# The CLI with none of the extras importable, as on a core install (`pip install
+# cep-supervisor`): each command's parser is built, the core commands run, and a command that
+# needs an extra says which one instead of a traceback.
+WITHOUT_EXTRAS = """
+import sys
+for name in {extras!r}:
+    sys.modules[name] = None  # `import name` fails; importlib.util.find_spec(name) is None
+from cep_supervisor.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def run_without_extras(*argv):
+    import subprocess
+    import sys
+
+    script = WITHOUT_EXTRAS.format(extras=sorted(EXTRAS))
+    return subprocess.run(
+        [sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_the_cli_runs_without_the_extras(tmp_path):
+    from cep_supervisor.cli import COMMANDS
+
+    names = [c.__name__.removesuffix("_command") for c in COMMANDS]
+    for name in names:
+        done = run_without_extras(name, "--help")
+        assert done.returncode == 0, f"`{name} --help` without the extras:\n{done.stderr}"
+    done = run_without_extras("check", "hri_disassembly")
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "fb.jsonl"
+    done = run_without_extras("replay", "--quiet", "--out", str(out),
+                              str(ROOT / "recordings" / "switch-side.mcap"))  # fmt: skip
+    assert done.returncode == 0 and out.stat().st_size > 0, done.stderr
+    done = run_without_extras("train", "--steps", "10")
+    assert done.returncode == 2 and "needs the train,sim extra" in done.stderr, done.stderr
