@@ -65,8 +65,8 @@ def client_config(port: int):
 def test_a_lock_step_client_is_not_held_behind_another_s_backlog():
     """While another client's backlog fills the queue, a lock-step query of another
     environment is answered before that backlog is: the flood's answers between the query
-    and its reply are far fewer than the backlog it found. The flood past its share is
-    answered overloaded, and every state gets exactly one answer."""
+    and its reply are far fewer than the backlog it found. Beside another stream the flood
+    past its share is answered overloaded, and every state gets exactly one answer."""
     with daemon("--max-queue", "4096") as (proc, port), client(port) as c:
         answers: dict[str, int] = {"feedback": 0, "errors": 0, "overloaded": 0}
         lock = threading.Lock()
@@ -104,6 +104,8 @@ def test_a_lock_step_client_is_not_held_behind_another_s_backlog():
                     during = answers["feedback"] - before  # the flood's, evaluated meanwhile
                 assert during < backlog / 2, (during, backlog)
                 before += during
+            for m in hri_episode("cooperative-right", env=8)[:100]:  # a stream beside it
+                c.publish(m)
         finally:
             stop.set()
             thread.join()
@@ -123,7 +125,45 @@ def test_a_lock_step_client_is_not_held_behind_another_s_backlog():
                 status["rejected"],
             )
             time.sleep(0.2)
-    assert 0 < done <= sent[0]  # one answer each: feedback, or overloaded
+    assert 0 < done <= sent[0] + 100  # one answer each (the flood's, the stream's)
     assert answers["errors"] - answers["overloaded"] == status["seq_gaps"]
     assert answers["overloaded"] > 0
     assert status["rejected"].get(P.OVERLOADED) == answers["overloaded"]
+
+
+def test_a_lock_step_query_goes_ahead_of_a_fleet_s_backlog():
+    """A fleet of 64 environments fills every burst with its backlog (FAIR_SHARE of each):
+    a lock-step query of another environment, with nothing of its own queued, is answered
+    between two chunks of the burst under way, not after the next burst. Fewer of the
+    fleet's answers come between the query and its reply than half a burst (in line, it
+    would wait for the rest of this burst and all of the next)."""
+    from cep_supervisor.service.daemon import BURST
+
+    with daemon("--max-queue", "8192") as (proc, port), client(port) as c:
+        answered = [0]
+        lock = threading.Lock()
+
+        def on_feedback(sample):
+            with lock:
+                answered[0] += 1
+
+        c.z.declare_subscriber("cep/*/feedback", on_feedback)
+        time.sleep(0.3)
+        stop = threading.Event()
+        thread = threading.Thread(target=flood, args=(port, list(range(64)), 10**7, stop))
+        thread.start()
+        try:
+            deadline = time.monotonic() + 60
+            while c.status()[0]["queue"] < 6000:  # a backlog of more than a burst
+                assert time.monotonic() < deadline, "the flood never filled the queue"
+                time.sleep(0.01)
+            for m in hri_episode("cooperative-right", env=1000)[:5]:
+                with lock:
+                    before = answered[0]
+                assert c.evaluate(m, timeout=30)["seq"] == m["seq"]
+                with lock:
+                    during = answered[0] - before
+                assert during < BURST // 2, (during, c.status()[0]["queue"])
+        finally:
+            stop.set()
+            thread.join()

@@ -123,6 +123,9 @@ BURST = 4096  # the most inputs taken off a queue at once
 # answered `overloaded`. A burst decodes at most DECODE_FACTOR x its payloads' bytes (a `|u1`
 # array becomes float64): it takes only what fits half of --max-queue-bytes decoded.
 FAIR_SHARE = 64
+# a lock-step query whose environment has nothing held goes ahead of the queued streams: the
+# worker answers it between chunks of at most CHUNK states (a tick of a 64-environment fleet)
+CHUNK = 64
 MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
@@ -148,12 +151,13 @@ _TRIM = None
 
 
 class _Item:
-    __slots__ = ("kind", "key", "payload", "query", "received", "result", "answered",
-                 "recorded", "reached")  # fmt: skip
+    __slots__ = ("kind", "key", "source", "payload", "query", "received", "result", "answered",
+                 "recorded", "reached", "held")  # fmt: skip
 
     def __init__(self, kind, key, payload, query=None):
         self.kind = kind  # "state", "batch", "evaluate"
         self.key = key
+        self.source = key.rpartition("/")[0]  # its line (`_hold`): the key but its last chunk
         self.payload = payload
         self.query = query
         self.received = time.perf_counter_ns()
@@ -161,15 +165,15 @@ class _Item:
         self.answered = False  # its answer (feedback or error) went out
         self.recorded = False  # it is in the recording
         self.reached = False  # it was handed to the session, which may have committed it
+        self.held = False  # counted in its source's inputs held (`Daemon._held`)
 
 
 def _hold(pending: dict[str, deque], items: list[_Item]) -> None:
     """Inputs taken off the queue, to their source's line (its key but its last chunk)."""
     for item in items:
-        source = item.key.rpartition("/")[0]
-        waiting = pending.get(source)
+        waiting = pending.get(item.source)
         if waiting is None:
-            waiting = pending[source] = deque()
+            waiting = pending[item.source] = deque()
         waiting.append(item)
 
 
@@ -264,6 +268,8 @@ class Daemon:
             max(self.limits.max_message_bytes, self.opts.max_queue_bytes // 8),
         )
         self._queries = [0, 0]  # queries queued and their bytes (in _in_flight and _in_bytes)
+        self._held: Counter = Counter()  # inputs held by source (in _in_flight): guarded by _room
+        self._ahead: deque[_Item] = deque()  # lock-step queries that go ahead (`_enqueue`)
         self._decode_budget = max(1, self.opts.max_queue_bytes // 2)
         self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
         self._callbacks = 0  # Zenoh's callbacks under way (batches, queries): guarded by _room
@@ -450,32 +456,41 @@ class Daemon:
     def _take_states(self, channel) -> None:
         """Move states from Zenoh's channel to the queue, each burst in one go. A Python
         callback per sample needs the GIL per sample, and each hand-off of it cost the worker
-        about 20 us a sample: more than checking and evaluating it."""
-        burst = min(BURST, self.opts.max_queue)
-        burst_bytes = max(1, self.opts.max_queue_bytes // 4)
+        about 20 us a sample: more than checking and evaluating it. The intake outlives a
+        failure of its own (logged and counted): without it, no state would be answered."""
         while True:
             try:
-                sample = channel.recv()  # waits without the GIL
-            except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
-                return
-            items = [_Item("state", str(sample.key_expr), sample.payload.to_bytes())]
-            size = len(items[0].payload)
-            closed = False
-            try:
-                while (
-                    len(items) < burst
-                    and size < burst_bytes
-                    and (sample := channel.try_recv()) is not None
-                ):
-                    items.append(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
-                    size += len(items[-1].payload)
-            except zenoh.ZError:  # closed while it drained: what it holds is still answered
-                closed = True
-            if not self._enqueue(items, size):
-                self._dropped += self._drain(channel)  # a stop cut short: count what is left
-                return
-            if closed:
-                return
+                if not self._take_burst(channel):
+                    return
+            except Exception:  # noqa: BLE001 - a fault here must not end the intake
+                log.exception("internal error while taking states in")
+                self.counters["internal_errors"] += 1
+
+    def _take_burst(self, channel) -> bool:
+        """One burst from Zenoh's channel to the queue; False once the daemon stops."""
+        try:
+            sample = channel.recv()  # waits without the GIL
+        except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
+            return False
+        items = [_Item("state", str(sample.key_expr), sample.payload.to_bytes())]
+        size = len(items[0].payload)
+        burst = min(BURST, self.opts.max_queue)
+        burst_bytes = max(1, self.opts.max_queue_bytes // 4)
+        closed = False
+        try:
+            while (
+                len(items) < burst
+                and size < burst_bytes
+                and (sample := channel.try_recv()) is not None
+            ):
+                items.append(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
+                size += len(items[-1].payload)
+        except zenoh.ZError:  # closed while it drained: what it holds is still answered
+            closed = True
+        if not self._enqueue(items, size):
+            self._dropped += self._drain(channel)  # a stop cut short: count what is left
+            return False
+        return not closed
 
     @staticmethod
     def _drain(channel) -> int:
@@ -559,7 +574,14 @@ class Daemon:
                 queries[0] += n
                 queries[1] += size
             self._queue_peak = max(self._queue_peak, self._in_flight)
-        self._queue.put((items, size))
+            ahead = query and n == 1 and not self._held[items[0].source]
+            held = self._held
+            for item in items:
+                held[item.source] += 1
+                item.held = True
+            if ahead:  # nothing of its source before it: it may pass the others' streams
+                self._ahead.append(items[0])
+        self._queue.put(([], 0) if ahead else (items, size))  # (nothing: wakes the worker)
         return True
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -572,9 +594,17 @@ class Daemon:
         finally:
             self._leave()
 
-    @staticmethod
-    def _finish(item: _Item) -> None:
-        """A query is answered when it is dropped: drop it now, not when the GC gets to it."""
+    def _reply(self, item: _Item, payload: bytes, ok: bool = True) -> None:
+        """A query's answer. Its source holds it no more from before the reply goes out: the
+        agent's next query may come at once, and goes ahead as this one did. A query is
+        answered when it is dropped: dropped now, not when the GC gets to it."""
+        if item.held:
+            with self._room:
+                self._release(item)
+        if ok:
+            item.query.reply(item.key, payload)
+        else:
+            item.query.reply_err(payload)
         item.query.drop()
         item.query = None
 
@@ -635,12 +665,24 @@ class Daemon:
                     break
                 _hold(pending, items)
             with self._busy:
+                self._serve_ahead()
                 self._shed(pending)
                 burst = take_burst(pending, self._decode_budget)
                 try:
                     self._process_guarded(burst)
                 finally:
                     self._done(burst)
+
+    def _serve_ahead(self) -> None:
+        """Answer the lock-step queries that go ahead (`_enqueue`): at the top of the
+        worker's turn and between the chunks of a burst, so that a query waits for a chunk,
+        not for a burst of others' streams."""
+        while self._ahead:
+            item = self._ahead.popleft()
+            try:
+                self._process_guarded([item])
+            finally:
+                self._done([item])
 
     def _shed(self, pending: dict[str, deque]) -> None:
         """With three quarters of --max-queue held and other sources waiting: the newest
@@ -676,10 +718,20 @@ class Daemon:
         with self._room:
             self._in_flight -= len(items)
             self._in_bytes -= size
+            for item in items:
+                self._release(item)
             if query_items:
                 self._queries[0] -= len(query_items)
                 self._queries[1] -= sum(len(item.payload) for item in query_items)
             self._room.notify_all()
+
+    def _release(self, item: _Item) -> None:
+        """Its source holds it no more (with `_room` held)."""
+        if item.held:
+            item.held = False
+            self._held[item.source] -= 1
+            if not self._held[item.source]:
+                del self._held[item.source]
 
     def _sweep(self) -> None:
         """Forget the environments idle past the timeout (the session's `forget_idle`)."""
@@ -743,7 +795,7 @@ class Daemon:
             self._recorder.write(key, payload)
 
     def _process(self, items: list[_Item]) -> None:
-        run: list[_Item] = []  # states and queries in a row: one intake
+        run: list[_Item] = []  # states and queries in a row: one intake, CHUNK at most
         for item in items:
             if not item.recorded:  # (an input processed again alone is recorded once)
                 item.recorded = True
@@ -752,8 +804,13 @@ class Daemon:
                 self._states(run)
                 run = []
                 self._batch(item)
+                self._serve_ahead()
             else:
                 run.append(item)
+                if len(run) == CHUNK:
+                    self._states(run)
+                    run = []
+                    self._serve_ahead()
         self._states(run)
 
     def _states(self, run: list[_Item]) -> None:
@@ -782,8 +839,7 @@ class Daemon:
         payload = P.pack(result.feedback)
         key = self.keys.env(env_key, "feedback")
         if item.query is not None:
-            item.query.reply(item.key, payload)
-            self._finish(item)
+            self._reply(item, payload)
         else:
             self._put(key, payload)
         item.answered = True
@@ -858,8 +914,7 @@ class Daemon:
         payload = P.pack(err.message())
         key = self.keys.env(where, "errors")
         if item is not None and item.query is not None:
-            item.query.reply_err(payload)
-            self._finish(item)
+            self._reply(item, payload, ok=False)
         if item is not None:
             item.answered = True
         self._put(key, payload)
