@@ -21,7 +21,7 @@ from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.client import SupervisorClient, SupervisorError, SupervisorTimeout
 from cep_supervisor.service.documents import batch_rows
-from cep_supervisor.service.intake import decode_batch
+from cep_supervisor.service.intake import decode_batch, decode_states
 from cep_supervisor.service.recording import decoded
 from cep_supervisor.service.transport import ZenohOptions, make_config
 
@@ -198,10 +198,11 @@ def test_batch_events_reach_a_subscriber_that_comes_later():
     assert any(kind == "start" and step > 0 for _, kind, _, step in seen)  # after
 
 
-def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
+def test_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
     """The daemon (in this process, on a real loopback session) makes a group's events while
-    a subscriber of its events key is known (Zenoh's matching status), and always when it
-    records; the session makes none when told not to."""
+    a subscriber of its events key is known (Zenoh's matching status), and the states' events
+    while one of any environment's events is; always when it records. The session makes none
+    when told not to."""
     from cep_supervisor import Supervisor, load_model
     from cep_supervisor.service.daemon import Daemon, DaemonOptions
     from cep_supervisor.service.session import Session
@@ -218,11 +219,17 @@ def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
     d.start()
     try:
         assert not d._events_wanted(key)
+        assert not d._env_events_wanted()
         with client(port) as c:
             sub = c.z.declare_subscriber(key, lambda s: None)
             until(lambda: d._events_wanted(key))
+            assert not d._env_events_wanted()  # (a batch group's events are not an env's)
             sub.undeclare()
             until(lambda: not d._events_wanted(key))
+            sub = c.z.declare_subscriber("cep/7/events", lambda s: None)
+            until(d._env_events_wanted)
+            sub.undeclare()
+            until(lambda: not d._env_events_wanted())
     finally:
         d.stop()
     recording = Daemon(
@@ -232,12 +239,50 @@ def test_batch_events_are_made_only_for_a_subscriber_or_a_recording(tmp_path):
     )
     recording.start()
     try:
-        assert recording._events_wanted(key)
+        assert recording._events_wanted(key) and recording._env_events_wanted()
     finally:
         recording.stop()
     states = [hri_episode("cooperative-left", env=i)[0] for i in range(3)]
     batch = P.pack(batch_message(states, [0, 1, 2]))
     assert admit_batch(Session(Supervisor(model)), batch)[2]  # the first tick's starts
+    told, made = (
+        Session(Supervisor(model)).admit(decode_states([(None, m)])) for m in states[:1] * 2
+    )
+    told.events = False  # (the daemon's, where nobody listens)
+    assert told.results[0].events == [] and made.results[0].events
+    assert told.results[0].feedback == made.results[0].feedback
+
+
+def expected_events(messages):
+    """The events replay's session makes of these states, per (env, seq), in their order."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.service.session import Session
+
+    session = Session(Supervisor(load_model("hri_disassembly")), skip_events=("update",))
+    return {(r.sample.env, r.sample.seq): r.events for r in admit(session, messages)}
+
+
+def test_an_environment_s_events_reach_a_subscriber_that_comes_later():
+    """A state's events go out on `<env>/events` once someone subscribes to some
+    environment's events (Zenoh's matching status): those of the states after it, equal to
+    what the session makes of the same states."""
+    episode = hri_episode("cooperative-left", env="ev", wait=12)
+    half = 10  # its first events on its first state, the next ones from its 12th on
+    events = []
+    with daemon() as (proc, port), client(port) as c:
+        for m in episode[:half]:
+            assert c.evaluate(m, timeout=10)["seq"] == m["seq"]  # nobody listens
+        c.z.declare_subscriber(
+            "cep/*/events", lambda s: events.append(P.unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.5)  # the subscriber is known to the daemon
+        for m in episode[half:]:
+            assert c.evaluate(m, timeout=10)["seq"] == m["seq"]
+        time.sleep(0.3)
+    expected = expected_events(episode)
+    wanted = [e for m in episode[half:] for e in expected[("ev", m["seq"])]]
+    assert wanted and events == wanted
+    assert all(e["step"] >= episode[half]["step"] for e in events)
 
 
 def test_restart_mid_stream_times_out_then_goes_on():

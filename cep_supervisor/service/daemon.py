@@ -287,6 +287,7 @@ class Daemon:
         self._started = time.time()
         self.z: zenoh.Session | None = None
         self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
+        self._env_events: zenoh.Publisher | None = None  # on every env's events key (matching)
         self._worker: threading.Thread | None = None
         self._intake: threading.Thread | None = None
         self._decl: list = []
@@ -316,8 +317,12 @@ class Daemon:
         states = self.z.declare_subscriber(
             keys.env(self.opts.envs, "state"), zenoh.handlers.FifoChannel(self.channel_size)
         )
+        # not to publish on: its matching status says whether anyone listens to any
+        # environment's events (`_env_events_wanted`)
+        self._env_events = self.z.declare_publisher(keys.env(self.opts.envs, "events"))
         self._decl = [
             states,
+            self._env_events,
             self.z.declare_subscriber(keys.batch(self.opts.groups, "state"), self._on_batch),
             self.z.declare_queryable(keys.env(self.opts.envs, "evaluate"), self._on_evaluate),
             self.z.declare_queryable(keys.status(self.id), self._on_status),
@@ -822,7 +827,9 @@ class Daemon:
                                 self.limits)  # fmt: skip
         for item in run:
             item.reached = True
-        results = self.session.admit(columns).results
+        answer = self.session.admit(columns)
+        answer.events = self._env_events_wanted()
+        results = answer.results
         for item, result in zip(run, results, strict=True):
             item.result = result
         for item, env_key, result in zip(run, where, results, strict=True):
@@ -892,6 +899,16 @@ class Daemon:
             for result in answer.answer.results:  # (the rows' maps: made for the timeline)
                 if result.feedback is not None:
                     self._timeline.submit(result.sample, result.feedback, result.events)
+
+    def _env_events_wanted(self) -> bool:
+        """Whether the states' events are worth making: for the recording, the timeline, or a
+        subscriber of any environment's events (Zenoh's matching status, a microsecond or
+        two). A lock-step sample's events cost as much to make and publish as its feedback."""
+        if self.opts.events == "none":
+            return False
+        if self._recorder is not None or self._timeline is not None:
+            return True
+        return self._env_events.matching_status.matching
 
     def _events_wanted(self, key: str) -> bool:
         """Whether a batch's events are worth making: for the recording, the timeline, or a

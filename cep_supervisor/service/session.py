@@ -86,7 +86,8 @@ class Result:
 class Answer:
     """What the session made of one `Columns`: each row's error (None: answered) and warnings,
     and the ticks that answered the accepted rows (`parts`: engine Feedback, the rows, their
-    env ids and seqs). Its documents are made when asked for, from `documents.py`."""
+    env ids and seqs). Its documents are made when asked for, from `documents.py`; the rows'
+    events only where `events` (the daemon's: someone listens, records or draws them)."""
 
     def __init__(self, columns: Columns, counters: Counter, skip: tuple[str, ...]):
         self.columns, self._counters, self._skip = columns, counters, skip
@@ -95,6 +96,7 @@ class Answer:
             self.errors[i] = err
         self.warnings: dict[int, list] = {}
         self.parts: list[tuple] = []
+        self.events = True
 
     def reject(self, i: int, err: P.ProtocolError) -> None:
         self.errors[i] = err
@@ -110,8 +112,8 @@ class Answer:
         for fb, rows, env, seq in self.parts:
             seqs = seq.tolist()
             try:
-                pairs = zip(D.feedback_maps(fb, seqs, env, detail),
-                            D.event_maps(fb, env, self._skip), strict=True)  # fmt: skip
+                made = D.event_maps(fb, env, self._skip) if self.events else [[] for _ in rows]
+                pairs = zip(D.feedback_maps(fb, seqs, env, detail), made, strict=True)
                 for i, (feedback, events) in zip(rows, pairs, strict=True):
                     out[i].feedback, out[i].events = feedback, events
             except Exception:  # noqa: BLE001 - row by row, to find whose it is
@@ -120,7 +122,8 @@ class Answer:
                     try:
                         (out[i].feedback,) = D.feedback_maps(one, seqs[k : k + 1], env[k : k + 1],
                                                              detail)  # fmt: skip
-                        (out[i].events,) = D.event_maps(one, env[k : k + 1], self._skip)
+                        if self.events:
+                            (out[i].events,) = D.event_maps(one, env[k : k + 1], self._skip)
                     except Exception as exc:  # noqa: BLE001
                         out[i].feedback, out[i].events = None, []
                         out[i].error = self.errors[i] = P.internal_error(exc, seqs[k], env[k])
