@@ -448,3 +448,56 @@ def test_states_an_adapter_formed_are_admitted_as_their_packed_form_is():
                     for s in run]  # fmt: skip
             assert answers(direct, sample_columns(run)) == answers(packed, decode_states(wire))
     assert sum(r[2] is not None for r in answers(hri_session(), sample_columns(spoiled))) >= 3
+
+
+# ------------------------------------------------------------------ restarted: state it lacks
+def test_a_first_contact_in_the_middle_of_an_episode_says_restarted():
+    """The session holds nothing of an environment it first hears from at step 5: that one
+    answer says so (and is counted); an episode's start (step 0, or a reset) and every later
+    answer are as they always were, without the key."""
+    episode = hri_episode("cooperative-left", env=1)
+    session = hri_session()
+    results = admit(session, parsed(episode[5:9]))
+    assert [r.feedback.get("restarted") for r in results] == [True, None, None, None]
+    assert list(results[0].feedback)[-1] == "restarted"  # after every key of the schema
+    assert session.counters["restarted"] == 1
+    for start in (episode[0], dict(episode[7], env=2, reset=True)):
+        fresh = hri_session()
+        (result,) = admit(fresh, parsed([start]))
+        assert "restarted" not in result.feedback and fresh.counters["restarted"] == 0
+    # what is left unsaid is byte for byte the answer of a session that heard it all
+    whole = hri_session()
+    want = admit(whole, parsed(episode[:9]))[6].feedback
+    got = admit(hri_session(), parsed([episode[6]]))[0].feedback
+    assert got.pop("restarted") is True and set(got) == set(want)
+
+
+def test_a_rejected_first_sample_is_contact_and_a_forgotten_environment_is_none():
+    """A first sample the checks reject reached the session (it saw the episode begin), so
+    the next is no restart; one forgotten for its silence is a stranger again."""
+    now = [0.0]
+    session = Session(Supervisor(load_model("hri_disassembly")), idle_timeout=10,
+                      clock=lambda: now[0])  # fmt: skip
+    episode = parsed(hri_episode("cooperative-left", env=4))
+    bad = dict(episode[0], fields={**episode[0]["fields"], "tcp": [1.0, 2.0]})
+    first, second = admit(session, [bad, episode[1]])
+    assert first.error.code == P.BAD_SHAPE and "restarted" not in second.feedback
+    now[0] = 11.0
+    assert session.forget_idle() == 1
+    (again,) = admit(session, [episode[2]])
+    assert again.feedback["restarted"] is True and session.counters["restarted"] == 1
+
+
+def test_a_batch_lists_its_restarted_environments():
+    from test_daemon import batch_message
+
+    from cep_supervisor.service.documents import batch_rows
+
+    states = [hri_episode("collaborative-left", env=i)[k] for i, k in ((0, 0), (1, 3), (2, 0))]
+    session = hri_session()
+    message, errors, _ = admit_batch(session, batch_message(states, [0, 1, 2]))
+    assert message["restarted"] == [1] and not errors
+    assert [r.get("restarted") for r in batch_rows(message)] == [None, True, None]
+    nexts = [hri_episode("collaborative-left", env=i)[k + 1] for i, k in ((0, 0), (1, 3), (2, 0))]
+    message, _, _ = admit_batch(session, batch_message(nexts, [0, 1, 2]))
+    assert "restarted" not in message and session.counters["restarted"] == 1

@@ -598,6 +598,7 @@ class Daemon:
             "seq_gaps": self.counters["gaps"],
             "environments": self.session.environments(),
             "environments_forgotten": self.counters["forgotten"],
+            "restarted": self.counters["restarted"],
             "state_bytes": self.session.state_bytes(),
             "queue": self._in_flight,
             "queue_bytes": self._in_bytes,

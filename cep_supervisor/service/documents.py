@@ -30,6 +30,10 @@ FEEDBACK = (
 # keys a document carries only where the tick's Feedback has them (not None): `shaping` where
 # the model has a potential, so that a model without one answers as it always did
 OPTIONAL = frozenset({"shaping"})
+# the key of the answer to a sample of an environment the supervisor held no state for, in
+# the middle of an episode (not in the schema: it is the session's, not the tick's, and only
+# on such rows): `"restarted": true` in a state's feedback, a batch's list of those env ids
+RESTARTED = "restarted"
 EVENT = ("kind", "element", "name", "episode", "step", "t", "env")
 _DTYPES = {"int": np.int64, "float": np.float64, "bool": bool}
 _TERMINATE_BY_CODE = np.array(TERMINATE_NAMES, dtype=object)
@@ -202,8 +206,13 @@ def batch_rows(message: dict) -> list[dict]:
             value = message[key]
             numeric = kind in _DTYPES
             columns[key] = decode_native(value).tolist() if numeric else unpacked(value)
-    return [{"v": message["v"], **{k: c[i] for k, c in columns.items()}}
+    rows = [{"v": message["v"], **{k: c[i] for k, c in columns.items()}}
             for i in range(len(message["env"]))]  # fmt: skip
+    restarted = {str(e) for e in message.get(RESTARTED, ())}
+    for row in rows if restarted else ():
+        if str(row["env"]) in restarted:
+            row[RESTARTED] = True
+    return rows
 
 
 class FeedbackColumns:

@@ -95,6 +95,11 @@ class Answer:
             self.errors[i] = err
         self.warnings: dict[int, list] = {}
         self.parts: list[tuple] = []
+        # the rows that are their environment's first contact with the session (None:
+        # none), and those of them answered whose sample is no episode's start: their
+        # feedback says `restarted`
+        self.fresh: np.ndarray | None = None
+        self.restarted: list[int] = []
 
     def reject(self, i: int, err: P.ProtocolError) -> None:
         self.errors[i] = err
@@ -126,6 +131,9 @@ class Answer:
                         out[i].error = self.errors[i] = P.internal_error(exc, seqs[k], env[k])
                         self._counters["feedback_out"] -= 1
                         self._counters[f"rejected:{P.INTERNAL}"] += 1
+        for i in self.restarted:
+            if out[i].feedback is not None:
+                out[i].feedback[D.RESTARTED] = True
         return out
 
     def reported(self) -> list[P.ProtocolError]:
@@ -141,7 +149,10 @@ class Answer:
         if not self.parts:
             return None
         parts = [(fb, env, seq) for fb, _, env, seq in self.parts]
-        return D.batch_map(parts, self.columns.group, self.columns.detail, packed)
+        message = D.batch_map(parts, self.columns.group, self.columns.detail, packed)
+        if self.restarted:
+            message[D.RESTARTED] = [self.columns.env[i] for i in sorted(self.restarted)]
+        return message
 
     def batch_events(self) -> list[dict]:
         """The events of every accepted row, grouped by row in row order."""
@@ -174,12 +185,14 @@ class Session:
         # batch group -> its last env list in which every row was valid and distinct, and
         # their engine rows
         self._group_rows: dict[str, tuple[list, np.ndarray]] = {}
-        # per engine row: the last accepted seq and episode, and when it last sent (inf: a
-        # forgotten row, waiting for the next compaction)
-        self._tables = {"_last": _NO_SEQ, "_episode": 0, "_seen": np.inf}
+        # per engine row: the last accepted seq and episode, when it last sent (inf: a
+        # forgotten row, waiting for the next compaction), and whether a sample of it reached
+        # the checks (what it sends after that is no first contact)
+        self._tables = {"_last": _NO_SEQ, "_episode": 0, "_seen": np.inf, "_heard": False}
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)
         self._episode = np.zeros(16, dtype=np.int64)
         self._seen = np.full(16, np.inf)
+        self._heard = np.zeros(16, dtype=bool)
         self._dead = 0  # forgotten rows not compacted away yet
         # the fields the model reads but does not declare: their shapes are each
         # environment's own, fixed by its first sample that sends one (engine row -> name ->
@@ -254,6 +267,7 @@ class Session:
             self._fixed.pop(row, None)
         self._last[idle] = _NO_SEQ
         self._seen[idle] = np.inf
+        self._heard[idle] = False
         self._dead += len(idle)
         self._group_rows.clear()  # (their cached rows may name forgotten ones)
         self.counters["forgotten"] += len(idle)
@@ -390,11 +404,23 @@ class Session:
         if self._free:
             self._fix_shapes(columns, rows[accepted], slots[accepted])
         picked = rows if len(accepted) == len(rows) else rows[accepted]
+        if answer.fresh is not None:
+            self._restarted(columns, picked, answer)
         every = len(picked) == len(columns)  # (rows are in order: all of them)
         env = columns.env if every else [columns.env[i] for i in picked.tolist()]
         self.counters["feedback_out"] += len(picked)
         answer.parts.append((fb, picked.tolist(), env, columns.seq[picked]))
         return None
+
+    def _restarted(self, columns: Columns, picked: np.ndarray, answer: Answer) -> None:
+        """Mark the answered rows that are their environment's first contact with this
+        session (new since it started, or forgotten since: it holds no state of it) and whose
+        sample is no episode's start (step 0, or `reset`): the episode began before what this
+        session saw, its intervals with it (docs/protocol.md, "Order, seq and episodes")."""
+        lost = answer.fresh[picked] & (columns.step[picked] != 0) & ~columns.reset[picked]
+        if lost.any():
+            answer.restarted += picked[lost].tolist()
+            self.counters["restarted"] += int(np.count_nonzero(lost))
 
     def _halves(self, columns, rows, slots, answer) -> None:
         half = len(rows) // 2
@@ -413,6 +439,12 @@ class Session:
         self._resize(int(slots.max(initial=0)) + 1, grow=True)
         last = np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
         self._seen[slots[slots >= 0]] = self._now  # it sent something, accepted or not
+        heard = self._heard[np.maximum(slots, 0)] | (slots < 0)
+        if not heard.all():  # first contacts (once: a half checked again is none)
+            if answer.fresh is None:
+                answer.fresh = np.zeros(len(columns), dtype=bool)
+            answer.fresh[rows[~heard]] = True
+            self._heard[slots[~heard]] = True
         known = last != _NO_SEQ
         if reset.any():  # a restarting agent: reset and another episode than the last
             episode = columns.episode[rows]
