@@ -361,15 +361,20 @@ def run_serve(args) -> int:
     from .service.daemon import Daemon, DaemonOptions
     from .service.logs import log_json
     from .service.protocol import Limits
+    from .service.snapshot import SnapshotError
 
     log_json(args.log_level)
     if args.rerun or args.rerun_url:
         require("serve --rerun", "viz")
     model = _load(args.model)
     options = from_args(DaemonOptions, args, limits=from_args(Limits, args))
+    if options.resume and not options.snapshot:
+        fail("serve --resume starts from a snapshot: give its file with --snapshot PATH")
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
         unanswered = daemon.serve_forever()
+    except SnapshotError as exc:  # --resume from a file that is no snapshot for this model
+        fail(str(exc))
     except (zenoh.ZError, ValueError) as exc:  # e.g. the endpoint is taken, a bad config
         fail(f"cannot start the Zenoh session: {exc}")
     except OSError as exc:  # a file it writes (--record, --rerun) or reads (--zenoh-config)

@@ -10,6 +10,7 @@ import struct
 import tracemalloc
 import zlib
 
+import pytest
 import zstandard
 from test_faults import _small_recording
 
@@ -111,3 +112,96 @@ def test_a_line_past_the_limit_is_too_large_and_the_next_line_replays(tmp_path, 
     assert cli_main(["replay", "--model", "hri_disassembly", str(path), "--out", str(out)]) == 3
     assert "line 1: error: too_large" in capfd.readouterr().err
     assert [json.loads(x)["seq"] for x in out.read_text().splitlines()] == [0]
+
+
+# ----------------------------------------------------------------------------- snapshots
+def _snapshot_doc() -> tuple[dict, object]:
+    """The decoded map of a snapshot of a session with three environments, and the model."""
+    import msgpack
+
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.adapters.sim.scripted import hri_episode
+    from cep_supervisor.service import snapshot as S
+    from cep_supervisor.service.intake import decode_states
+    from cep_supervisor.service.session import Session
+
+    model = load_model("hri_disassembly")
+    session = Session(Supervisor(model, backend="numpy"))
+    for k in range(5):
+        session.admit(decode_states([(None, hri_episode("cooperative-left", env=e)[k])
+                                     for e in range(3)]))  # fmt: skip
+    return msgpack.unpackb(S.encode(S.of_session(session, model))), model
+
+
+def _first_column(doc: dict, kind: str) -> dict:
+    return next(c for c in doc["columns"] if c is not None and c["dtype"] == kind)
+
+
+SPOILED = {
+    "cut in half": (lambda doc, raw: raw[: len(raw) // 2], "not msgpack"),
+    "other bytes": (lambda doc, raw: b"\x93\x01\x02\x03", "not a snapshot"),
+    "another model": (lambda doc, raw: doc["model"].update(sha256="0" * 64),
+                      "it was taken with model 'hri-disassembly' (sha256 000000000000"),
+    "another layout": (lambda doc, raw: doc["layout"].reverse(), "layout is not the model's"),
+    "another version": (lambda doc, raw: doc.update(version=2), "of version 2"),
+    "data short of its shape": (lambda doc, raw: _first_column(doc, "<f8").update(
+        data=_first_column(doc, "<f8")["data"][:-8]), "does not hold its shape"),
+    "a shape that claims more": (lambda doc, raw: _first_column(doc, "<f8").update(
+        shape=[3, 1 << 40]), "does not hold its shape"),
+    "a boolean of 2": (lambda doc, raw: _first_column(doc, "|b1").update(
+        data=b"\x02" + _first_column(doc, "|b1")["data"][1:]), "other bytes than 0 and 1"),
+    "another dtype": (lambda doc, raw: _first_column(doc, "<f8").update(dtype="<f4"),
+                      "not one of"),
+    "rows of another count": (lambda doc, raw: doc["envs"].pop(), "not 2 rows"),
+    "an environment twice": (lambda doc, raw: doc["envs"].__setitem__(1, doc["envs"][0]),
+                             "appears twice"),
+    "a column missing": (lambda doc, raw: doc["columns"].pop(), "state columns, the layout"),
+    "a fixed shape of no row": (lambda doc, raw: doc.update(fixed=[[7, "tcp", [3]]]),
+                                "not [row, field, shape]"),
+    "a recording without id": (lambda doc, raw: doc.update(recording={"sequence": 3}),
+                               "'recording' is not a map"),
+    "deep nesting": (lambda doc, raw: b"\x91" * 100_000 + b"\xc0", "not msgpack"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("spoiled", list(SPOILED))
+def test_a_snapshot_that_is_not_right_is_refused_with_its_reason(tmp_path, spoiled):
+    """A snapshot is untrusted input: whatever is wrong with it (bytes, structure, arrays
+    whose data does not hold their shape, another model's), reading it is a SnapshotError
+    that names the file and what is wrong, never another exception."""
+    import msgpack
+
+    from cep_supervisor.service import snapshot as S
+
+    doc, model = _snapshot_doc()
+    raw = msgpack.packb(doc)
+    spoil, reason = SPOILED[spoiled]
+    changed = spoil(doc, raw)
+    path = tmp_path / "bad.snapshot"
+    path.write_bytes(changed if isinstance(changed, bytes) else msgpack.packb(doc))
+    layout = doc["layout"] if spoiled != "another layout" else list(reversed(doc["layout"]))
+    with pytest.raises(S.SnapshotError) as err:
+        S.read(path, model, layout)
+    assert str(path) in str(err.value) and reason in str(err.value), str(err.value)
+
+
+def test_a_snapshot_whose_columns_do_not_fit_the_engine_is_refused_unchanged(tmp_path):
+    """Well-formed arrays of the wrong dtype for their slot: refused by the engine's restore
+    (naming the slot), and the session holds what it held."""
+    import msgpack
+
+    from cep_supervisor import Supervisor
+    from cep_supervisor.service import snapshot as S
+    from cep_supervisor.service.session import Session
+
+    doc, model = _snapshot_doc()
+    floats = _first_column(doc, "<f8")
+    ints = _first_column(doc, "<i8")
+    floats["dtype"], ints["dtype"] = "<i8", "<f8"
+    path = tmp_path / "swapped.snapshot"
+    path.write_bytes(msgpack.packb(doc))
+    session = Session(Supervisor(model, backend="numpy"))
+    snap = S.read(path, model, session.sup.state_keys())
+    with pytest.raises(S.SnapshotError, match="state slot .* has dtype"):
+        S.restore(path, snap, session)
+    assert session.environments() == 0 and not session.slots

@@ -15,6 +15,11 @@ the `Supervisor` holds one and talks to it through these calls only:
     capacity, state_bytes(), columns()
         rows held; memory held; the state as the numpy executor's columns (`state.State`),
         which another executor takes over (the state goes with a change of executor)
+    snapshot(rows), restore(columns, capacity)
+        copies of the rows' state as the numpy executor's columns (one array or None per
+        slot of the layout, row i being rows[i]), changing nothing; the state made anew of
+        such columns (rows 0.., the rest fresh, in `capacity` rows): ValueError, before
+        anything changes, where they do not fit the layout
 
 An executor that cannot take a model, or a tick's new field shapes, raises `Unsupported`.
 
@@ -81,6 +86,12 @@ class NumpyExecutor:
 
     def columns(self) -> State:
         return self.state
+
+    def snapshot(self, rows: np.ndarray) -> list:
+        return self.state.rows(rows)
+
+    def restore(self, columns: list, capacity: int) -> None:
+        self.state = State.restored(self.plan.layout, columns, capacity)
 
     def tick(self, rows, fields, shapes, step, t, episode, reset) -> Feedback:
         n, st = len(step), self.state

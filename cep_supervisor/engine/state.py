@@ -106,6 +106,43 @@ class State:
             self.arrays[i] = smaller
         self.capacity = capacity
 
+    def rows(self, rows: np.ndarray) -> list[np.ndarray | None]:
+        """Copies of the rows' columns, row i being rows[i] (None: a column not made yet):
+        what a snapshot holds (`restored` makes the state of them again)."""
+        return [None if a is None else a[rows] for a in self.arrays]
+
+    @classmethod
+    def restored(cls, layout: StateLayout, columns: list, capacity: int) -> State:
+        """The state whose first rows are `columns` (as `rows` gave them), the rest fresh, in
+        `capacity` rows. ValueError, naming the slot, where a column does not fit the layout:
+        another count, dtype, number of rows, or shape."""
+        if len(columns) != len(layout.specs):
+            raise ValueError(f"{len(columns)} state columns, the model's layout has "
+                             f"{len(layout.specs)}")  # fmt: skip
+        given = [c for c in columns if c is not None]
+        n = len(given[0]) if given else 0
+        if capacity < n:
+            raise ValueError(f"{n} rows do not fit a state of {capacity}")
+        state = cls(layout, capacity)
+        for slot, (spec, column) in enumerate(zip(layout.specs, columns, strict=True)):
+            if column is None:
+                if spec.shape is not None:
+                    raise ValueError(f"state slot {'/'.join(spec.key)} is missing")
+                continue
+            problem = None
+            if column.dtype != np.dtype(spec.dtype):
+                problem = f"dtype {column.dtype}, not {np.dtype(spec.dtype)}"
+            elif column.ndim < 1 or len(column) != n:
+                problem = f"shape {list(column.shape)}: not {n} rows"
+            elif spec.shape is not None and column.shape[1:] != tuple(spec.shape):
+                problem = f"shape {list(column.shape[1:])} per row, not {list(spec.shape)}"
+            if problem:
+                raise ValueError(f"state slot {'/'.join(spec.key)} has {problem}")
+            arr = state.arrays[slot] if spec.shape is not None else state.allocate(
+                slot, column.shape[1:])  # fmt: skip
+            arr[:n] = column
+        return state
+
     def gather(self, rows) -> list:
         """The rows' columns: the state's own for all rows (None), else copies."""
         if rows is None:

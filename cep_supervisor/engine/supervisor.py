@@ -216,6 +216,28 @@ class Supervisor:
         self.executor.compact(keep, capacity)
         self._all_rows = np.arange(capacity)
 
+    def state_keys(self) -> list[str]:
+        """The slots of the state's layout, each as `owner/name/attr`: what a snapshot of
+        the state fits (the model's plan)."""
+        return ["/".join(spec.key) for spec in self.plan.layout.specs]
+
+    def snapshot(self, env) -> list:
+        """Copies of the environments' state (distinct indices), row i being env[i]'s: one
+        array (or None) per slot of `state_keys`, whatever the executor. Changes nothing."""
+        env = np.asarray(env, dtype=np.int64).reshape(-1)
+        if len(env) and env.max() >= self.n_envs:  # (rows not ticked yet: fresh ones)
+            self._grow(int(env.max()) + 1)
+        return self.executor.snapshot(env)
+
+    def restore(self, columns: list, capacity: int | None = None) -> None:
+        """The state made anew of a `snapshot`'s columns: environment i is row i of them,
+        every other is fresh (in `capacity` rows, default as many). ValueError, changing
+        nothing, where they do not fit this model's layout."""
+        given = [c for c in columns if c is not None]
+        capacity = max(1, len(given[0]) if given else 0, capacity or 0)
+        self.executor.restore(columns, capacity)
+        self._all_rows = np.arange(capacity)
+
     # ------------------------------------------------------------------------------- the tick
     def step(self, fields: Mapping, step, episode=None, t=None, reset=None, env=None) -> Feedback:
         """Evaluate one sample for each environment of the batch.

@@ -29,6 +29,7 @@ import time
 import uuid
 from collections import Counter, deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -36,10 +37,19 @@ import zenoh
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
+from . import snapshot as S
 from .intake import decode_batch, decode_states
 from .keys import Keys
 from .options import at_least_one, backend_option, non_negative_int, option, seconds
-from .recording import MODEL_METADATA, Recorder
+from .recording import (
+    MODEL_METADATA,
+    RECORDING_METADATA,
+    Damage,
+    Recorder,
+    RecordingError,
+    read_metadata,
+)
+from .replay import admit_recorded, read_mcap
 from .session import Session
 from .transport import ZenohOptions, make_config
 
@@ -113,6 +123,21 @@ class DaemonOptions:
         "(default 1; 0: only when a chunk is full)", type=seconds,
     )  # fmt: skip
     backend: str | None = backend_option()  # the engine's executor (Supervisor)
+    snapshot: str | None = option(  # the environments' state, for --resume (snapshot.py)
+        None, "write every environment's state to this file (atomically) every "
+        "--snapshot-every seconds and when the daemon stops; --resume starts from it",
+        metavar="PATH",
+    )  # fmt: skip
+    snapshot_every: float = option(  # seconds between snapshots (0: only at the stop)
+        10.0, "seconds between snapshots, after the one at the start (default 10; 0: only "
+        "at the start and when the daemon stops)",
+        type=seconds,
+    )  # fmt: skip
+    resume: bool = option(  # start from --snapshot (and --record's tail after it)
+        False, "start from the --snapshot file (a missing one: afresh), and run the states "
+        "that --record's file holds after it through the engine again, answering nothing",
+        action="store_true",
+    )  # fmt: skip
 
 
 BURST = 4096  # the most inputs taken off a queue at once
@@ -270,6 +295,13 @@ class Daemon:
         self._closed = False  # a stop took in its last input: callbacks take nothing more
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
+        if self.opts.resume and not self.opts.snapshot:
+            raise ValueError("--resume starts from a snapshot: give its file with --snapshot")
+        every = self.opts.snapshot_every
+        self._snapshot_every = every if self.opts.snapshot and every else None
+        self._next_snapshot = math.inf
+        self._snapshots = 0  # written so far
+        self._recording_id = uuid.uuid4().hex  # what a snapshot names the recording by
         self._zconf = make_config(zenoh_options)
         # the recording and the timeline are made once Zenoh is up: a daemon that fails to
         # start leaves no file behind
@@ -288,14 +320,23 @@ class Daemon:
     # ------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         keys = self.keys
+        if self.opts.resume:  # (before Zenoh: a snapshot refused leaves nothing changed)
+            self._resume()
         self.z = zenoh.open(self._zconf)
         try:
             if self.opts.record:
+                if self.opts.resume:
+                    self._set_recording_aside()
                 self._recorder = Recorder(self.opts.record, flush_every=self.opts.record_flush)
                 self._recorder.add_metadata(  # a recording says which model judged it
                     MODEL_METADATA,
                     {"name": self.model.name, "sha256": self.model.sha256, "text": self.model.text},
                 )
+                self._recorder.add_metadata(RECORDING_METADATA, {"id": self._recording_id})
+            if self.opts.snapshot:  # what it holds now (resumed, or nothing), and where the
+                self._write_snapshot(at_start=True)  # recording begins: a crash resumes
+            if self._snapshot_every is not None:
+                self._next_snapshot = time.monotonic() + self._snapshot_every
             if self._view is not None:
                 from .timeline import BackgroundTimeline, Timeline
 
@@ -343,6 +384,78 @@ class Daemon:
             zid=str(self.z.zid()),
             **config,
         )
+
+    # ------------------------------------------------------------------------------ snapshots
+    def _resume(self) -> None:
+        """Hold what the snapshot holds, and then what the states recorded after it make of
+        it (the tail of --record's file, answered already before the daemon died: run
+        through the session again, answering nothing). A missing snapshot: afresh. A
+        snapshot that cannot be read, or is another model's: SnapshotError."""
+        path = Path(self.opts.snapshot)
+        started = time.monotonic()
+        if not path.exists():
+            _say(logging.WARNING, "resume", snapshot=str(path), detail="no snapshot: afresh")
+            return
+        snap = S.read(path, self.model, self.session.sup.state_keys())
+        S.restore(path, snap, self.session)
+        replayed, skipped = 0, None
+        record = Path(self.opts.record) if self.opts.record else None
+        if snap.recording is not None and record is not None and record.exists():
+            try:
+                recorded = read_metadata(record).get(RECORDING_METADATA, {}).get("id")
+            except RecordingError as exc:
+                raise S.SnapshotError(f"cannot read the recording's tail: {exc}") from None
+            if recorded != snap.recording["id"]:
+                raise S.SnapshotError(
+                    f"{path}: the snapshot was taken with another recording than {record} "
+                    f"(its id {snap.recording['id']}, the file's {recorded}): its tail would "
+                    "not be the states after the snapshot"
+                )
+            damage = Damage()
+            tail = read_mcap(record, self.keys.prefix, damage, since=snap.recording["sequence"])
+            replayed = admit_recorded(self.session, tail, self.limits)
+            skipped = damage.summary() if damage else None
+        elif snap.recording is not None:
+            skipped = f"no recording {record or '(no --record)'}: the states after it are lost"
+        _say(logging.WARNING if skipped else logging.INFO, "resumed", snapshot=str(path),
+             environments=len(self.session.slots), age_s=round(time.time() - snap.written, 3),
+             replayed=replayed, damage=skipped,
+             seconds=round(time.monotonic() - started, 3))  # fmt: skip
+
+    def _set_recording_aside(self) -> None:
+        """The recording a resumed daemon finds at --record (its tail replayed) is kept
+        beside it as `<name>.<n>.mcap` (the first n free), and a new one begins."""
+        record = Path(self.opts.record)
+        if not record.exists():
+            return
+        n = 1
+        while (aside := record.with_name(f"{record.stem}.{n}{record.suffix}")).exists():
+            n += 1
+        record.rename(aside)
+        _say(logging.INFO, "recording set aside", recording=str(record), to=str(aside))
+
+    def _write_snapshot(self, at_start: bool = False) -> None:
+        """A snapshot of what the session holds now (taken between two bursts, with the
+        recording's count at that point), written beside the worker's answers; a write
+        that fails is logged, and the daemon goes on (`at_start`: OSError, it does not
+        start)."""
+        started = time.monotonic()
+        with self._busy:
+            recording = None
+            if self._recorder is not None and self._recorder.error is None:
+                recording = {"id": self._recording_id, "sequence": self._recorder.count}
+            snap = S.of_session(self.session, self.model, recording)
+        try:
+            size = S.write(self.opts.snapshot, snap)
+        except OSError as exc:
+            if at_start:
+                raise
+            _say(logging.ERROR, "snapshot failed", snapshot=self.opts.snapshot, detail=str(exc))
+            return
+        self._snapshots += 1
+        _say(logging.DEBUG, "snapshot", snapshot=self.opts.snapshot, bytes=size,
+             environments=len(snap.state.envs),
+             seconds=round(time.monotonic() - started, 3))  # fmt: skip
 
     def cut(self) -> None:
         """Cut a stop short: what is still queued is left unanswered (and counted)."""
@@ -405,6 +518,8 @@ class Daemon:
             self._worker.join()
         with self._room:  # (cut short: a callback still finishes the answer it is making)
             self._room.wait_for(lambda: not self._callbacks)
+        if self.opts.snapshot:  # what it holds once it answered all it took in
+            self._write_snapshot()
         with self._busy:  # nothing is evaluated or answered while it closes
             for publisher in self._event_publishers.values():
                 publisher.undeclare()
@@ -599,6 +714,7 @@ class Daemon:
             "environments": self.session.environments(),
             "environments_forgotten": self.counters["forgotten"],
             "restarted": self.counters["restarted"],
+            "snapshots": self._snapshots,
             "state_bytes": self.session.state_bytes(),
             "queue": self._in_flight,
             "queue_bytes": self._in_bytes,
@@ -621,6 +737,9 @@ class Daemon:
         while not self._cut.is_set():
             if self._sweep_every is not None and time.monotonic() >= self._next_sweep:
                 self._sweep()
+            if time.monotonic() >= self._next_snapshot:
+                self._write_snapshot()
+                self._next_snapshot = time.monotonic() + self._snapshot_every
             if not pending:
                 try:
                     items, _ = self._queue.get(timeout=0.05)

@@ -382,16 +382,18 @@ def _chunk_layout_holds(data, at: int, end: int) -> bool:
 
 
 def read_messages(
-    path: str | Path, damage: Damage | None = None
+    path: str | Path, damage: Damage | None = None, since: int = 0
 ) -> Iterator[tuple[str, int, bytes]]:
     """(topic, log time in ns, payload) of every message, in the order they were written
-    (the daemon writes them as it handles them); `damage` says what could not be read."""
+    (the daemon writes them as it handles them); `damage` says what could not be read. With
+    `since`, only the messages from that sequence number on (the recorder numbers its
+    messages 0, 1, ...: those written after it had written `since` of them)."""
     damage = Damage() if damage is None else damage
     topics: dict[int, str] = {}
     for record in scan(path, damage):
         if isinstance(record, Channel):
             topics[record.id] = record.topic
-        elif isinstance(record, Message):
+        elif isinstance(record, Message) and record.sequence >= since:
             topic = topics.get(record.channel_id)
             if topic is None:
                 damage.orphans += 1
@@ -417,6 +419,7 @@ def message_counts(path: str | Path) -> dict[str, int]:
 
 
 MODEL_METADATA = "cep-supervisor/model"  # name, sha256, text of the model that judged
+RECORDING_METADATA = "cep-supervisor/recording"  # id: what a snapshot names it by
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:

@@ -93,13 +93,14 @@ def _lines(fh) -> Iterator[bytes | bytearray | None]:
 
 
 def read_mcap(
-    path: Path, prefix: str = "cep", damage: Damage | None = None
+    path: Path, prefix: str = "cep", damage: Damage | None = None, since: int = 0
 ) -> Iterator[tuple[int, str, bytes, int]]:
     """(message number, where it came: `<env>` or `batch/<group>`, its payload, log time in
-    ns) for every state in a daemon recording. What of a damaged recording cannot be read is
-    skipped and told in `damage`."""
+    ns) for every state in a daemon recording (`since`: from that sequence number on). What
+    of a damaged recording cannot be read is skipped and told in `damage`."""
     keys = Keys(prefix)
-    for number, (topic, log_time, payload) in enumerate(read_messages(path, damage), start=1):
+    messages = read_messages(path, damage, since)
+    for number, (topic, log_time, payload) in enumerate(messages, start=1):
         if kind_of(topic) in STATE_KINDS:
             yield number, keys.where(topic), payload, log_time
 
@@ -273,6 +274,34 @@ def replay(
         timeline.close()
     stats.seconds = time.perf_counter() - started
     return stats
+
+
+def admit_recorded(session: Session, items, limits: P.Limits | None = None) -> int:
+    """Admit the states of `items` (as `read_mcap` yields them) to `session`, in their
+    order, answering nothing: what a daemon that resumes does with its recording's tail, so
+    that its session holds what it held when it died. Returns how many inputs there were."""
+    run: list[tuple[str, bytes]] = []
+    count = 0
+
+    def flush() -> None:
+        if run:
+            session.admit(decode_states(run, limits))
+            run.clear()
+
+    for _, where, payload, _ in items:
+        count += 1
+        if where.startswith("batch/"):
+            flush()
+            try:
+                session.admit(decode_batch(payload, where[len("batch/") :], limits))
+            except P.ProtocolError:  # (a batch rejected whole: nothing of it was held)
+                pass
+            continue
+        run.append((where, payload))
+        if len(run) >= CHUNK:
+            flush()
+    flush()
+    return count
 
 
 def print_error(lineno: int, err: P.ProtocolError, stream=None) -> None:

@@ -22,6 +22,7 @@ import logging
 import math
 import time
 from collections import Counter
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -160,6 +161,21 @@ class Answer:
                 for row in D.event_maps(fb, env, self._skip) for ev in row]  # fmt: skip
 
 
+@dataclass
+class SessionState:
+    """What a session holds of its live environments, row i being `envs[i]` (its text): the
+    last accepted seq (the least int64: none yet) and episode, the shapes its first samples fixed
+    (row -> field -> shape), the batch groups' environments, and the engine's state of the
+    rows (`Supervisor.snapshot`). `Session.snapshot` makes it, `Session.restore` takes it."""
+
+    envs: list[str]
+    last: np.ndarray
+    episode: np.ndarray
+    fixed: dict[int, dict[str, tuple]]
+    groups: dict[str, list[str]]
+    columns: list
+
+
 class Session:
     def __init__(
         self,
@@ -289,6 +305,45 @@ class Session:
         self._dead = 0
         self._group_rows.clear()
         log.info("compacted the state to %d environments", len(keep))
+
+    def snapshot(self) -> SessionState:
+        """A copy of what the session holds of its live environments (changing nothing): what
+        `restore` starts another session from, which then answers as this one would."""
+        live = [row for row, key in enumerate(self._keys) if key is not None]
+        rows = np.array(live, dtype=np.int64)
+        fixed = self._fixed
+        return SessionState(
+            envs=[self._keys[row] for row in live],
+            last=self._last[rows].copy(),
+            episode=self._episode[rows].copy(),
+            fixed={k: dict(fixed[row]) for k, row in enumerate(live) if row in fixed},
+            groups={group: sorted(members) for group, members in self.groups.items()},
+            columns=self.sup.snapshot(rows),
+        )
+
+    def restore(self, state: SessionState) -> None:
+        """Hold what `state` holds instead of anything held: its environments (each heard
+        from now), their seqs and episodes, shapes, groups and engine state. ValueError,
+        before anything changes, where its engine state does not fit the model's."""
+        n = len(state.envs)
+        if not (len(state.last) == len(state.episode) == n and len(set(state.envs)) == n):
+            raise ValueError("the environments, their seqs and episodes do not match")
+        names = {name for shapes in state.fixed.values() for name in shapes}
+        if not names <= set(self._free):
+            raise ValueError(f"shapes of fields the model reads undeclared: none of "
+                             f"{sorted(names - set(self._free))}")  # fmt: skip
+        self.sup.restore(state.columns, capacity=max(16, n))
+        self._keys = list(state.envs)
+        self.slots = {key: row for row, key in enumerate(self._keys)}
+        for name, fill in self._tables.items():
+            setattr(self, name, np.full(max(16, n), fill, dtype=getattr(self, name).dtype))
+        self._last[:n], self._episode[:n] = state.last, state.episode
+        self._now = self.clock()
+        self._seen[:n], self._heard[:n] = self._now, True
+        self._fixed = {row: dict(shapes) for row, shapes in state.fixed.items()}
+        self.groups = {group: set(members) for group, members in state.groups.items()}
+        self._group_seen = dict.fromkeys(self.groups, self._now)
+        self._group_rows, self._dead = {}, 0
 
     # --------------------------------------------------------------------------- admission
     def admit(self, columns: Columns) -> Answer:

@@ -137,6 +137,16 @@ class PackedState:
             block = self._matrix(matrix)[:, start : start + width]
             state.arrays[slot] = np.ascontiguousarray(block).reshape(self.capacity, *shape)
 
+    def rows(self, rows: np.ndarray) -> list[np.ndarray]:
+        """Copies of the rows' columns (as `state.State.rows` gives them)."""
+        out = []
+        for slot, spec in enumerate(self.plan.layout.specs):
+            matrix, start, shape = self.layout.columns[slot]
+            width = int(np.prod(shape, dtype=np.int64))
+            block = self._matrix(matrix)[rows, start : start + width]
+            out.append(block.reshape(len(rows), *shape).astype(spec.dtype, copy=False))
+        return out
+
     def nbytes(self) -> int:
         return self.F.nbytes + self.I.nbytes + self.B.nbytes
 
@@ -254,6 +264,14 @@ class CompiledExecutor:
             self._packed.to_columns(self._state)
             self._packed = None
         return self._state
+
+    def snapshot(self, rows: np.ndarray) -> list:
+        return self._state.rows(rows) if self._packed is None else self._packed.rows(rows)
+
+    def restore(self, columns: list, capacity: int) -> None:
+        """The columns are the live form until the next tick packs them."""
+        self._state = State.restored(self.plan.layout, columns, capacity)
+        self._packed = None
 
     def tick(self, rows, fields, shapes, step, t, episode, reset) -> Feedback:
         kernel = self._kernel_for(shapes)
