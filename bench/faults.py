@@ -4,6 +4,9 @@
 - valid samples lost when SIGTERM comes with the queue full;
 - messages of a recording cut by `kill -9` while states stream in: how many `recover` reads,
   and how old the newest one was when the daemon died (the flush interval bounds it);
+- a daemon with `--snapshot` and `--record` killed by `kill -9` mid-episode and started again
+  with `--resume`: how many of its later answers differ from an uninterrupted run's, and how
+  long it took to answer again;
 - the daemon's RSS before, at the peak of, and after 1,000,000 environments that go idle past
   `--env-idle-timeout`;
 - its peak RSS under a flood of large messages, against `--max-queue-bytes`;
@@ -249,6 +252,80 @@ def kill_9_recording(seconds: float = 5.0, rate: float = 2000.0) -> dict:
             "newest message age at kill s":
                 None if newest is None else round((killed_ns - newest) / 1e9, 2),
             "damage": damage.summary()}  # fmt: skip
+
+
+def kill_9_resume(envs: int = 16, every: float = 2.0) -> dict:
+    """`envs` environments stream their episodes to a daemon with `--snapshot` (every `every`
+    seconds) and `--record`; after 45 ticks, `kill -9`; a daemon started with `--resume`
+    answers the rest. Its answers against those of an uninterrupted run (a session in this
+    process), and the seconds from its start to its first status reply (the resume in it:
+    the log's `resumed` line)."""
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.service.intake import decode_states
+    from cep_supervisor.service.session import Session
+
+    names = ["cooperative-left", "switch-side", "collaborative-right", "wrong-way"]
+    episodes = [[binary(m) for m in hri_episode(names[e % 4], env=e)] for e in range(envs)]
+    ticks = max(map(len, episodes))
+    whole = Session(Supervisor(load_model("hri_disassembly")))
+    want = {}
+    for k in range(ticks):
+        states = [e[k] for e in episodes if k < len(e)]
+        for m, r in zip(states, whole.admit(decode_states([(None, m) for m in states])).results,
+                        strict=True):  # fmt: skip
+            want[(m["env"], m["seq"])] = r.feedback
+    port, folder = free_port(), Path(tempfile.mkdtemp())
+    options = ["--snapshot", str(folder / "state.snapshot"), "--snapshot-every", str(every),
+               "--record", str(folder / "run.mcap"), "--record-flush", "0.2"]  # fmt: skip
+    z = session(port)
+    got = counted(z, "cep/*/feedback")
+
+    def send(part: range) -> None:
+        sent = [e[k] for k in part for e in episodes if k < len(e)]
+        before = len(got)
+        for m in sent:
+            z.put(f"cep/{m['env']}/state", P.pack(m), congestion_control=BLOCK)
+        wait(lambda: len(got) >= before + len(sent), 120)
+
+    def matched() -> None:  # (the daemon's subscription has reached this session)
+        probe = z.declare_publisher("cep/0/state", congestion_control=BLOCK)
+        wait(lambda: probe.matching_status.matching, 30)
+        probe.undeclare()
+
+    proc = start_daemon(port, *options)
+    matched()
+    send(range(0, 30))
+    time.sleep(every + 0.2)  # (a snapshot in between)
+    send(range(30, 45))
+    time.sleep(0.5)  # (the recording flushed)
+    client = SupervisorClient(session=z)
+    (dead,) = client.status(timeout=5)
+    proc.kill()
+    proc.wait()
+    answered_before = len(got)
+    started = time.monotonic()
+    again = subprocess.Popen(
+        [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
+         "--listen", f"tcp/127.0.0.1:{port}", "--id", "faults-resumed", "--log-level", "info",
+         *options, "--resume"], stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    wait(lambda: any(s["zid"] != dead["zid"] for s in client.status(timeout=0.5)), 120)
+    resume_s = time.monotonic() - started
+    matched()
+    send(range(45, ticks))
+    (status,) = [s for s in client.status(timeout=5) if s["zid"] != dead["zid"]]
+    z.close()
+    err = stop(again)
+    after = [P.unpack(payload) for payload in got[answered_before:]]
+    differing = sum(fb != want[(fb["env"], fb["seq"])] for fb in after)
+    line = next((x for x in err.splitlines() if '"event": "resumed"' in x), "{}")
+    resumed = json.loads(line[line.index("{") :]) if "{" in line else {}
+    return {"environments": envs, "answers before the kill": answered_before,
+            "answers after --resume": len(after), "differing": differing,
+            "restarted": status["restarted"], "seq gaps": status["seq_gaps"],
+            "tail inputs run again": resumed.get("replayed"),
+            "snapshot age s": resumed.get("age_s"), "resume in the log s": resumed.get("seconds"),
+            "start to status reply s": round(resume_s, 2)}  # fmt: skip
 
 
 def idle_environments(n_envs: int = 1_000_000, batch: int = 20_000, idle: float = 60.0) -> dict:
@@ -562,6 +639,7 @@ STUDIES = {
     "malformed": malformed_flood,
     "sigterm": sigterm_full_queue,
     "kill-9": kill_9_recording,
+    "kill-9-resume": kill_9_resume,
     "idle": idle_environments,
     "flood": large_flood,
 }
@@ -578,7 +656,7 @@ def main() -> None:
     COMPAT = args.compat
     names = args.only or list(STUDIES)
     if COMPAT:
-        names = [n for n in names if n not in ("kill-9", "idle")]
+        names = [n for n in names if n not in ("kill-9", "kill-9-resume", "idle")]
     results = {}
     for name in names:
         started = time.monotonic()

@@ -417,6 +417,7 @@ class Daemon:
             skipped = damage.summary() if damage else None
         elif snap.recording is not None:
             skipped = f"no recording {record or '(no --record)'}: the states after it are lost"
+        self.counters.clear()  # (what it counts is what it answers: the tail was answered)
         _say(logging.WARNING if skipped else logging.INFO, "resumed", snapshot=str(path),
              environments=len(self.session.slots), age_s=round(time.time() - snap.written, 3),
              replayed=replayed, damage=skipped,
