@@ -5,8 +5,8 @@
 - messages of a recording cut by `kill -9` while states stream in: how many `recover` reads,
   and how old the newest one was when the daemon died (the flush interval bounds it);
 - a daemon with `--snapshot` and `--record` killed by `kill -9` mid-episode and started again
-  with `--resume`: how many of its later answers differ from an uninterrupted run's, and how
-  long it took to answer again;
+  with `--resume`, or taken over by a `--standby`: how many of the later answers differ from
+  an uninterrupted run's, and how long from the kill to an answer again;
 - the daemon's RSS before, at the peak of, and after 1,000,000 environments that go idle past
   `--env-idle-timeout`;
 - its peak RSS under a flood of large messages, against `--max-queue-bytes`;
@@ -254,12 +254,15 @@ def kill_9_recording(seconds: float = 5.0, rate: float = 2000.0) -> dict:
             "damage": damage.summary()}  # fmt: skip
 
 
-def kill_9_resume(envs: int = 16, every: float = 2.0) -> dict:
+def kill_9_resume(envs: int = 16, every: float = 2.0, standby: bool = False) -> dict:
     """`envs` environments stream their episodes to a daemon with `--snapshot` (every `every`
-    seconds) and `--record`; after 45 ticks, `kill -9`; a daemon started with `--resume`
-    answers the rest. Its answers against those of an uninterrupted run (a session in this
-    process), and the seconds from its start to its first status reply (the resume in it:
-    the log's `resumed` line)."""
+    seconds) and `--record`; after 45 ticks, `kill -9`; a daemon started then with `--resume`
+    (or, `standby`, one that stood by from the start, connected to it) answers the rest. Its
+    answers against those of an uninterrupted run (a session in this process), and the
+    seconds from the kill to its first status reply (the resume in it: the log's `resumed`
+    line)."""
+    import threading
+
     from cep_supervisor import Supervisor, load_model
     from cep_supervisor.service.intake import decode_states
     from cep_supervisor.service.session import Session
@@ -274,11 +277,13 @@ def kill_9_resume(envs: int = 16, every: float = 2.0) -> dict:
         for m, r in zip(states, whole.admit(decode_states([(None, m) for m in states])).results,
                         strict=True):  # fmt: skip
             want[(m["env"], m["seq"])] = r.feedback
-    port, folder = free_port(), Path(tempfile.mkdtemp())
+    port, second, folder = free_port(), free_port(), Path(tempfile.mkdtemp())
     options = ["--snapshot", str(folder / "state.snapshot"), "--snapshot-every", str(every),
                "--record", str(folder / "run.mcap"), "--record-flush", "0.2"]  # fmt: skip
-    z = session(port)
+    ends = [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{second}"]
+    z = zenoh.open(make_config(ZenohOptions(connect=ends), default_listen=False))
     got = counted(z, "cep/*/feedback")
+    client = SupervisorClient(session=z)
 
     def send(part: range) -> None:
         sent = [e[k] for k in part for e in episodes if k < len(e)]
@@ -292,40 +297,63 @@ def kill_9_resume(envs: int = 16, every: float = 2.0) -> dict:
         wait(lambda: probe.matching_status.matching, 30)
         probe.undeclare()
 
+    def successor(*args: str) -> tuple[subprocess.Popen, list[str]]:
+        cmd = [
+            sys.executable,
+            "-m",
+            "cep_supervisor.cli",
+            "serve",
+            "--model",
+            "hri_disassembly",
+            "--listen",
+            ends[1],
+            "--id",
+            "faults",
+            "--log-level",
+            "info",
+            *options,
+            *args,
+        ]
+        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []
+        threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")),
+                         daemon=True).start()  # fmt: skip
+        return proc, lines
+
     proc = start_daemon(port, *options)
+    if standby:
+        again, lines = successor("--connect", ends[0], "--standby")
+        wait(lambda: any('"event": "standby"' in x for x in lines), 120)
     matched()
     send(range(0, 30))
     time.sleep(every + 0.2)  # (a snapshot in between)
     send(range(30, 45))
     time.sleep(0.5)  # (the recording flushed)
-    client = SupervisorClient(session=z)
     (dead,) = client.status(timeout=5)
     proc.kill()
+    started = time.monotonic()
     proc.wait()
     answered_before = len(got)
-    started = time.monotonic()
-    again = subprocess.Popen(
-        [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
-         "--listen", f"tcp/127.0.0.1:{port}", "--id", "faults-resumed", "--log-level", "info",
-         *options, "--resume"], stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    if not standby:
+        again, lines = successor("--resume")
     wait(lambda: any(s["zid"] != dead["zid"] for s in client.status(timeout=0.5)), 120)
     resume_s = time.monotonic() - started
     matched()
     send(range(45, ticks))
     (status,) = [s for s in client.status(timeout=5) if s["zid"] != dead["zid"]]
     z.close()
-    err = stop(again)
+    again.send_signal(signal.SIGTERM)
+    again.wait(timeout=120)
     after = [P.unpack(payload) for payload in got[answered_before:]]
     differing = sum(fb != want[(fb["env"], fb["seq"])] for fb in after)
-    line = next((x for x in err.splitlines() if '"event": "resumed"' in x), "{}")
+    line = next((x for x in lines if '"event": "resumed"' in x), "{}")
     resumed = json.loads(line[line.index("{") :]) if "{" in line else {}
     return {"environments": envs, "answers before the kill": answered_before,
-            "answers after --resume": len(after), "differing": differing,
+            "answers after": len(after), "differing": differing,
             "restarted": status["restarted"], "seq gaps": status["seq_gaps"],
             "tail inputs run again": resumed.get("replayed"),
             "snapshot age s": resumed.get("age_s"), "resume in the log s": resumed.get("seconds"),
-            "start to status reply s": round(resume_s, 2)}  # fmt: skip
+            "kill to status reply s": round(resume_s, 2)}  # fmt: skip
 
 
 def idle_environments(n_envs: int = 1_000_000, batch: int = 20_000, idle: float = 60.0) -> dict:
@@ -640,6 +668,7 @@ STUDIES = {
     "sigterm": sigterm_full_queue,
     "kill-9": kill_9_recording,
     "kill-9-resume": kill_9_resume,
+    "kill-9-standby": lambda: kill_9_resume(standby=True),
     "idle": idle_environments,
     "flood": large_flood,
 }
@@ -656,7 +685,8 @@ def main() -> None:
     COMPAT = args.compat
     names = args.only or list(STUDIES)
     if COMPAT:
-        names = [n for n in names if n not in ("kill-9", "kill-9-resume", "idle")]
+        names = [n for n in names if n not in ("kill-9", "kill-9-resume", "kill-9-standby",
+                                               "idle")]  # fmt: skip
     results = {}
     for name in names:
         started = time.monotonic()

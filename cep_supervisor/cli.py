@@ -368,8 +368,11 @@ def run_serve(args) -> int:
         require("serve --rerun", "viz")
     model = _load(args.model)
     options = from_args(DaemonOptions, args, limits=from_args(Limits, args))
-    if options.resume and not options.snapshot:
-        fail("serve --resume starts from a snapshot: give its file with --snapshot PATH")
+    if (options.resume or options.standby) and not options.snapshot:
+        fail("serve --resume and --standby start from a snapshot: give its file with "
+             "--snapshot PATH")  # fmt: skip
+    if options.standby and not options.supervisor_id:
+        fail("serve --standby takes the place of the daemon of its --id: give both the same --id")
     try:
         daemon = Daemon(model, ZenohOptions.from_args(args), options)
         unanswered = daemon.serve_forever()

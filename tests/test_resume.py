@@ -15,7 +15,7 @@ from zenoh_helpers import client, daemon, free_port
 from cep_supervisor import Supervisor, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
 from cep_supervisor.service import snapshot as S
-from cep_supervisor.service.client import SupervisorTimeout
+from cep_supervisor.service.client import SupervisorClient, SupervisorTimeout
 from cep_supervisor.service.session import Session
 
 
@@ -151,7 +151,8 @@ def test_a_session_restored_from_its_snapshot_answers_as_if_it_went_on(backend, 
 def test_serve_resume_from_a_file_that_is_no_snapshot_for_it_does_not_start(tmp_path):
     """`serve --resume` from bytes that are no snapshot, or from another model's snapshot:
     exit status 2 and one line that names the file and what is wrong (nothing listens, no
-    recording is made); --resume without --snapshot likewise."""
+    recording is made, the file is left as it was); --resume without --snapshot likewise, and
+    --standby without --id."""
     from zenoh_helpers import serve_command
 
     model = load_model("hri_disassembly")
@@ -172,3 +173,59 @@ def test_serve_resume_from_a_file_that_is_no_snapshot_for_it_does_not_start(tmp_
     run = subprocess.run(serve_command("--resume", *listen), capture_output=True, text=True,
                          timeout=60)  # fmt: skip
     assert run.returncode == 2 and "--snapshot" in run.stderr
+    run = subprocess.run(serve_command("--standby", "--snapshot", str(junk), *listen),
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert run.returncode == 2 and "the same --id" in run.stderr
+    assert junk.read_bytes() == b"\x00not a snapshot"  # (a refused snapshot is left as it was)
+
+
+def _logged(proc, event: str, seconds: float = 60.0) -> None:
+    """Wait for the daemon's log line of `event` (read on a thread of its own, line by line,
+    from its stderr)."""
+    import queue
+    import threading
+
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in iter(proc.stderr.readline, b"")],
+                     daemon=True).start()  # fmt: skip
+    deadline = time.monotonic() + seconds
+    while True:
+        line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
+        if f'"event": "{event}"'.encode() in line:
+            return
+
+
+def test_a_standby_takes_over_from_a_daemon_killed_mid_episode(tmp_path):
+    """A daemon and a standby of the same --id share the snapshot and the recording; the
+    standby connects to the active one and serves nothing while its token is there. `kill -9`
+    of the active one mid-episode: the standby resumes from the files and answers the rest of
+    every episode as a daemon that never died."""
+    episodes = [hri_episode(name, env=i) for i, name in enumerate(SCENARIOS)]
+    want = expected_feedback([m for e in episodes for m in e])
+    longest = max(map(len, episodes))
+    snap, record = tmp_path / "state.snapshot", tmp_path / "run.mcap"
+    shared = ["--snapshot", str(snap), "--snapshot-every", "0.5", "--record-flush", "0.1",
+              "--record", str(record)]  # fmt: skip
+    active, standby = free_port(), free_port()
+    with daemon(*shared, port=active, sid="duo") as (proc, _):
+        c = SupervisorClient(connect=[f"tcp/127.0.0.1:{active}", f"tcp/127.0.0.1:{standby}"])
+        with c, daemon(*shared, "--standby", "--log-level", "info", "--listen",
+                       f"tcp/127.0.0.1:{standby}", "--connect", f"tcp/127.0.0.1:{active}",
+                       sid="duo") as (second, _):  # fmt: skip
+            c.wait_for_supervisor(timeout=20)
+            for env in range(len(episodes)):
+                c.watch(env)
+            time.sleep(0.3)
+            stream(c, episodes, range(0, 25))
+            _logged(second, "standby")
+            (status,) = c.status(timeout=5)  # (the active one alone answers)
+            stream(c, episodes, range(25, 40))
+            time.sleep(0.5)  # the recording flushed to the file
+            proc.kill()
+            proc.wait()
+            successor(c, status["zid"])
+            after = stream(c, episodes, range(40, longest))
+            assert second.poll() is None
+    differing = [key for key, fb in after.items() if fb != want[key]]
+    assert not differing, f"{len(differing)} answers differ after the take-over"
+    assert not any("restarted" in fb for fb in after.values())

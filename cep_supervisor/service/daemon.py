@@ -133,6 +133,12 @@ class DaemonOptions:
         "at the start and when the daemon stops)",
         type=seconds,
     )  # fmt: skip
+    standby: bool = option(  # wait for the active daemon of the same --id to go, then resume
+        False, "stand by: serve nothing while the daemon of this --id (another process, the "
+        "active one) holds its liveliness token; once it is seen and then gone, take its "
+        "place as --resume does (from the --snapshot and --record files they share)",
+        action="store_true",
+    )  # fmt: skip
     resume: bool = option(  # start from --snapshot (and --record's tail after it)
         False, "start from the --snapshot file (a missing one: afresh), and run the states "
         "that --record's file holds after it through the engine again, answering nothing",
@@ -295,8 +301,13 @@ class Daemon:
         self._closed = False  # a stop took in its last input: callbacks take nothing more
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
-        if self.opts.resume and not self.opts.snapshot:
+        if (self.opts.resume or self.opts.standby) and not self.opts.snapshot:
             raise ValueError("--resume starts from a snapshot: give its file with --snapshot")
+        if self.opts.standby and not self.opts.supervisor_id:
+            raise ValueError("--standby takes the place of the daemon of its --id: give both "
+                             "the same --id")  # fmt: skip
+        self._resuming = self.opts.resume or self.opts.standby
+        self._leave_standby = threading.Event()  # a stop while it stands by
         every = self.opts.snapshot_every
         self._snapshot_every = every if self.opts.snapshot and every else None
         self._next_snapshot = math.inf
@@ -318,14 +329,27 @@ class Daemon:
         self._decl: list = []
 
     # ------------------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self) -> bool:
+        """Start serving; with `standby`, once the active daemon is gone (False: stopped
+        while it stood by, nothing served)."""
         keys = self.keys
-        if self.opts.resume:  # (before Zenoh: a snapshot refused leaves nothing changed)
-            self._resume()
-        self.z = zenoh.open(self._zconf)
+        if self.opts.standby:
+            self.z = zenoh.open(self._zconf)
+            try:
+                if not self._stand_by():
+                    self.z.close()
+                    return False
+                self._resume()
+            except BaseException:
+                self.z.close()
+                raise
+        else:
+            if self.opts.resume:  # (before Zenoh: a snapshot refused leaves nothing changed)
+                self._resume()
+            self.z = zenoh.open(self._zconf)
         try:
             if self.opts.record:
-                if self.opts.resume:
+                if self._resuming:
                     self._set_recording_aside()
                 self._recorder = Recorder(self.opts.record, flush_every=self.opts.record_flush)
                 self._recorder.add_metadata(  # a recording says which model judged it
@@ -384,8 +408,33 @@ class Daemon:
             zid=str(self.z.zid()),
             **config,
         )
+        return True
 
     # ------------------------------------------------------------------------------ snapshots
+    def _stand_by(self) -> bool:
+        """Wait until the liveliness token of this --id, once seen, is gone (the active daemon
+        stopped or died: True), or a stop comes first (False)."""
+        token = self.keys.supervisor(self.id)
+        seen, gone = threading.Event(), threading.Event()
+
+        def on_token(sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if seen.is_set():
+                    gone.set()
+            else:
+                seen.set()
+
+        watch = self.z.liveliness().declare_subscriber(token, on_token, history=True)
+        _say(logging.INFO, "standby", id=self.id, token=token, zid=str(self.z.zid()))
+        try:
+            while not gone.wait(0.05):
+                if self._leave_standby.is_set():
+                    return False
+        finally:
+            watch.undeclare()
+        _say(logging.WARNING, "taking over", id=self.id, token=token)
+        return True
+
     def _resume(self) -> None:
         """Hold what the snapshot holds, and then what the states recorded after it make of
         it (the tail of --record's file, answered already before the daemon died: run
@@ -545,10 +594,12 @@ class Daemon:
             if done.is_set():
                 self.cut()
             done.set()
+            self._leave_standby.set()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
-        self.start()
+        if not self.start():  # (stopped while it stood by)
+            return 0
         # what exists now (the model, the engine, the libraries) lives as long as the process:
         # the collector's full passes need not walk it. A burst of thousands of samples keeps
         # hundreds of thousands of young objects alive, and the full passes over everything
