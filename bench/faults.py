@@ -56,10 +56,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def daemon_command(listen: str, *options: str, log_level: str = "warning") -> list[str]:
+    return [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
+            "--listen", listen, "--id", "faults", "--log-level", log_level,
+            *options]  # fmt: skip
+
+
 def start_daemon(port: int, *options: str, log_level: str = "warning") -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
-           "--listen", f"tcp/127.0.0.1:{port}", "--id", "faults", "--log-level", log_level,
-           *options]  # fmt: skip
+    cmd = daemon_command(f"tcp/127.0.0.1:{port}", *options, log_level=log_level)
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
         c.wait_for_supervisor(timeout=60)
@@ -298,22 +302,7 @@ def kill_9_resume(envs: int = 16, every: float = 2.0, standby: bool = False) -> 
         probe.undeclare()
 
     def successor(*args: str) -> tuple[subprocess.Popen, list[str]]:
-        cmd = [
-            sys.executable,
-            "-m",
-            "cep_supervisor.cli",
-            "serve",
-            "--model",
-            "hri_disassembly",
-            "--listen",
-            ends[1],
-            "--id",
-            "faults",
-            "--log-level",
-            "info",
-            *options,
-            *args,
-        ]
+        cmd = daemon_command(ends[1], *options, *args, log_level="info")
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         lines: list[str] = []
         threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")),
