@@ -4,6 +4,9 @@
 - valid samples lost when SIGTERM comes with the queue full;
 - messages of a recording cut by `kill -9` while states stream in: how many `recover` reads,
   and how old the newest one was when the daemon died (the flush interval bounds it);
+- a daemon with `--snapshot` and `--record` killed by `kill -9` mid-episode and started again
+  with `--resume`, or taken over by a `--standby`: how many of the later answers differ from
+  an uninterrupted run's, and how long from the kill to an answer again;
 - the daemon's RSS before, at the peak of, and after 1,000,000 environments that go idle past
   `--env-idle-timeout`;
 - its peak RSS under a flood of large messages, against `--max-queue-bytes`;
@@ -53,10 +56,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def daemon_command(listen: str, *options: str, log_level: str = "warning") -> list[str]:
+    return [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
+            "--listen", listen, "--id", "faults", "--log-level", log_level,
+            *options]  # fmt: skip
+
+
 def start_daemon(port: int, *options: str, log_level: str = "warning") -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "cep_supervisor.cli", "serve", "--model", "hri_disassembly",
-           "--listen", f"tcp/127.0.0.1:{port}", "--id", "faults", "--log-level", log_level,
-           *options]  # fmt: skip
+    cmd = daemon_command(f"tcp/127.0.0.1:{port}", *options, log_level=log_level)
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     with SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"]) as c:
         c.wait_for_supervisor(timeout=60)
@@ -249,6 +256,93 @@ def kill_9_recording(seconds: float = 5.0, rate: float = 2000.0) -> dict:
             "newest message age at kill s":
                 None if newest is None else round((killed_ns - newest) / 1e9, 2),
             "damage": damage.summary()}  # fmt: skip
+
+
+def kill_9_resume(envs: int = 16, every: float = 2.0, standby: bool = False) -> dict:
+    """`envs` environments stream their episodes to a daemon with `--snapshot` (every `every`
+    seconds) and `--record`; after 45 ticks, `kill -9`; a daemon started then with `--resume`
+    (or, `standby`, one that stood by from the start, connected to it) answers the rest. Its
+    answers against those of an uninterrupted run (a session in this process), and the
+    seconds from the kill to its first status reply (the resume in it: the log's `resumed`
+    line)."""
+    import threading
+
+    from cep_supervisor import Supervisor, load_model
+    from cep_supervisor.service.intake import decode_states
+    from cep_supervisor.service.session import Session
+
+    names = ["cooperative-left", "switch-side", "collaborative-right", "wrong-way"]
+    episodes = [[binary(m) for m in hri_episode(names[e % 4], env=e)] for e in range(envs)]
+    ticks = max(map(len, episodes))
+    whole = Session(Supervisor(load_model("hri_disassembly")))
+    want = {}
+    for k in range(ticks):
+        states = [e[k] for e in episodes if k < len(e)]
+        for m, r in zip(states, whole.admit(decode_states([(None, m) for m in states])).results,
+                        strict=True):  # fmt: skip
+            want[(m["env"], m["seq"])] = r.feedback
+    port, second, folder = free_port(), free_port(), Path(tempfile.mkdtemp())
+    options = ["--snapshot", str(folder / "state.snapshot"), "--snapshot-every", str(every),
+               "--record", str(folder / "run.mcap"), "--record-flush", "0.2"]  # fmt: skip
+    ends = [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{second}"]
+    z = zenoh.open(make_config(ZenohOptions(connect=ends), default_listen=False))
+    got = counted(z, "cep/*/feedback")
+    client = SupervisorClient(session=z)
+
+    def send(part: range) -> None:
+        sent = [e[k] for k in part for e in episodes if k < len(e)]
+        before = len(got)
+        for m in sent:
+            z.put(f"cep/{m['env']}/state", P.pack(m), congestion_control=BLOCK)
+        wait(lambda: len(got) >= before + len(sent), 120)
+
+    def matched() -> None:  # (the daemon's subscription has reached this session)
+        probe = z.declare_publisher("cep/0/state", congestion_control=BLOCK)
+        wait(lambda: probe.matching_status.matching, 30)
+        probe.undeclare()
+
+    def successor(*args: str) -> tuple[subprocess.Popen, list[str]]:
+        cmd = daemon_command(ends[1], *options, *args, log_level="info")
+        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []
+        threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")),
+                         daemon=True).start()  # fmt: skip
+        return proc, lines
+
+    proc = start_daemon(port, *options)
+    if standby:
+        again, lines = successor("--connect", ends[0], "--standby")
+        wait(lambda: any('"event": "standby"' in x for x in lines), 120)
+    matched()
+    send(range(0, 30))
+    time.sleep(every + 0.2)  # (a snapshot in between)
+    send(range(30, 45))
+    time.sleep(0.5)  # (the recording flushed)
+    (dead,) = client.status(timeout=5)
+    proc.kill()
+    started = time.monotonic()
+    proc.wait()
+    answered_before = len(got)
+    if not standby:
+        again, lines = successor("--resume")
+    wait(lambda: any(s["zid"] != dead["zid"] for s in client.status(timeout=0.5)), 120)
+    resume_s = time.monotonic() - started
+    matched()
+    send(range(45, ticks))
+    (status,) = [s for s in client.status(timeout=5) if s["zid"] != dead["zid"]]
+    z.close()
+    again.send_signal(signal.SIGTERM)
+    again.wait(timeout=120)
+    after = [P.unpack(payload) for payload in got[answered_before:]]
+    differing = sum(fb != want[(fb["env"], fb["seq"])] for fb in after)
+    line = next((x for x in lines if '"event": "resumed"' in x), "{}")
+    resumed = json.loads(line[line.index("{") :]) if "{" in line else {}
+    return {"environments": envs, "answers before the kill": answered_before,
+            "answers after": len(after), "differing": differing,
+            "restarted": status["restarted"], "seq gaps": status["seq_gaps"],
+            "tail inputs run again": resumed.get("replayed"),
+            "snapshot age s": resumed.get("age_s"), "resume in the log s": resumed.get("seconds"),
+            "kill to status reply s": round(resume_s, 2)}  # fmt: skip
 
 
 def idle_environments(n_envs: int = 1_000_000, batch: int = 20_000, idle: float = 60.0) -> dict:
@@ -562,6 +656,8 @@ STUDIES = {
     "malformed": malformed_flood,
     "sigterm": sigterm_full_queue,
     "kill-9": kill_9_recording,
+    "kill-9-resume": kill_9_resume,
+    "kill-9-standby": lambda: kill_9_resume(standby=True),
     "idle": idle_environments,
     "flood": large_flood,
 }
@@ -578,7 +674,8 @@ def main() -> None:
     COMPAT = args.compat
     names = args.only or list(STUDIES)
     if COMPAT:
-        names = [n for n in names if n not in ("kill-9", "idle")]
+        names = [n for n in names if n not in ("kill-9", "kill-9-resume", "kill-9-standby",
+                                               "idle")]  # fmt: skip
     results = {}
     for name in names:
         started = time.monotonic()

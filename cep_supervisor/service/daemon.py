@@ -29,6 +29,7 @@ import time
 import uuid
 from collections import Counter, deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -36,10 +37,19 @@ import zenoh
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
+from . import snapshot as S
 from .intake import decode_batch, decode_states
 from .keys import Keys
 from .options import at_least_one, backend_option, non_negative_int, option, seconds
-from .recording import MODEL_METADATA, Recorder
+from .recording import (
+    MODEL_METADATA,
+    RECORDING_METADATA,
+    Damage,
+    Recorder,
+    RecordingError,
+    read_metadata,
+)
+from .replay import admit_recorded, read_mcap
 from .session import Session
 from .transport import ZenohOptions, make_config
 
@@ -113,6 +123,27 @@ class DaemonOptions:
         "(default 1; 0: only when a chunk is full)", type=seconds,
     )  # fmt: skip
     backend: str | None = backend_option()  # the engine's executor (Supervisor)
+    snapshot: str | None = option(  # the environments' state, for --resume (snapshot.py)
+        None, "write every environment's state to this file (atomically) every "
+        "--snapshot-every seconds and when the daemon stops; --resume starts from it",
+        metavar="PATH",
+    )  # fmt: skip
+    snapshot_every: float = option(  # seconds between snapshots (0: only at the stop)
+        10.0, "seconds between snapshots, after the one at the start (default 10; 0: only "
+        "at the start and when the daemon stops)",
+        type=seconds,
+    )  # fmt: skip
+    standby: bool = option(  # wait for the active daemon of the same --id to go, then resume
+        False, "stand by: serve nothing while the daemon of this --id (another process, the "
+        "active one) holds its liveliness token; once it is seen and then gone, take its "
+        "place as --resume does (from the --snapshot and --record files they share)",
+        action="store_true",
+    )  # fmt: skip
+    resume: bool = option(  # start from --snapshot (and --record's tail after it)
+        False, "start from the --snapshot file (a missing one: afresh), and run the states "
+        "that --record's file holds after it through the engine again, answering nothing",
+        action="store_true",
+    )  # fmt: skip
 
 
 BURST = 4096  # the most inputs taken off a queue at once
@@ -276,6 +307,18 @@ class Daemon:
         self._closed = False  # a stop took in its last input: callbacks take nothing more
         self._sweep_every = None if not idle else min(30.0, max(0.05, idle / 4))
         self._next_sweep = time.monotonic()
+        if (self.opts.resume or self.opts.standby) and not self.opts.snapshot:
+            raise ValueError("--resume starts from a snapshot: give its file with --snapshot")
+        if self.opts.standby and not self.opts.supervisor_id:
+            raise ValueError("--standby takes the place of the daemon of its --id: give both "
+                             "the same --id")  # fmt: skip
+        self._resuming = self.opts.resume or self.opts.standby
+        self._leave_standby = threading.Event()  # a stop while it stands by
+        every = self.opts.snapshot_every
+        self._snapshot_every = every if self.opts.snapshot and every else None
+        self._next_snapshot = math.inf
+        self._snapshots = 0  # written so far
+        self._recording_id = uuid.uuid4().hex  # what a snapshot names the recording by
         self._zconf = make_config(zenoh_options)
         # the recording and the timeline are made once Zenoh is up: a daemon that fails to
         # start leaves no file behind
@@ -293,16 +336,38 @@ class Daemon:
         self._decl: list = []
 
     # ------------------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self) -> bool:
+        """Start serving; with `standby`, once the active daemon is gone (False: stopped
+        while it stood by, nothing served)."""
         keys = self.keys
-        self.z = zenoh.open(self._zconf)
+        if self.opts.standby:
+            self.z = zenoh.open(self._zconf)
+            try:
+                if not self._stand_by():
+                    self.z.close()
+                    return False
+                self._resume()
+            except BaseException:
+                self.z.close()
+                raise
+        else:
+            if self.opts.resume:  # (before Zenoh: a snapshot refused leaves nothing changed)
+                self._resume()
+            self.z = zenoh.open(self._zconf)
         try:
             if self.opts.record:
+                if self._resuming:
+                    self._set_recording_aside()
                 self._recorder = Recorder(self.opts.record, flush_every=self.opts.record_flush)
                 self._recorder.add_metadata(  # a recording says which model judged it
                     MODEL_METADATA,
                     {"name": self.model.name, "sha256": self.model.sha256, "text": self.model.text},
                 )
+                self._recorder.add_metadata(RECORDING_METADATA, {"id": self._recording_id})
+            if self.opts.snapshot:  # what it holds now (resumed, or nothing), and where the
+                self._write_snapshot(at_start=True)  # recording begins: a crash resumes
+            if self._snapshot_every is not None:
+                self._next_snapshot = time.monotonic() + self._snapshot_every
             if self._view is not None:
                 from .timeline import BackgroundTimeline, Timeline
 
@@ -354,6 +419,104 @@ class Daemon:
             zid=str(self.z.zid()),
             **config,
         )
+        return True
+
+    # ------------------------------------------------------------------------------ snapshots
+    def _stand_by(self) -> bool:
+        """Wait until the liveliness token of this --id, once seen, is gone (the active daemon
+        stopped or died: True), or a stop comes first (False)."""
+        token = self.keys.supervisor(self.id)
+        seen, gone = threading.Event(), threading.Event()
+
+        def on_token(sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if seen.is_set():
+                    gone.set()
+            else:
+                seen.set()
+
+        watch = self.z.liveliness().declare_subscriber(token, on_token, history=True)
+        _say(logging.INFO, "standby", id=self.id, token=token, zid=str(self.z.zid()))
+        try:
+            while not gone.wait(0.05):
+                if self._leave_standby.is_set():
+                    return False
+        finally:
+            watch.undeclare()
+        _say(logging.WARNING, "taking over", id=self.id, token=token)
+        return True
+
+    def _resume(self) -> None:
+        """Hold what the snapshot holds, and then what the states recorded after it make of
+        it (the tail of --record's file, answered already before the daemon died: run
+        through the session again, answering nothing). A missing snapshot: afresh. A
+        snapshot that cannot be read, or is another model's: SnapshotError."""
+        path = Path(self.opts.snapshot)
+        started = time.monotonic()
+        if not path.exists():
+            _say(logging.WARNING, "resume", snapshot=str(path), detail="no snapshot: afresh")
+            return
+        snap = S.read(path, self.model, self.session.sup.state_keys())
+        S.restore(path, snap, self.session)
+        replayed, skipped = 0, None
+        record = Path(self.opts.record) if self.opts.record else None
+        if snap.recording is not None and record is not None and record.exists():
+            try:
+                recorded = read_metadata(record).get(RECORDING_METADATA, {}).get("id")
+            except RecordingError as exc:
+                raise S.SnapshotError(f"cannot read the recording's tail: {exc}") from None
+            if recorded != snap.recording["id"]:
+                raise S.SnapshotError(
+                    f"{path}: the snapshot was taken with another recording than {record} "
+                    f"(its id {snap.recording['id']}, the file's {recorded}): its tail would "
+                    "not be the states after the snapshot"
+                )
+            damage = Damage()
+            tail = read_mcap(record, self.keys.prefix, damage, since=snap.recording["sequence"])
+            replayed = admit_recorded(self.session, tail, self.limits)
+            skipped = damage.summary() if damage else None
+        elif snap.recording is not None:
+            skipped = f"no recording {record or '(no --record)'}: the states after it are lost"
+        self.counters.clear()  # (what it counts is what it answers: the tail was answered)
+        _say(logging.WARNING if skipped else logging.INFO, "resumed", snapshot=str(path),
+             environments=len(self.session.slots), age_s=round(time.time() - snap.written, 3),
+             replayed=replayed, damage=skipped,
+             seconds=round(time.monotonic() - started, 3))  # fmt: skip
+
+    def _set_recording_aside(self) -> None:
+        """The recording a resumed daemon finds at --record (its tail replayed) is kept
+        beside it as `<name>.<n>.mcap` (the first n free), and a new one begins."""
+        record = Path(self.opts.record)
+        if not record.exists():
+            return
+        n = 1
+        while (aside := record.with_name(f"{record.stem}.{n}{record.suffix}")).exists():
+            n += 1
+        record.rename(aside)
+        _say(logging.INFO, "recording set aside", recording=str(record), to=str(aside))
+
+    def _write_snapshot(self, at_start: bool = False) -> None:
+        """A snapshot of what the session holds now (taken between two bursts, with the
+        recording's count at that point), written beside the worker's answers; a write
+        that fails is logged, and the daemon goes on (`at_start`: OSError, it does not
+        start)."""
+        started = time.monotonic()
+        with self._busy:
+            recording = None
+            if self._recorder is not None and self._recorder.error is None:
+                recording = {"id": self._recording_id, "sequence": self._recorder.count}
+            snap = S.of_session(self.session, self.model, recording)
+        try:
+            size = S.write(self.opts.snapshot, snap)
+        except OSError as exc:
+            if at_start:
+                raise
+            _say(logging.ERROR, "snapshot failed", snapshot=self.opts.snapshot, detail=str(exc))
+            return
+        self._snapshots += 1
+        _say(logging.DEBUG, "snapshot", snapshot=self.opts.snapshot, bytes=size,
+             environments=len(snap.state.envs),
+             seconds=round(time.monotonic() - started, 3))  # fmt: skip
 
     def cut(self) -> None:
         """Cut a stop short: what is still queued is left unanswered (and counted)."""
@@ -416,6 +579,8 @@ class Daemon:
             self._worker.join()
         with self._room:  # (cut short: a callback still finishes the answer it is making)
             self._room.wait_for(lambda: not self._callbacks)
+        if self.opts.snapshot:  # what it holds once it answered all it took in
+            self._write_snapshot()
         with self._busy:  # nothing is evaluated or answered while it closes
             for publisher in self._event_publishers.values():
                 publisher.undeclare()
@@ -440,10 +605,12 @@ class Daemon:
             if done.is_set():
                 self.cut()
             done.set()
+            self._leave_standby.set()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
-        self.start()
+        if not self.start():  # (stopped while it stood by)
+            return 0
         # what exists now (the model, the engine, the libraries) lives as long as the process:
         # the collector's full passes need not walk it. A burst of thousands of samples keeps
         # hundreds of thousands of young objects alive, and the full passes over everything
@@ -633,6 +800,8 @@ class Daemon:
             "seq_gaps": self.counters["gaps"],
             "environments": self.session.environments(),
             "environments_forgotten": self.counters["forgotten"],
+            "restarted": self.counters["restarted"],
+            "snapshots": self._snapshots,
             "state_bytes": self.session.state_bytes(),
             "queue": self._in_flight,
             "queue_bytes": self._in_bytes,
@@ -655,6 +824,9 @@ class Daemon:
         while not self._cut.is_set():
             if self._sweep_every is not None and time.monotonic() >= self._next_sweep:
                 self._sweep()
+            if time.monotonic() >= self._next_snapshot:
+                self._write_snapshot()
+                self._next_snapshot = time.monotonic() + self._snapshot_every
             if not pending:
                 try:
                     items, _ = self._queue.get(timeout=0.05)

@@ -22,6 +22,7 @@ import logging
 import math
 import time
 from collections import Counter
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -97,6 +98,11 @@ class Answer:
         self.warnings: dict[int, list] = {}
         self.parts: list[tuple] = []
         self.events = True
+        # the rows that are their environment's first contact with the session (None:
+        # none), and those of them answered whose sample is no episode's start: their
+        # feedback says `restarted`
+        self.fresh: np.ndarray | None = None
+        self.restarted: list[int] = []
 
     def reject(self, i: int, err: P.ProtocolError) -> None:
         self.errors[i] = err
@@ -129,6 +135,9 @@ class Answer:
                         out[i].error = self.errors[i] = P.internal_error(exc, seqs[k], env[k])
                         self._counters["feedback_out"] -= 1
                         self._counters[f"rejected:{P.INTERNAL}"] += 1
+        for i in self.restarted:
+            if out[i].feedback is not None:
+                out[i].feedback[D.RESTARTED] = True
         return out
 
     def reported(self) -> list[P.ProtocolError]:
@@ -144,12 +153,30 @@ class Answer:
         if not self.parts:
             return None
         parts = [(fb, env, seq) for fb, _, env, seq in self.parts]
-        return D.batch_map(parts, self.columns.group, self.columns.detail, packed)
+        message = D.batch_map(parts, self.columns.group, self.columns.detail, packed)
+        if self.restarted:
+            message[D.RESTARTED] = [self.columns.env[i] for i in sorted(self.restarted)]
+        return message
 
     def batch_events(self) -> list[dict]:
         """The events of every accepted row, grouped by row in row order."""
         return [ev for fb, _, env, _ in self.parts
                 for row in D.event_maps(fb, env, self._skip) for ev in row]  # fmt: skip
+
+
+@dataclass
+class SessionState:
+    """What a session holds of its live environments, row i being `envs[i]` (its text): the
+    last accepted seq (the least int64: none yet) and episode, the shapes its first samples fixed
+    (row -> field -> shape), the batch groups' environments, and the engine's state of the
+    rows (`Supervisor.snapshot`). `Session.snapshot` makes it, `Session.restore` takes it."""
+
+    envs: list[str]
+    last: np.ndarray
+    episode: np.ndarray
+    fixed: dict[int, dict[str, tuple]]
+    groups: dict[str, list[str]]
+    columns: list
 
 
 class Session:
@@ -177,12 +204,14 @@ class Session:
         # batch group -> its last env list in which every row was valid and distinct, and
         # their engine rows
         self._group_rows: dict[str, tuple[list, np.ndarray]] = {}
-        # per engine row: the last accepted seq and episode, and when it last sent (inf: a
-        # forgotten row, waiting for the next compaction)
-        self._tables = {"_last": _NO_SEQ, "_episode": 0, "_seen": np.inf}
+        # per engine row: the last accepted seq and episode, when it last sent (inf: a
+        # forgotten row, waiting for the next compaction), and whether a sample of it reached
+        # the checks (what it sends after that is no first contact)
+        self._tables = {"_last": _NO_SEQ, "_episode": 0, "_seen": np.inf, "_heard": False}
         self._last = np.full(16, _NO_SEQ, dtype=np.int64)
         self._episode = np.zeros(16, dtype=np.int64)
         self._seen = np.full(16, np.inf)
+        self._heard = np.zeros(16, dtype=bool)
         self._dead = 0  # forgotten rows not compacted away yet
         # the fields the model reads but does not declare: their shapes are each
         # environment's own, fixed by its first sample that sends one (engine row -> name ->
@@ -257,6 +286,7 @@ class Session:
             self._fixed.pop(row, None)
         self._last[idle] = _NO_SEQ
         self._seen[idle] = np.inf
+        self._heard[idle] = False
         self._dead += len(idle)
         self._group_rows.clear()  # (their cached rows may name forgotten ones)
         self.counters["forgotten"] += len(idle)
@@ -278,6 +308,45 @@ class Session:
         self._dead = 0
         self._group_rows.clear()
         log.info("compacted the state to %d environments", len(keep))
+
+    def snapshot(self) -> SessionState:
+        """A copy of what the session holds of its live environments (changing nothing): what
+        `restore` starts another session from, which then answers as this one would."""
+        live = [row for row, key in enumerate(self._keys) if key is not None]
+        rows = np.array(live, dtype=np.int64)
+        fixed = self._fixed
+        return SessionState(
+            envs=[self._keys[row] for row in live],
+            last=self._last[rows].copy(),
+            episode=self._episode[rows].copy(),
+            fixed={k: dict(fixed[row]) for k, row in enumerate(live) if row in fixed},
+            groups={group: sorted(members) for group, members in self.groups.items()},
+            columns=self.sup.snapshot(rows),
+        )
+
+    def restore(self, state: SessionState) -> None:
+        """Hold what `state` holds instead of anything held: its environments (each heard
+        from now), their seqs and episodes, shapes, groups and engine state. ValueError,
+        before anything changes, where its engine state does not fit the model's."""
+        n = len(state.envs)
+        if not (len(state.last) == len(state.episode) == n and len(set(state.envs)) == n):
+            raise ValueError("the environments, their seqs and episodes do not match")
+        names = {name for shapes in state.fixed.values() for name in shapes}
+        if not names <= set(self._free):
+            raise ValueError(f"shapes of fields the model reads undeclared: none of "
+                             f"{sorted(names - set(self._free))}")  # fmt: skip
+        self.sup.restore(state.columns, capacity=max(16, n))
+        self._keys = list(state.envs)
+        self.slots = {key: row for row, key in enumerate(self._keys)}
+        for name, fill in self._tables.items():
+            setattr(self, name, np.full(max(16, n), fill, dtype=getattr(self, name).dtype))
+        self._last[:n], self._episode[:n] = state.last, state.episode
+        self._now = self.clock()
+        self._seen[:n], self._heard[:n] = self._now, True
+        self._fixed = {row: dict(shapes) for row, shapes in state.fixed.items()}
+        self.groups = {group: set(members) for group, members in state.groups.items()}
+        self._group_seen = dict.fromkeys(self.groups, self._now)
+        self._group_rows, self._dead = {}, 0
 
     # --------------------------------------------------------------------------- admission
     def admit(self, columns: Columns) -> Answer:
@@ -393,11 +462,23 @@ class Session:
         if self._free:
             self._fix_shapes(columns, rows[accepted], slots[accepted])
         picked = rows if len(accepted) == len(rows) else rows[accepted]
+        if answer.fresh is not None:
+            self._restarted(columns, picked, answer)
         every = len(picked) == len(columns)  # (rows are in order: all of them)
         env = columns.env if every else [columns.env[i] for i in picked.tolist()]
         self.counters["feedback_out"] += len(picked)
         answer.parts.append((fb, picked.tolist(), env, columns.seq[picked]))
         return None
+
+    def _restarted(self, columns: Columns, picked: np.ndarray, answer: Answer) -> None:
+        """Mark the answered rows that are their environment's first contact with this
+        session (new since it started, or forgotten since: it holds no state of it) and whose
+        sample is no episode's start (step 0, or `reset`): the episode began before what this
+        session saw, its intervals with it (docs/protocol.md, "Order, seq and episodes")."""
+        lost = answer.fresh[picked] & (columns.step[picked] != 0) & ~columns.reset[picked]
+        if lost.any():
+            answer.restarted += picked[lost].tolist()
+            self.counters["restarted"] += int(np.count_nonzero(lost))
 
     def _halves(self, columns, rows, slots, answer) -> None:
         half = len(rows) // 2
@@ -416,6 +497,12 @@ class Session:
         self._resize(int(slots.max(initial=0)) + 1, grow=True)
         last = np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
         self._seen[slots[slots >= 0]] = self._now  # it sent something, accepted or not
+        heard = self._heard[np.maximum(slots, 0)] | (slots < 0)
+        if not heard.all():  # first contacts (once: a half checked again is none)
+            if answer.fresh is None:
+                answer.fresh = np.zeros(len(columns), dtype=bool)
+            answer.fresh[rows[~heard]] = True
+            self._heard[slots[~heard]] = True
         known = last != _NO_SEQ
         if reset.any():  # a restarting agent: reset and another episode than the last
             episode = columns.episode[rows]
