@@ -114,38 +114,52 @@ def test_nothing_imports_a_private_module_of_numpy(path, name, is_package):
 
 # The CLI with none of the extras importable, as on a core install (`pip install
 # cep-supervisor`): each command's parser is built, the core commands run, and a command that
-# needs an extra says which one instead of a traceback.
+# needs an extra says which one instead of a traceback. One process runs every command line
+# (the imports once), each one's exit status and stderr printed as JSON.
 WITHOUT_EXTRAS = """
-import sys
+import contextlib, io, json, sys
 for name in {extras!r}:
     sys.modules[name] = None  # `import name` fails; importlib.util.find_spec(name) is None
 from cep_supervisor.cli import main
-sys.exit(main(sys.argv[1:]))
+done = []
+for argv in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = main(argv)
+        except SystemExit as exit:
+            code = exit.code
+    done.append((code, err.getvalue()))
+print(json.dumps(done))
 """
 
 
-def run_without_extras(*argv):
+def run_without_extras(*argvs: list[str]) -> list[tuple[int, str]]:
+    import json
     import subprocess
     import sys
 
     script = WITHOUT_EXTRAS.format(extras=sorted(EXTRAS))
-    return subprocess.run(
-        [sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=120
-    )
+    done = subprocess.run([sys.executable, "-c", script, json.dumps(argvs)],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
 
 
 def test_the_cli_runs_without_the_extras(tmp_path):
     from cep_supervisor.cli import COMMANDS
 
     names = [c.__name__.removesuffix("_command") for c in COMMANDS]
-    for name in names:
-        done = run_without_extras(name, "--help")
-        assert done.returncode == 0, f"`{name} --help` without the extras:\n{done.stderr}"
-    done = run_without_extras("check", "hri_disassembly")
-    assert done.returncode == 0, done.stderr
     out = tmp_path / "fb.jsonl"
-    done = run_without_extras("replay", "--quiet", "--out", str(out),
-                              str(ROOT / "recordings" / "switch-side.mcap"))  # fmt: skip
-    assert done.returncode == 0 and out.stat().st_size > 0, done.stderr
-    done = run_without_extras("train", "--steps", "10")
-    assert done.returncode == 2 and "needs the train,sim extra" in done.stderr, done.stderr
+    recording = str(ROOT / "recordings" / "switch-side.mcap")
+    *helps, check, replay, train = run_without_extras(
+        *([name, "--help"] for name in names),
+        ["check", "hri_disassembly"],
+        ["replay", "--quiet", "--out", str(out), recording],
+        ["train", "--steps", "10"],
+    )
+    for name, (code, err) in zip(names, helps, strict=True):
+        assert code == 0, f"`{name} --help` without the extras:\n{err}"
+    assert check[0] == 0, check[1]
+    assert replay[0] == 0 and out.stat().st_size > 0, replay[1]
+    assert train[0] == 2 and "needs the train,sim extra" in train[1], train[1]
