@@ -49,7 +49,7 @@ from .recording import (
     RecordingError,
     read_metadata,
 )
-from .replay import admit_recorded, read_mcap
+from .replay import read_mcap, replay
 from .session import Session
 from .transport import ZenohOptions, make_config
 
@@ -473,7 +473,14 @@ class Daemon:
                 )
             damage = Damage()
             tail = read_mcap(record, self.keys.prefix, damage, since=snap.recording["sequence"])
-            replayed = admit_recorded(self.session, tail, self.limits)
+            replayed = replay(
+                self.model,
+                None,
+                items=tail,
+                session=self.session,
+                limits=self.limits,
+                prefix=self.keys.prefix,
+            ).lines
             skipped = damage.summary() if damage else None
         elif snap.recording is not None:
             skipped = f"no recording {record or '(no --record)'}: the states after it are lost"

@@ -162,6 +162,8 @@ def replay(
     view: str | None = None,
     backend: str | None = None,
     trust_model: bool = True,
+    session: Session | None = None,
+    limits: P.Limits | None = None,
 ) -> ReplayStats:
     """Run `source` through a fresh engine; write feedback lines to the file object `out`,
     and with `rrd` the Rerun timeline of what was judged (timeline.py). Without
@@ -170,8 +172,11 @@ def replay(
     samples) instead of reading `source`, in the form `read_mcap` and `read_jsonl` yield: (number,
     the environment of its key or None, the state's msgpack bytes or map or why it is none,
     log time in ns or None), numbered as `on_error` reports them; a state may also be a
-    `StateSample` an adapter formed itself (`intake.sample_columns` takes it)."""
-    session = Session(Supervisor(model, n_envs=1, backend=backend))
+    `StateSample` an adapter formed itself (`intake.sample_columns` takes it). `session`
+    judges instead of a fresh engine (a daemon that resumes runs its recording's tail through
+    its own, with no `out`), with the daemon's `limits`."""
+    if session is None:
+        session = Session(Supervisor(model, n_envs=1, backend=backend))
     timeline = None
     if rrd is not None:
         from .timeline import Timeline, load_view  # Rerun only when asked for
@@ -192,7 +197,7 @@ def replay(
         if states and all(isinstance(data, P.StateSample) for _, data in states):
             columns = sample_columns([data for _, data in states])  # an adapter's own
         else:
-            columns = decode_states(states)
+            columns = decode_states(states, limits)
         stats.samples += len(states) - len(columns.errors)
         results = iter(session.admit(columns).results)
         for lineno, _, data in chunk:
@@ -227,7 +232,7 @@ def replay(
 
     def batch(lineno: int, group: str, payload) -> None:
         try:
-            answer = session.admit(decode_batch(payload, group))
+            answer = session.admit(decode_batch(payload, group, limits))
         except P.ProtocolError as err:
             return _emit(lineno, Result(error=err))
         except Exception as exc:  # noqa: BLE001 - this batch's problem, not the file's
@@ -274,34 +279,6 @@ def replay(
         timeline.close()
     stats.seconds = time.perf_counter() - started
     return stats
-
-
-def admit_recorded(session: Session, items, limits: P.Limits | None = None) -> int:
-    """Admit the states of `items` (as `read_mcap` yields them) to `session`, in their
-    order, answering nothing: what a daemon that resumes does with its recording's tail, so
-    that its session holds what it held when it died. Returns how many inputs there were."""
-    run: list[tuple[str, bytes]] = []
-    count = 0
-
-    def flush() -> None:
-        if run:
-            session.admit(decode_states(run, limits))
-            run.clear()
-
-    for _, where, payload, _ in items:
-        count += 1
-        if where.startswith("batch/"):
-            flush()
-            try:
-                session.admit(decode_batch(payload, where[len("batch/") :], limits))
-            except P.ProtocolError:  # (a batch rejected whole: nothing of it was held)
-                pass
-            continue
-        run.append((where, payload))
-        if len(run) >= CHUNK:
-            flush()
-    flush()
-    return count
 
 
 def print_error(lineno: int, err: P.ProtocolError, stream=None) -> None:
