@@ -285,6 +285,46 @@ def test_an_environment_s_events_reach_a_subscriber_that_comes_later():
     assert all(e["step"] >= episode[half]["step"] for e in events)
 
 
+def test_the_intake_outlives_a_failure_of_its_own():
+    """A fault in the thread that takes streamed states in (injected here: its first
+    hand-over to the queue raises) is logged and counted, and the states after it are
+    answered: without the guard the thread ended and no streamed state was answered again."""
+    from cep_supervisor import load_model
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    port = free_port()
+    d = Daemon(load_model("hri_disassembly"), ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+               DaemonOptions())  # fmt: skip
+    enqueue, failed = d._enqueue, []
+
+    def failing_once(items, size, query=False):
+        if not failed and not query:
+            failed.append(len(items))
+            raise RuntimeError("injected")
+        return enqueue(items, size, query)
+
+    d._enqueue = failing_once
+    d.start()
+    try:
+        with client(port) as c:
+            episode = hri_episode("cooperative-left", env="in")
+            c.watch("in")
+            time.sleep(0.3)
+            c.publish(episode[0])  # taken in by the burst that fails: never answered
+            deadline = time.monotonic() + 10
+            while not failed:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            for m in episode[1:4]:
+                c.publish(m)
+            assert [c.feedback("in", m["seq"], timeout=10)["seq"] for m in episode[1:4]] == [
+                m["seq"] for m in episode[1:4]
+            ]
+            assert c.status()[0]["internal_errors"] == 1
+    finally:
+        d.stop()
+
+
 def test_restart_mid_stream_times_out_then_goes_on():
     port = free_port()
     msgs = hri_episode("cooperative-left", env=7)

@@ -805,6 +805,7 @@ class Daemon:
             "feedback_out": self.counters["feedback_out"],
             "rejected": rejected,
             "seq_gaps": self.counters["gaps"],
+            "internal_errors": self.counters["internal_errors"],
             "environments": self.session.environments(),
             "environments_forgotten": self.counters["forgotten"],
             "restarted": self.counters["restarted"],
