@@ -211,7 +211,8 @@ def _without_counters(msg: dict) -> bytes:
 
 def in_process(envs: int, ticks: int, backend: str) -> dict[str, float]:
     """The daemon's own work per streamed sample, without Zenoh: decoding, checking,
-    evaluating `envs` environments' states per call and packing each feedback, for states in
+    evaluating `envs` environments' states per call, making their events (the kinds a daemon
+    publishes by default, `serve --events changes`) and packing each feedback, for states in
     the plain form (decoded typed, binary fields joined into batch columns) and the same
     states with their fields as lists (the full check of each), the two alternating call by
     call. Median us per sample."""
@@ -229,7 +230,8 @@ def in_process(envs: int, ticks: int, backend: str) -> dict[str, float]:
         lists.append([P.pack(m) for m in msgs])
     keys = [f"s{e}" for e in range(envs)]
     model = load_model("hri_disassembly")
-    sessions = {name: Session(Supervisor(model, backend=backend)) for name in ("p", "l")}
+    sessions = {name: Session(Supervisor(model, backend=backend), skip_events=("update",))
+                for name in ("p", "l")}  # fmt: skip
     times: dict[str, list[float]] = {"p": [], "l": []}
     for k in range(ticks):
         for name, payloads in (("p", plain[k]), ("l", lists[k])):

@@ -8,7 +8,7 @@ from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
-from cep_supervisor.engine.feedback import _distinct, _expand
+from cep_supervisor.engine.feedback import _distinct, _expand, distinct_rows
 from cep_supervisor.service import documents as D
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
@@ -23,24 +23,34 @@ def test_per_row_lists_match_a_row_by_row_build(k):
     assert len(distinct) == len({tuple(d) for d in distinct})  # each combination built once
 
 
+@pytest.mark.parametrize("k", [0, 1, 7, 64, 65, 130])
+@pytest.mark.parametrize("n", [0, 1, 2, 50])
+def test_distinct_rows_of_a_matrix_match_a_row_by_row_build(n, k):
+    masks = np.random.default_rng(n * 1000 + k).random((n, k)) < 0.2
+    masks[n // 2 :] = masks[: n - n // 2]  # (rows that repeat others)
+    distinct, index = distinct_rows(masks, lambda i: np.flatnonzero(masks[i]).tolist())
+    assert index.shape == (n,)
+    assert _expand(distinct, index) == [np.flatnonzero(row).tolist() for row in masks]
+    assert len(distinct) == len({tuple(d) for d in distinct})  # each built once
+
+
 def test_batch_lists_equal_the_per_row_views():
-    episodes = [
-        hri_episode(name, env=i)
-        for i, name in enumerate(["cooperative-left", "collaborative-right", "switch-side"])
-    ]
-    sup = Supervisor(load_model("hri_disassembly"), n_envs=3)
+    names = ["cooperative-left", "collaborative-right", "switch-side", "wrong-way"]
+    episodes = [hri_episode(names[i % 4], env=i, wait=10 + i) for i in range(24)]
+    n = len(episodes)  # (a fleet: the lists of its rows are found together)
+    sup = Supervisor(load_model("hri_disassembly"), n_envs=n)
     for k in range(min(map(len, episodes))):
         rows = [e[k]["fields"] for e in episodes]
         fb = sup.step(
-            {n: np.array([r[n] for r in rows], dtype=float) for n in rows[0]}, step=[k] * 3
+            {n: np.array([r[n] for r in rows], dtype=float) for n in rows[0]}, step=[k] * n
         )
-        assert fb.fired_lists() == [fb.fired(i) for i in range(3)]
-        assert fb.active_lists() == [fb.active(i) for i in range(3)]
+        assert fb.fired_lists() == [fb.fired(i) for i in range(n)]
+        assert fb.active_lists() == [fb.active(i) for i in range(n)]
         for distinct, index in (fb.fired_table(), fb.active_table()):
-            assert index.shape == (3,) and 0 <= index.min() and index.max() < len(distinct)
+            assert index.shape == (n,) and 0 <= index.min() and index.max() < len(distinct)
         json.dumps(D.feedback_map(fb, 0))  # plain Python types, ready for the wire
-        assert D.feedback_maps(fb, [None] * 3, [0, 1, 2]) == [
-            D.feedback_map(fb, i) for i in range(3)
+        assert D.feedback_maps(fb, [None] * n, list(range(n))) == [
+            D.feedback_map(fb, i) for i in range(n)
         ]
 
 

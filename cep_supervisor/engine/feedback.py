@@ -220,6 +220,24 @@ def _distinct(masks: list[np.ndarray], items: list, n: int, build, empty):
     return built, inverse.ravel()
 
 
+def distinct_rows(masks: np.ndarray, build) -> tuple[list, np.ndarray]:
+    """(build(i) of one row i of each distinct row of the (n, k) bool matrix `masks`, each
+    row's index into that list): the rows' bits packed into one key a row, so that finding
+    the distinct ones is one sort however many columns there are."""
+    n, width = masks.shape
+    if n <= 1 or not width:
+        return ([build(0)] if n else []), np.zeros(n, dtype=np.intp)
+    packed = np.packbits(masks, axis=1)
+    if packed.shape[1] <= 8:  # (up to 64 columns: one uint64 a row)
+        keys = np.zeros((n, 8), dtype=np.uint8)
+        keys[:, : packed.shape[1]] = packed
+        keys = keys.view(np.uint64).ravel()
+    else:
+        keys = np.ascontiguousarray(packed).view(np.dtype((np.void, packed.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return [build(i) for i in first.tolist()], inverse.ravel()
+
+
 def _expand(distinct: list, index: np.ndarray) -> list:
     """Row i's value, distinct[index[i]], for every row (the rows share the objects)."""
     return [distinct[i] for i in index.tolist()]

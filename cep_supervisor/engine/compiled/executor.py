@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..diagnose import overflow
-from ..feedback import Feedback
+from ..feedback import Feedback, distinct_rows
 from ..kernels import EvaluationError
 from ..plan import Plan
 from ..state import State
@@ -334,6 +334,7 @@ class Kernel:
         ]
         self._intervals = [(kind, name, k) for k, (kind, name) in enumerate(out.intervals)]
         self.graded = [names for names in self._names if names[3] is not None]
+        self._graded_columns = [k for k, names in enumerate(self._names) if names[3] is not None]
         # (for one row's lists: which active column is a situation, and each one's name)
         self._interval_names = [(kind == "situation", name) for kind, name in out.intervals]
         self._nan_fields: dict = {}
@@ -504,6 +505,21 @@ class _KernelFeedback(Feedback):
             situation, name = names[k]
             (situations if situation else steps).append(name)
         return {"situations": situations, "steps": steps}
+
+    # a tick's lists for every row: one per distinct row of the outputs' masks (the rows of
+    # a fleet share a few), found in one pass over the matrix rather than a pass per column
+    def fired_table(self) -> tuple[list[list[dict]], np.ndarray]:
+        executor = self._executor
+        masks = self._ob[:, executor._b_fired : executor._b_events]
+        if executor._graded_columns and masks[:, executor._graded_columns].any():
+            return super().fired_table()  # (graded values differ from row to row)
+        return distinct_rows(masks, self.fired)
+
+    def active_table(self) -> tuple[list[dict[str, list[str]]], np.ndarray]:
+        start = self._executor._b_active
+        return distinct_rows(
+            self._ob[:, start : start + len(self._executor._interval_names)], self.active
+        )
 
     def event_columns(self, skip: tuple[str, ...] = ()):
         if len(self.reward) != 1:
