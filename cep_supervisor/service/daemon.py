@@ -155,8 +155,12 @@ BURST = 4096  # the most inputs taken off a queue at once
 # array becomes float64): it takes only what fits half of --max-queue-bytes decoded.
 FAIR_SHARE = 64
 # a lock-step query whose environment has nothing held goes ahead of the queued streams: the
-# worker answers it between chunks of at most CHUNK states (a tick of a 64-environment fleet)
+# worker answers it between chunks of at most CHUNK states (a tick of a 64-environment fleet),
+# or of QUERY_CHUNK while queries went ahead in the last QUERY_WINDOW seconds (the streams'
+# ticks split in smaller ones then: what they pay so that a lock-step agent waits less)
 CHUNK = 64
+QUERY_CHUNK = 16
+QUERY_WINDOW = 0.25
 MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
@@ -301,6 +305,7 @@ class Daemon:
         self._queries = [0, 0]  # queries queued and their bytes (in _in_flight and _in_bytes)
         self._held: Counter = Counter()  # inputs held by source (in _in_flight): guarded by _room
         self._ahead: deque[_Item] = deque()  # lock-step queries that go ahead (`_enqueue`)
+        self._ahead_at = -math.inf  # when one last went ahead (monotonic s)
         self._decode_budget = max(1, self.opts.max_queue_bytes // 2)
         self._dropped = 0  # inputs taken in and left unanswered by a stop cut short
         self._callbacks = 0  # Zenoh's callbacks under way (batches, queries): guarded by _room
@@ -864,6 +869,7 @@ class Daemon:
         not for a burst of others' streams."""
         while self._ahead:
             item = self._ahead.popleft()
+            self._ahead_at = time.monotonic()
             try:
                 self._process_guarded([item])
             finally:
@@ -980,7 +986,8 @@ class Daemon:
             self._recorder.write(key, payload)
 
     def _process(self, items: list[_Item]) -> None:
-        run: list[_Item] = []  # states and queries in a row: one intake, CHUNK at most
+        run: list[_Item] = []  # states and queries in a row: one intake, a chunk at most
+        chunk = self._chunk()
         for item in items:
             if not item.recorded:  # (an input processed again alone is recorded once)
                 item.recorded = True
@@ -992,11 +999,16 @@ class Daemon:
                 self._serve_ahead()
             else:
                 run.append(item)
-                if len(run) == CHUNK:
+                if len(run) >= chunk:
                     self._states(run)
                     run = []
                     self._serve_ahead()
+                    chunk = self._chunk()
         self._states(run)
+
+    def _chunk(self) -> int:
+        """The most states answered before the queries that go ahead are looked at again."""
+        return QUERY_CHUNK if time.monotonic() - self._ahead_at < QUERY_WINDOW else CHUNK
 
     def _states(self, run: list[_Item]) -> None:
         """Answer states and queries, in their order (rejected ones on errors)."""
