@@ -1037,6 +1037,38 @@ def test_a_forgotten_batch_group_releases_its_event_publisher():
         assert c.status()[0]["event_publishers"] == 0
 
 
+def test_streamed_feedback_publishers_are_bounded_and_go_with_their_environments(monkeypatch):
+    """Streamed feedback goes out through a publisher of its environment's key for the first
+    MAX_FEEDBACK_PUBLISHERS environments (here 2 of 4), the rest through `put`: every state is
+    answered either way, and a forgotten environment's publisher is released."""
+    from cep_supervisor.service import daemon as service
+
+    monkeypatch.setattr(service, "MAX_FEEDBACK_PUBLISHERS", 2)
+    port = free_port()
+    d = service.Daemon(
+        load_model("hri_disassembly"),
+        ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+        service.DaemonOptions(env_idle_timeout=1.0),
+    )
+    d.start()
+    try:
+        with client(port) as c:
+            envs = [f"fp{e}" for e in range(4)]
+            for env in envs:
+                c.watch(env)
+            time.sleep(0.3)
+            for k in range(3):
+                for env in envs:
+                    c.publish(hri_episode("wrong-way", env=env)[k])
+            for env in envs:
+                assert [c.feedback(env, k, timeout=10)["seq"] for k in range(3)] == [0, 1, 2]
+            assert d.status()["feedback_publishers"] == 2
+            until(lambda: d.status()["environments"] == 0, what="forgetting")
+            assert d.status()["feedback_publishers"] == 0
+    finally:
+        d.stop()
+
+
 # --------------------------------------------------------------------------- 7. safe defaults
 def test_a_zenoh_config_file_keeps_the_safe_defaults_it_leaves_unset(tmp_path):
     bare = tmp_path / "bare.json5"

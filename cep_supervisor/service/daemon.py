@@ -162,6 +162,7 @@ CHUNK = 64
 QUERY_CHUNK = 16
 QUERY_WINDOW = 0.25
 MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
+MAX_FEEDBACK_PUBLISHERS = 4096  # environments whose streamed feedback has a publisher
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
 PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
@@ -335,6 +336,7 @@ class Daemon:
         self._started = time.time()
         self.z: zenoh.Session | None = None
         self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
+        self._feedback_publishers: dict[str, zenoh.Publisher] = {}  # streamed feedback, by env
         self._env_events: zenoh.Publisher | None = None  # on every env's events key (matching)
         self._worker: threading.Thread | None = None
         self._intake: threading.Thread | None = None
@@ -594,7 +596,10 @@ class Daemon:
         if self.opts.snapshot:  # what it holds once it answered all it took in
             self._write_snapshot()
         with self._busy:  # nothing is evaluated or answered while it closes
-            for publisher in self._event_publishers.values():
+            for publisher in [
+                *self._event_publishers.values(),
+                *self._feedback_publishers.values(),
+            ]:
                 publisher.undeclare()
             if self._recorder is not None:
                 self._recorder.close()
@@ -821,6 +826,7 @@ class Daemon:
             "queue_peak": self._queue_peak,
             "batch_groups": len(self.session.groups),
             "event_publishers": len(self._event_publishers),
+            "feedback_publishers": len(self._feedback_publishers),
             "latency_ms": {
                 q: float(np.percentile(lat, int(q[1:]))) if len(lat) else None
                 for q in ("p50", "p90", "p99")
@@ -931,6 +937,9 @@ class Daemon:
             live = {self.keys.batch(group, "events") for group in self.session.groups}
             for key in [k for k in self._event_publishers if k not in live]:
                 self._event_publishers.pop(key).undeclare()  # (a forgotten group's)
+            envs = self.session.slots
+            for key in [k for k in self._feedback_publishers if k not in envs]:
+                self._feedback_publishers.pop(key).undeclare()  # (a forgotten environment's)
         self._next_sweep = time.monotonic() + self._sweep_every
         if forgotten >= 1024:
             _give_back_memory()
@@ -980,6 +989,20 @@ class Daemon:
     def _put(self, key: str, payload: bytes) -> None:
         # block rather than drop when Zenoh's queues are full: every answer must arrive
         self.z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _put_feedback(self, env_key: str, key: str, payload: bytes) -> None:
+        """A streamed state's feedback, through a publisher of its environment's key (half
+        the cost of a `put` that names the key each time) for the first MAX_FEEDBACK_PUBLISHERS
+        environments that stream; the others' through `put`. A forgotten environment's goes."""
+        publisher = self._feedback_publishers.get(env_key)
+        if publisher is None:
+            if len(self._feedback_publishers) >= MAX_FEEDBACK_PUBLISHERS:
+                return self._put(key, payload)
+            publisher = self._feedback_publishers[env_key] = self.z.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        publisher.put(payload)
+        return None
 
     def _record(self, key: str, payload: bytes) -> None:
         if self._recorder is not None:
@@ -1040,7 +1063,7 @@ class Daemon:
         if item.query is not None:
             self._reply(item, payload)
         else:
-            self._put(key, payload)
+            self._put_feedback(env_key, key, payload)
         item.answered = True
         self._record(key, payload)
         for ev in result.events:  # the session left out the kinds not published
