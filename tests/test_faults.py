@@ -181,14 +181,14 @@ def test_the_daemon_answers_every_input_when_answering_one_fails(monkeypatch):
         ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]),
         DaemonOptions(),
     )
-    real_put = d._put
+    real_put = d._put_feedback
 
-    def put(key, payload):
+    def put(env_key, key, payload):
         if key == "cep/boom/feedback":
             raise zenoh.ZError("injected")
-        real_put(key, payload)
+        real_put(env_key, key, payload)
 
-    monkeypatch.setattr(d, "_put", put)
+    monkeypatch.setattr(d, "_put_feedback", put)
     d.start()
     feedback, errors = [], []
     try:

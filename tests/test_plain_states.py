@@ -130,6 +130,60 @@ def test_plain_states_are_answered_as_the_full_check_answers_them(seed, order, m
     assert sum(fb is not None for fb, *_ in got) > len(entries) / 2
 
 
+def list_variant(msg: dict, rng: np.random.Generator) -> dict:
+    """The state with its fields as lists (a hand-written client's form), or one of the ways
+    such a state's lists may differ from the last one's, or be wrong."""
+    fields = {k: P.decode_native(v).tolist() for k, v in msg["fields"].items()}
+    kind = rng.integers(0, 24)
+    if kind == 0:
+        fields["tcp"] = [float("nan"), float("inf"), -0.0]  # any float64 is a value
+    elif kind == 1:
+        fields["tcp"] = [0, 0.5, 1]  # ints in a list
+    elif kind == 2:
+        fields["tcp"] = [0.1, None, 0.3]  # nil in a list
+    elif kind == 3:
+        fields["keypoints"] = fields["keypoints"][:-1] + [fields["keypoints"][-1][:2]]  # ragged
+    elif kind == 4:
+        fields["force"] = []  # empty
+    elif kind == 5:
+        fields["force"] = [[[[[[0.5]]]]]]  # nested past the dimensions allowed
+    elif kind == 6:
+        fields["force"] = [True, 0.5, 0.5]  # a bool is no number
+    elif kind == 7:
+        fields["force"] = [0.5] * 5000  # long: read by the full check's rule
+    elif kind == 8:
+        fields["target"] = [[0.1, 0.2]]  # another shape
+    elif kind == 9:
+        fields["keypoints"] = P.encode_array(np.asarray(fields["keypoints"]))  # a mix of forms
+    return dict(msg, fields=fields)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_states_with_lists_are_answered_as_the_full_check_answers_them(seed):
+    """States whose fields are lists, lone (as a lock-step agent sends them) and in runs: a
+    layout seen before is read in place (`intake._Template`), every other one decoded; the
+    answers are the full check's, one by one."""
+    rng = np.random.default_rng(seed)
+    streams = [
+        [list_variant(m, rng) for m in hri_episode(name, env=f"l{i}", wait=5 + i)]
+        for i, name in enumerate(list(SCENARIOS) * 2)
+    ]
+    entries = []
+    while any(streams):
+        live = [s for s in streams if s]
+        m = live[rng.integers(len(live))].pop(0)
+        entries.append((str(m["env"]), m))
+    expected, expected_counters = reference(entries)
+    s, got, k = session(), [], 0
+    while k < len(entries):
+        size = 1 if rng.random() < 0.7 else int(rng.integers(2, 20))
+        got += [described(r) for r in answered(s, entries[k : k + size])]
+        k += size
+    assert got == expected
+    assert s.counters == expected_counters
+    assert sum(fb is not None for fb, *_ in got) > len(entries) / 2
+
+
 def test_plain_states_of_one_environment_take_one_tick_each():
     """Two states of one environment in a call are two ticks, in order; the second is not a
     repeat of the first."""

@@ -238,7 +238,7 @@ def _plain_fields(states: list, limits: Limits):
     if not states:
         return {}, {}, []
     raws = [s.fields for s in states]
-    columns = _Template.columns(raws, limits) if len(raws) > 1 else None
+    columns = _Template.columns(raws, limits)
     if columns is not None:
         return columns, {}, []
     decode = _fields_decoder(limits.max_fields).decode
@@ -272,18 +272,28 @@ def _plain_fields(states: list, limits: Limits):
 
 class _Template:
     """The bytes of one plain state's fields, and where in them each value is (a binary
-    array's data, a float64): another state's fields that are the same bytes but there hold
-    the same fields of the same shapes, each with its own values there. The first state's
-    fields are decoded and checked in full; the others are compared, not decoded."""
+    array's data, a float64, the float64s of a list): another state's fields that are the
+    same bytes but there hold the same fields of the same shapes, each with its own values
+    there. The first state's fields are decoded and checked in full; the others are
+    compared, not decoded."""
 
     def __init__(self, raw: bytes, fields: dict, values: dict):
         self.raw, self.fields, self.values = raw, fields, values  # name -> (start, dtype, shape)
         fixed = np.ones(len(raw), dtype=bool)
-        for start, dtype, shape in values.values():
-            fixed[start : start + np.dtype(dtype).itemsize * math.prod(shape)] = False
+        self.gathers = {}  # name -> the bytes of a list's values, in order
+        for name, (start, dtype, shape) in values.items():
+            size = np.dtype(dtype).itemsize
+            if isinstance(start, np.ndarray):  # a list: each value's first byte
+                self.gathers[name] = (start[:, None] + np.arange(size)).ravel()
+                fixed[self.gathers[name]] = False
+            else:
+                fixed[start : start + size * math.prod(shape)] = False
         self.fixed, self.bytes = fixed, np.frombuffer(raw, dtype=np.uint8)
 
     _last: dict = {}  # limits -> the template of the last run
+    # (limits, bytes) -> the template of lone states of that size (None: none can be made), a
+    # few of them, the least recently used going first: lock-step agents send one layout each
+    _lone: dict = {}
 
     def holds(self, raw: bytes) -> bool:
         """Whether these fields' bytes are the template's but for the values."""
@@ -295,27 +305,89 @@ class _Template:
             fields = _fields_decoder(limits.max_fields).decode(raw)
         except (msgspec.DecodeError, RecursionError):
             return None
-        for value in fields.values():  # (one row: the checks of a run's column)
-            if isinstance(value, _Array) and _joined([value], limits) is None:
-                return None
         values = _value_places(raw)
         if values is None or set(values) - set(fields):
             return None
+        for name, value in fields.items():  # (one row: the checks of a run's column)
+            if isinstance(value, _Array) and _joined([value], limits) is None:
+                return None
+            if type(value) is list:  # the full check's rule, and the shape found here
+                try:
+                    if P.decode_array(value, name, limits).shape != values[name][2]:
+                        return None
+                except ProtocolError:
+                    return None
         return cls(raw, fields, values)
+
+    @classmethod
+    def _of_lone(cls, first: bytes, limits: Limits) -> _Template | None:
+        """The template of a lone state's fields (a small one's: a lock-step agent's)."""
+        if len(first) > _LONE_BYTES:
+            return None
+        lone, slot = cls._lone, (limits.max_fields, limits.max_array_elements, len(first))
+        template = lone.pop(slot, _UNSEEN)
+        if template is _UNSEEN or (template is not None and not template.holds(first)):
+            template = cls.of(first, limits)
+        lone[slot] = template  # (the newest)
+        while len(lone) > _LONE_TEMPLATES:
+            del lone[next(iter(lone))]
+        if template is not None and template.lone is None:
+            template.lone = template._by_dtype()
+        return template
+
+    lone = None  # (a lone state's template: its values read a dtype at a time, `_by_dtype`)
+
+    def _by_dtype(self) -> tuple:
+        """How a lone state's values are read a dtype at a time, not a field at a time (a
+        dozen numpy calls less): ((dtype, the bytes of its values in order), ...) and, per
+        field, (which of them, its first value and its end there, its shape) or None for
+        nil."""
+        gathers: dict[str, list] = {}
+        places = {}
+        for name in self.fields:
+            place = self.values.get(name)
+            if place is None:
+                places[name] = None
+                continue
+            start, dtype, shape = place
+            size, count = np.dtype(dtype).itemsize, math.prod(shape)
+            index = self.gathers.get(name)
+            if index is None:
+                index = np.arange(start, start + size * count)
+            parts = gathers.setdefault(dtype, [])
+            lo = sum(len(part) for part in parts) // size
+            parts.append(index)
+            places[name] = (list(gathers).index(dtype), lo, lo + count, shape)
+        groups = tuple((dtype, np.concatenate(parts)) for dtype, parts in gathers.items())
+        return groups, places
 
     @classmethod
     def columns(cls, raws: list, limits: Limits) -> dict | None:
         """The fields of states whose fields are the first's but for their values, as
         columns; None where they are not (or the first's are not what it takes)."""
         first, k = bytes(raws[0]), len(raws)
-        if list(map(len, raws)).count(len(first)) != k:
-            return None
-        key = (limits.max_fields, limits.max_array_elements)
-        template = cls._last.get(key)  # (a stream sends one layout run after run)
-        if template is None or len(template.raw) != len(first) or not template.holds(first):
-            template = cls._last[key] = cls.of(first, limits)
+        if k == 1:
+            template = cls._of_lone(first, limits)
             if template is None:
                 return None
+        else:
+            if list(map(len, raws)).count(len(first)) != k:
+                return None
+            key = (limits.max_fields, limits.max_array_elements)
+            template = cls._last.get(key)  # (a stream sends one layout run after run)
+            if template is None or len(template.raw) != len(first) or not template.holds(first):
+                template = cls._last[key] = cls.of(first, limits)
+                if template is None:
+                    return None
+        if k == 1:
+            groups, places = template.lone
+            buffer = np.frombuffer(first, dtype=np.uint8)
+            read = [buffer[index].view(dtype).astype(np.float64) for dtype, index in groups]
+            return {
+                name: np.full(1, _NAN) if place is None
+                else read[place[0]][place[1] : place[2]].reshape((1, *place[3]))
+                for name, place in places.items()
+            }  # fmt: skip
         rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(k, len(first))
         if ((rows != template.bytes).any(axis=0) & template.fixed).any():
             return None
@@ -326,16 +398,30 @@ class _Template:
                 out[name] = np.full(k, _NAN)
                 continue
             start, dtype, shape = place
-            size = np.dtype(dtype).itemsize * math.prod(shape)
-            block = np.ascontiguousarray(rows[:, start : start + size])
+            gather = template.gathers.get(name)
+            if gather is not None:
+                block = rows.take(gather, axis=1)
+            else:
+                size = np.dtype(dtype).itemsize * math.prod(shape)
+                block = np.ascontiguousarray(rows[:, start : start + size])
             out[name] = block.view(dtype).reshape((k, *shape)).astype(np.float64)
         return out
 
 
+_UNSEEN = object()
+_LONE_BYTES = 1 << 16  # lone states' fields of at most this many bytes get a template
+_LONE_TEMPLATES = 16
+# a template reads at most this many float64s of lists in place (its index of their bytes
+# is 64 bytes a value): a state of longer lists is decoded, where numpy's reading dominates
+_LIST_VALUES = 1 << 16
+
+
 def _value_places(raw: bytes) -> dict | None:
     """Where each field's value is in the msgpack bytes of a fields map: name -> (first
-    byte, dtype, shape) of a binary array's data or a float64 (big-endian); None for a form
-    this does not read (a value as an int, a float32, ...). Nil has no place (it is NaN)."""
+    byte, dtype, shape) of a binary array's data or a float64 (big-endian), or (the first
+    byte of each float64, ">f8", shape) of a rectangular list of them; None for a form this
+    does not read (a value as an int, a float32, ...). Nil has no place (it is NaN)."""
+    room = _LIST_VALUES  # (the float64s of lists read in place, in all)
     try:
         n, at = _header(raw, 0, _MAPS)
         out = {}
@@ -345,6 +431,14 @@ def _value_places(raw: bytes) -> dict | None:
                 at += 1
             elif raw[at] == 0xCB:  # float64
                 out[name], at = (at + 1, ">f8", ()), at + 9
+            elif 0x90 <= raw[at] <= 0x9F or raw[at] in (0xDC, 0xDD):  # a list
+                found = _list_places(raw, at, 1, room)
+                if found is None:
+                    return None
+                starts, shape, at = found
+                room -= math.prod(shape)
+                out[name] = (np.concatenate([np.arange(r.start, r.stop, r.step) for r in starts]),
+                             ">f8", shape)  # fmt: skip
             else:
                 entries, at = _header(raw, at, _MAPS)
                 dtype = shape = start = None
@@ -371,6 +465,31 @@ def _value_places(raw: bytes) -> dict | None:
         return out if at == len(raw) else None
     except (IndexError, KeyError, UnicodeDecodeError):
         return None
+
+
+def _list_places(raw: bytes, at: int, depth: int, room: int):
+    """(ranges of the first bytes of the float64s of the list at `at`, its shape, where what
+    follows begins) for a rectangular list of float64s nested at most MAX_DIMS deep, of at
+    most `room` of them; None for any other list (an empty one, an int in it, ...)."""
+    count, at = _header(raw, at, _ARRAYS)
+    if not count or depth > MAX_DIMS or count > room:
+        return None
+    if raw[at] == 0xCB:  # numbers: float64s, 9 bytes apart
+        end = at + 9 * count
+        if raw[at:end:9] != b"\xcb" * count:
+            return None
+        return [range(at + 1, end, 9)], (count,), end
+    starts, inner = [], None
+    for _ in range(count):
+        if not (0x90 <= raw[at] <= 0x9F or raw[at] in (0xDC, 0xDD)):
+            return None
+        found = _list_places(raw, at, depth + 1, room)
+        if found is None or (inner is not None and found[1] != inner):
+            return None
+        part, inner, at = found
+        starts += part
+        room -= math.prod(inner)
+    return starts, (count, *inner), at
 
 
 # msgpack headers: (first byte, last byte or None, length bytes) of the maps, arrays, bins
