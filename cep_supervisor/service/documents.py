@@ -36,6 +36,7 @@ OPTIONAL = frozenset({"shaping"})
 RESTARTED = "restarted"
 EVENT = ("kind", "element", "name", "episode", "step", "t", "env")
 _DTYPES = {"int": np.int64, "float": np.float64, "bool": bool}
+_KINDS = {"int": "iu", "float": "f", "bool": "b"}  # numpy's kinds that tolist() gives as such
 _TERMINATE_BY_CODE = np.array(TERMINATE_NAMES, dtype=object)
 
 
@@ -84,7 +85,10 @@ def _values(fb, key: str, kind: str, attr: str, env: list, seq: list):
             get = fb.fired if attr == "fired" else fb.active
             return [get(i) for i in range(len(fb))]
         return fb.fired_lists() if attr == "fired" else fb.active_lists()
-    return getattr(fb, attr).astype(_DTYPES[kind]).tolist()
+    column = getattr(fb, attr)
+    if column.dtype.kind not in _KINDS[kind]:  # (a copy only where the type changes)
+        column = column.astype(_DTYPES[kind])
+    return column.tolist()
 
 
 def feedback_maps(fb, seq: list, env: list, detail: bool = True) -> list[dict]:

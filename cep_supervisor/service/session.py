@@ -495,9 +495,16 @@ class Session:
             slots = np.array([self.slot(columns.key[i]) for i in rows.tolist()], dtype=np.int64)
         seq, reset = columns.seq[rows], columns.reset[rows]
         self._resize(int(slots.max(initial=0)) + 1, grow=True)
-        last = np.where(slots >= 0, self._last[np.maximum(slots, 0)], _NO_SEQ)
-        self._seen[slots[slots >= 0]] = self._now  # it sent something, accepted or not
-        heard = self._heard[np.maximum(slots, 0)] | (slots < 0)
+        refused = slots < 0
+        if refused.any():  # (new environments past max_envs: no row of their own)
+            held = np.maximum(slots, 0)
+            last = np.where(refused, _NO_SEQ, self._last[held])
+            self._seen[slots[~refused]] = self._now
+            heard = self._heard[held] | refused
+        else:
+            last = self._last[slots]
+            self._seen[slots] = self._now  # it sent something, accepted or not
+            heard = self._heard[slots]
         if not heard.all():  # first contacts (once: a half checked again is none)
             if answer.fresh is None:
                 answer.fresh = np.zeros(len(columns), dtype=bool)
@@ -508,7 +515,6 @@ class Session:
             episode = columns.episode[rows]
             known &= ~(reset & (episode != self._episode[np.maximum(slots, 0)]))
         repeat = known & (seq <= last)
-        refused = slots < 0
         reasons = self._shape_problems(columns, rows, slots)
         for j in np.flatnonzero(repeat | refused).tolist() + list(reasons):
             i = int(rows[j])
