@@ -195,22 +195,21 @@ def _logged(proc, event: str, seconds: float = 60.0) -> None:
             return
 
 
-def test_a_standby_takes_over_from_a_daemon_killed_mid_episode(tmp_path):
-    """A daemon and a standby of the same --id share the snapshot and the recording; the
-    standby connects to the active one and serves nothing while its token is there. `kill -9`
-    of the active one mid-episode: the standby resumes from the files and answers the rest of
-    every episode as a daemon that never died."""
+def standby_takes_over(tmp_path, agent, active: list, standby: list) -> None:
+    """A daemon (Zenoh options `active`) and a standby (`standby`) of the same --id share the
+    snapshot and the recording; the standby serves nothing while the active one's token is
+    there. `kill -9` of the active one mid-episode: the standby resumes from the files and
+    answers the rest of every episode, to the client `agent()` opens, as a daemon that never
+    died."""
     episodes = [hri_episode(name, env=i) for i, name in enumerate(SCENARIOS)]
     want = expected_feedback([m for e in episodes for m in e])
     longest = max(map(len, episodes))
     snap, record = tmp_path / "state.snapshot", tmp_path / "run.mcap"
     shared = ["--snapshot", str(snap), "--snapshot-every", "0.5", "--record-flush", "0.1",
               "--record", str(record)]  # fmt: skip
-    active, standby = free_port(), free_port()
-    with daemon(*shared, port=active, sid="duo") as (proc, _):
-        c = SupervisorClient(connect=[f"tcp/127.0.0.1:{active}", f"tcp/127.0.0.1:{standby}"])
-        with c, daemon(*shared, "--standby", "--log-level", "info", "--listen",
-                       f"tcp/127.0.0.1:{standby}", "--connect", f"tcp/127.0.0.1:{active}",
+    with daemon(*shared, *active, sid="duo") as (proc, _):
+        c = agent()
+        with c, daemon(*shared, *standby, "--standby", "--log-level", "info",
                        sid="duo") as (second, _):  # fmt: skip
             c.wait_for_supervisor(timeout=20)
             for env in range(len(episodes)):
@@ -229,3 +228,15 @@ def test_a_standby_takes_over_from_a_daemon_killed_mid_episode(tmp_path):
     differing = [key for key, fb in after.items() if fb != want[key]]
     assert not differing, f"{len(differing)} answers differ after the take-over"
     assert not any("restarted" in fb for fb in after.values())
+
+
+def test_a_standby_takes_over_from_a_daemon_killed_mid_episode(tmp_path):
+    """The standby connects to the active daemon and listens on an endpoint of its own; the
+    agent connects to both."""
+    active, standby = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    standby_takes_over(
+        tmp_path,
+        lambda: SupervisorClient(connect=[active, standby]),
+        ["--listen", active],
+        ["--listen", standby, "--connect", active],
+    )

@@ -30,6 +30,7 @@ import zenoh  # noqa: E402
 from cryptography import x509  # noqa: E402
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
 from test_daemon import batch_message  # noqa: E402
+from test_resume import standby_takes_over  # noqa: E402
 from zenoh_helpers import free_port, serve_command  # noqa: E402
 
 from cep_supervisor.adapters.sim.scripted import hri_episode  # noqa: E402
@@ -278,6 +279,27 @@ def test_an_identity_the_access_control_does_not_name_gets_nothing(net):
         with pytest.raises(SupervisorUnavailable):
             c.evaluate(hri_episode("wrong-way", env=12)[0], timeout=1.0)
         assert c.supervisors(timeout=1.0) == []
+
+
+# --------------------------------------------------------------------------- a standby
+def test_a_standby_behind_the_deployment_s_router_takes_over(tmp_path):
+    """The deployment's router (`supervisor.json5`) opened apart from the daemons (in the
+    test's process), the daemon and its standby its clients (`supervisor-connect.json5`):
+    the access control lets the standby watch the active daemon's token, so that it takes
+    over after a `kill -9` (where the daemon is the router, the agents' router dies with
+    it)."""
+    dep = make_deployment(tmp_path / "dep", ["agent1"], host="127.0.0.1", port=free_port(),
+                          acl=ACL)  # fmt: skip
+    behind = ["--zenoh-config", str(dep.supervisor_connect_config)]
+    with open_dict(read_config(dep.supervisor_config)):
+        standby_takes_over(
+            tmp_path,
+            lambda: SupervisorClient(
+                options=ZenohOptions(config_file=str(dep.agent_configs["agent1"]))
+            ),
+            behind,
+            behind,
+        )
 
 
 # --------------------------------------------------------------------------- the files

@@ -34,7 +34,7 @@ def serve_command(*args) -> list[str]:
 def daemon(*args, port=None, record=None, sid="test"):
     port = port or free_port()
     cmd = serve_command("--id", sid, "--log-level", "warning", *args)
-    if not any(a in ("--connect", "--zenoh-config") for a in args):
+    if not any(a in ("--connect", "--listen", "--zenoh-config") for a in args):
         cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
     if record:
         cmd += ["--record", str(record)]

@@ -11,7 +11,9 @@ What it makes, and why:
   listens on a TLS endpoint only; agents run in *client* mode and connect to it. In this
   topology every message between two agents passes through the supervisor's router, which is
   where the access control is enforced: it only sees what passes through it, so agents must not
-  be able to talk to each other directly (client mode, scouting off).
+  be able to talk to each other directly (client mode, scouting off). A router of its own
+  may run that config instead, with the supervisor's daemons its clients: a standby
+  (`serve --standby`) needs that, since a router that dies takes every link with it.
 
 The access control follows the supervisor's protocol (docs/protocol.md): only the
 supervisor identity answers (feedback, events, errors, replies, its liveliness token) and
@@ -333,9 +335,14 @@ def acl_config(
             [*evaluate(all_envs), status],
         ),
         _rule("sup-in-token", ["liveliness_token"], "ingress", [sup]),
+        # a standby (`serve --standby`) watches the token of the daemon it stands by for: its
+        # liveliness subscriber (history included: an interest, not a liveliness query) in,
+        # the tokens out
+        _rule("sup-in-liveliness", ["declare_liveliness_subscriber"], "ingress", [sup]),
         # --- what the router may pass out to a supervisor identity
         _rule("sup-out-states", ["put"], "egress", states(all_envs, all_groups)),
         _rule("sup-out-queries", ["query"], "egress", [*evaluate(all_envs), status]),
+        _rule("sup-out-token", ["liveliness_token"], "egress", [sup]),  # (to a standby)
         # subscriptions of agents to answers: a remote supervisor's publishers learn whether
         # anyone listens (the supervisor makes batch events only when someone does)
         _rule(
