@@ -249,3 +249,42 @@ def test_batch_event_messages_are_the_events_as_messages(seed, n):
         for skip in ((), ("update",)):
             want = [D.event_map(e, ids[e.env]) for e in fb.events(skip)]
             assert [e for row in D.event_maps(fb, ids, skip) for e in row] == want, (k, skip)
+
+
+@pytest.mark.parametrize("detail", [True, False])
+def test_a_large_batch_answers_as_its_lists_whatever_its_rows(detail):
+    """A batch of 700 environments (past the 512 rows of msgpack's smallest array16 answers
+    and the rows gathered by numpy), some of its rows rejected (a repeated seq, a step that is
+    no number) and a field missing in some: its packed answer is byte for byte the packing of
+    the per-row lists, and a batch without `reset` answers as one whose `reset` is all false."""
+    from conftest import admit_batch
+
+    from cep_supervisor.service import protocol as P
+    from cep_supervisor.service.session import Session
+
+    n, ticks = 700, 12
+    streams = random_streams(7, n, ticks)
+    rng = np.random.default_rng(7)
+    sessions = [Session(Supervisor(MODEL)) for _ in range(3)]  # packed, lists, reset given
+    for k in range(ticks):
+        rows = [s[k] for s in streams]
+        fields = {name: np.stack([r[0][name] for r in rows]) for name in rows[0][0]}
+        fields["force"][rng.random(n) < 0.1] = np.nan  # missing in some rows
+        seq = np.full(n, k)
+        seq[rng.random(n) < 0.05] = max(k - 1, 0)  # repeats (none on the first tick)
+        step = np.array([r[1] for r in rows], dtype=np.float64)
+        step[rng.random(n) < 0.02] = np.nan  # rejected: not finite
+        msg = P.batch_state_message(list(range(n)), [r[2] for r in rows], np.zeros(n), seq,
+                                    fields, detail=detail)  # fmt: skip
+        msg["step"] = P.encode_array(step)
+        given = dict(msg, reset=[False] * n)
+        del msg["reset"]
+        packed, errors, _ = admit_batch(sessions[0], P.pack(msg), packed=True)
+        lists, list_errors, _ = admit_batch(sessions[1], P.pack(msg))
+        assert ("fired" in lists) == detail
+        assert P.pack_map(packed) == P.pack(lists), k
+        assert [e.message() for e in errors] == [e.message() for e in list_errors]
+        again, again_errors, _ = admit_batch(sessions[2], P.pack(given))
+        assert P.pack(again) == P.pack(lists), k
+        assert [e.message() for e in again_errors] == [e.message() for e in errors]
+    assert any(errors) and len(lists["env"]) < n  # rows were rejected, the rest answered

@@ -136,9 +136,16 @@ def packed_rows(distinct: list, index: np.ndarray) -> Packed:
     batch's `fired` and `active` lists, thousands of rows of a few distinct values."""
     import msgpack
 
-    parts = [pack(value) for value in distinct]
     header = msgpack.Packer().pack_array_header(len(index))
-    return Packed(header + b"".join([parts[i] for i in index.tolist()]))
+    return Packed(header + _joined_rows([pack(value) for value in distinct], index))
+
+
+def _joined_rows(parts: list[bytes], index: np.ndarray) -> bytes:
+    """b"".join(parts[i] for i in index), the rows gathered by numpy (an object array's
+    fancy index), not a Python loop over them."""
+    pieces = np.empty(len(parts), dtype=object)
+    pieces[:] = parts
+    return b"".join(pieces[index].tolist())
 
 
 def _joined(tables: list[tuple[list, np.ndarray]]) -> tuple[list, np.ndarray]:

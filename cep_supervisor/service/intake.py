@@ -517,10 +517,10 @@ def decode_batch(payload, group: str, limits: Limits | None = None) -> Columns:
         for k in ("episode", "step", "seq", "t")
     }
     reset = msg.get("reset")
-    if reset is None:
-        reset = [False] * n
     # type sets rather than a Python loop per row: msgpack gives exact bool, int, str, None
-    if not isinstance(reset, list) or len(reset) != n or not set(map(type, reset)) <= _FLAGS:
+    if reset is None:
+        reset = np.zeros(n, dtype=bool)
+    elif not isinstance(reset, list) or len(reset) != n or not set(map(type, reset)) <= _FLAGS:
         raise ProtocolError(P.BAD_TYPE, f"field 'reset' must be an array of {n} booleans")
     detail = msg.get("detail", True)
     if not isinstance(detail, bool):

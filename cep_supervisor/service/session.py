@@ -378,8 +378,8 @@ class Session:
                     seen = set()
                 bursts[-1].append(i)
                 seen.add(columns.key[i])
-        for rows in bursts:
-            rows = np.asarray(rows, dtype=np.intp)
+        for rows in bursts:  # (all of them: range(n), made at C speed)
+            rows = np.arange(n) if type(rows) is range else np.asarray(rows, dtype=np.intp)
             self._answer(columns, rows, None if slots is None else slots[rows], answer)
         return answer
 
