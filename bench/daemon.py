@@ -23,6 +23,7 @@ each of the engine's executors (`--backends numpy compiled`).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import socket
@@ -381,7 +382,12 @@ def batch_payloads(n: int, batches: int, detail: bool, first_env: int = 0) -> li
 
 def batched(z: zenoh.Session, state_key: str, feedback_key: str, payloads: list[bytes]) -> dict:
     """Env-samples per second with at most 4 batches in flight; the client decodes each
-    answer, as an agent would."""
+    answer, as an agent would, one that froze its heap after start-up as `serve` does
+    (`gc.freeze()`, docs/performance.md): a detailed answer is some 16,000 lists and maps,
+    whose decoding sets off the collector's full passes, which would otherwise walk all
+    that this process holds from the rows before (the engine of the in-process row)."""
+    gc.collect()
+    gc.freeze()
     done = []
     cv = threading.Condition()
 
