@@ -361,6 +361,17 @@ class _Template:
         groups = tuple((dtype, np.concatenate(parts)) for dtype, parts in gathers.items())
         return groups, places
 
+    def _lone_columns(self, first: bytes) -> dict:
+        """The fields of one state that this template holds, as columns of one row."""
+        groups, places = self.lone
+        buffer = np.frombuffer(first, dtype=np.uint8)
+        read = [buffer[index].view(dtype).astype(np.float64) for dtype, index in groups]
+        return {
+            name: np.full(1, _NAN) if place is None
+            else read[place[0]][place[1] : place[2]].reshape((1, *place[3]))
+            for name, place in places.items()
+        }  # fmt: skip
+
     @classmethod
     def columns(cls, raws: list, limits: Limits) -> dict | None:
         """The fields of states whose fields are the first's but for their values, as
@@ -368,26 +379,15 @@ class _Template:
         first, k = bytes(raws[0]), len(raws)
         if k == 1:
             template = cls._of_lone(first, limits)
+            return None if template is None else template._lone_columns(first)
+        if list(map(len, raws)).count(len(first)) != k:
+            return None
+        key = (limits.max_fields, limits.max_array_elements)
+        template = cls._last.get(key)  # (a stream sends one layout run after run)
+        if template is None or len(template.raw) != len(first) or not template.holds(first):
+            template = cls._last[key] = cls.of(first, limits)
             if template is None:
                 return None
-        else:
-            if list(map(len, raws)).count(len(first)) != k:
-                return None
-            key = (limits.max_fields, limits.max_array_elements)
-            template = cls._last.get(key)  # (a stream sends one layout run after run)
-            if template is None or len(template.raw) != len(first) or not template.holds(first):
-                template = cls._last[key] = cls.of(first, limits)
-                if template is None:
-                    return None
-        if k == 1:
-            groups, places = template.lone
-            buffer = np.frombuffer(first, dtype=np.uint8)
-            read = [buffer[index].view(dtype).astype(np.float64) for dtype, index in groups]
-            return {
-                name: np.full(1, _NAN) if place is None
-                else read[place[0]][place[1] : place[2]].reshape((1, *place[3]))
-                for name, place in places.items()
-            }  # fmt: skip
         rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(k, len(first))
         if ((rows != template.bytes).any(axis=0) & template.fixed).any():
             return None
