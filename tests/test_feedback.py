@@ -8,7 +8,7 @@ from conftest import HEADER, clock_model, condition
 
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import hri_episode
-from cep_supervisor.engine.feedback import _distinct, _expand, distinct_rows
+from cep_supervisor.engine.feedback import _expand, distinct_rows
 from cep_supervisor.service import documents as D
 
 pytestmark = pytest.mark.usefixtures("backend")  # on both executors
@@ -18,7 +18,8 @@ pytestmark = pytest.mark.usefixtures("backend")  # on both executors
 def test_per_row_lists_match_a_row_by_row_build(k):
     rng = np.random.default_rng(k)
     masks = [rng.random(50) < 0.3 for _ in range(k)]
-    distinct, index = _distinct(masks, list(range(k)), 50, lambda chosen: chosen, [])
+    matrix = np.column_stack(masks)
+    distinct, index = distinct_rows(matrix, lambda i: [j for j in range(k) if matrix[i, j]])
     assert _expand(distinct, index) == [[j for j in range(k) if masks[j][i]] for i in range(50)]
     assert len(distinct) == len({tuple(d) for d in distinct})  # each combination built once
 

@@ -114,17 +114,7 @@ class Feedback:
         if any(isinstance(value, np.ndarray) for _, _, value, _ in self._fired):
             n = len(self)  # graded values differ from row to row: a list each
             return [self.fired(i) for i in range(n)], np.arange(n)
-        entries = [
-            {"solution": sol, "condition": cond, "value": value}
-            for sol, cond, value, _ in self._fired
-        ]
-        return _distinct(
-            [mask for *_, mask in self._fired],
-            entries,
-            len(self),
-            lambda chosen: [dict(e) for e in chosen],
-            [],
-        )
+        return distinct_rows(_matrix([mask for *_, mask in self._fired], len(self)), self.fired)
 
     def active_lists(self) -> list[dict[str, list[str]]]:
         """`active(i)` for every row, shared likewise between rows with the same intervals."""
@@ -133,20 +123,7 @@ class Feedback:
     def active_table(self) -> tuple[list[dict[str, list[str]]], np.ndarray]:
         """(the distinct `active` maps among the rows, each row's index into them)."""
         keys, state = self._active
-
-        def build(chosen):
-            return {
-                "situations": [n for k, n in chosen if k == "situation"],
-                "steps": [n for k, n in chosen if k == "step"],
-            }
-
-        return _distinct(
-            [state[key] for *_, key in keys],
-            [(k, n) for k, n, _ in keys],
-            len(self),
-            build,
-            {"situations": [], "steps": []},
-        )
+        return distinct_rows(_matrix([state[key] for *_, key in keys], len(self)), self.active)
 
     def events(self, skip: tuple[str, ...] = ()) -> list[Event]:
         """The events of this tick (but those of the kinds in `skip`), grouped by row, in the
@@ -199,25 +176,9 @@ def apply_correction(action, corrected, correction, low, high) -> np.ndarray:
     return np.clip(executed, low, high)
 
 
-def _distinct(masks: list[np.ndarray], items: list, n: int, build, empty):
-    """(build(the items whose mask is set) for each distinct combination of masks among the
-    rows, each row's index into that list): built once per combination (a row's combination:
-    its mask bits, 62 to an int64), whatever the number of rows."""
-    if not masks:
-        return [empty], np.zeros(n, dtype=np.intp)
-    codes = np.zeros((n, (len(masks) + 61) // 62), dtype=np.int64)
-    for bit, mask in enumerate(masks):
-        codes[:, bit // 62] |= np.asarray(mask, dtype=np.int64) << (bit % 62)
-    if codes.shape[1] == 1:
-        combos, inverse = np.unique(codes[:, 0], return_inverse=True)
-        combos = combos[:, None]
-    else:
-        combos, inverse = np.unique(codes, axis=0, return_inverse=True)
-    built = [
-        build([item for bit, item in enumerate(items) if (int(combo[bit // 62]) >> (bit % 62)) & 1])
-        for combo in combos
-    ]
-    return built, inverse.ravel()
+def _matrix(masks: list, n: int) -> np.ndarray:
+    """Per-column masks of n rows as one (n, columns) bool matrix."""
+    return np.column_stack(masks).astype(bool) if masks else np.zeros((n, 0), dtype=bool)
 
 
 def distinct_rows(masks: np.ndarray, build) -> tuple[list, np.ndarray]:
