@@ -14,7 +14,7 @@ messages are written, so that both give the same answers.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Annotated, Literal
 
 import msgspec
@@ -331,12 +331,9 @@ class _Template:
         lone[slot] = template  # (the newest)
         while len(lone) > _LONE_TEMPLATES:
             del lone[next(iter(lone))]
-        if template is not None and template.lone is None:
-            template.lone = template._by_dtype()
         return template
 
-    lone = None  # (a lone state's template: its values read a dtype at a time, `_by_dtype`)
-
+    @cached_property
     def _by_dtype(self) -> tuple:
         """How a lone state's values are read a dtype at a time, not a field at a time (a
         dozen numpy calls less): ((dtype, the bytes of its values in order), ...) and, per
@@ -363,7 +360,7 @@ class _Template:
 
     def _lone_columns(self, first: bytes) -> dict:
         """The fields of one state that this template holds, as columns of one row."""
-        groups, places = self.lone
+        groups, places = self._by_dtype
         buffer = np.frombuffer(first, dtype=np.uint8)
         read = [buffer[index].view(dtype).astype(np.float64) for dtype, index in groups]
         return {
