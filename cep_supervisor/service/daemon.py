@@ -994,15 +994,16 @@ class Daemon:
         """A streamed state's feedback, through a publisher of its environment's key (half
         the cost of a `put` that names the key each time) for the first MAX_FEEDBACK_PUBLISHERS
         environments that stream; the others' through `put`. A forgotten environment's goes."""
-        publisher = self._feedback_publishers.get(env_key)
-        if publisher is None:
-            if len(self._feedback_publishers) >= MAX_FEEDBACK_PUBLISHERS:
-                return self._put(key, payload)
-            publisher = self._feedback_publishers[env_key] = self.z.declare_publisher(
+        publishers = self._feedback_publishers
+        publisher = publishers.get(env_key)
+        if publisher is None and len(publishers) < MAX_FEEDBACK_PUBLISHERS:
+            publisher = publishers[env_key] = self.z.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-        publisher.put(payload)
-        return None
+        if publisher is None:
+            self._put(key, payload)
+        else:
+            publisher.put(payload)
 
     def _record(self, key: str, payload: bytes) -> None:
         if self._recorder is not None:
