@@ -21,6 +21,29 @@ class Item:  # (what take_burst reads of a daemon's input)
         self.key, self.payload, self.received = f"cep/{source}/state", b"x" * size, k
 
 
+def test_streams_are_answered_in_smaller_chunks_while_queries_go_ahead(monkeypatch):
+    """A burst of 64 environments' states is one chunk (one tick) while no lock-step query
+    went ahead lately, and chunks of QUERY_CHUNK, the waiting queries looked at between
+    them, while some did: what a query waits for in a flood is a chunk of 16."""
+    from cep_supervisor import load_model
+    from cep_supervisor.service import daemon as service
+
+    d = service.Daemon(load_model("hri_disassembly"))  # (not started: no Zenoh needed)
+    chunks, looked = [], []
+    monkeypatch.setattr(d, "_states", lambda run: chunks.append(len(run)) if run else None)
+    monkeypatch.setattr(d, "_serve_ahead", lambda: looked.append(sum(chunks)))
+    burst = [service._Item("state", f"cep/{e}/state", b"") for e in range(64)]
+    for item in burst:
+        item.recorded = True  # (no recording here)
+    d._process(burst)
+    assert chunks == [64] and looked == [64]
+    chunks.clear(), looked.clear()
+    d._ahead_at = time.monotonic()  # a query just went ahead
+    d._process(burst)
+    assert chunks == [service.QUERY_CHUNK] * (64 // service.QUERY_CHUNK)
+    assert looked == list(range(service.QUERY_CHUNK, 65, service.QUERY_CHUNK))
+
+
 def test_a_burst_takes_each_source_in_turn_and_only_what_it_may_decode():
     from cep_supervisor.service.daemon import DECODE_FACTOR, FAIR_SHARE, take_burst
 
