@@ -184,6 +184,29 @@ def test_states_with_lists_are_answered_as_the_full_check_answers_them(seed):
     assert sum(fb is not None for fb, *_ in got) > len(entries) / 2
 
 
+def test_lists_of_a_layout_seen_before_are_read_in_place(monkeypatch):
+    """Lone states (and runs of states) whose fields are lists in the layout of one seen
+    before are compared with it and read in place: no list is decoded again."""
+    msgs = [
+        dict(m, fields={k: P.decode_native(v).tolist() for k, v in binary(m)["fields"].items()})
+        for m in hri_episode("cooperative-left", env="lone")[:5]
+    ]
+    lists = sum(type(v) is list for v in msgs[0]["fields"].values())
+    decoded = []
+    decode = P.decode_array
+    monkeypatch.setattr(P, "decode_array", lambda *a, **k: decoded.append(1) or decode(*a, **k))
+    s = session()
+    answered(s, [("lone", msgs[0])])  # (the first of its layout: decoded and checked)
+    decoded.clear()
+    for m in msgs[1:4]:
+        (r,) = answered(s, [("lone", m)])
+        assert r.feedback is not None
+    assert decoded == []
+    run = answered(s, [(f"r{e}", dict(msgs[4], env=f"r{e}")) for e in range(4)])
+    assert all(r.feedback is not None for r in run)
+    assert len(decoded) <= lists  # (at most the run's first row: not each row's)
+
+
 def test_plain_states_of_one_environment_take_one_tick_each():
     """Two states of one environment in a call are two ticks, in order; the second is not a
     repeat of the first."""
