@@ -408,9 +408,11 @@ class _Template:
 _UNSEEN = object()
 _LONE_BYTES = 1 << 16  # lone states' fields of at most this many bytes get a template
 _LONE_TEMPLATES = 16
-# a template reads at most this many float64s of lists in place (its index of their bytes
-# is 64 bytes a value): a state of longer lists is decoded, where numpy's reading dominates
-_LIST_VALUES = 1 << 16
+# a template reads at most this many float64s of lists in place: finding their places is a
+# Python loop over the lists (a few ms at this many, once per layout, on the worker everyone
+# shares) and their index 64 bytes a value; a state of longer lists is decoded, where numpy's
+# reading of them dominates anyway
+_LIST_VALUES = 1 << 12
 
 
 def _value_places(raw: bytes) -> dict | None:
@@ -434,8 +436,7 @@ def _value_places(raw: bytes) -> dict | None:
                     return None
                 starts, shape, at = found
                 room -= math.prod(shape)
-                out[name] = (np.concatenate([np.arange(r.start, r.stop, r.step) for r in starts]),
-                             ">f8", shape)  # fmt: skip
+                out[name] = (np.concatenate(starts), ">f8", shape)
             else:
                 entries, at = _header(raw, at, _MAPS)
                 dtype = shape = start = None
@@ -465,9 +466,9 @@ def _value_places(raw: bytes) -> dict | None:
 
 
 def _list_places(raw: bytes, at: int, depth: int, room: int):
-    """(ranges of the first bytes of the float64s of the list at `at`, its shape, where what
-    follows begins) for a rectangular list of float64s nested at most MAX_DIMS deep, of at
-    most `room` of them; None for any other list (an empty one, an int in it, ...)."""
+    """(the first bytes of the float64s of the list at `at` (arrays, in order), its shape,
+    where what follows begins) for a rectangular list of float64s nested at most MAX_DIMS
+    deep, of at most `room` of them; None for any other list (an empty one, an int in it)."""
     count, at = _header(raw, at, _ARRAYS)
     if not count or depth > MAX_DIMS or count > room:
         return None
@@ -475,18 +476,28 @@ def _list_places(raw: bytes, at: int, depth: int, room: int):
         end = at + 9 * count
         if raw[at:end:9] != b"\xcb" * count:
             return None
-        return [range(at + 1, end, 9)], (count,), end
-    starts, inner = [], None
+        return [np.arange(at + 1, end, 9)], (count,), end
+    inner = raw[at] - 0x90
+    if 0 < inner <= 15 and count * inner <= room and raw[at + 1] == 0xCB:
+        # short lists of numbers (a matrix's rows, keypoints): each `1 + 9 * inner` bytes,
+        # compared a column at a time rather than read one by one
+        stride, end = 1 + 9 * inner, at + count * (1 + 9 * inner)
+        if raw[at:end:stride] == bytes([raw[at]]) * count and all(
+            raw[at + 1 + 9 * j : end : stride] == b"\xcb" * count for j in range(inner)
+        ):
+            rows = at + 2 + stride * np.arange(count)[:, None]
+            return [(rows + 9 * np.arange(inner)).ravel()], (count, inner), end
+    starts, shape = [], None
     for _ in range(count):
         if not (0x90 <= raw[at] <= 0x9F or raw[at] in (0xDC, 0xDD)):
             return None
         found = _list_places(raw, at, depth + 1, room)
-        if found is None or (inner is not None and found[1] != inner):
+        if found is None or (shape is not None and found[1] != shape):
             return None
-        part, inner, at = found
+        part, shape, at = found
         starts += part
-        room -= math.prod(inner)
-    return starts, (count, *inner), at
+        room -= math.prod(shape)
+    return starts, (count, *shape), at
 
 
 # msgpack headers: (first byte, last byte or None, length bytes) of the maps, arrays, bins
