@@ -7,7 +7,8 @@ msgpack-python's decoding of the same bytes in the same run.
 - msgpack-python's `unpackb` of the same payloads, nothing checked and no columns made: what
   the intake's decoding took before msgspec (a floor of that intake: its checks and columns
   came on top);
-- `decode_states` on the same states with their fields as lists (the full check of each).
+- `decode_states` on the same states with their fields as lists (read in place like the
+  binary form where they are rectangular lists of float64s; the full check otherwise).
 
 The target: the intake at most half of msgpack-python's decoding alone.
 
@@ -87,7 +88,7 @@ def main() -> None:
     names = {
         "msgpack": "msgpack-python unpackb alone (nothing checked, no columns)",
         "intake": "decode_states, plain form (msgspec: decoded, checked, columns)",
-        "full": "decode_states, fields as lists (the full check of each)",
+        "full": "decode_states, fields as lists (read in place)",
     }
     for key, name in names.items():
         table.add_row(name, f"{result[key]:.2f}", f"{result[key] / result['msgpack']:.2f}x")
