@@ -98,6 +98,7 @@ class SkeletonRelay:
         self._feeds: dict[str, tuple[CameraSkeleton, np.random.Generator]] = {}
         self.counters = {"frames_in": 0, "frames_out": 0, "rejected": 0}
         self._lock = threading.Lock()
+        self._closed = False
         self._sub = session.declare_subscriber(f"{prefix}/*/skeleton/truth", self._on_truth)
 
     def _feed(self, env) -> tuple[CameraSkeleton, np.random.Generator]:
@@ -111,6 +112,8 @@ class SkeletonRelay:
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         with self._lock:
+            if self._closed:  # (a callback that came as the relay closed: not taken)
+                return
             self.counters["frames_in"] += 1
             try:
                 msg, truth = parse_frame(P.unpack(sample.payload.to_bytes()))
@@ -133,7 +136,12 @@ class SkeletonRelay:
             self.counters["frames_out"] += 1
 
     def close(self) -> None:
+        """Stop taking frames. Returns once a frame under way is answered, so that the
+        counters then say what was taken in and answered (Zenoh's undeclare does not wait
+        for a callback that runs)."""
         self._sub.undeclare()
+        with self._lock:
+            self._closed = True
 
 
 class ZenohSkeleton:
