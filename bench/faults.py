@@ -12,6 +12,9 @@
 - its peak RSS under a flood of large messages, against `--max-queue-bytes`;
 - its RSS after states that bring thousands of new field names the model does not read;
 - a lock-step client's latency alone and while another floods 64 environments;
+- a lock-step client's latency while a subscriber to every environment's feedback never
+  keeps up, with the daemon's answers dropped for that subscriber (the default) and, as the
+  baseline, blocking on it (`--congestion block`);
 - its peak RSS under a burst of states whose `|u1` arrays decode to 8 times their size;
 - `recover` and `replay` of crafted recordings (a resync bait every 9 bytes, nested chunks,
   a zstd bomb): seconds and peak RSS.
@@ -568,6 +571,17 @@ z.close()
 """
 
 
+def lockstep(client: SupervisorClient, calm: list[dict], count: int, offset: int) -> list[float]:
+    """`count` evaluates one after the other (seq and step from `offset`): each one's ms."""
+    took = []
+    for k in range(count):
+        m = dict(calm[k % len(calm)], seq=offset + k, step=offset + k)
+        started = time.perf_counter()
+        client.evaluate(m, timeout=60)
+        took.append((time.perf_counter() - started) * 1000)
+    return took
+
+
 def flood_lockstep(envs: int = 64, seconds: float = 20.0, n: int = 200) -> dict:
     """A well-behaved lock-step client's latency (p50, p90 of `n` evaluates, on an
     environment of its own) alone, then while another process streams states on `envs`
@@ -578,18 +592,8 @@ def flood_lockstep(envs: int = 64, seconds: float = 20.0, n: int = 200) -> dict:
         client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
         client.wait_for_supervisor(timeout=60)
         calm = hri_episode("cooperative-right", env=1000)
-
-        def lockstep(count: int, offset: int) -> list[float]:
-            took = []
-            for k in range(count):
-                m = dict(calm[k % len(calm)], seq=offset + k, step=offset + k)
-                started = time.perf_counter()
-                client.evaluate(m, timeout=60)
-                took.append((time.perf_counter() - started) * 1000)
-            return took
-
-        lockstep(20, 0)  # (warm)
-        alone = lockstep(n, 20)
+        lockstep(client, calm, 20, 0)  # (warm)
+        alone = lockstep(client, calm, n, 20)
         flooder = subprocess.Popen([sys.executable, "-c", _FLOODER, str(port), str(envs),
                                     "3600"])  # fmt: skip
         (before,) = client.status(timeout=10)
@@ -598,7 +602,7 @@ def flood_lockstep(envs: int = 64, seconds: float = 20.0, n: int = 200) -> dict:
         (flowing,) = client.status(timeout=10)
         during, offset, end = [], 20 + n, time.monotonic() + seconds
         while time.monotonic() < end and len(during) < n:
-            during += lockstep(1, offset)
+            during += lockstep(client, calm, 1, offset)
             offset += 1
         (status,) = client.status(timeout=10)
         flooder.kill()
@@ -614,6 +618,59 @@ def flood_lockstep(envs: int = 64, seconds: float = 20.0, n: int = 200) -> dict:
             "p50 ratio": round(p50_flood / p50, 1),
             "flood states in meanwhile": status["samples_in"] - flowing["samples_in"],
             "overloaded": status["rejected"].get("overloaded", 0)}  # fmt: skip
+
+
+_STUCK = r"""
+import sys, time, zenoh
+from cep_supervisor.service.transport import ZenohOptions, make_config
+port, nap = int(sys.argv[1]), float(sys.argv[2])
+z = zenoh.open(make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]), default_listen=False))
+z.declare_subscriber("cep/*/feedback", lambda sample: time.sleep(nap))
+time.sleep(3600)
+"""
+
+
+def slow_subscriber(
+    congestion: str, envs: int = 64, seconds: float = 10.0, nap: float = 0.05
+) -> dict:
+    """A lock-step client's latency while another process streams on `envs` environments and
+    a third subscribes to every environment's feedback but takes `nap` seconds over each
+    sample (it never keeps up), with the daemon's `--congestion` `congestion`."""
+    port = free_port()
+    proc = start_daemon(port, *(() if COMPAT else ("--congestion", congestion)))
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=60)
+        calm = hri_episode("cooperative-right", env=1000)
+        lockstep(client, calm, 20, 0)  # (warm)
+        alone = lockstep(client, calm, 100, 20)
+        stuck = subprocess.Popen([sys.executable, "-c", _STUCK, str(port), str(nap)])
+        flooder = subprocess.Popen([sys.executable, "-c", _FLOODER, str(port), str(envs),
+                                    "3600"])  # fmt: skip
+        (before,) = client.status(timeout=10)
+        wait(lambda: client.status(timeout=10)[0]["samples_in"] > before["samples_in"] + 5000,
+             120)  # (the stream is on)  # fmt: skip
+        (flowing,), started = client.status(timeout=30), time.monotonic()
+        during, offset, timeouts = [], 120, 0
+        while time.monotonic() < started + seconds:
+            try:
+                during += lockstep(client, calm, 1, offset)
+            except TimeoutError:  # (SupervisorTimeout: 60 s went by)
+                timeouts += 1
+            offset += 1
+        (status,), took = client.status(timeout=30), time.monotonic() - started
+        for p in (flooder, stuck):
+            p.kill()
+            p.wait()
+        client.close()
+    finally:
+        stop(proc)
+    answered = status["feedback_out"] - flowing["feedback_out"]
+    return {"congestion": congestion, "lock-step p50 ms alone": round(float(np.median(alone)), 2),
+            "answers beside the slow one": len(during),
+            "p50 ms": round(float(np.median(during)), 2) if during else None,
+            "max ms": round(max(during), 1) if during else None, "timeouts": timeouts,
+            "stream answered/s": round(answered / took)}  # fmt: skip
 
 
 def decoded_burst(count: int = 64, fields: int = 15) -> dict:
@@ -651,6 +708,8 @@ def decoded_burst(count: int = 64, fields: int = 15) -> dict:
 STUDIES = {
     "decoded": decoded_burst,
     "flood-lockstep": flood_lockstep,
+    "slow-subscriber": lambda: slow_subscriber("drop"),
+    "slow-subscriber-block": lambda: slow_subscriber("block"),
     "crafted-mcap": crafted_mcap,
     "field-names": field_names,
     "malformed": malformed_flood,

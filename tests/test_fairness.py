@@ -9,6 +9,7 @@ import threading
 import time
 from collections import deque
 
+import pytest
 import zenoh
 from zenoh_helpers import client, daemon
 
@@ -61,9 +62,9 @@ def test_a_burst_takes_each_source_in_turn_and_only_what_it_may_decode():
     assert len(take_burst(one, budget=16 << 20)) == 1  # (one always: it was admitted)
 
 
-def flood(port: int, envs: list[int], n: int, stop: threading.Event) -> int:
+def flood(port: int, envs: list[int], n: int, stop: threading.Event, mode=None) -> int:
     """Stream n states round-robin over `envs` as fast as Zenoh takes them (BLOCK)."""
-    z = zenoh.open(client_config(port))
+    z = zenoh.open(client_config(port, mode))
     msgs = {e: hri_episode("cooperative-left", env=e) for e in envs}
     sent = 0
     try:
@@ -79,10 +80,11 @@ def flood(port: int, envs: list[int], n: int, stop: threading.Event) -> int:
     return sent
 
 
-def client_config(port: int):
+def client_config(port: int, mode=None):
     from cep_supervisor.service.transport import ZenohOptions, make_config
 
-    return make_config(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]), default_listen=False)
+    opts = ZenohOptions(mode=mode, connect=[f"tcp/127.0.0.1:{port}"])
+    return make_config(opts, default_listen=False)
 
 
 def test_a_lock_step_client_is_not_held_behind_another_s_backlog():
@@ -190,3 +192,75 @@ def test_a_lock_step_query_goes_ahead_of_a_fleet_s_backlog():
         finally:
             stop.set()
             thread.join()
+
+
+# a put that meets a full link waits this long (60 s) before Zenoh closes that link: far past
+# every deadline below, so that a daemon whose answers wait for a link is seen to wait
+HOLD_ON = "transport/link/tx/queue/congestion_control/block/wait_before_close:60000000"
+
+
+def router(port: int) -> zenoh.Session:
+    """A Zenoh router on loopback, as the secure deployment's (`deploy`) but without its TLS:
+    the daemon and the agents connect to it as clients."""
+    from cep_supervisor.service.transport import ANSWER_WAIT, ZenohOptions, make_config
+
+    opts = ZenohOptions(mode="router", listen=[f"tcp/127.0.0.1:{port}"], overrides=[HOLD_ON])
+    return zenoh.open(make_config(opts, defaults=dict([ANSWER_WAIT])))
+
+
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
+    """A subscriber to every environment's feedback whose callback never returns (its link
+    fills and stays full) holds up no one else's answers: another agent's stream is answered
+    in full to a reader that keeps up, a lock-step query is answered meanwhile, and the stuck
+    subscriber, once it reads again, gets the answers that came after. The same with the
+    daemon and the agents behind a router."""
+    from zenoh_helpers import free_port
+
+    from cep_supervisor.service.client import SupervisorClient
+    from cep_supervisor.service.transport import ZenohOptions
+
+    n, hub_port = 30_000, free_port()
+    hub = router(hub_port) if topology == "router" else None
+    mode = "client" if hub is not None else None
+    behind = ("--mode", "client", "--connect", f"tcp/127.0.0.1:{hub_port}") if hub else ()
+    try:
+        with daemon("--cfg", HOLD_ON, *behind, port=hub_port) as (proc, port):
+            c = SupervisorClient(options=ZenohOptions(mode=mode, connect=[f"tcp/127.0.0.1:{port}"]))
+            c.wait_for_supervisor(timeout=20)
+            got, stuck_got = [0], []
+            release = threading.Event()
+
+            def on_feedback(sample):
+                got[0] += 1
+
+            def stuck(sample):
+                stuck_got.append(str(sample.key_expr))
+                release.wait(120)
+
+            c.z.declare_subscriber("cep/1/feedback", on_feedback)
+            slow = zenoh.open(client_config(port, mode))
+            slow.declare_subscriber("cep/*/feedback", stuck)
+            time.sleep(0.5)
+            sent = flood(port, [1], n, threading.Event(), mode)
+            calm = hri_episode("cooperative-right", env=7)
+            try:
+                assert c.evaluate(calm[0], timeout=30)["seq"] == calm[0]["seq"]
+                deadline = time.monotonic() + 60
+                while got[0] < sent:  # every answer reaches the reader that keeps up
+                    assert time.monotonic() < deadline, (got[0], sent, c.status())
+                    time.sleep(0.05)
+            finally:
+                release.set()
+            for m in calm[1:30]:
+                c.publish(m)
+                assert c.feedback(7, m["seq"], timeout=30)["seq"] == m["seq"]
+            deadline = time.monotonic() + 30
+            while "cep/7/feedback" not in stuck_got:  # still connected: it gets what came after
+                assert time.monotonic() < deadline, "the stuck subscriber got nothing more"
+                time.sleep(0.05)
+            slow.close()
+            c.close()
+    finally:
+        if hub is not None:
+            hub.close()

@@ -51,7 +51,7 @@ from .recording import (
 )
 from .replay import read_mcap, replay
 from .session import Session
-from .transport import ZenohOptions, make_config
+from .transport import ANSWER_WAIT, ZenohOptions, make_config
 
 log = logging.getLogger("cep_supervisor.daemon")
 
@@ -88,6 +88,13 @@ class DaemonOptions:
     events: str = option(  # all | changes (all but `update`) | none
         "changes", "events to publish: all, all but 'update' (default), none",
         choices=["all", "changes", "none"],
+    )  # fmt: skip
+    # where a subscriber's link is full: drop (that subscriber misses the answer, no one
+    # else waits) or block (every answer waits for that link; docs/protocol.md, "Slow
+    # subscribers")
+    congestion: str = option(
+        "drop", "where a subscriber's link is full: drop the answer for that subscriber "
+        "(default) or block every answer until it reads", choices=["drop", "block"],
     )  # fmt: skip
     limits: P.Limits | None = None
     supervisor_id: str | None = option(
@@ -163,6 +170,8 @@ QUERY_CHUNK = 16
 QUERY_WINDOW = 0.25
 MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
 MAX_FEEDBACK_PUBLISHERS = 4096  # environments whose streamed feedback has a publisher
+# what a publication or reply does where a subscriber's link is full, by `--congestion`
+CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
 PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
@@ -325,7 +334,7 @@ class Daemon:
         self._next_snapshot = math.inf
         self._snapshots = 0  # written so far
         self._recording_id = uuid.uuid4().hex  # what a snapshot names the recording by
-        self._zconf = make_config(zenoh_options)
+        self._zconf = make_config(zenoh_options, defaults=dict([ANSWER_WAIT]))
         # the recording and the timeline are made once Zenoh is up: a daemon that fails to
         # start leaves no file behind
         self._recorder = self._timeline = self._view = None
@@ -334,6 +343,7 @@ class Daemon:
 
             self._view = load_view(self.opts.view, model)
         self._started = time.time()
+        self._congestion = CONGESTION[self.opts.congestion]
         self.z: zenoh.Session | None = None
         self._event_publishers: dict[str, zenoh.Publisher] = {}  # batch events, by key
         self._feedback_publishers: dict[str, zenoh.Publisher] = {}  # streamed feedback, by env
@@ -778,7 +788,7 @@ class Daemon:
             query.drop()
             return
         try:
-            query.reply(query.key_expr, P.pack(self.status()))
+            query.reply(query.key_expr, P.pack(self.status()), congestion_control=self._congestion)
             query.drop()
         finally:
             self._leave()
@@ -791,7 +801,7 @@ class Daemon:
             with self._room:
                 self._release(item)
         if ok:
-            item.query.reply(item.key, payload)
+            item.query.reply(item.key, payload, congestion_control=self._congestion)
         else:
             item.query.reply_err(payload)
         item.query.drop()
@@ -987,8 +997,7 @@ class Daemon:
             log.exception("cannot answer an input")
 
     def _put(self, key: str, payload: bytes) -> None:
-        # block rather than drop when Zenoh's queues are full: every answer must arrive
-        self.z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.z.put(key, payload, congestion_control=self._congestion)
 
     def _put_feedback(self, env_key: str, key: str, payload: bytes) -> None:
         """A streamed state's feedback, through a publisher of its environment's key (half
@@ -998,7 +1007,7 @@ class Daemon:
         publisher = publishers.get(env_key)
         if publisher is None and len(publishers) < MAX_FEEDBACK_PUBLISHERS:
             publisher = publishers[env_key] = self.z.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
+                key, congestion_control=self._congestion
             )
         if publisher is None:
             self._put(key, payload)
@@ -1133,9 +1142,7 @@ class Daemon:
         publishers = self._event_publishers
         publisher = publishers.pop(key, None)  # (back in as the newest)
         if publisher is None:
-            publisher = self.z.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            publisher = self.z.declare_publisher(key, congestion_control=self._congestion)
             while len(publishers) >= MAX_PUBLISHERS:  # the least recently used goes
                 publishers.pop(next(iter(publishers))).undeclare()
         publishers[key] = publisher

@@ -23,6 +23,11 @@ SAFE = {  # key -> its value where nothing sets it
     "scouting/multicast/enabled": "false",
     "scouting/gossip/enabled": "false",
 }
+# How long an answer waits for a subscriber's full link before it is dropped for that
+# subscriber (µs; Zenoh's own default is 1 ms): a reader that pauses this long loses nothing;
+# while the link stays full, later answers to it are dropped at once (docs/protocol.md, "Slow
+# subscribers"). The daemon's sessions and the deployment's router set it.
+ANSWER_WAIT = ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", 50_000)
 
 
 @dataclass
@@ -93,16 +98,18 @@ def _sets(doc: dict, key: str) -> bool:
     return True
 
 
-def make_config(opts: ZenohOptions | None = None, *, default_listen: bool = True) -> zenoh.Config:
+def make_config(
+    opts: ZenohOptions | None = None, *, default_listen: bool = True, defaults: dict | None = None
+) -> zenoh.Config:
     """The session's config. `default_listen`: a session that connects to nothing listens on
     DEFAULT_LISTEN unless told otherwise (the daemon); without it, it listens nowhere (an
-    agent)."""
+    agent). `defaults`: more settings (key -> JSON5 value) where nothing sets them."""
     opts = opts or ZenohOptions()
     doc = config_keys(opts.config_file) if opts.config_file else {}
     conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
-    for key, value in SAFE.items():
+    for key, value in {**SAFE, **(defaults or {})}.items():
         if not _sets(doc, key):
-            conf.insert_json5(key, value)
+            conf.insert_json5(key, value if isinstance(value, str) else json.dumps(value))
     if opts.mode:
         conf.insert_json5("mode", json.dumps(opts.mode))
     if opts.connect:
