@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import subprocess
 import sys
 import time
@@ -470,6 +471,30 @@ def test_two_daemons_behind_a_router_share_the_environments():
             served = {s["id"]: s["environments"] for s in c.status()}
             assert served == {"left": 2, "right": 2}
             c.close()
+    finally:
+        router.close()
+
+
+def test_a_peer_linked_to_a_router_only_is_told_to_be_a_client():
+    """With scouting off a router does not forward between two peers, so a daemon in peer
+    mode that only connects to a router is out of reach of the agents behind it: its start
+    says so (a warning naming --mode client); in client mode it is reached, and says nothing."""
+    port = free_port()
+    router = zenoh.open(make_config(ZenohOptions(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    try:
+        with daemon("--connect", endpoint) as (proc, _):
+            deadline, said = time.monotonic() + 60, b""
+            while b"peer_behind_router" not in said:
+                assert time.monotonic() < deadline and proc.poll() is None, said
+                if select.select([proc.stderr], [], [], 1.0)[0]:  # (a line, or wait on)
+                    said += proc.stderr.readline()
+            assert b"--mode client" in said
+        with daemon("--mode", "client", "--connect", endpoint, sid="reached") as (proc, _):
+            c = SupervisorClient(options=ZenohOptions(mode="client", connect=[endpoint]))
+            c.wait_for_supervisor(timeout=20)
+            c.close()
+        assert b"peer_behind_router" not in proc.stderr.read()
     finally:
         router.close()
 

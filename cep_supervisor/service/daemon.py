@@ -170,6 +170,11 @@ QUERY_CHUNK = 16
 QUERY_WINDOW = 0.25
 MAX_PUBLISHERS = 1024  # batch groups' event publishers kept (the least recently used go)
 MAX_FEEDBACK_PUBLISHERS = 4096  # environments whose streamed feedback has a publisher
+PEER_BEHIND_ROUTER = (
+    "this daemon is a Zenoh peer linked to a router only: agents in peer mode behind that "
+    "router never reach it; run the daemon and the agents with --mode client "
+    "(docs/deployment.md)"
+)
 # what a publication or reply does where a subscriber's link is full, by `--congestion`
 CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 DECODE_FACTOR = 8
@@ -436,6 +441,13 @@ class Daemon:
             zid=str(self.z.zid()),
             **config,
         )
+        info = self.z.info
+        if (
+            config["mode"] in (None, "peer")
+            and not config["listen"]
+            and (list(info.routers_zid()) and not list(info.peers_zid()))
+        ):  # (with scouting off, a router does not forward between two peers)
+            _say(logging.WARNING, "peer_behind_router", detail=PEER_BEHIND_ROUTER)
         return True
 
     # ------------------------------------------------------------------------------ snapshots
