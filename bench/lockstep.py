@@ -9,12 +9,12 @@
   in a loop;
 - the daemon itself in this process, with timers around the parts of its answer (the whole
   callback, its answer to the state (`_states`: decoded, admitted, sent), the engine's tick,
-  `drop`), a lock-step client in another process;
+  the reply and its `drop`), a lock-step client in another process;
 - the same states through the intake and the session in one loop, back to back and after a
   pause of 0.5 ms before each (about what the daemon waits between queries), sleeping or
   busy.
 
-    python bench/lockstep.py [--queries 2000]
+    python bench/lockstep.py [--queries 2000] [--json]
 """
 
 from __future__ import annotations
@@ -146,11 +146,11 @@ def daemon_parts(n: int) -> dict[str, float]:
     port = free_port()
     d = Daemon(model, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
                DaemonOptions(supervisor_id="lockstep"))  # fmt: skip
-    parts: dict[str, list] = {k: [] for k in ("callback", "answer", "engine tick", "drop")}
+    parts: dict[str, list] = {k: [] for k in ("callback", "answer", "engine tick", "reply")}
     timed(d, "_on_evaluate", parts["callback"])  # before start(), which declares it
     timed(d, "_states", parts["answer"])  # decoding, admitting and sending the answer
     timed(d.session.sup, "step", parts["engine tick"])
-    timed(d, "_finish", parts["drop"])
+    timed(d, "_reply", parts["reply"])
     d.start()
     gc.collect()
     gc.freeze()  # as `serve` does
@@ -195,6 +195,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--queries", type=int, default=2000,
                         help="per measurement; the first 100 are left out as warm-up")  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
     args = parser.parse_args()
     if args.queries <= 100:
         parser.error("--queries must be more than 100 (the first 100 are warm-up)")
@@ -208,6 +209,9 @@ def main() -> None:
         loops["after a 0.5 ms sleep"].append(in_a_loop(args.queries, 0.0005))
         loops["after a 0.5 ms busy wait"].append(in_a_loop(args.queries, 0.0005, busy=True))
     syn = synthetic(args.queries, work_us=parts["answer"])
+    if args.json:
+        print(json.dumps({"bare queryable": syn, "daemon parts": parts, "loops": loops}))
+        return
     table = Table(
         title="a bare queryable with fixed numpy work in its callback, calibrated to "
         f"{parts['answer']:.0f} us (medians, us)"
@@ -226,7 +230,7 @@ def main() -> None:
     table = Table(title=f"the daemon's lock-step answer, {args.queries} queries (medians, us)")
     for col in ("part", "inside the Zenoh callback"):
         table.add_column(col, justify="right")
-    for name in ("client round trip", "callback", "answer", "engine tick", "drop"):
+    for name in ("client round trip", "callback", "answer", "engine tick", "reply"):
         table.add_row(name, f"{parts[name]:.0f}")
     console.print(table)
     table = Table(title="the answer to the same states in one loop, no Zenoh (medians, us)")
