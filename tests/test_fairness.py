@@ -252,13 +252,15 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
                     time.sleep(0.05)
             finally:
                 release.set()
-            for m in calm[1:30]:
+            # still connected: once it has read its backlog, it gets what comes after (what
+            # came while its link was still full was dropped for it: so on, a state at a time)
+            later = iter(calm[1:])
+            while "cep/7/feedback" not in stuck_got:
+                m = next(later, None)
+                assert m is not None, "the stuck subscriber got nothing more"
                 c.publish(m)
                 assert c.feedback(7, m["seq"], timeout=30)["seq"] == m["seq"]
-            deadline = time.monotonic() + 30
-            while "cep/7/feedback" not in stuck_got:  # still connected: it gets what came after
-                assert time.monotonic() < deadline, "the stuck subscriber got nothing more"
-                time.sleep(0.05)
+                time.sleep(0.25)  # (84 states: 20 s at the most)
             slow.close()
             c.close()
     finally:
