@@ -495,16 +495,11 @@ class Session:
             slots = np.array([self.slot(columns.key[i]) for i in rows.tolist()], dtype=np.int64)
         seq, reset = columns.seq[rows], columns.reset[rows]
         self._resize(int(slots.max(initial=0)) + 1, grow=True)
-        refused = slots < 0
-        if refused.any():  # (new environments past max_envs: no row of their own)
-            held = np.maximum(slots, 0)
-            last = np.where(refused, _NO_SEQ, self._last[held])
-            self._seen[slots[~refused]] = self._now
-            heard = self._heard[held] | refused
-        else:
-            last = self._last[slots]
-            self._seen[slots] = self._now  # it sent something, accepted or not
-            heard = self._heard[slots]
+        refused = slots < 0  # (new environments past max_envs: no row of their own)
+        held = np.maximum(slots, 0)  # (a refused one reads row 0, and is masked)
+        last = np.where(refused, _NO_SEQ, self._last[held])
+        self._seen[slots[~refused]] = self._now  # it sent something, accepted or not
+        heard = self._heard[held] | refused
         if not heard.all():  # first contacts (once: a half checked again is none)
             if answer.fresh is None:
                 answer.fresh = np.zeros(len(columns), dtype=bool)
@@ -513,7 +508,7 @@ class Session:
         known = last != _NO_SEQ
         if reset.any():  # a restarting agent: reset and another episode than the last
             episode = columns.episode[rows]
-            known &= ~(reset & (episode != self._episode[np.maximum(slots, 0)]))
+            known &= ~(reset & (episode != self._episode[held]))
         repeat = known & (seq <= last)
         reasons = self._shape_problems(columns, rows, slots)
         for j in np.flatnonzero(repeat | refused).tolist() + list(reasons):
