@@ -430,7 +430,7 @@ def _value_places(raw: bytes) -> dict | None:
                 at += 1
             elif raw[at] == 0xCB:  # float64
                 out[name], at = (at + 1, ">f8", ()), at + 9
-            elif 0x90 <= raw[at] <= 0x9F or raw[at] in (0xDC, 0xDD):  # a list
+            elif _is_list(raw[at]):
                 found = _list_places(raw, at, 1, room)
                 if found is None:
                     return None
@@ -489,7 +489,7 @@ def _list_places(raw: bytes, at: int, depth: int, room: int):
             return [(rows + 9 * np.arange(inner)).ravel()], (count, inner), end
     starts, shape = [], None
     for _ in range(count):
-        if not (0x90 <= raw[at] <= 0x9F or raw[at] in (0xDC, 0xDD)):
+        if not _is_list(raw[at]):
             return None
         found = _list_places(raw, at, depth + 1, room)
         if found is None or (shape is not None and found[1] != shape):
@@ -498,6 +498,11 @@ def _list_places(raw: bytes, at: int, depth: int, room: int):
         starts += part
         room -= math.prod(shape)
     return starts, (count, *shape), at
+
+
+def _is_list(first: int) -> bool:
+    """Whether a msgpack value beginning with this byte is an array (one of `_ARRAYS`)."""
+    return 0x90 <= first <= 0x9F or first in (0xDC, 0xDD)
 
 
 # msgpack headers: (first byte, last byte or None, length bytes) of the maps, arrays, bins
