@@ -202,10 +202,10 @@ HOLD_ON = "transport/link/tx/queue/congestion_control/block/wait_before_close:60
 def router(port: int) -> zenoh.Session:
     """A Zenoh router on loopback, as the secure deployment's (`deploy`) but without its TLS:
     the daemon and the agents connect to it as clients."""
-    from cep_supervisor.service.transport import ANSWER_WAIT, ZenohOptions, make_config
+    from cep_supervisor.service.transport import ANSWER_DEFAULTS, ZenohOptions, make_config
 
     opts = ZenohOptions(mode="router", listen=[f"tcp/127.0.0.1:{port}"], overrides=[HOLD_ON])
-    return zenoh.open(make_config(opts, defaults=dict([ANSWER_WAIT])))
+    return zenoh.open(make_config(opts, defaults=ANSWER_DEFAULTS))
 
 
 @pytest.mark.parametrize("topology", ["peer", "router"])

@@ -1070,6 +1070,29 @@ def test_streamed_feedback_publishers_are_bounded_and_go_with_their_environments
 
 
 # --------------------------------------------------------------------------- 7. safe defaults
+WAIT_BEFORE_DROP = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+
+
+def test_the_daemon_waits_50_ms_for_a_full_link_unless_its_config_says_otherwise(tmp_path):
+    """Its answers wait 50 ms for a subscriber's full link before they are dropped for it
+    (Zenoh's own default: 1 ms); a config file or `--cfg` that sets the wait keeps its own."""
+    from cep_supervisor.service.daemon import Daemon
+
+    model = load_model("hri_disassembly")
+    assert json.loads(Daemon(model)._zconf.get_json(WAIT_BEFORE_DROP)) == 50_000
+    assert json.loads(zenoh.Config().get_json(WAIT_BEFORE_DROP)) == 1_000  # (Zenoh's)
+    override = ZenohOptions(overrides=[f"{WAIT_BEFORE_DROP}:2000"])
+    assert json.loads(Daemon(model, override)._zconf.get_json(WAIT_BEFORE_DROP)) == 2_000
+    own = tmp_path / "own.json5"
+    own.write_text(
+        "{ transport: { link: { tx: { queue: { congestion_control: { drop: "
+        "{ wait_before_drop: 3000 } } } } } } }"
+    )
+    from_file = Daemon(model, ZenohOptions(config_file=str(own)))._zconf
+    assert json.loads(from_file.get_json(WAIT_BEFORE_DROP)) == 3_000
+    assert json.loads(make_config().get_json(WAIT_BEFORE_DROP)) == 1_000  # (an agent's: Zenoh's)
+
+
 def test_a_zenoh_config_file_keeps_the_safe_defaults_it_leaves_unset(tmp_path):
     bare = tmp_path / "bare.json5"
     bare.write_text("// nothing but a comment and a mode\n{ mode: 'peer' }\n")

@@ -331,6 +331,16 @@ def test_the_files_of_a_deployment(tmp_path):
     assert "cep/3/state" in arm_keys and not any("batch" in k for k in arm_keys)
 
 
+def test_the_deployment_s_router_waits_for_a_full_link_as_the_daemon_does(tmp_path):
+    """The router `deploy` writes drops an answer for a subscriber whose link stays full
+    after the daemon's 50 ms, not Zenoh's 1 ms, and Zenoh reads its config so."""
+    dep = make_deployment(tmp_path, ["agent1"])
+    conf = zenoh.Config.from_file(str(dep.supervisor_config))
+    key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+    assert json.loads(conf.get_json(key)) == 50_000
+    assert read_config(dep.supervisor_config)["transport"]["link"]["protocols"] == ["tls"]
+
+
 @pytest.mark.parametrize(
     "agents, message",
     [

@@ -51,7 +51,7 @@ from .recording import (
 )
 from .replay import read_mcap, replay
 from .session import Session
-from .transport import ANSWER_WAIT, ZenohOptions, make_config
+from .transport import ANSWER_DEFAULTS, ZenohOptions, make_config
 
 log = logging.getLogger("cep_supervisor.daemon")
 
@@ -339,7 +339,7 @@ class Daemon:
         self._next_snapshot = math.inf
         self._snapshots = 0  # written so far
         self._recording_id = uuid.uuid4().hex  # what a snapshot names the recording by
-        self._zconf = make_config(zenoh_options, defaults=dict([ANSWER_WAIT]))
+        self._zconf = make_config(zenoh_options, defaults=ANSWER_DEFAULTS)
         # the recording and the timeline are made once Zenoh is up: a daemon that fails to
         # start leaves no file behind
         self._recorder = self._timeline = self._view = None

@@ -45,7 +45,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from .keys import ANSWER_KINDS, Keys
-from .transport import ANSWER_WAIT
+from .transport import ANSWER_DEFAULTS, set_paths
 
 DEFAULT_PORT = 7447
 SUPERVISOR_CN = "cep-supervisor"
@@ -425,13 +425,6 @@ def endpoint(host: str, port: int) -> str:
     return f"tls/{host}:{port}"
 
 
-def _nested(path: str, value) -> dict:
-    """`{"a": {"b": value}}` of `"a/b"`."""
-    for part in reversed(path.split("/")):
-        value = {part: value}
-    return value
-
-
 def _common(mode: str) -> dict:
     return {
         "mode": mode,
@@ -462,12 +455,12 @@ def listen_config(
                 "enable_mtls": True,  # clients must present a certificate signed by `ca`
                 "close_link_on_expiration": True,
             },
-            # a subscriber whose link is full misses the supervisor's answers after this
-            # wait, as with the daemon in a peer deployment (docs/protocol.md, "Slow
-            # subscribers"), instead of holding the router's other links up
-            "tx": _nested(ANSWER_WAIT[0].removeprefix("transport/link/tx/"), ANSWER_WAIT[1]),
         }
     }
+    # a subscriber whose link is full misses the supervisor's answers after a short wait, as
+    # with the daemon in a peer deployment (docs/protocol.md, "Slow subscribers"), instead of
+    # holding the router's other links up
+    set_paths(conf, ANSWER_DEFAULTS)
     if acl is not None:
         conf["access_control"] = acl
     return conf

@@ -23,11 +23,24 @@ SAFE = {  # key -> its value where nothing sets it
     "scouting/multicast/enabled": "false",
     "scouting/gossip/enabled": "false",
 }
-# How long an answer waits for a subscriber's full link before it is dropped for that
-# subscriber (µs; Zenoh's own default is 1 ms): a reader that pauses this long loses nothing;
-# while the link stays full, later answers to it are dropped at once (docs/protocol.md, "Slow
-# subscribers"). The daemon's sessions and the deployment's router set it.
-ANSWER_WAIT = ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", 50_000)
+# What the sessions that send the supervisor's answers (the daemon's, the deployment's
+# router) set where nothing else does: how long an answer waits for a subscriber's full link
+# before it is dropped for that subscriber (µs; Zenoh's own default is 1 ms). A reader that
+# pauses this long loses nothing; while the link stays full, later answers to it are dropped
+# at once (docs/protocol.md, "Slow subscribers").
+ANSWER_DEFAULTS = {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 50_000}
+
+
+def set_paths(doc: dict, settings: dict) -> dict:
+    """Set `{"a/b": 1}`-style settings in a config document (`doc["a"]["b"] = 1`), as
+    `insert_json5` does in a `zenoh.Config`."""
+    for key, value in settings.items():
+        *parents, last = key.split("/")
+        node = doc
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    return doc
 
 
 @dataclass
