@@ -595,7 +595,10 @@ def run_skeleton(args) -> int:
             signal.signal(sig, lambda *_: stop.set())
         print(f"relaying {args.prefix}/*/skeleton/truth -> {args.prefix}/<env>/skeleton",
               flush=True)  # fmt: skip
-        stop.wait()
+        # (a signal may come to one of Zenoh's threads: the main thread then learns of it
+        # only when it runs again, so it wakes twice a second rather than wait without end)
+        while not stop.wait(0.5):
+            pass
         relay.close()
         print(json.dumps(relay.counters))
         return 0

@@ -657,7 +657,7 @@ class Daemon:
         gc.collect()
         gc.freeze()
         try:
-            while not done.wait(0.5):
+            while not done.wait(0.5):  # (a signal to a Zenoh thread is seen when this wakes)
                 pass
         finally:
             unanswered = self.stop()
