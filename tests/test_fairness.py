@@ -5,9 +5,13 @@ never time."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -208,13 +212,38 @@ def router(port: int) -> zenoh.Session:
     return zenoh.open(make_config(opts, defaults=ANSWER_DEFAULTS))
 
 
+class Reader:
+    """A feedback subscriber in a process of its own (tests/feedback_reader.py)."""
+
+    def __init__(self, port: int, mode, key: str, stuck=False):
+        script = str(Path(__file__).with_name("feedback_reader.py"))
+        cmd = [sys.executable, script, str(port), mode or "peer", key, *(["--stuck"] * stuck)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout.readline().strip() == "ready"
+
+    def count(self, key=None) -> int:
+        self.proc.stdin.write("count\n")
+        self.proc.stdin.flush()
+        got = json.loads(self.proc.stdout.readline())
+        return sum(got.values()) if key is None else got.get(key, 0)
+
+    def go(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(timeout=20)
+
+
 @pytest.mark.parametrize("topology", ["peer", "router"])
 def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
     """A subscriber to every environment's feedback whose callback never returns (its link
     fills and stays full) holds up no one else's answers: another agent's stream is answered
     in full to a reader that keeps up, a lock-step query is answered meanwhile, and the stuck
     subscriber, once it reads again, gets the answers that came after. The same with the
-    daemon and the agents behind a router."""
+    daemon and the agents behind a router. Each reader is a process of its own, as another
+    program would be."""
     from zenoh_helpers import free_port
 
     from cep_supervisor.service.client import SupervisorClient
@@ -224,45 +253,38 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
     hub = router(hub_port) if topology == "router" else None
     mode = "client" if hub is not None else None
     behind = ("--mode", "client", "--connect", f"tcp/127.0.0.1:{hub_port}") if hub else ()
+    readers = []
     try:
         with daemon("--cfg", HOLD_ON, *behind, port=hub_port) as (proc, port):
             c = SupervisorClient(options=ZenohOptions(mode=mode, connect=[f"tcp/127.0.0.1:{port}"]))
             c.wait_for_supervisor(timeout=20)
-            got, stuck_got = [0], []
-            release = threading.Event()
-
-            def on_feedback(sample):
-                got[0] += 1
-
-            def stuck(sample):
-                stuck_got.append(str(sample.key_expr))
-                release.wait(120)
-
-            c.z.declare_subscriber("cep/1/feedback", on_feedback)
-            slow = zenoh.open(client_config(port, mode))
-            slow.declare_subscriber("cep/*/feedback", stuck)
+            keeps_up = Reader(port, mode, "cep/1/feedback")
+            stuck = Reader(port, mode, "cep/*/feedback", stuck=True)
+            readers += [keeps_up, stuck]
             time.sleep(0.5)
             sent = flood(port, [1], n, threading.Event(), mode)
             calm = hri_episode("cooperative-right", env=7)
             try:
                 assert c.evaluate(calm[0], timeout=30)["seq"] == calm[0]["seq"]
                 deadline = time.monotonic() + 60
-                while got[0] < sent:  # every answer reaches the reader that keeps up
-                    assert time.monotonic() < deadline, (got[0], sent, c.status())
+                while (got := keeps_up.count()) < sent:  # every answer reaches the reader
+                    status = c.status()[0]
+                    assert time.monotonic() < deadline, (got, sent, status["feedback_out"])
                     time.sleep(0.05)
             finally:
-                release.set()
+                stuck.go()
             # still connected: once it has read its backlog, it gets what comes after (what
             # came while its link was still full was dropped for it: so on, a state at a time)
             later = iter(calm[1:])
-            while "cep/7/feedback" not in stuck_got:
+            while stuck.count("cep/7/feedback") == 0:
                 m = next(later, None)
                 assert m is not None, "the stuck subscriber got nothing more"
                 c.publish(m)
                 assert c.feedback(7, m["seq"], timeout=30)["seq"] == m["seq"]
                 time.sleep(0.25)  # (84 states: 20 s at the most)
-            slow.close()
             c.close()
     finally:
+        for r in readers:
+            r.close()
         if hub is not None:
             hub.close()
