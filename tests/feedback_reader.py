@@ -7,8 +7,10 @@ lock, a collection over everything the session imported), which is not what is t
 
 subscribes to KEY (MODE: peer or client) and prints `ready`; with --stuck, its callback takes
 the first sample and then waits until told to read again, so its link fills and stays full.
-Commands on stdin, one a line: `count` prints how many samples came, by key, as JSON; `go`
-lets a stuck reader read again; end of input closes it."""
+Commands on stdin, one a line: `count` prints how many samples came, by key, as JSON; `ask
+ENV` sends a lock-step query for environment ENV with Zenoh's BLOCK congestion control (the
+reply then waits for this reader's link, full as it may be) and prints `asked`; `go` lets a
+stuck reader read again; end of input closes it."""
 
 import json
 import sys
@@ -17,6 +19,8 @@ from collections import Counter
 
 import zenoh
 
+from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.service import protocol as P
 from cep_supervisor.service.transport import ZenohOptions, make_config
 
 
@@ -42,6 +46,12 @@ def main() -> None:
         if line.strip() == "count":
             with lock:
                 print(json.dumps(got), flush=True)
+        elif line.startswith("ask "):
+            env = int(line.split()[1])
+            state = hri_episode("cooperative-right", env=env)[0]
+            z.get(f"cep/{env}/evaluate", payload=P.pack(state), timeout=60,
+                  congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            print("asked", flush=True)
         elif line.strip() == "go":
             go.set()
     go.set()

@@ -227,6 +227,11 @@ class Reader:
         got = json.loads(self.proc.stdout.readline())
         return sum(got.values()) if key is None else got.get(key, 0)
 
+    def ask(self, env: int) -> None:
+        self.proc.stdin.write(f"ask {env}\n")
+        self.proc.stdin.flush()
+        assert self.proc.stdout.readline().strip() == "asked"
+
     def go(self) -> None:
         self.proc.stdin.write("go\n")
         self.proc.stdin.flush()
@@ -240,10 +245,11 @@ class Reader:
 def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
     """A subscriber to every environment's feedback whose callback never returns (its link
     fills and stays full) holds up no one else's answers: another agent's stream is answered
-    in full to a reader that keeps up, a lock-step query is answered meanwhile, and the stuck
-    subscriber, once it reads again, gets the answers that came after. The same with the
-    daemon and the agents behind a router. Each reader is a process of its own, as another
-    program would be."""
+    in full to a reader that keeps up, a lock-step query is answered meanwhile (also after the
+    stuck subscriber's own query, whose reply waits for its full link: a query's reply takes
+    the query's congestion control), and the stuck subscriber, once it reads again, gets the
+    answers that came after. The same with the daemon and the agents behind a router. Each
+    reader is a process of its own, as another program would be."""
     from zenoh_helpers import free_port
 
     from cep_supervisor.service.client import SupervisorClient
@@ -265,6 +271,7 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
             sent = flood(port, [1], n, threading.Event(), mode)
             calm = hri_episode("cooperative-right", env=7)
             try:
+                stuck.ask(8)
                 assert c.evaluate(calm[0], timeout=30)["seq"] == calm[0]["seq"]
                 deadline = time.monotonic() + 60
                 while (got := keeps_up.count()) < sent:  # every answer reaches the reader

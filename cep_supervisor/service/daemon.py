@@ -175,7 +175,8 @@ PEER_BEHIND_ROUTER = (
     "router never reach it; run the daemon and the agents with --mode client "
     "(docs/deployment.md)"
 )
-# what a publication or reply does where a subscriber's link is full, by `--congestion`
+# what a published answer does where a subscriber's link is full, by `--congestion` (a
+# query's reply takes the query's own congestion control: Zenoh's rule)
 CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 DECODE_FACTOR = 8
 MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
@@ -800,7 +801,7 @@ class Daemon:
             query.drop()
             return
         try:
-            query.reply(query.key_expr, P.pack(self.status()), congestion_control=self._congestion)
+            query.reply(query.key_expr, P.pack(self.status()))  # (QoS: the query's own)
             query.drop()
         finally:
             self._leave()
@@ -813,7 +814,7 @@ class Daemon:
             with self._room:
                 self._release(item)
         if ok:
-            item.query.reply(item.key, payload, congestion_control=self._congestion)
+            item.query.reply(item.key, payload)  # (QoS: the query's own, docs/protocol.md)
         else:
             item.query.reply_err(payload)
         item.query.drop()
