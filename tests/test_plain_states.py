@@ -312,3 +312,41 @@ def test_states_of_distinct_environments_share_one_tick_in_either_form(form, mon
         results = s.admit(decode_states([(str(m["env"]), m) for m in msgs])).results
     assert all(r.feedback is not None for r in results)
     assert len(ticks) == 1
+
+
+def test_a_source_whose_fields_make_no_template_leaves_others_theirs(monkeypatch):
+    """Lone states of one environment whose fields cannot be read in place (an int among
+    float64s), of the same size as another's: that other environment's states of a layout
+    seen before are still read in place, not decoded (before, the first environment's made
+    every lone state of that size be decoded), and both are answered as the full check
+    answers them."""
+    msgs = [
+        dict(m, fields={k: P.decode_native(v).tolist() for k, v in binary(m)["fields"].items()})
+        for m in hri_episode("cooperative-left", env="good")[:6]
+    ]
+    odd = [dict(m, env="odd") for m in hri_episode("cooperative-left", env="odd")[:6]]
+    odd = [dict(m, fields=msgs[i]["fields"]) for i, m in enumerate(odd)]
+
+    def packed(m: dict, int_first: bool) -> bytes:  # (a float64 as an int64: 9 bytes too)
+        raw = P.pack(m)
+        fields = P.pack(m["fields"])
+        at = raw.index(fields)
+        first = fields.index(b"\x91\xcb") + 1 if b"\x91\xcb" in fields else fields.index(b"\xcb")
+        if int_first:
+            fields = fields[:first] + b"\xd3" + (7).to_bytes(8, "big") + fields[first + 9 :]
+        return raw[:at] + fields + raw[at + len(P.pack(m["fields"])) :]
+
+    s, full = session(), session()
+    decoded = []
+    decode = P.decode_array
+    monkeypatch.setattr(P, "decode_array", lambda *a, **k: decoded.append(1) or decode(*a, **k))
+    states = [(k, packed(m, k == "odd")) for g, o in zip(msgs, odd, strict=True)
+              for k, m in (("good", g), ("odd", o))]  # fmt: skip
+    for k, (env, raw) in enumerate(states):
+        before = len(decoded)
+        (got,) = s.admit(decode_states([(env, raw)])).results
+        if env == "good" and k >= 2:
+            assert len(decoded) == before, k  # (read in place: no list decoded)
+        (want,) = full.admit(decode_states([(env, P.unpack(raw))])).results
+        assert described(got) == described(want)
+        assert got.feedback is not None

@@ -155,7 +155,8 @@ def decode_states(entries: list[tuple[str | None, object]], limits: Limits | Non
     n = len(entries)
     plain = _plain(entries, limits)
     at = [i for i, s in enumerate(plain) if s is not None]
-    fields, given, demoted = _plain_fields([plain[i] for i in at], limits)
+    source = entries[at[0]][0] if len(at) == 1 else None
+    fields, given, demoted = _plain_fields([plain[i] for i in at], limits, source)
     for j in demoted:
         plain[at[j]] = None
     ts = [None if s is None else s.t for s in plain]
@@ -230,15 +231,16 @@ def _taken_as_is(s: P.StateSample, limits: Limits) -> bool:
     return size < limits.max_message_bytes // 2  # (the packed state is smaller than this)
 
 
-def _plain_fields(states: list, limits: Limits):
+def _plain_fields(states: list, limits: Limits, source=None):
     """The fields of plain states as columns: ({name: column}, {name: the rows that sent
     it, where not all did}, the states whose fields are not what they say). A run whose
     fields are byte for byte those of its first but for their values (`_Template`) is read
-    as one matrix; any other, each state's fields decoded on its own."""
+    as one matrix; any other, each state's fields decoded on its own. `source`: a lone
+    state's environment."""
     if not states:
         return {}, {}, []
     raws = [s.fields for s in states]
-    columns = _Template.columns(raws, limits)
+    columns = _Template.columns(raws, limits, source)
     if columns is not None:
         return columns, {}, []
     decode = _fields_decoder(limits.max_fields).decode
@@ -291,9 +293,13 @@ class _Template:
         self.fixed, self.bytes = fixed, np.frombuffer(raw, dtype=np.uint8)
 
     _last: dict = {}  # limits -> the template of the last run
-    # (limits, bytes) -> the template of lone states of that size (None: none can be made), a
-    # few of them, the least recently used going first: lock-step agents send one layout each
+    # lone states (lock-step agents send one layout each), the least recently used going
+    # first: (limits, bytes) -> the last template made for fields of that size, shared by
+    # every source (a fleet of one layout); and (that, source) -> the source's own, or None
+    # where its fields make none (so that it is not tried again for each of its states, and
+    # another source's fields of the same size are not read the slow way for it)
     _lone: dict = {}
+    _lone_own: dict = {}
 
     def holds(self, raw: bytes) -> bool:
         """Whether these fields' bytes are the template's but for the values."""
@@ -320,18 +326,21 @@ class _Template:
         return cls(raw, fields, values)
 
     @classmethod
-    def _of_lone(cls, first: bytes, limits: Limits) -> _Template | None:
-        """The template of a lone state's fields (a small one's: a lock-step agent's)."""
+    def _of_lone(cls, first: bytes, limits: Limits, source) -> _Template | None:
+        """The template of a lone state's fields (a small one's: a lock-step agent's) from
+        `source` (its key's environment)."""
         if len(first) > _LONE_BYTES:
             return None
-        lone, slot = cls._lone, (limits.max_fields, limits.max_array_elements, len(first))
-        template = lone.pop(slot, _UNSEEN)
+        slot = (limits.max_fields, limits.max_array_elements, len(first))
+        shared = cls._lone.get(slot)
+        if shared is not None and shared.holds(first):
+            return _newest(cls._lone, slot, shared, _LONE_TEMPLATES)
+        template = cls._lone_own.get((slot, source), _UNSEEN)
         if template is _UNSEEN or (template is not None and not template.holds(first)):
             template = cls.of(first, limits)
-        lone[slot] = template  # (the newest)
-        while len(lone) > _LONE_TEMPLATES:
-            del lone[next(iter(lone))]
-        return template
+        if template is not None:
+            _newest(cls._lone, slot, template, _LONE_TEMPLATES)
+        return _newest(cls._lone_own, (slot, source), template, _LONE_OWN)
 
     @cached_property
     def _by_dtype(self) -> tuple:
@@ -370,12 +379,13 @@ class _Template:
         }  # fmt: skip
 
     @classmethod
-    def columns(cls, raws: list, limits: Limits) -> dict | None:
+    def columns(cls, raws: list, limits: Limits, source=None) -> dict | None:
         """The fields of states whose fields are the first's but for their values, as
-        columns; None where they are not (or the first's are not what it takes)."""
+        columns; None where they are not (or the first's are not what it takes). `source`:
+        a lone state's environment."""
         first, k = bytes(raws[0]), len(raws)
         if k == 1:
-            template = cls._of_lone(first, limits)
+            template = cls._of_lone(first, limits, source)
             return None if template is None else template._lone_columns(first)
         if list(map(len, raws)).count(len(first)) != k:
             return None
@@ -405,9 +415,19 @@ class _Template:
         return out
 
 
+def _newest(cache: dict, key, value, most: int):
+    """`value` as `cache`'s newest entry under `key`, the oldest dropped past `most`."""
+    cache.pop(key, None)
+    cache[key] = value
+    while len(cache) > most:
+        del cache[next(iter(cache))]
+    return value
+
+
 _UNSEEN = object()
 _LONE_BYTES = 1 << 16  # lone states' fields of at most this many bytes get a template
-_LONE_TEMPLATES = 16
+_LONE_TEMPLATES = 16  # sizes of lone states' fields, shared by all sources
+_LONE_OWN = 64  # sources' own (one of the largest fields holds under 1 MB)
 # a template reads at most this many float64s of lists in place: finding their places is a
 # Python loop over the lists (a few ms at this many, once per layout, on the worker everyone
 # shares) and their index 64 bytes a value; a state of longer lists is decoded, where numpy's
