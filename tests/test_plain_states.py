@@ -324,17 +324,18 @@ def test_a_source_whose_fields_make_no_template_leaves_others_theirs(monkeypatch
         dict(m, fields={k: P.decode_native(v).tolist() for k, v in binary(m)["fields"].items()})
         for m in hri_episode("cooperative-left", env="good")[:6]
     ]
-    odd = [dict(m, env="odd") for m in hri_episode("cooperative-left", env="odd")[:6]]
-    odd = [dict(m, fields=msgs[i]["fields"]) for i, m in enumerate(odd)]
+    odd = [
+        dict(m, fields=g["fields"])
+        for m, g in zip(hri_episode("cooperative-left", env="odd")[:6], msgs, strict=True)
+    ]
 
     def packed(m: dict, int_first: bool) -> bytes:  # (a float64 as an int64: 9 bytes too)
-        raw = P.pack(m)
-        fields = P.pack(m["fields"])
-        at = raw.index(fields)
+        raw, fields = P.pack(m), P.pack(m["fields"])
+        at, end = raw.index(fields), raw.index(fields) + len(fields)
         first = fields.index(b"\x91\xcb") + 1 if b"\x91\xcb" in fields else fields.index(b"\xcb")
         if int_first:
             fields = fields[:first] + b"\xd3" + (7).to_bytes(8, "big") + fields[first + 9 :]
-        return raw[:at] + fields + raw[at + len(P.pack(m["fields"])) :]
+        return raw[:at] + fields + raw[end:]
 
     s, full = session(), session()
     decoded = []
