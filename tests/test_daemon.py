@@ -773,3 +773,38 @@ def test_stop_answers_every_state_it_took_in(monkeypatch):
     assert not crashed
     assert d.counters["samples_in"] == 20 * len(msgs)
     assert d.counters["feedback_out"] == len(msgs)
+
+
+FAULTS_PROBE = """
+import resource, sys
+import numpy as np
+from cep_supervisor.service.daemon import keep_freed_memory
+kept = keep_freed_memory() if sys.argv[1] == "kept" else None
+counts = []
+for _ in range(20):  # what a batch's decoding does: a few MiB of columns, made and freed
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    blocks = [np.ones(1 << 18) for _ in range(6)]
+    del blocks
+    counts.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(kept, sorted(counts[5:])[7])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_the_daemon_keeps_freed_memory_for_the_next_input():
+    """A process that makes and frees a few MiB at a time (a batch's columns) has them faulted
+    in anew each time under glibc's own rule, and not once `serve` has tuned it (each in a
+    process of its own: the setting is the process's). The minor page faults are counted,
+    not timed; the user's own MALLOC_*_ settings are left as they are."""
+
+    def faults(mode, **env):
+        cmd = [sys.executable, "-c", FAULTS_PROBE, mode]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                             env={**os.environ, **env})  # fmt: skip
+        kept, median = out.stdout.split()
+        return kept, int(median)
+
+    by_default = faults("default")
+    assert by_default[1] > 1000  # (12 MiB a round: some 3,000 pages)
+    assert faults("kept") == ("True", 0)
+    assert faults("kept", MALLOC_TRIM_THRESHOLD_="131072")[0] == "False"

@@ -22,6 +22,7 @@ import gc
 import json
 import logging
 import math
+import os
 import queue
 import signal
 import threading
@@ -183,22 +184,49 @@ MIN_CHANNEL = 16  # Zenoh's channel of states holds at least this many
 PROGRESS_S = 2.0  # seconds between the log lines of a stop that answers what is queued
 
 
+def _glibc():
+    """The C library where it is glibc (whose allocator the daemon tunes), else None."""
+    global _GLIBC
+    if _GLIBC is None:
+        try:
+            lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _GLIBC = lib if hasattr(lib, "malloc_trim") and hasattr(lib, "mallopt") else False
+        except OSError:
+            _GLIBC = False
+    return _GLIBC or None
+
+
 def _give_back_memory() -> None:
     """Return the heap's free pages to the operating system (glibc's `malloc_trim`): after
     many environments are forgotten, their memory is free but, in the middle of the heap,
     still counted as the process's until then. Nothing elsewhere."""
-    global _TRIM
     gc.collect()  # (what a forgotten environment's objects were in cycles with)
-    if _TRIM is None:
-        try:
-            _TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _TRIM = False
-    if _TRIM:
-        _TRIM(0)
+    if (libc := _glibc()) is not None:
+        libc.malloc_trim(0)
 
 
-_TRIM = None
+def keep_freed_memory() -> bool:
+    """Have glibc keep freed blocks of up to `KEPT_BLOCK` in the heap, and up to `KEPT_TOP`
+    free at a heap's top, for the next input to use, rather than give them back to the
+    kernel at once and fault them in again page by page. Its own rule (a block over 128 KiB
+    is the kernel's, until a free teaches it otherwise; the top trimmed past twice that)
+    depends on the heap's layout: the columns of a 4096-environment batch, a few MiB, were
+    then faulted in anew for every batch, some 330 faults and 0.6 ms of its decoding
+    (docs/performance.md). What the daemon frees when environments are forgotten still goes
+    back (`malloc_trim`). False where the C library is not glibc, or where the environment
+    sets glibc's own MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ (the user's choice)."""
+    libc = _glibc()
+    if libc is None or os.environ.keys() & {"MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"}:
+        return False
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, KEPT_BLOCK)) and bool(
+        libc.mallopt(_M_TRIM_THRESHOLD, KEPT_TOP)
+    )
+
+
+_GLIBC = None
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+KEPT_BLOCK = 8 << 20
+KEPT_TOP = 32 << 20
 
 
 class _Item:
@@ -649,6 +677,7 @@ class Daemon:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
+        keep_freed_memory()
         if not self.start():  # (stopped while it stood by)
             return 0
         # what exists now (the model, the engine, the libraries) lives as long as the process:
