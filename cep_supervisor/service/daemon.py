@@ -666,7 +666,8 @@ class Daemon:
 
     def serve_forever(self) -> int:
         """Run until SIGINT or SIGTERM; a second one cuts the stop short. Returns how many
-        inputs were left unanswered."""
+        inputs were left unanswered. The process's own settings are this call's: the signal
+        handlers, the allocator's (`keep_freed_memory`) and the collector's freeze."""
         done = threading.Event()
 
         def on_signal(*_):
