@@ -308,7 +308,12 @@ def test_the_relay_answers_every_truth_frame_over_zenoh(tmp_path):
         feed.close()
     finally:
         relay.terminate()
-        out, _ = relay.communicate(timeout=15)
+        try:
+            out, _ = relay.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            relay.kill()  # (not left running past the test that failed on it)
+            relay.communicate()
+            raise
     counters = json.loads(out.strip().splitlines()[-1])
     assert counters == {"frames_in": 2 * 61 + 1, "frames_out": 2 * 61, "rejected": 1}
 
