@@ -14,8 +14,8 @@ each of the engine's executors (`--backends numpy compiled`).
   key expression (how the daemon scales past one core: worth it where K + 2 cores are free);
 - batched throughput at N = 4096 (binary arrays), env-samples per second end to end, beside a
   bare Zenoh relay of the same messages, with and without `"detail": false`, and lean from a
-  daemon that publishes no events (`serve --events none`) (target, compiled, `"detail":
-  false`: 1,000,000).
+  daemon that publishes no events (`serve --events none`) and from one that keeps freed
+  memory (`serve --keep-freed-memory`) (target, compiled, `"detail": false`: 1,000,000).
 
     python bench/daemon.py [--seconds 60] [--quick] [--daemons K] [--backends ...] [--json]
 """
@@ -413,6 +413,22 @@ def batched(z: zenoh.Session, state_key: str, feedback_key: str, payloads: list[
     return {"env_samples_per_s": sum(done) / elapsed, "batches": len(done)}
 
 
+def lean_from(backend: str, count: int, *options: str) -> dict:
+    """Lean batches (`"detail": false`, N = 4096) from a daemon of its own started with
+    `options`."""
+    port = free_port()
+    daemon = start_daemon(port, *options, "--backend", backend)
+    try:
+        client = SupervisorClient(connect=[f"tcp/127.0.0.1:{port}"])
+        client.wait_for_supervisor(timeout=120)
+        out = batched(client.z, "cep/batch/lean/state", "cep/batch/lean/feedback",
+                      batch_payloads(4096, count, detail=False))  # fmt: skip
+        client.close()
+    finally:
+        stop(daemon)
+    return out
+
+
 def with_daemon(backend: str, args, echo_port: int, seconds: float) -> dict:
     """Every daemon row, with the daemon's engine on `backend`."""
     port = free_port()
@@ -436,20 +452,8 @@ def with_daemon(backend: str, args, echo_port: int, seconds: float) -> dict:
         client.close()
     finally:
         stop(daemon)
-    quiet_port = free_port()  # a daemon that publishes no events (`serve --events none`)
-    quiet = start_daemon(quiet_port, "--events", "none", "--backend", backend)
-    try:
-        quiet_client = SupervisorClient(connect=[f"tcp/127.0.0.1:{quiet_port}"])
-        quiet_client.wait_for_supervisor(timeout=120)
-        out["batched_quiet"] = batched(
-            quiet_client.z,
-            "cep/batch/lean/state",
-            "cep/batch/lean/feedback",
-            batch_payloads(4096, 20 if args.quick else 60, detail=False),
-        )
-        quiet_client.close()
-    finally:
-        stop(quiet)
+    out["batched_quiet"] = lean_from(backend, count, "--events", "none")
+    out["batched_kept"] = lean_from(backend, count, "--keep-freed-memory")
     return out
 
 
@@ -493,6 +497,7 @@ BATCH_ROWS = (
     ("batched_full", "cep-supervisor"),
     ("batched_lean", 'cep-supervisor, "detail": false'),
     ("batched_quiet", 'cep-supervisor --events none, "detail": false'),
+    ("batched_kept", 'cep-supervisor --keep-freed-memory, "detail": false'),
 )
 
 

@@ -97,6 +97,14 @@ class DaemonOptions:
         "drop", "where a subscriber's link is full: drop the answer for that subscriber "
         "(default) or block every answer until it reads", choices=["drop", "block"],
     )  # fmt: skip
+    # glibc's allocator keeps what it frees for the next input (`keep_freed_memory`): large
+    # batches decode without faulting their columns in again; off by default, as a flood of
+    # large messages then peaks about twice as high (docs/deployment.md)
+    keep_freed_memory: bool = option(
+        False, "keep freed memory for the next input rather than hand it back to the kernel "
+        "(glibc: blocks of up to 8 MiB, 32 MiB at a heap's top): large batches decode "
+        "faster, a flood of large messages peaks higher", action="store_true",
+    )  # fmt: skip
     limits: P.Limits | None = None
     supervisor_id: str | None = option(
         None, "this supervisor's id (default: random)", flags=("--id",), dest="id"
@@ -212,9 +220,11 @@ def keep_freed_memory() -> bool:
     is the kernel's, until a free teaches it otherwise; the top trimmed past twice that)
     depends on the heap's layout: the columns of a 4096-environment batch, a few MiB, were
     then faulted in anew for every batch, some 330 faults and 0.6 ms of its decoding
-    (docs/performance.md). What the daemon frees when environments are forgotten still goes
-    back (`malloc_trim`). False where the C library is not glibc, or where the environment
-    sets glibc's own MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ (the user's choice)."""
+    (docs/performance.md). The price: what is kept is the process's, and a flood of large
+    messages peaks about twice as high; what the daemon frees when environments are
+    forgotten still goes back (`malloc_trim`). `serve --keep-freed-memory` calls it. False
+    where the C library is not glibc, or where the environment sets glibc's own
+    MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ (the user's choice)."""
     libc = _glibc()
     if libc is None or os.environ.keys() & {"MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"}:
         return False
@@ -667,7 +677,7 @@ class Daemon:
     def serve_forever(self) -> int:
         """Run until SIGINT or SIGTERM; a second one cuts the stop short. Returns how many
         inputs were left unanswered. The process's own settings are this call's: the signal
-        handlers, the allocator's (`keep_freed_memory`) and the collector's freeze."""
+        handlers, the allocator's (with `keep_freed_memory`) and the collector's freeze."""
         done = threading.Event()
 
         def on_signal(*_):
@@ -678,7 +688,8 @@ class Daemon:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
-        keep_freed_memory()
+        if self.opts.keep_freed_memory:
+            keep_freed_memory()
         if not self.start():  # (stopped while it stood by)
             return 0
         # what exists now (the model, the engine, the libraries) lives as long as the process:
