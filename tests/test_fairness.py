@@ -85,9 +85,12 @@ def flood(port: int, envs: list[int], n: int, stop: threading.Event, mode=None) 
 
 
 def client_config(port: int, mode=None):
+    """A session that connects to `port`; one whose put waits for room (BLOCK) waits for as
+    long as the daemon's own (HOLD_ON), not Zenoh's 5 s: past those, Zenoh closes the link
+    and what it held is lost (a loaded machine can stall a flood's sender that long)."""
     from cep_supervisor.service.transport import ZenohOptions, make_config
 
-    opts = ZenohOptions(mode=mode, connect=[f"tcp/127.0.0.1:{port}"])
+    opts = ZenohOptions(mode=mode, connect=[f"tcp/127.0.0.1:{port}"], overrides=[HOLD_ON])
     return make_config(opts, default_listen=False)
 
 
@@ -203,13 +206,32 @@ def test_a_lock_step_query_goes_ahead_of_a_fleet_s_backlog():
 HOLD_ON = "transport/link/tx/queue/congestion_control/block/wait_before_close:60000000"
 
 
-def router(port: int) -> zenoh.Session:
-    """A Zenoh router on loopback, as the secure deployment's (`deploy`) but without its TLS:
-    the daemon and the agents connect to it as clients."""
-    from cep_supervisor.service.transport import ANSWER_DEFAULTS, ZenohOptions, make_config
+ROUTER = """
+import sys
+import zenoh
+from cep_supervisor.service.transport import ANSWER_DEFAULTS, ZenohOptions, make_config
+opts = ZenohOptions(mode="router", listen=[sys.argv[1]], overrides=[sys.argv[2]])
+z = zenoh.open(make_config(opts, defaults=ANSWER_DEFAULTS))
+print("ready", flush=True)
+sys.stdin.read()
+z.close()
+"""
 
-    opts = ZenohOptions(mode="router", listen=[f"tcp/127.0.0.1:{port}"], overrides=[HOLD_ON])
-    return zenoh.open(make_config(opts, defaults=ANSWER_DEFAULTS))
+
+def router(port: int) -> subprocess.Popen:
+    """A Zenoh router on loopback in a process of its own, as the secure deployment's
+    (`deploy`) but without its TLS: the daemon and the agents connect to it as clients. It
+    stops when its input closes."""
+    cmd = [sys.executable, "-c", ROUTER, f"tcp/127.0.0.1:{port}", HOLD_ON]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def end(proc: subprocess.Popen) -> None:
+    """Close a helper process's input and wait for it to go."""
+    proc.stdin.close()
+    proc.wait(timeout=20)
 
 
 class Reader:
@@ -237,8 +259,7 @@ class Reader:
         self.proc.stdin.flush()
 
     def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait(timeout=20)
+        end(self.proc)
 
 
 @pytest.mark.parametrize("topology", ["peer", "router"])
@@ -249,7 +270,7 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
     stuck subscriber's own query, whose reply waits for its full link: a query's reply takes
     the query's congestion control), and the stuck subscriber, once it reads again, gets the
     answers that came after. The same with the daemon and the agents behind a router. Each
-    reader is a process of its own, as another program would be."""
+    reader, and the router, is a process of its own, as another program would be."""
     from zenoh_helpers import free_port
 
     from cep_supervisor.service.client import SupervisorClient
@@ -276,7 +297,8 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
                 deadline = time.monotonic() + 60
                 while (got := keeps_up.count()) < sent:  # every answer reaches the reader
                     status = c.status()[0]
-                    assert time.monotonic() < deadline, (got, sent, status["feedback_out"])
+                    said = {k: status[k] for k in ("samples_in", "feedback_out", "rejected")}
+                    assert time.monotonic() < deadline, (got, sent, said)
                     time.sleep(0.05)
             finally:
                 stuck.go()
@@ -294,4 +316,4 @@ def test_a_subscriber_that_takes_nothing_costs_only_itself(topology):
         for r in readers:
             r.close()
         if hub is not None:
-            hub.close()
+            end(hub)
