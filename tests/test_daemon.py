@@ -808,3 +808,25 @@ def test_the_daemon_keeps_freed_memory_for_the_next_input():
     assert by_default[1] > 1000  # (12 MiB a round: some 3,000 pages)
     assert faults("kept") == ("True", 0)
     assert faults("kept", MALLOC_TRIM_THRESHOLD_="131072")[0] == "False"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_serve_keeps_freed_memory_only_when_asked_and_says_so():
+    """`serve --keep-freed-memory` tunes the allocator and its `started` line says it did;
+    without the option it is left alone and the line says that."""
+
+    def started(*options):
+        port = free_port()
+        cmd = serve_command("--log-level", "info", "--listen", f"tcp/127.0.0.1:{port}", *options)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            for line in proc.stderr:
+                if '"started"' in line:
+                    return json.loads(line)
+        finally:
+            proc.terminate()
+            proc.communicate(timeout=30)
+        raise AssertionError("no started line")
+
+    assert started("--keep-freed-memory")["freed_memory_kept"] is True
+    assert started()["freed_memory_kept"] is False

@@ -317,6 +317,7 @@ class Daemon:
     ):
         self.model = model
         self.opts = options or DaemonOptions()
+        self.freed_memory_kept = False  # (--keep-freed-memory took: the started line says)
         self.limits = self.opts.limits or P.Limits()
         self.id = self.opts.supervisor_id or uuid.uuid4().hex[:8]
         skip = {"all": (), "changes": ("update",), "none": EVENT_KINDS}[self.opts.events]
@@ -478,6 +479,7 @@ class Daemon:
             executor=self.session.sup.backend,
             executor_reason=self.session.sup.backend_reason,
             zid=str(self.z.zid()),
+            freed_memory_kept=self.freed_memory_kept,
             **config,
         )
         info = self.z.info
@@ -689,7 +691,7 @@ class Daemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
         if self.opts.keep_freed_memory:
-            keep_freed_memory()
+            self.freed_memory_kept = keep_freed_memory()
         if not self.start():  # (stopped while it stood by)
             return 0
         # what exists now (the model, the engine, the libraries) lives as long as the process:
