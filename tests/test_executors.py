@@ -183,6 +183,18 @@ instances = { o = "O" }
     assert fb.reward.tolist() == [1.0] and waiting.backend_reason != "waits for the fields' shapes"
 
 
+def test_a_kernel_is_cached_under_its_runtime_helpers_too():
+    """A kernel's machine code holds the runtime helpers it calls (runtime.py): their source is
+    part of its cache key, so a changed helper is never run from a kernel cached before."""
+    import hashlib
+    from pathlib import Path
+
+    from cep_supervisor.engine.compiled import executor, runtime
+
+    source = Path(runtime.__file__).read_bytes()
+    assert f"runtime {hashlib.sha256(source).hexdigest()[:16]}" in executor._versions()
+
+
 def test_check_names_the_executor(capsys, monkeypatch, tmp_path):
     from cep_supervisor.cli import main
 

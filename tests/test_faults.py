@@ -1013,6 +1013,42 @@ def test_the_queue_is_bounded_in_bytes():
     assert status["state_bytes"] > 0
 
 
+def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
+    """A batch is decoded in Zenoh's thread, while the worker is busy: the queue then holds
+    its columns too and counts them in its bytes (what --max-queue-bytes bounds), and a batch
+    that cannot be decoded is still answered with its error, in its order."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    port = free_port()
+    d = Daemon(load_model("hri_disassembly"), ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+               DaemonOptions())  # fmt: skip
+    d.start()
+    feedback, errors = [], []
+    try:
+        with client(port) as c:
+            c.z.declare_subscriber("cep/batch/g/feedback", lambda s: feedback.append(1))
+            c.z.declare_subscriber("cep/batch/g/errors", lambda s: errors.append(1))
+            time.sleep(0.3)
+            states = [hri_episode("wrong-way", env=e)[0] for e in range(64)]
+            good = P.pack(batch_message(states, list(range(64))))
+            bad = b"\xc1" * 1000
+            with d._busy:  # the worker cannot answer meanwhile
+                c.put("cep/batch/g/state", good)
+                c.put("cep/batch/g/state", bad)
+                until(lambda: d._in_flight == 2, what="both batches queued")
+                columns = decode_batch(good, "g")
+                assert columns.nbytes() > 64 * 8 * 4  # (its fields' floats at least)
+                assert d._in_bytes == len(good) + columns.nbytes() + len(bad)
+                assert not feedback and not errors
+            until(lambda: feedback and errors, what="both answered")
+            until(lambda: d._in_bytes == 0 and d._in_flight == 0, what="the queue empty")
+            (status,) = c.status()
+    finally:
+        d.stop()
+    assert status["samples_in"] == 64 + 1
+    assert status["rejected"] == {P.NOT_MSGPACK: 1}
+
+
 def test_the_daemon_forgets_idle_environments(tmp_path):
     with daemon("--env-idle-timeout", "0.5") as (proc, port), client(port) as c:
         for env in range(5):

@@ -39,7 +39,7 @@ from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
 from . import snapshot as S
-from .intake import decode_batch, decode_states
+from .intake import Columns, decode_batch, decode_states
 from .keys import Keys
 from .options import at_least_one, backend_option, non_negative_int, option, seconds
 from .recording import (
@@ -116,7 +116,7 @@ class DaemonOptions:
         65_536, "inputs held before the daemon stops reading (back-pressure; default 65536)",
         type=at_least_one,
     )  # fmt: skip
-    max_queue_bytes: int = option(  # and bytes of inputs held (the payloads)
+    max_queue_bytes: int = option(  # and bytes of inputs held (payloads, decoded batches)
         256 * 1024 * 1024, "bytes of inputs held before the daemon stops reading (default "
         "268435456: 256 MiB; Zenoh's channel before the queue holds as many of the largest "
         "messages as fit)", type=at_least_one,
@@ -240,14 +240,16 @@ KEPT_TOP = 32 << 20
 
 
 class _Item:
-    __slots__ = ("kind", "key", "source", "payload", "query", "received", "result", "answered",
-                 "recorded", "reached", "held")  # fmt: skip
+    __slots__ = ("kind", "key", "source", "payload", "size", "columns", "query", "received",
+                 "result", "answered", "recorded", "reached", "held")  # fmt: skip
 
     def __init__(self, kind, key, payload, query=None):
         self.kind = kind  # "state", "batch", "evaluate"
         self.key = key
         self.source = key.rpartition("/")[0]  # its line (`_hold`): the key but its last chunk
         self.payload = payload
+        self.size = len(payload)  # its bytes in the queue: the payload (and a batch's columns)
+        self.columns = None  # a batch decoded as it came: its Columns, or why it is bad
         self.query = query
         self.received = time.perf_counter_ns()
         self.result = None  # the session's answer, once made (a Result, or a _BatchAnswer)
@@ -349,8 +351,9 @@ class Daemon:
         self._stopping = False
         self._busy = threading.Lock()  # held while the engine evaluates: one thing at a time
         self._room = threading.Condition()  # guards _in_flight and _in_bytes
+        self._decoding = threading.Lock()  # held while a batch is decoded as it comes
         self._in_flight = 0  # inputs queued and not yet answered (at most max_queue)
-        self._in_bytes = 0  # their payloads' bytes (at most max_queue_bytes)
+        self._in_bytes = 0  # their bytes (`_Item.size`; at most max_queue_bytes)
         # lock-step queries have room of their own beside the queue's: a flood of states
         # that fills it does not hold them up (at most this many, of this many bytes)
         self._query_room = (
@@ -728,7 +731,7 @@ class Daemon:
         except zenoh.ZError:  # the subscriber is undeclared: the daemon stops
             return False
         items = [_Item("state", str(sample.key_expr), sample.payload.to_bytes())]
-        size = len(items[0].payload)
+        size = items[0].size
         burst = min(BURST, self.opts.max_queue)
         burst_bytes = max(1, self.opts.max_queue_bytes // 4)
         closed = False
@@ -739,7 +742,7 @@ class Daemon:
                 and (sample := channel.try_recv()) is not None
             ):
                 items.append(_Item("state", str(sample.key_expr), sample.payload.to_bytes()))
-                size += len(items[-1].payload)
+                size += items[-1].size
         except zenoh.ZError:  # closed while it drained: what it holds is still answered
             closed = True
         if not self._enqueue(items, size):
@@ -777,10 +780,32 @@ class Daemon:
         if not self._enter():
             return
         try:
-            payload = sample.payload.to_bytes()
-            self._enqueue([_Item("batch", str(sample.key_expr), payload)], len(payload))
+            item = _Item("batch", str(sample.key_expr), sample.payload.to_bytes())
+            # decoded here, in Zenoh's thread, while the worker evaluates the batch before it
+            # (the compiled tick lets go of the GIL): one batch at a time outside the queue,
+            # which then counts its columns' bytes too; else the worker decodes it
+            if self._decoding.acquire(blocking=False):
+                try:
+                    try:
+                        item.columns = self._decoded(item)
+                    except Exception:  # noqa: BLE001 - the worker's turn answers it
+                        log.debug("a batch failed to decode as it came", exc_info=True)
+                    if isinstance(item.columns, Columns):
+                        item.size += item.columns.nbytes()
+                    self._enqueue([item], item.size)
+                finally:
+                    self._decoding.release()
+            else:
+                self._enqueue([item], item.size)
         finally:
             self._leave()
+
+    def _decoded(self, item: _Item) -> Columns | P.ProtocolError:
+        """A batch's columns, or the ProtocolError that says why it has none."""
+        try:
+            return decode_batch(item.payload, self.keys.group(item.key), self.limits)
+        except P.ProtocolError as err:
+            return err
 
     def _on_evaluate(self, query: zenoh.Query) -> None:
         if not self._enter():
@@ -798,7 +823,7 @@ class Daemon:
                         return
                 finally:
                     self._busy.release()
-            self._enqueue([item], len(payload), query=True)
+            self._enqueue([item], item.size, query=True)
         finally:
             self._leave()
 
@@ -976,7 +1001,7 @@ class Daemon:
 
     def _done(self, items: list[_Item]) -> None:
         """Inputs answered: their room in the queue goes back."""
-        size = sum(len(item.payload) for item in items)
+        size = sum(item.size for item in items)
         query_items = [item for item in items if item.kind == "evaluate"]
         with self._room:
             self._in_flight -= len(items)
@@ -985,7 +1010,7 @@ class Daemon:
                 self._release(item)
             if query_items:
                 self._queries[0] -= len(query_items)
-                self._queries[1] -= sum(len(item.payload) for item in query_items)
+                self._queries[1] -= sum(item.size for item in query_items)
             self._room.notify_all()
 
     def _release(self, item: _Item) -> None:
@@ -1142,9 +1167,10 @@ class Daemon:
 
     def _batch(self, item: _Item) -> None:
         group = self.keys.group(item.key)
-        try:
-            columns = decode_batch(item.payload, group, self.limits)
-        except P.ProtocolError as err:
+        columns = item.columns if item.columns is not None else self._decoded(item)
+        item.columns = None  # (its memory goes with the answer)
+        if isinstance(columns, P.ProtocolError):
+            err = columns
             self.counters["samples_in"] += 1
             self.counters[f"rejected:{err.code}"] += 1
             self._error(self.keys.where(item.key), err, item)

@@ -60,6 +60,14 @@ class Columns:
     def __len__(self) -> int:
         return len(self.env)
 
+    def nbytes(self) -> int:
+        """About the memory the columns hold: their arrays' bytes and 8 a row for the ids."""
+        arrays = [self.episode, self.step, self.seq, self.t, self.reset, self.action_size]
+        arrays += [v for v in self.fields.values() if isinstance(v, np.ndarray)]
+        if isinstance(self.actions, np.ndarray):
+            arrays.append(self.actions)
+        return sum(a.nbytes for a in arrays) + 8 * len(self.env)
+
     @property
     def key(self) -> list:
         """Each row's identity: the text of its environment (made when first asked for)."""

@@ -14,6 +14,7 @@ start loads it.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
@@ -54,6 +55,15 @@ def _package_version() -> str:
         return "unknown"
 
 
+@functools.cache
+def _runtime_hash() -> str:
+    """The hash of runtime.py's source: a kernel's machine code holds the helpers it calls,
+    so a change to them must not load a kernel cached before it."""
+    from . import runtime
+
+    return hashlib.sha256(Path(runtime.__file__).read_bytes()).hexdigest()[:16]
+
+
 def _versions() -> str:
     import llvmlite
     import numba
@@ -62,6 +72,7 @@ def _versions() -> str:
         [
             f"cep-supervisor {_package_version()}",
             f"codegen {CODEGEN_VERSION}",
+            f"runtime {_runtime_hash()}",
             f"numba {numba.__version__}",
             f"llvmlite {llvmlite.__version__}",
             f"numpy {np.__version__}",

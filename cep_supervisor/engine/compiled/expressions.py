@@ -441,7 +441,9 @@ class Expressions:
         known, angle, radius, length, dx, dy, dz = names
         base = self.packed.columns[path.stats[0][1]][1]
         with self.block(f"if not {flag}:"):
-            self.emit(f"{', '.join(names)} = path_features(F, r, {base}, {float(path.epsilon)!r})")
+            self.emit(
+                f"{', '.join(names)} = path_features(F, r, {base}, {float(path.epsilon)!r}, work)"
+            )
             self.emit(f"{flag} = True")
         checks = []
         if node.arc is not None:
