@@ -206,23 +206,11 @@ def test_a_lock_step_query_goes_ahead_of_a_fleet_s_backlog():
 HOLD_ON = "transport/link/tx/queue/congestion_control/block/wait_before_close:60000000"
 
 
-ROUTER = """
-import sys
-import zenoh
-from cep_supervisor.service.transport import ANSWER_DEFAULTS, ZenohOptions, make_config
-opts = ZenohOptions(mode="router", listen=[sys.argv[1]], overrides=[sys.argv[2]])
-z = zenoh.open(make_config(opts, defaults=ANSWER_DEFAULTS))
-print("ready", flush=True)
-sys.stdin.read()
-z.close()
-"""
-
-
 def router(port: int) -> subprocess.Popen:
-    """A Zenoh router on loopback in a process of its own, as the secure deployment's
-    (`deploy`) but without its TLS: the daemon and the agents connect to it as clients. It
-    stops when its input closes."""
-    cmd = [sys.executable, "-c", ROUTER, f"tcp/127.0.0.1:{port}", HOLD_ON]
+    """A Zenoh router in a process of its own (tests/zenoh_router.py): the daemon and the
+    agents connect to it as clients. It stops when its input closes."""
+    script = str(Path(__file__).with_name("zenoh_router.py"))
+    cmd = [sys.executable, script, f"tcp/127.0.0.1:{port}", HOLD_ON]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
     return proc
