@@ -1168,7 +1168,7 @@ class Daemon:
     def _batch(self, item: _Item) -> None:
         group = self.keys.group(item.key)
         columns = item.columns if item.columns is not None else self._decoded(item)
-        item.columns = None  # (its memory goes with the answer)
+        item.columns = None  # (held by the answer from now on, not by the queued item)
         if isinstance(columns, P.ProtocolError):
             err = columns
             self.counters["samples_in"] += 1
