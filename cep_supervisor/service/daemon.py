@@ -782,23 +782,30 @@ class Daemon:
         try:
             item = _Item("batch", str(sample.key_expr), sample.payload.to_bytes())
             # decoded here, in Zenoh's thread, while the worker evaluates the batch before it
-            # (the compiled tick lets go of the GIL): one batch at a time outside the queue,
-            # which then counts its columns' bytes too; else the worker decodes it
-            if self._decoding.acquire(blocking=False):
-                try:
-                    try:
-                        item.columns = self._decoded(item)
-                    except Exception:  # noqa: BLE001 - the worker's turn answers it
-                        log.debug("a batch failed to decode as it came", exc_info=True)
-                    if isinstance(item.columns, Columns):
-                        item.size += item.columns.nbytes()
-                    self._enqueue([item], item.size)
-                finally:
-                    self._decoding.release()
-            else:
+            # (the compiled tick lets go of the GIL): one batch at a time outside the queue;
+            # one that comes meanwhile is decoded by the worker
+            if not self._decoding.acquire(blocking=False):
                 self._enqueue([item], item.size)
+                return
+            try:
+                self._decode_ahead(item)
+                self._enqueue([item], item.size)
+            finally:
+                self._decoding.release()
         finally:
             self._leave()
+
+    def _decode_ahead(self, item: _Item) -> None:
+        """A batch's `columns` before it is queued, their bytes counted in its size. Where
+        decoding fails for another reason than the batch's own, the worker decodes it again
+        and answers internal_error (`_process_guarded`)."""
+        try:
+            item.columns = self._decoded(item)
+        except Exception:  # noqa: BLE001 - the worker's turn answers it
+            log.debug("a batch failed to decode as it came", exc_info=True)
+            return
+        if isinstance(item.columns, Columns):
+            item.size += item.columns.nbytes()
 
     def _decoded(self, item: _Item) -> Columns | P.ProtocolError:
         """A batch's columns, or the ProtocolError that says why it has none."""
