@@ -1049,6 +1049,63 @@ def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
     assert status["rejected"] == {P.NOT_MSGPACK: 1}
 
 
+def _batch_daemon():
+    """A daemon in this process, and a valid packed batch of 64 environments for group g."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    port = free_port()
+    d = Daemon(load_model("hri_disassembly"), ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
+               DaemonOptions())  # fmt: skip
+    states = [hri_episode("wrong-way", env=e)[0] for e in range(64)]
+    return d, port, P.pack(batch_message(states, list(range(64))))
+
+
+def test_a_batch_that_comes_while_another_is_decoded_is_decoded_by_the_worker():
+    """Only one batch at a time is decoded outside the queue: one that comes meanwhile is
+    queued as its payload alone, and the worker decodes and answers it."""
+    d, port, good = _batch_daemon()
+    d.start()
+    feedback = []
+    try:
+        with client(port) as c:
+            c.z.declare_subscriber("cep/batch/g/feedback", lambda s: feedback.append(1))
+            time.sleep(0.3)
+            with d._busy, d._decoding:  # the worker busy, a batch being decoded as it came
+                c.put("cep/batch/g/state", good)
+                until(lambda: d._in_flight == 1, what="the batch queued")
+                assert d._in_bytes == len(good)
+            until(lambda: feedback, what="its answer")
+            until(lambda: d._in_bytes == 0, what="the queue empty")
+    finally:
+        d.stop()
+
+
+def test_a_batch_whose_decoding_fails_unexpectedly_is_still_answered(monkeypatch):
+    """Decoding that fails for a reason not the batch's own (a bug) in Zenoh's thread loses
+    nothing: the worker tries again, and the batch is answered internal_error."""
+    import cep_supervisor.service.daemon as daemon_module
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(daemon_module, "decode_batch", broken)
+    d, port, good = _batch_daemon()
+    d.start()
+    errors = []
+    try:
+        with client(port) as c:
+            on_error = lambda s: errors.append(P.unpack(s.payload.to_bytes()))  # noqa: E731
+            c.z.declare_subscriber("cep/batch/g/errors", on_error)
+            time.sleep(0.3)
+            c.put("cep/batch/g/state", good)
+            until(lambda: errors, what="its error")
+            (status,) = c.status()
+    finally:
+        d.stop()
+    assert [e["code"] for e in errors] == [P.INTERNAL]
+    assert status["internal_errors"] == 1 and status["queue"] == 0
+
+
 def test_the_daemon_forgets_idle_environments(tmp_path):
     with daemon("--env-idle-timeout", "0.5") as (proc, port), client(port) as c:
         for env in range(5):
