@@ -1013,15 +1013,22 @@ def test_the_queue_is_bounded_in_bytes():
     assert status["state_bytes"] > 0
 
 
-def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
-    """A batch is decoded in Zenoh's thread, while the worker is busy: the queue then holds
-    its columns too and counts them in its bytes (what --max-queue-bytes bounds), and a batch
-    that cannot be decoded is still answered with its error, in its order."""
+def _batch_daemon():
+    """A daemon in this process, and a valid packed batch of 64 environments for group g."""
     from cep_supervisor.service.daemon import Daemon, DaemonOptions
 
     port = free_port()
     d = Daemon(load_model("hri_disassembly"), ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
                DaemonOptions())  # fmt: skip
+    states = [hri_episode("wrong-way", env=e)[0] for e in range(64)]
+    return d, port, P.pack(batch_message(states, list(range(64))))
+
+
+def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
+    """A batch is decoded in Zenoh's thread, while the worker is busy: the queue then holds
+    its columns too and counts them in its bytes (what --max-queue-bytes bounds), and a batch
+    that cannot be decoded is still answered with its error, in its order."""
+    d, port, good = _batch_daemon()
     d.start()
     feedback, errors = [], []
     try:
@@ -1029,8 +1036,6 @@ def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
             c.z.declare_subscriber("cep/batch/g/feedback", lambda s: feedback.append(1))
             c.z.declare_subscriber("cep/batch/g/errors", lambda s: errors.append(1))
             time.sleep(0.3)
-            states = [hri_episode("wrong-way", env=e)[0] for e in range(64)]
-            good = P.pack(batch_message(states, list(range(64))))
             bad = b"\xc1" * 1000
             with d._busy:  # the worker cannot answer meanwhile
                 c.put("cep/batch/g/state", good)
@@ -1047,17 +1052,6 @@ def test_a_batch_decoded_as_it_comes_counts_its_columns_in_the_queue():
         d.stop()
     assert status["samples_in"] == 64 + 1
     assert status["rejected"] == {P.NOT_MSGPACK: 1}
-
-
-def _batch_daemon():
-    """A daemon in this process, and a valid packed batch of 64 environments for group g."""
-    from cep_supervisor.service.daemon import Daemon, DaemonOptions
-
-    port = free_port()
-    d = Daemon(load_model("hri_disassembly"), ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]),
-               DaemonOptions())  # fmt: skip
-    states = [hri_episode("wrong-way", env=e)[0] for e in range(64)]
-    return d, port, P.pack(batch_message(states, list(range(64))))
 
 
 def test_a_batch_that_comes_while_another_is_decoded_is_decoded_by_the_worker():
