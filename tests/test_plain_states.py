@@ -14,8 +14,9 @@ from conftest import HEADER, clock_model, condition
 from cep_supervisor import Supervisor, compile_model, load_model
 from cep_supervisor.adapters.sim.scripted import SCENARIOS, hri_episode
 from cep_supervisor.service import protocol as P
+from cep_supervisor.service.answer import Result
 from cep_supervisor.service.intake import decode_states
-from cep_supervisor.service.session import Result, Session
+from cep_supervisor.service.session import Session
 
 
 def binary(msg: dict) -> dict:

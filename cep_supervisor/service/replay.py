@@ -21,10 +21,11 @@ from pathlib import Path
 from ..engine import Supervisor
 from ..lang import Model
 from . import protocol as P
+from .answer import Result
 from .intake import decode_batch, decode_states, sample_columns
 from .keys import STATE_KINDS, Keys, kind_of
 from .recording import Damage, message_counts, read_messages
-from .session import Result, Session
+from .session import Session
 
 #: how many input lines are evaluated together (micro-batched across environments)
 CHUNK = 512
@@ -145,6 +146,16 @@ def mcap_state_count(path: Path) -> int | None:
     if not counts:
         return None
     return sum(n for topic, n in counts.items() if kind_of(topic) in STATE_KINDS)
+
+
+def jsonl_state_count(path: Path) -> int | None:
+    """How many lines a JSON Lines replay reads (its lines that are not blank), or None
+    where the file cannot be read."""
+    try:
+        with open(path, "rb") as fh:
+            return sum(1 for line in fh if line.strip())
+    except OSError:
+        return None
 
 
 def replay(

@@ -23,14 +23,14 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 
 from ..engine import EvaluationError, Supervisor
-from . import documents as D
 from . import protocol as P
+from .answer import Answer
 from .intake import Columns, stacked
+from .own_shapes import OwnShapes
 
 log = logging.getLogger("cep_supervisor.session")
 
@@ -62,106 +62,6 @@ def _evaluation_problem(exc: Exception) -> str:
         _logged_kinds.add(type(exc))
         log.warning("a sample's evaluation raised %s", type(exc).__name__, exc_info=exc)
     return f"{type(exc).__name__}: {exc}"
-
-
-class Result:
-    """One row's answer: its feedback map and events, or its error; its warnings (a seq gap:
-    the sample still stands); `sample`, the state it answers (made when asked for)."""
-
-    __slots__ = ("feedback", "events", "error", "warnings", "_sample", "_columns", "_row")
-
-    def __init__(self, sample=None, feedback=None, events=None, error=None, warnings=None, *,
-                 columns: Columns | None = None, row: int = -1):  # fmt: skip
-        self.feedback, self.events, self.error = feedback, events or [], error
-        self.warnings = warnings or []
-        self._sample, self._columns, self._row = sample, columns, row
-
-    @property
-    def sample(self) -> P.StateSample | None:
-        if self._sample is None and self._columns is not None:
-            if self._columns.env[self._row] is not None:
-                self._sample = self._columns.row(self._row)
-        return self._sample
-
-
-class Answer:
-    """What the session made of one `Columns`: each row's error (None: answered) and warnings,
-    and the ticks that answered the accepted rows (`parts`: engine Feedback, the rows, their
-    env ids and seqs). Its documents are made when asked for, from `documents.py`; the rows'
-    events only where `events` (the daemon's: someone listens, records or draws them)."""
-
-    def __init__(self, columns: Columns, counters: Counter, skip: tuple[str, ...]):
-        self.columns, self._counters, self._skip = columns, counters, skip
-        self.errors: list[P.ProtocolError | None] = [None] * len(columns)
-        for i, err in columns.errors.items():
-            self.errors[i] = err
-        self.warnings: dict[int, list] = {}
-        self.parts: list[tuple] = []
-        self.events = True
-        # the rows that are their environment's first contact with the session (None:
-        # none), and those of them answered whose sample is no episode's start: their
-        # feedback says `restarted`
-        self.fresh: np.ndarray | None = None
-        self.restarted: list[int] = []
-
-    def reject(self, i: int, err: P.ProtocolError) -> None:
-        self.errors[i] = err
-        self._counters[f"rejected:{err.code}"] += 1
-
-    @cached_property
-    def results(self) -> list[Result]:
-        """Each row's `Result`, in row order. A row whose documents cannot be made gets an
-        internal_error; the others theirs."""
-        out = [Result(error=e, warnings=self.warnings.get(i), columns=self.columns, row=i)
-               for i, e in enumerate(self.errors)]  # fmt: skip
-        detail = self.columns.detail
-        for fb, rows, env, seq in self.parts:
-            seqs = seq.tolist()
-            try:
-                made = D.event_maps(fb, env, self._skip) if self.events else [[] for _ in rows]
-                pairs = zip(D.feedback_maps(fb, seqs, env, detail), made, strict=True)
-                for i, (feedback, events) in zip(rows, pairs, strict=True):
-                    out[i].feedback, out[i].events = feedback, events
-            except Exception:  # noqa: BLE001 - row by row, to find whose it is
-                for k, i in enumerate(rows):
-                    one = D.OneRow(fb, k)
-                    try:
-                        (out[i].feedback,) = D.feedback_maps(one, seqs[k : k + 1], env[k : k + 1],
-                                                             detail)  # fmt: skip
-                        if self.events:
-                            (out[i].events,) = D.event_maps(one, env[k : k + 1], self._skip)
-                    except Exception as exc:  # noqa: BLE001
-                        out[i].feedback, out[i].events = None, []
-                        out[i].error = self.errors[i] = P.internal_error(exc, seqs[k], env[k])
-                        self._counters["feedback_out"] -= 1
-                        self._counters[f"rejected:{P.INTERNAL}"] += 1
-        for i in self.restarted:
-            if out[i].feedback is not None:
-                out[i].feedback[D.RESTARTED] = True
-        return out
-
-    def reported(self) -> list[P.ProtocolError]:
-        """The errors and warnings of every row, in row order (a batch's `errors`)."""
-        if not self.warnings and self.errors.count(None) == len(self.errors):
-            return []
-        return [e for i, err in enumerate(self.errors)
-                for e in (*self.warnings.get(i, ()), err) if e is not None]  # fmt: skip
-
-    def batch_message(self, packed: bool = False) -> dict | None:
-        """The `<prefix>/batch/<group>/feedback` map of the accepted rows (None: none), with
-        `fired` and `active` already in msgpack with `packed` (send it with `P.pack_map`)."""
-        if not self.parts:
-            return None
-        parts = [(fb, env, seq) for fb, _, env, seq in self.parts]
-        message = D.batch_map(parts, self.columns.group, self.columns.detail, packed)
-        if self.restarted:
-            message[D.RESTARTED] = [self.columns.env[i] for i in sorted(self.restarted)]
-        return message
-
-    def batch_events(self) -> list[dict]:
-        """The events of every accepted row, grouped by row in row order."""
-        return [ev for fb, _, env, _ in self.parts
-                for row in D.event_maps(fb, env, self._skip) for ev in row]  # fmt: skip
 
 
 @dataclass
@@ -213,13 +113,11 @@ class Session:
         self._seen = np.full(16, np.inf)
         self._heard = np.zeros(16, dtype=bool)
         self._dead = 0  # forgotten rows not compacted away yet
-        # the fields the model reads but does not declare: their shapes are each
-        # environment's own, fixed by its first sample that sends one (engine row -> name ->
-        # shape), so that no environment's shapes bind another's (docs/architecture.md)
+        # the fields the model reads undeclared: each environment's own shapes (own_shapes.py)
         declared = supervisor.model.fields or {}
-        self._free = tuple(sorted(n for n in supervisor.fields_read if n not in declared))
-        self._fixed: dict[int, dict[str, tuple]] = {}
-        if self._free:
+        self.shapes = OwnShapes(tuple(sorted(n for n in supervisor.fields_read
+                                             if n not in declared)))  # fmt: skip
+        if self.shapes.names:
             supervisor.fixes_shapes = False
         self._now = clock()
         self.counters: Counter = Counter()
@@ -283,7 +181,7 @@ class Session:
         for row in idle.tolist():
             del self.slots[self._keys[row]]
             self._keys[row] = None
-            self._fixed.pop(row, None)
+            self.shapes.fixed.pop(row, None)
         self._last[idle] = _NO_SEQ
         self._seen[idle] = np.inf
         self._heard[idle] = False
@@ -303,8 +201,7 @@ class Session:
         self._keys = [self._keys[row] for row in keep.tolist()]
         self.slots = {key: row for row, key in enumerate(self._keys)}  # a new dict: it shrinks
         self._resize(len(keep), keep=keep)
-        fixed = self._fixed
-        self._fixed = {new: fixed[old] for new, old in enumerate(keep.tolist()) if old in fixed}
+        self.shapes.renumbered(keep.tolist())
         self._dead = 0
         self._group_rows.clear()
         log.info("compacted the state to %d environments", len(keep))
@@ -314,12 +211,11 @@ class Session:
         `restore` starts another session from, which then answers as this one would."""
         live = [row for row, key in enumerate(self._keys) if key is not None]
         rows = np.array(live, dtype=np.int64)
-        fixed = self._fixed
         return SessionState(
             envs=[self._keys[row] for row in live],
             last=self._last[rows].copy(),
             episode=self._episode[rows].copy(),
-            fixed={k: dict(fixed[row]) for k, row in enumerate(live) if row in fixed},
+            fixed=self.shapes.copy(live),
             groups={group: sorted(members) for group, members in self.groups.items()},
             columns=self.sup.snapshot(rows),
         )
@@ -332,9 +228,9 @@ class Session:
         if not (len(state.last) == len(state.episode) == n and len(set(state.envs)) == n):
             raise ValueError("the environments, their seqs and episodes do not match")
         names = {name for shapes in state.fixed.values() for name in shapes}
-        if not names <= set(self._free):
+        if not names <= set(self.shapes.names):
             raise ValueError(f"shapes of fields the model reads undeclared: none of "
-                             f"{sorted(names - set(self._free))}")  # fmt: skip
+                             f"{sorted(names - set(self.shapes.names))}")  # fmt: skip
         self.sup.restore(state.columns, capacity=max(16, n))
         self._keys = list(state.envs)
         self.slots = {key: row for row, key in enumerate(self._keys)}
@@ -343,7 +239,7 @@ class Session:
         self._last[:n], self._episode[:n] = state.last, state.episode
         self._now = self.clock()
         self._seen[:n], self._heard[:n] = self._now, True
-        self._fixed = {row: dict(shapes) for row, shapes in state.fixed.items()}
+        self.shapes.fixed = {row: dict(shapes) for row, shapes in state.fixed.items()}
         self.groups = {group: set(members) for group, members in state.groups.items()}
         self._group_seen = dict.fromkeys(self.groups, self._now)
         self._group_rows, self._dead = {}, 0
@@ -438,8 +334,8 @@ class Session:
             return None
         if not len(accepted):
             return None
-        if self._free and len(accepted) > 1:  # environments whose shapes differ: a tick each
-            groups = self._shape_groups(columns, rows[accepted], slots[accepted])
+        if self.shapes.names and len(accepted) > 1:  # environments whose shapes differ: a tick each
+            groups = self.shapes.groups(columns, rows[accepted], slots[accepted])
             if len(groups) > 1:
                 for part in groups:
                     self._answer(columns, rows[accepted][part], slots[accepted][part], answer)
@@ -459,8 +355,8 @@ class Session:
             return None
         if not single:
             self._commit(columns, rows, slots, accepted, gaps, last, answer)
-        if self._free:
-            self._fix_shapes(columns, rows[accepted], slots[accepted])
+        if self.shapes.names:
+            self.shapes.fix(columns, rows[accepted], slots[accepted])
         picked = rows if len(accepted) == len(rows) else rows[accepted]
         if answer.fresh is not None:
             self._restarted(columns, picked, answer)
@@ -545,69 +441,20 @@ class Session:
             answer.warnings.setdefault(i, []).append(gap)
             self.counters["gaps"] += 1
 
-    def _sent_shapes(self, columns: Columns, name: str, rows: np.ndarray) -> list:
-        """The shape of field `name` in each of the rows (None: not sent, or nil)."""
-        values = columns.fields[name]
-        if isinstance(values, np.ndarray):
-            given = columns.given.get(name)
-            sent = np.ones(len(rows), dtype=bool) if given is None else given[rows]
-            if values.ndim == 1:
-                sent &= ~np.isnan(values[rows])
-            got = values.shape[1:]
-            return [got if s else None for s in sent.tolist()]
-        picked = (values[i] for i in rows.tolist())
-        return [None if v is None or (v.shape == () and v != v) else v.shape for v in picked]
-
-    def _env_shapes(self, columns: Columns, rows: np.ndarray, slots: np.ndarray):
-        """Per field the model reads but does not declare (and the rows send): each row's
-        shape of it, what it sends or else what its environment fixed (None: either)."""
-        fixed = self._fixed
-        out = {}
-        for name in self._free:
-            if name in columns.fields:
-                sent = self._sent_shapes(columns, name, rows)
-                out[name] = [got if got is not None else fixed.get(slot, {}).get(name)
-                             for got, slot in zip(sent, slots.tolist(), strict=True)]  # fmt: skip
-        return out
-
-    def _shape_groups(self, columns: Columns, rows, slots) -> list[np.ndarray]:
-        """The positions of the rows whose fields the model reads but does not declare
-        have the same shapes: one tick each."""
-        shapes = self._env_shapes(columns, rows, slots)
-        groups: dict[tuple, list] = {}
-        for j, key in enumerate(zip(*shapes.values(), strict=True)) if shapes else ():
-            groups.setdefault(key, []).append(j)
-        return [np.asarray(g, dtype=np.intp) for g in groups.values()] or [np.arange(len(rows))]
-
-    def _fix_shapes(self, columns: Columns, rows: np.ndarray, slots: np.ndarray) -> None:
-        """The shapes the evaluated rows sent, fixed for their environments where new."""
-        fixed = self._fixed
-        for name in self._free:
-            if name in columns.fields:
-                sent = self._sent_shapes(columns, name, rows)
-                for got, slot in zip(sent, slots.tolist(), strict=True):
-                    if got is not None:
-                        fixed.setdefault(slot, {}).setdefault(name, got)
-
     def _shape_problems(self, columns: Columns, rows: np.ndarray, slots) -> dict[int, str]:
         """Why the burst's rows (positions in `rows`) whose fields or action do not fit the
         model's shapes are bad_shape (a field's reason before the action's). A field's shape
         is the model's (declared), or the one its environment's first sample of it fixed;
         nil fits any; a field the model does not read is not looked at."""
         reasons: dict[int, str] = {}
-        read, fixed_of = self.sup.fields_read, self._fixed
+        read, shapes = self.sup.fields_read, self.shapes
         for name, values in columns.fields.items():
             if name not in read:
                 continue
             fixed = self.sup.field_shape(name)
             if fixed is None:
-                if name in self._free:
-                    sent = self._sent_shapes(columns, name, rows)
-                    for j, (got, slot) in enumerate(zip(sent, slots.tolist(), strict=True)):
-                        own = fixed_of.get(slot, {}).get(name)
-                        if got is not None and own is not None and got != own:
-                            reasons.setdefault(j, f"field {name!r}: expected shape "
-                                                  f"{list(own)}, got {list(got)}")  # fmt: skip
+                if name in shapes.names:
+                    shapes.problems(columns, name, rows, slots, reasons)
                 continue
             if isinstance(values, np.ndarray):
                 got = values.shape[1:]
@@ -637,7 +484,7 @@ class Session:
         fields = {}
         sup = self.sup
         read, takes_all = sup.fields_read, sup.takes_all_fields
-        own = self._env_shapes(columns, rows, slots) if self._free else {}
+        own = self.shapes.of_rows(columns, rows, slots) if self.shapes.names else {}
         for name, values in columns.fields.items():
             if name not in read and not takes_all:
                 continue  # a field the model does not read
