@@ -14,7 +14,6 @@ import argparse
 import json
 import sys
 import time
-from collections import defaultdict
 from importlib import resources
 from importlib.util import find_spec
 from pathlib import Path
@@ -24,7 +23,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .lang import ModelError, builtin_models, load_model
 from .service.options import add, add_backend, add_options, at_least_one, from_args
-from .service.replay import ReplaySetupError, mcap_state_count, print_error, replay
+from .service.replay import (
+    ReplaySetupError,
+    jsonl_state_count,
+    mcap_state_count,
+    print_error,
+    replay,
+)
 from .service.transport import ZenohOptions
 
 #: What each extra brings, by the module a command imports (pyproject.toml's extras).
@@ -231,7 +236,7 @@ def _replay(args, source: Path) -> int:
     show = sys.stderr.isatty() and not args.quiet
     total = None
     if show:
-        total = mcap_state_count(source) if is_mcap else _line_count(source)
+        total = mcap_state_count(source) if is_mcap else jsonl_state_count(source)
     try:
         with progress_bar("replay", "samples", Console(stderr=True), show, transient=True) as bar:
             task = bar.add_task("replay", total=total, note="")
@@ -264,14 +269,6 @@ def _replay(args, source: Path) -> int:
             f"recover {source} FIXED.mcap` writes them to a sound file)")  # fmt: skip
         return DAMAGED
     return REPLAYED if stats.rejected == 0 else REJECTED
-
-
-def _line_count(path: Path) -> int | None:
-    try:
-        with open(path, "rb") as fh:
-            return sum(1 for line in fh if line.strip())
-    except OSError:
-        return None
 
 
 def recover(sub) -> None:
@@ -556,9 +553,6 @@ def skeleton(sub) -> None:
 def run_skeleton(args) -> int:
     """The skeleton feed over Zenoh: relay the simulation's ground truth through the tracker's
     faults, or send a recorded keypoint file."""
-    import signal
-    import threading
-
     import zenoh
 
     from .adapters.camera_skeleton.recorded import RecordingError
@@ -590,17 +584,10 @@ def run_skeleton(args) -> int:
             return 0
         relay = SkeletonRelay(session, config, prefix=args.prefix, seed=args.seed,
                               self_filter=_self_filter(args))  # fmt: skip
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-        print(f"relaying {args.prefix}/*/skeleton/truth -> {args.prefix}/<env>/skeleton",
-              flush=True)  # fmt: skip
-        # (a signal may come to one of Zenoh's threads: the main thread then learns of it
-        # only when it runs again, so it wakes twice a second rather than wait without end)
-        while not stop.wait(0.5):
-            pass
-        relay.close()
-        print(json.dumps(relay.counters))
+        counters = relay.serve_forever(ready=lambda: print(
+            f"relaying {args.prefix}/*/skeleton/truth -> {args.prefix}/<env>/skeleton", flush=True
+        ))  # fmt: skip
+        print(json.dumps(counters))
         return 0
     finally:
         session.close()
@@ -622,51 +609,21 @@ def _own_task(args, kept=None) -> dict:
     """A user's own task (--env, --model, --fields, --reward) as `train.Run` fields, checked
     against its model before anything is trained: an error exit that says what and where.
     `kept`: a checkpoint's Run, whose task the options not given keep."""
-    from .policies.environments import environments_of
-    from .policies.run import Run
+    from .policies.environments import own_task
 
-    def absolute(ref):  # a file the checkpoint should find again from another directory
-        return str(Path(ref).resolve()) if ref and Path(ref).is_file() else ref
-
-    fields = getattr(args, "fields", None)
-    if fields and ":" in fields:
-        module, _, name = fields.rpartition(":")
-        fields = f"{absolute(module)}:{name}"
-    own = {
-        "env": args.env,
-        "model": absolute(args.model),
-        "fields": fields,
-        "reward": getattr(args, "reward", None),
-        "workdir": None,
-    }  # the checkpoint's: where its own modules are found (usercode.py)
-    base = kept if kept is not None else Run()
-    own = {k: getattr(base, k) if v is None else v for k, v in own.items()}
-    if own["env"] is not None and getattr(args, "supervisor", "in-process") != "in-process":
-        raise SystemExit("error: --supervisor zenoh judges the HRI simulation; a Gymnasium "
-                         "environment (--env) is judged by the engine in this process")  # fmt: skip
     try:
-        environments_of(Run(**own)).check()
+        return own_task(args.env, args.model, getattr(args, "fields", None),
+                        getattr(args, "reward", None), kept,
+                        getattr(args, "supervisor", "in-process"))  # fmt: skip
     except ModelError as exc:
         for diag in exc.diagnostics:
             print(diag, file=sys.stderr)
         raise SystemExit(1) from None
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None
-    return own
 
 
 PROGRESS_LINE_S = 30.0  # without a terminal, `train` prints where it stands this often
-
-
-def _progress_line(status) -> str:
-    """Where a training run stands, as one line of a log."""
-    train = "-" if status.train_success is None else f"{status.train_success:.0%}"
-    evaluated = "-" if status.eval_success is None else f"{status.eval_success:.0%}"
-    return (
-        f"step {status.step}/{status.steps} ({status.step / status.steps:.0%}), "
-        f"{status.steps_per_second:.0f} steps/s, {status.episodes} episodes; success: last "
-        f"{len(status.recent)} training episodes {train}, last evaluation {evaluated}"
-    )
 
 
 def train(sub) -> None:
@@ -728,7 +685,7 @@ def run_train(args) -> int:
                 bar.update(job, completed=status.step)
             elif lines_shown and time.monotonic() >= next_line:
                 next_line = time.monotonic() + PROGRESS_LINE_S
-                console.print(_progress_line(status), highlight=False, soft_wrap=True)
+                console.print(status.line(), highlight=False, soft_wrap=True)
 
         result = train(run, supervisor=_zenoh_supervisor(args), progress=progress)
     print(
@@ -796,9 +753,8 @@ def run_demo(args) -> int:
     MuJoCo simulation with the scripted expert as its agent for a few episodes of every
     scenario, an MCAP recording and a Rerun timeline, and a summary of what was judged."""
     require("demo", "sim", "viz")
-    from .adapters.sim.agent import demo_table, local_daemon, run_through_daemon
+    from .adapters.sim.agent import demo_table, local_daemon, run_through_daemon, situations_seen
     from .adapters.sim.worker import SCENARIOS
-    from .service.recording import decoded
 
     model = _load(args.model)
     folder = Path(args.out)
@@ -818,15 +774,10 @@ def run_demo(args) -> int:
                 )
                 bar.advance(job)
             counters = dict(daemon.counters)
-    seen: dict[int, list[str]] = defaultdict(list)  # scenario -> situations, in order
-    for _, ev in decoded(mcap, "events"):
-        k = list(results).index(str(ev["env"]).rsplit("-", 1)[0])  # env "<scenario>-<row>"
-        if ev["kind"] == "start" and ev["element"] == "situation" and ev["name"] not in seen[k]:
-            seen[k].append(ev["name"])
     console = Console(width=None if sys.stdout.isatty() else 150)
     title = (f"{model.name}: the daemon judging the simulated expert, {args.episodes} "
              "episodes per scenario")  # fmt: skip
-    console.print(demo_table(title, results, seen))
+    console.print(demo_table(title, results, situations_seen(mcap, list(results))))
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected:"))
     console.print(f"daemon: {counters.get('samples_in', 0)} samples in, "
                   f"{counters.get('feedback_out', 0)} feedback out, "

@@ -21,6 +21,7 @@ from cep_supervisor.engine.kernels import EvaluationError
 from cep_supervisor.lang import Model, load_model
 
 from .envcheck import check_action_space, check_fields, check_observation_space, sample_fields
+from .run import Run
 from .usercode import absolute_fields_ref, import_env_module, load_fields_function
 from .wrapper import REWARDS, SupervisorVectorEnv
 
@@ -187,3 +188,24 @@ def environments_of(run) -> HriEnvironments | GymEnvironments:
 def spaces_of(env) -> tuple[int, int]:
     """(observation size, action size) of a vector environment."""
     return int(np.prod(env.single_observation_space.shape)), env.single_action_space.shape[0]
+
+
+def own_task(env: str | None, model: str | None, fields: str | None, reward: str | None,
+             kept=None, supervisor: str = "in-process") -> dict:  # fmt: skip
+    """The task options a command was given (None: not given) as `train.Run` fields, checked
+    against its model before anything is trained (ValueError, or the model's ModelError,
+    saying what and where). A file they name is made absolute, for a checkpoint to find it
+    again from any directory; `kept`, a checkpoint's Run, whose task the options not given
+    keep."""
+    if model and Path(model).is_file():
+        model = str(Path(model).resolve())
+    # (workdir: the checkpoint's, where its own modules are found)
+    given = {"env": env, "model": model, "fields": absolute_fields_ref(fields), "reward": reward,
+             "workdir": None}  # fmt: skip
+    base = kept if kept is not None else Run()
+    task = {k: getattr(base, k) if v is None else v for k, v in given.items()}
+    if task["env"] is not None and supervisor != "in-process":
+        raise ValueError("--supervisor zenoh judges the HRI simulation; a Gymnasium "
+                         "environment (--env) is judged by the engine in this process")  # fmt: skip
+    environments_of(Run(**task)).check()
+    return task

@@ -254,6 +254,16 @@ class Status:
     def steps_per_second(self) -> float:
         return self.step / max(time.perf_counter() - self.started, 1e-9)
 
+    def line(self) -> str:
+        """Where the run stands, as one line of a log."""
+        train = "-" if self.train_success is None else f"{self.train_success:.0%}"
+        evaluated = "-" if self.eval_success is None else f"{self.eval_success:.0%}"
+        return (
+            f"step {self.step}/{self.steps} ({self.step / self.steps:.0%}), "
+            f"{self.steps_per_second:.0f} steps/s, {self.episodes} episodes; success: last "
+            f"{len(self.recent)} training episodes {train}, last evaluation {evaluated}"
+        )
+
 
 def train(run: Run, supervisor=None, progress=None, eval_at_end: bool = True) -> dict:
     """Train; returns the final and best evaluation. `progress(status, row)` after each

@@ -15,8 +15,10 @@ import rerun.chunk as rrc
 from zenoh_helpers import client, free_port, serve_command
 
 from cep_supervisor import load_model
+from cep_supervisor.adapters.sim.agent import situations_seen
 from cep_supervisor.adapters.sim.recordings import RECORDINGS
 from cep_supervisor.adapters.sim.scripted import hri_episode
+from cep_supervisor.adapters.sim.worker import SCENARIOS
 from cep_supervisor.cli import main
 from cep_supervisor.service import protocol as P
 from cep_supervisor.service.recording import (
@@ -209,6 +211,11 @@ def test_the_demo_runs_the_daemon_the_simulation_and_writes_both_files(tmp_path,
     # each scenario's entities carry its name; the table names what its columns count
     assert "/reward/switch-side-0/ep0" in rows and "/reward/cooperative-left-0/ep0" in rows
     assert "mean episode length (ticks)" in out and "mean return" in out
+    # the situations each scenario's episodes went through, read back from the recording
+    seen = situations_seen(mcap, list(SCENARIOS))
+    assert all(seen.values()) and all(name in out for names in seen.values() for name in names)
+    switching = seen[list(SCENARIOS).index("switch-side")]  # the human changes sides
+    assert {"CooperativeHumanLeft", "CooperativeHumanRight"} <= set(switching)
 
 
 def test_a_model_without_a_view_is_drawn_from_its_fields(tmp_path):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import signal
 import threading
 import time
 import zlib
@@ -142,6 +143,21 @@ class SkeletonRelay:
         self._sub.undeclare()
         with self._lock:
             self._closed = True
+
+    def serve_forever(self, ready=None) -> dict:
+        """Relay until SIGINT or SIGTERM (`ready()` once their handlers are set), then
+        close; returns the counters."""
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        if ready is not None:
+            ready()
+        # (a signal may come to one of Zenoh's threads: the main thread then learns of it
+        # only when it runs again, so it wakes twice a second rather than wait without end)
+        while not stop.wait(0.5):
+            pass
+        self.close()
+        return self.counters
 
 
 class ZenohSkeleton:

@@ -113,6 +113,19 @@ def demo_table(title: str, results: dict[str, Summary], situations: dict[int, li
     return table
 
 
+def situations_seen(recording, scenarios: list[str]) -> dict[int, list[str]]:
+    """Per scenario (its index in `scenarios`), the situations that started in a demo's
+    recording, in the order they first started (its environments are "<scenario>-<row>")."""
+    from cep_supervisor.service.recording import decoded
+
+    seen: dict[int, list[str]] = {k: [] for k in range(len(scenarios))}
+    for _, ev in decoded(recording, "events"):
+        k = scenarios.index(str(ev["env"]).rsplit("-", 1)[0])
+        if ev["kind"] == "start" and ev["element"] == "situation" and ev["name"] not in seen[k]:
+            seen[k].append(ev["name"])
+    return seen
+
+
 def terminal_conditions(model) -> set[tuple[str, str]]:
     """(solution, condition) of every condition that ends an episode."""
     return {
