@@ -8,7 +8,9 @@ environment's samples keep their order. A burst is checked in one pass (seq repe
 field shapes, the action), evaluated in one tick, and only then committed. The answers are
 those of checking and evaluating the states one at a time, in their order: a tick that fails
 is tried again on each half of its burst, down to the one sample that fails, which gets its
-own error, so that nothing an input holds can cost another its answer.
+own error, so that nothing an input holds can cost another its answer. What a call made is
+an `Answer` (answer.py); the shapes of the fields a model reads undeclared are each
+environment's own (own_shapes.py).
 
 The session remembers an environment (its engine row, its last `seq` and episode) while it
 sends; one that has sent nothing for `idle_timeout` seconds is forgotten (`forget_idle`), and
