@@ -146,7 +146,7 @@ class SkeletonRelay:
 
     def serve_forever(self, ready=None) -> dict:
         """Relay until SIGINT or SIGTERM (`ready()` once their handlers are set), then
-        close; returns the counters."""
+        close; returns the counters. From the main thread (Python's signal handlers)."""
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
