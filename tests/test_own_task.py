@@ -281,6 +281,11 @@ def test_the_env_reward_baseline_through_the_command_line(tmp_path, capsys):
     assert run.reward == "env"
     with pytest.raises(SystemExit, match="--reward env is for a Gymnasium environment"):
         main(["train", "--reward", "env", "--out", str(tmp_path / "hri")])
+    # a daemon over Zenoh judges the HRI simulation only: refused before anything is reached
+    with pytest.raises(SystemExit, match="--supervisor zenoh judges the HRI simulation"):
+        main(["train", "--env", "Reacher-v5", "--model", MODEL, "--fields", FIELDS,
+              "--supervisor", "zenoh", "--out", str(tmp_path / "remote")])  # fmt: skip
+    assert not (tmp_path / "remote").exists()
 
 
 # ------------------------------------------------- the user's own code, from another directory
