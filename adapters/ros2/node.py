@@ -433,9 +433,4 @@ def _recorder(path, model: Model, tmap: TopicMap):
 TOPIC_MAP_METADATA = "cep-supervisor/ros2-topics"  # the topic map the samples were formed by
 
 
-def feedback_of(msg) -> dict:
-    """A `feedback` topic's message as the feedback map."""
-    return json.loads(msg.data)
-
-
 __all__ = ["InProcessJudge", "SupervisorNode", "ZenohJudge", "message_class"]

@@ -50,15 +50,6 @@ class StateLayout:
     def __len__(self) -> int:
         return len(self.specs)
 
-    def bytes_per_env(self, shapes: dict[int, tuple] | None = None) -> int:
-        """The state's size per environment (histories of unknown shape: as far as known)."""
-        total = 0
-        for i, spec in enumerate(self.specs):
-            shape = spec.shape if spec.shape is not None else (shapes or {}).get(i)
-            if shape is not None:
-                total += int(np.prod(shape, dtype=np.int64)) * np.dtype(spec.dtype).itemsize
-        return total
-
 
 class State:
     """The columns of a layout for `capacity` environments, grown on demand."""

@@ -127,7 +127,6 @@ class Generator(Emission, Expressions, Observe, Interpret, Diagnose):
         self.fields = [n for n in self.fields if field_shapes.get(n) is not None]
         self.intervals = {(el.kind, el.name): el.slots for el in plan.elements}
         self.paths = {(p.observation, p.step): p for p in plan.paths}
-        self.history_slot = {id(h.node): h.slot for h in plan.histories}
         self.always_present = {o.name: o.present is None for o in plan.observations}
         self.packed = self._packed_layout()
         self.previous: dict = {}  # (kind, name, attr) -> the local holding its previous value
