@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ENV_KINDS = ("state", "evaluate", "feedback", "events", "errors")
 BATCH = "batch"
 STATE_KINDS = ("state", "evaluate")  # the topics that carry states (evaluate: its queries)
 ANSWER_KINDS = ("feedback", "events", "errors")
