@@ -208,6 +208,39 @@ def test_a_shape_fixed_within_one_call_rejects_a_later_sample_of_the_same_env(se
     assert "expected shape [3]" in results[1].error.detail
 
 
+def test_each_environments_own_shapes_outlive_a_compaction_and_a_snapshot():
+    """The shapes environments fixed for a field the model reads undeclared stay theirs when
+    their rows are renumbered (an idle one forgotten, the rest compacted) and in a session
+    restored from a snapshot's bytes: each is held to its own, not to the other's."""
+    from cep_supervisor.service import snapshot as S
+
+    def tcp(size: int) -> list[float]:
+        return [0.0, 0.0, 1.0] + [0.0] * (size - 3)
+
+    def answers(session, seq: int, a: int, b: int) -> list:
+        results = admit(session, parsed([state("a", seq, tcp(a)), state("b", seq, tcp(b))]))
+        return [r.error.detail if r.error else r.feedback["reward"] for r in results]
+
+    model = undeclared_tcp_model()
+    clock = [0.0]
+    session = Session(Supervisor(model), idle_timeout=10.0, clock=lambda: clock[0])
+    admit(session, parsed([state("gone", 0, tcp(5))]))  # row 0, forgotten below
+    clock[0] = 5.0
+    assert answers(session, 0, 3, 4) == [1.0, 1.0]  # a fixes [3], b fixes [4]
+    clock[0] = 12.0
+    assert session.forget_idle() == 1
+    session.compact()  # a and b move up a row
+    assert session.slots == {"a": 0, "b": 1}
+    misfit = [f"field 'tcp': expected shape [{own}], got [{got}]" for own, got in ((3, 4), (4, 3))]
+    assert answers(session, 1, 4, 3) == misfit
+    assert answers(session, 1, 3, 4) == [1.0, 1.0]
+    restored = Session(Supervisor(model))
+    payload = S.encode(S.of_session(session, model))
+    restored.restore(S.decode(payload, model, restored.sup.state_keys()).state)
+    assert answers(restored, 2, 4, 3) == misfit
+    assert answers(restored, 2, 3, 4) == [1.0, 1.0]
+
+
 def test_nil_alone_does_not_fix_a_field_shape():
     """nil fits any shape: a first tick where an undeclared field is only nil leaves its shape
     open for the first real value."""

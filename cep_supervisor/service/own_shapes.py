@@ -79,7 +79,7 @@ class OwnShapes:
         fixed = self.fixed
         self.fixed = {new: fixed[old] for new, old in enumerate(keep) if old in fixed}
 
-    def copy(self, rows: list[int]) -> dict[int, dict[str, tuple]]:
+    def snapshot(self, rows: list[int]) -> dict[int, dict[str, tuple]]:
         """What rows[k] fixed, as row k's (a snapshot's)."""
         fixed = self.fixed
         return {k: dict(fixed[row]) for k, row in enumerate(rows) if row in fixed}

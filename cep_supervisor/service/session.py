@@ -217,7 +217,7 @@ class Session:
             envs=[self._keys[row] for row in live],
             last=self._last[rows].copy(),
             episode=self._episode[rows].copy(),
-            fixed=self.shapes.copy(live),
+            fixed=self.shapes.snapshot(live),
             groups={group: sorted(members) for group, members in self.groups.items()},
             columns=self.sup.snapshot(rows),
         )
