@@ -1124,6 +1124,32 @@ def test_a_forgotten_batch_group_releases_its_event_publisher():
         assert c.status()[0]["event_publishers"] == 0
 
 
+def test_status_never_counts_a_forgotten_groups_publisher():
+    """The sweep takes a forgotten group's publishers out of its table before it undeclares
+    them: an undeclare lets other threads run, and `status` (answered without waiting for the
+    sweep) then counts neither the group nor its publisher, not one of them alone."""
+    from cep_supervisor.service.daemon import Daemon, DaemonOptions
+
+    now = [0.0]
+    d = Daemon(load_model("hri_disassembly"), options=DaemonOptions(env_idle_timeout=1.0))
+    d.session.clock = lambda: now[0]
+    states = [hri_episode("wrong-way", env=e)[0] for e in range(2)]
+    seen = []
+
+    class Publisher:  # what `status` says in the middle of an undeclare
+        def undeclare(self):
+            status = d.status()
+            seen.append((status["batch_groups"], status["event_publishers"]))
+
+    for k, group in enumerate(("g", "h")):
+        d.session.admit(decode_batch(P.pack(batch_message(states, [2 * k, 2 * k + 1])), group))
+        d._event_publishers[d.keys.batch(group, "events")] = Publisher()
+    assert d.status()["batch_groups"] == d.status()["event_publishers"] == 2
+    now[0] = 5.0
+    d._sweep()
+    assert seen == [(0, 0), (0, 0)]
+
+
 def test_streamed_feedback_publishers_are_bounded_and_go_with_their_environments(monkeypatch):
     """Streamed feedback goes out through a publisher of its environment's key for the first
     MAX_FEEDBACK_PUBLISHERS environments (here 2 of 4), the rest through `put`: every state is

@@ -1033,11 +1033,17 @@ class Daemon:
         with self._busy:
             forgotten = self.session.forget_idle()
             live = {self.keys.batch(group, "events") for group in self.session.groups}
-            for key in [k for k in self._event_publishers if k not in live]:
-                self._event_publishers.pop(key).undeclare()  # (a forgotten group's)
             envs = self.session.slots
-            for key in [k for k in self._feedback_publishers if k not in envs]:
-                self._feedback_publishers.pop(key).undeclare()  # (a forgotten environment's)
+            # the forgotten groups' and environments' publishers, out of the tables at once
+            # (`status` counts them without waiting for this), then undeclared: an undeclare
+            # lets other threads run, and `status` would see the groups gone, their
+            # publishers not
+            stale = [self._event_publishers.pop(k) for k in list(self._event_publishers)
+                     if k not in live]  # fmt: skip
+            stale += [self._feedback_publishers.pop(k) for k in list(self._feedback_publishers)
+                      if k not in envs]  # fmt: skip
+            for publisher in stale:
+                publisher.undeclare()
         self._next_sweep = time.monotonic() + self._sweep_every
         if forgotten >= 1024:
             _give_back_memory()
