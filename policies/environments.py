@@ -145,15 +145,17 @@ def located(run):
     absolute paths; a Gymnasium id and a module-form fields function stay as given."""
     if run.env is None:
         return run
-    model = run.model
-    if model and Path(model).is_file():
-        model = str(Path(model).resolve())
     return replace(
         run,
         workdir=run.workdir or os.getcwd(),
         fields=absolute_fields_ref(run.fields),
-        model=model,
+        model=absolute_model_ref(run.model),
     )
+
+
+def absolute_model_ref(ref: str | None) -> str | None:
+    """A model reference with a file's path made absolute (a built-in name stays as given)."""
+    return str(Path(ref).resolve()) if ref and Path(ref).is_file() else ref
 
 
 def task_spaces(run) -> tuple[gym.Space, gym.Space]:
@@ -197,11 +199,9 @@ def own_task(env: str | None, model: str | None, fields: str | None, reward: str
     saying what and where). A file they name is made absolute, for a checkpoint to find it
     again from any directory; `kept`, a checkpoint's Run, whose task the options not given
     keep."""
-    if model and Path(model).is_file():
-        model = str(Path(model).resolve())
     # (workdir: the checkpoint's, where its own modules are found)
-    given = {"env": env, "model": model, "fields": absolute_fields_ref(fields), "reward": reward,
-             "workdir": None}  # fmt: skip
+    given = {"env": env, "model": absolute_model_ref(model), "fields": absolute_fields_ref(fields),
+             "reward": reward, "workdir": None}  # fmt: skip
     base = kept if kept is not None else Run()
     task = {k: getattr(base, k) if v is None else v for k, v in given.items()}
     if task["env"] is not None and supervisor != "in-process":

@@ -61,9 +61,11 @@ class Columns:
         return len(self.env)
 
     def nbytes(self) -> int:
-        """About the memory the columns hold: their arrays' bytes and 8 a row for the ids."""
+        """About the memory the columns hold: their arrays' bytes (the fields' `given` masks
+        too) and 8 a row for the ids."""
         arrays = [self.episode, self.step, self.seq, self.t, self.reset, self.action_size]
         arrays += [v for v in self.fields.values() if isinstance(v, np.ndarray)]
+        arrays += [m for m in self.given.values() if isinstance(m, np.ndarray)]
         if isinstance(self.actions, np.ndarray):
             arrays.append(self.actions)
         return sum(a.nbytes for a in arrays) + 8 * len(self.env)
