@@ -298,3 +298,18 @@ def test_realtime_replay_waits_for_each_sample_in_turn(tmp_path, monkeypatch):
     assert now[0] == pytest.approx(span)
     R.replay(load_model("hri_disassembly"), path, fast)
     assert paced.getvalue() == fast.getvalue()
+
+
+def test_a_jsonl_replay_counts_its_lines_ahead_for_the_progress_bar(tmp_path):
+    """The progress bar's total of a JSON Lines replay: its lines that are not blank, as
+    replay reads them (none where the file cannot be read)."""
+    from cep_supervisor.service.replay import jsonl_state_count
+
+    source = tmp_path / "states.jsonl"
+    lines = [json.dumps(m) for m in hri_episode("cooperative-left", env=0)[:5]]
+    source.write_text("\n".join(lines[:2]) + "\n\n   \n" + "\n".join(lines[2:]) + "\n")
+    assert jsonl_state_count(source) == 5
+    assert main(["replay", "--model", "hri_disassembly", str(source), "--quiet",
+                 "--out", str(tmp_path / "fb.jsonl")]) == 0  # fmt: skip
+    assert len((tmp_path / "fb.jsonl").read_text().splitlines()) == 5
+    assert jsonl_state_count(tmp_path / "missing.jsonl") is None
